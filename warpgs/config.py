@@ -1,0 +1,309 @@
+"""Scene files: a typed schema whose defaults are the paper's parameters, and a loader whose errors
+name the file, the key path, the bad value and what was expected."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .errors import ConfigError
+
+__all__ = [
+    "Intrinsics",
+    "SourceConfig",
+    "MappingConfig",
+    "MeshingConfig",
+    "OutputConfig",
+    "Config",
+    "load_config",
+    "config_from_dict",
+    "builtin_scene_path",
+]
+
+SOURCE_TYPES = ("synthetic", "replica", "tum", "redwood", "scannetpp")
+
+
+def _range(lo=None, hi=None, lo_open=False):
+    """Field metadata: the value must lie in [lo, hi] (or (lo, hi] with lo_open)."""
+    return {"range": (lo, hi, lo_open)}
+
+
+@dataclass
+class Intrinsics:
+    """Pinhole camera in pixels; overrides a format's built-in intrinsics."""
+
+    width: int = field(metadata=_range(1))
+    height: int = field(metadata=_range(1))
+    fx: float = field(metadata=_range(0, lo_open=True))
+    fy: float = field(metadata=_range(0, lo_open=True))
+    cx: float = field()
+    cy: float = field()
+
+
+@dataclass
+class SourceConfig:
+    """Where frames come from.
+
+    type: synthetic | replica | tum | redwood | scannetpp. path: the dataset folder (not for synthetic).
+    scene: the built-in procedural scene for `synthetic`. stride: use every n-th frame.
+    max_frames: stop after this many frames (after the stride). depth_scale: depth-image units per metre
+    (the format's default when omitted). intrinsics: override the format's camera.
+    on_bad_frame: error (stop with a message) or skip (warn and go on).
+    depth_noise: synthetic only, add realistic sensor noise. seed: synthetic only, for noise and texture.
+    """
+
+    type: Literal["synthetic", "replica", "tum", "redwood", "scannetpp"]
+    path: str | None = None
+    scene: str = "room"
+    stride: int = field(default=1, metadata=_range(1))
+    max_frames: int | None = field(default=None, metadata=_range(1))
+    depth_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))
+    intrinsics: Intrinsics | None = None
+    on_bad_frame: Literal["error", "skip"] = "error"
+    depth_noise: bool = False
+    seed: int = 0
+
+
+@dataclass
+class MappingConfig:
+    """Online mapping (paper §3.2-3.3, §4.1). window/iterations default to 6/50, and to 3/75 for ScanNet++."""
+
+    window: int | None = field(default=None, metadata=_range(1))
+    iterations: int | None = field(default=None, metadata=_range(0))
+    lambda_color: float = field(default=0.8, metadata=_range(0))
+    lambda_depth: float = field(default=1.0, metadata=_range(0))
+    lambda_plane: float = field(default=0.05, metadata=_range(0))
+    lambda_normal: float = field(default=0.2, metadata=_range(0))
+    lambda_sparse: float = field(default=0.001, metadata=_range(0))
+    knn: int = field(default=4, metadata=_range(1, 16))
+    init_scale: float = field(default=1.5, metadata=_range(0, lo_open=True))
+    init_opacity: float = field(default=0.99, metadata=_range(0, 1, lo_open=True))
+    transparent_opacity: float = field(default=0.1, metadata=_range(0, 1, lo_open=True))
+    n_obs: int = field(default=10, metadata=_range(1))
+    eps_gs: float = field(default=0.1, metadata=_range(0))
+
+
+@dataclass
+class MeshingConfig:
+    """Gaussian triangulation and local remeshing (paper §3.4, §4.1). Lengths in metres, angles in degrees."""
+
+    tau: float = field(default=0.001, metadata=_range(0, lo_open=True))
+    opacity_min: float = field(default=0.9, metadata=_range(0, 1))
+    k: int = field(default=4, metadata=_range(1, 16))
+    normal_consistency: float = field(default=0.9, metadata=_range(-1, 1))
+    min_angle_deg: float = field(default=10.0, metadata=_range(0, 60))
+    remesh_iterations: int = field(default=3, metadata=_range(0))
+    chunk_size: float = field(default=1.0, metadata=_range(0, lo_open=True))
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes. folder: output folder (default out/<scene file stem>).
+    layer_every: a USD sublayer every this many frames (and one at the end)."""
+
+    folder: str | None = None
+    usd: bool = True
+    ply: bool = True
+    layer_every: int = field(default=10, metadata=_range(1))
+    surfels_as_points: bool = False
+    flatten: bool = False
+    progress: bool = True
+
+
+@dataclass
+class Config:
+    """A whole scene file. Only `source` is required."""
+
+    source: SourceConfig
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    meshing: MeshingConfig = field(default_factory=MeshingConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    device: str = "auto"
+    name: str = "scene"
+    file: str = field(default="<dict>", metadata={"internal": True})
+
+    def resolved_window(self) -> int:
+        if self.mapping.window is not None:
+            return self.mapping.window
+        return 3 if self.source.type == "scannetpp" else 6
+
+    def resolved_iterations(self) -> int:
+        if self.mapping.iterations is not None:
+            return self.mapping.iterations
+        return 75 if self.source.type == "scannetpp" else 50
+
+    def output_folder(self) -> Path:
+        return Path(self.output.folder) if self.output.folder else Path("out") / self.name
+
+
+def _describe_type(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        parts = [a for a in typing.get_args(tp) if a is not type(None)]
+        return " or ".join(_describe_type(a) for a in parts) + " (or null)"
+    if dataclasses.is_dataclass(tp):
+        return "a mapping with keys " + ", ".join(f.name for f in _user_fields(tp))
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(tp, str(tp))
+
+
+def _user_fields(cls):
+    return [f for f in dataclasses.fields(cls) if not f.metadata.get("internal")]
+
+
+def _convert(value: Any, tp, file: str, key: str):
+    """Check `value` against the annotation `tp` and return it converted; raise ConfigError otherwise."""
+
+    def bad():
+        raise ConfigError(file, key, f"got {value!r}, expected {_describe_type(tp)}")
+
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            try:
+                return _convert(value, inner[0], file, key)
+            except ConfigError:
+                bad()
+        bad()
+    if origin is Literal:
+        if value in typing.get_args(tp):
+            return value
+        close = difflib.get_close_matches(str(value), [str(a) for a in typing.get_args(tp)], n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(file, key, f"got {value!r}, expected {_describe_type(tp)}{hint}")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            bad()
+        return _build(tp, value, file, key)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        bad()
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        bad()
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ConfigError(file, key, f"got {value!r}, expected a finite number")
+            return float(value)
+        bad()
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        bad()
+    raise TypeError(f"unsupported schema type {tp!r}")
+
+
+def _check_range(value, spec, file: str, key: str):
+    if value is None:
+        return
+    lo, hi, lo_open = spec
+    below = lo is not None and (value <= lo if lo_open else value < lo)
+    above = hi is not None and value > hi
+    if below or above:
+        if lo is not None and hi is not None:
+            expected = f"a value in {'(' if lo_open else '['}{lo}, {hi}]"
+        elif lo is not None:
+            expected = f"a value {'>' if lo_open else '>='} {lo}"
+        else:
+            expected = f"a value <= {hi}"
+        raise ConfigError(file, key, f"got {value!r}, expected {expected}")
+
+
+def _build(cls, data: dict, file: str, prefix: str):
+    fields = {f.name: f for f in _user_fields(cls)}
+    hints = typing.get_type_hints(cls)
+    for name in data:
+        if name not in fields:
+            close = difflib.get_close_matches(str(name), list(fields), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            where = f"{prefix}.{name}" if prefix else str(name)
+            raise ConfigError(file, where, f"unknown key{hint}; allowed here: {', '.join(fields)}")
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(file, key, f"missing, expected {_describe_type(hints[name])}")
+            continue
+        value = _convert(data[name], hints[name], file, key)
+        if "range" in f.metadata:
+            _check_range(value, f.metadata["range"], file, key)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _check_device(device: str, file: str):
+    if device in ("auto", "cpu", "cuda") or (device.startswith("cuda:") and device[5:].isdigit()):
+        return
+    raise ConfigError(file, "device", f"got {device!r}, expected auto, cpu, cuda or cuda:N")
+
+
+def _check_source(src: SourceConfig, file: str, base: Path):
+    if src.type == "synthetic":
+        from .scenes import scene_names
+
+        if src.scene not in scene_names():
+            raise ConfigError(file, "source.scene", f"got {src.scene!r}, expected one of {', '.join(scene_names())}")
+        return
+    if src.path is None:
+        raise ConfigError(file, "source.path", f"missing: a {src.type} source needs the dataset folder")
+    path = Path(os.path.expanduser(src.path))
+    if not path.is_absolute():
+        path = base / path
+    if not path.is_dir():
+        raise ConfigError(file, "source.path", f"folder {str(path)!r} does not exist")
+    src.path = str(path)
+
+
+def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, name: str | None = None) -> Config:
+    """Validate a parsed scene file. Relative data paths resolve against `base` (the file's folder)."""
+    if not isinstance(data, dict):
+        raise ConfigError(file, "", f"expected a mapping at the top level, got {type(data).__name__}")
+    data = dict(data)
+    if name is not None:
+        data.setdefault("name", name)
+    cfg = _build(Config, data, file, "")
+    cfg.file = file
+    _check_device(cfg.device, file)
+    _check_source(cfg.source, file, base or Path.cwd())
+    return cfg
+
+
+def builtin_scene_path(name: str) -> Path:
+    """The scene file shipped with warpgs for a built-in scene name (e.g. 'room')."""
+    from . import scenes
+
+    return Path(scenes.__file__).resolve().parent / f"{name}.yaml"
+
+
+def load_config(path: str | os.PathLike) -> Config:
+    """Read and validate a scene file; every problem raises ConfigError naming the file and key."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(str(path), "", "scene file does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        raise ConfigError(str(path), "", f"not valid YAML: {where}{getattr(exc, 'problem', exc)}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "", "not a text file") from None
+    return config_from_dict(data, str(path), path.parent, name=path.stem)
