@@ -1,0 +1,83 @@
+"""Oriented points from depth against analytic planes: positions on the plane, normals equal to it."""
+
+import numpy as np
+import pytest
+
+from warpgs.frame import Frame, intrinsics_matrix
+from warpgs.pointcloud import PointCloudBuilder
+
+W, H = 40, 30
+K = intrinsics_matrix(35.0, 35.0, 19.5, 14.5)
+
+
+def _rays():
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], axis=-1)
+
+
+def _plane_depth(n, d):
+    """Depth (camera z) of the plane n.x = d for every pixel ray (camera frame)."""
+    rays = _rays()
+    return (d / (rays @ n)).astype(np.float32)
+
+
+def _pose(seed):
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = q, rng.normal(size=3)
+    return T
+
+
+def _frame(depth, T):
+    rgb = np.full((H, W, 3), 0.5, np.float32)
+    return Frame(0, 0.0, rgb, depth, K, T)
+
+
+def test_tilted_plane_points_and_normals(device):
+    n_cam = np.array([0.3, -0.2, -1.0])
+    n_cam /= np.linalg.norm(n_cam)
+    depth = _plane_depth(n_cam, -2.0)
+    T = _pose(1)
+    pts = PointCloudBuilder(W, H, device=device).build(_frame(depth, T)).numpy()
+    assert len(pts["points"]) >= (W - 2) * (H - 2)
+    n_world, p0_world = T[:3, :3] @ n_cam, T[:3, :3] @ (n_cam * -2.0) + T[:3, 3]
+    # Every point lies on the plane (float32 round-off only).
+    assert np.abs((pts["points"] - p0_world) @ n_world).max() < 1e-4
+    # Normals equal the plane normal, oriented towards the camera centre.
+    to_cam = T[:3, 3] - pts["points"]
+    sign = np.sign(np.einsum("ij,j->i", to_cam, n_world))
+    expected = n_world[None] * sign[:, None]
+    assert np.abs(pts["normals"] - expected).max() < 1e-3
+    assert np.all(np.einsum("ij,ij->i", pts["normals"], to_cam) > 0)
+
+
+def test_depth_step_keeps_each_side_normal(device):
+    """A step between two fronto-parallel planes: no normal mixes the two surfaces."""
+    depth = np.full((H, W), 1.0, np.float32)
+    depth[:, W // 2:] = 2.0
+    pts = PointCloudBuilder(W, H, device=device).build(_frame(depth, np.eye(4))).numpy()
+    assert np.abs(pts["normals"] - [0.0, 0.0, -1.0]).max() < 1e-5
+    columns = pts["pixel"] % W
+    # Pixels on both sides of the step keep their points (one-sided differences), only the image border is lost.
+    assert set(columns) >= {W // 2 - 1, W // 2}
+
+
+def test_missing_depth_and_range_are_invalid(device):
+    depth = np.full((H, W), 1.5, np.float32)
+    depth[5:10, 5:10] = 0.0
+    depth[20, 20] = 50.0
+    builder = PointCloudBuilder(W, H, device=device, max_depth=10.0)
+    out = builder.build(_frame(depth, np.eye(4)))
+    valid = out.pixel_valid.numpy()
+    assert valid[5:10, 5:10].sum() == 0 and valid[20, 20] == 0
+    assert out.count == int(valid.sum())
+    pixels = out.numpy()["pixel"]
+    assert np.array_equal(np.sort(pixels), np.flatnonzero(valid.ravel()))
+
+
+def test_size_mismatch_is_rejected(device):
+    builder = PointCloudBuilder(W, H, device=device)
+    with pytest.raises(ValueError, match="expects 40x30"):
+        builder.build(_frame(np.ones((H, W + 1), np.float32), np.eye(4)))
