@@ -1,0 +1,326 @@
+"""Tile-based forward rasterization of flat Gaussian surfels (colour, alpha, first-opaque depth, normal, ids).
+
+Model (paper §3.1, eq. 2 and eq. 3):
+- Pixel (x, y) (integer pixel coordinates, the OpenCV convention that K maps a pixel centre to an integer)
+  shoots the camera ray d = ((x - cx) / fx, (y - cy) / fy, 1). Because d.z = 1, the ray parameter t of a hit
+  is the hit's z-depth in metres.
+- A surfel with camera-frame centre p, unit tangent axes tu, tv, normal n and scales s1, s2 is hit where the
+  ray meets its plane: t = (n . p) / (n . d) (exact ray-plane intersection as in 2D Gaussian splatting, so flat
+  surfels stay correct at grazing angles). In the tangent frame the hit is u = (t d - p) . tu / s1,
+  v = (t d - p) . tv / s2 and the Gaussian weight is G = exp(-(u^2 + v^2) / 2).
+- alpha = min(opacity * G, ALPHA_MAX); contributions with alpha < ALPHA_MIN are skipped. The screen footprint
+  is bounded exactly by the region where opacity * G >= ALPHA_MIN: the ellipse of radius
+  k = sqrt(2 ln(opacity / ALPHA_MIN)) in (u, v), enclosed by the rectangle +-k s1, +-k s2 whose four projected
+  corners bound it on screen. Surfels whose rectangle reaches behind the near plane are culled.
+- Colour: front-to-back blending in the order of the centres' z-depth (eq. 2), background behind.
+  Blending stops before a contribution that would bring the transmittance below T_MIN.
+- Depth (eq. 3): the first contributing surfel that is opaque (opacity >= the opaque threshold and not flagged
+  transparent). If the ray meets its plane at |cos| = |n . d| / |d| >= the grazing cosine, the depth is t;
+  at more grazing angles the intersection is ill-conditioned and the depth is the centre's z-depth.
+  Pixels without an opaque surfel get depth 0 (the depth-image convention: 0 = missing) and front id -1.
+
+Camera buffer (float32, CAMERA_FLOATS): fx, fy, cx, cy, R_cw (9, row-major), camera centre in the world (3),
+background RGB (3); it is read on the device so a captured graph can be replayed for another camera.
+"""
+
+from typing import Any
+
+import warp as wp
+
+TILE = 16
+TILE_PIXELS = TILE * TILE
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1.0e-4
+CAMERA_FLOATS = 20
+SENTINEL_KEY_SHIFT = 32
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.struct
+class Projected:
+    """One surfel in the camera frame, as the per-pixel loops need it."""
+
+    p: wp.vec3  # centre (metres)
+    a: wp.vec3  # tangent X axis / s1 (1/metre)
+    b: wp.vec3  # tangent Y axis / s2 (1/metre)
+    n: wp.vec3  # unit normal (not oriented)
+    pa: float  # p . a
+    pb: float  # p . b
+    pn: float  # p . n (metres)
+    opacity: float
+    color: wp.vec3
+    opaque: int  # 1 if this surfel can give depth
+
+
+@wp.func
+def rotation_matrix(q: wp.quat):
+    """Rotation matrix of the normalized (x, y, z, w) quaternion; columns are local X, Y, Z (normal)."""
+    qn = wp.normalize(q)
+    x = qn[0]
+    y = qn[1]
+    z = qn[2]
+    w = qn[3]
+    return wp.mat33(
+        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
+    )
+
+
+@wp.func
+def camera_rotation(cam: wp.array(dtype=float)):
+    return wp.mat33(cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11], cam[12])
+
+
+@wp.func
+def pixel_ray(cam: wp.array(dtype=float), x: int, y: int):
+    return wp.vec3((float(x) - cam[2]) / cam[0], (float(y) - cam[3]) / cam[1], 1.0)
+
+
+@wp.func
+def surfel_hit(s: Projected, d: wp.vec3):
+    """(t, u, v, G) of the ray d against surfel s; G = 0 where the ray is parallel or hits behind the camera."""
+    dn = wp.dot(d, s.n)
+    if wp.abs(dn) < 1.0e-12:
+        return wp.vec4(0.0, 0.0, 0.0, 0.0)
+    t = s.pn / dn
+    if t <= 0.0:
+        return wp.vec4(t, 0.0, 0.0, 0.0)
+    u = t * wp.dot(d, s.a) - s.pa
+    v = t * wp.dot(d, s.b) - s.pb
+    return wp.vec4(t, u, v, wp.exp(-0.5 * (u * u + v * v)))
+
+
+@wp.func
+def plane_depth(s: Projected, d: wp.vec3, t: float, grazing_cos: float):
+    """Eq. 3: the plane hit's depth t, or the centre depth where the ray grazes the plane."""
+    if wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
+        return t
+    return s.p[2]
+
+
+@wp.kernel
+def project_surfels(
+    means: wp.array(dtype=wp.vec3),
+    rotations: wp.array(dtype=wp.quat),
+    log_scales: wp.array(dtype=wp.vec2),
+    opacity_logits: wp.array(dtype=float),
+    colors: wp.array(dtype=wp.vec3),
+    flags: wp.array(dtype=wp.int32),
+    cam: wp.array(dtype=float),
+    width: int,
+    height: int,
+    near: float,
+    opaque_threshold: float,
+    transparent_flag: int,
+    proj: wp.array(dtype=Projected),
+    tile_rect: wp.array(dtype=wp.vec4i),
+    tile_count: wp.array(dtype=wp.int32),
+):
+    """Camera-frame record, tile rectangle (x0, y0, x1, y1 inclusive) and tile count of each surfel (0 = culled)."""
+    i = wp.tid()
+    tile_count[i] = 0
+    opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
+    if opacity < ALPHA_MIN:
+        return
+    r_cw = camera_rotation(cam)
+    r = rotation_matrix(rotations[i])
+    ls = log_scales[i]
+    s = wp.vec2(wp.exp(ls[0]), wp.exp(ls[1]))
+    tu = r_cw * wp.vec3(r[0, 0], r[1, 0], r[2, 0])
+    tv = r_cw * wp.vec3(r[0, 1], r[1, 1], r[2, 1])
+    n = r_cw * wp.vec3(r[0, 2], r[1, 2], r[2, 2])
+    p = r_cw * (means[i] - wp.vec3(cam[13], cam[14], cam[15]))
+
+    k = wp.sqrt(2.0 * wp.log(opacity / ALPHA_MIN))
+    eu = tu * (k * s[0])
+    ev = tv * (k * s[1])
+    xmin = float(1.0e30)
+    ymin = float(1.0e30)
+    xmax = float(-1.0e30)
+    ymax = float(-1.0e30)
+    for c in range(4):
+        su = float(c % 2) * 2.0 - 1.0
+        sv = float(c / 2) * 2.0 - 1.0
+        q = p + su * eu + sv * ev
+        if q[2] < near:
+            return
+        x = cam[0] * q[0] / q[2] + cam[2]
+        y = cam[1] * q[1] / q[2] + cam[3]
+        xmin = wp.min(xmin, x)
+        xmax = wp.max(xmax, x)
+        ymin = wp.min(ymin, y)
+        ymax = wp.max(ymax, y)
+    # pixels whose integer coordinates lie inside the box, clipped to the image
+    px0 = wp.max(int(wp.ceil(wp.max(xmin, -1.0))), 0)
+    py0 = wp.max(int(wp.ceil(wp.max(ymin, -1.0))), 0)
+    px1 = wp.min(int(wp.floor(wp.min(xmax, float(width)))), width - 1)
+    py1 = wp.min(int(wp.floor(wp.min(ymax, float(height)))), height - 1)
+    if px0 > px1 or py0 > py1:
+        return
+
+    rec = Projected()
+    rec.p = p
+    rec.a = tu / s[0]
+    rec.b = tv / s[1]
+    rec.n = n
+    rec.pa = wp.dot(p, rec.a)
+    rec.pb = wp.dot(p, rec.b)
+    rec.pn = wp.dot(p, n)
+    rec.opacity = opacity
+    rec.color = colors[i]
+    rec.opaque = 0
+    if opacity >= opaque_threshold and (flags[i] & transparent_flag) == 0:
+        rec.opaque = 1
+    proj[i] = rec
+    rect = wp.vec4i(px0 / TILE, py0 / TILE, px1 / TILE, py1 / TILE)
+    tile_rect[i] = rect
+    tile_count[i] = (rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1)
+
+
+@wp.kernel
+def emit_tile_keys(
+    tile_rect: wp.array(dtype=wp.vec4i),
+    tile_count: wp.array(dtype=wp.int32),
+    tile_offset_inclusive: wp.array(dtype=wp.int32),
+    proj: wp.array(dtype=Projected),
+    tiles_x: int,
+    max_keys: int,
+    keys: wp.array(dtype=wp.int64),
+    values: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """One (tile << 32 | depth bits) key per overlapped tile; keys past max_keys are counted in overflow[0]."""
+    i = wp.tid()
+    n = tile_count[i]
+    if n == 0:
+        return
+    off = tile_offset_inclusive[i] - n
+    if off + n > max_keys:
+        wp.atomic_add(overflow, 0, off + n - wp.max(off, max_keys))
+    rect = tile_rect[i]
+    depth_bits = wp.int64(wp.cast(proj[i].p[2], wp.int32))  # positive floats sort like their bit patterns
+    for ty in range(rect[1], rect[3] + 1):
+        for tx in range(rect[0], rect[2] + 1):
+            if off < max_keys:
+                keys[off] = (wp.int64(ty * tiles_x + tx) << wp.int64(32)) | depth_bits
+                values[off] = i
+            off += 1
+
+
+@wp.kernel
+def fill_keys(keys: wp.array(dtype=wp.int64), value: wp.int64):
+    keys[wp.tid()] = value
+
+
+@wp.kernel
+def tile_ranges_from_keys(
+    keys: wp.array(dtype=wp.int64), num_keys: int, num_tiles: int, ranges: wp.array(dtype=wp.vec2i)
+):
+    """ranges[tile] = [first, last + 1) of the tile's keys in the sorted list (ranges zeroed beforehand)."""
+    k = wp.tid()
+    if k >= num_keys:
+        return
+    tile = int(keys[k] >> wp.int64(32))
+    if tile >= num_tiles:
+        return
+    if k == 0:
+        ranges[tile] = wp.vec2i(k, ranges[tile][1])
+    elif int(keys[k - 1] >> wp.int64(32)) != tile:
+        ranges[tile] = wp.vec2i(k, ranges[tile][1])
+    if k == num_keys - 1:
+        ranges[tile] = wp.vec2i(ranges[tile][0], k + 1)
+    elif int(keys[k + 1] >> wp.int64(32)) != tile:
+        ranges[tile] = wp.vec2i(ranges[tile][0], k + 1)
+
+
+@wp.func
+def tile_pixel(tid: int, tiles_x: int):
+    """Thread -> (tile, x, y): consecutive runs of TILE_PIXELS threads cover one 16x16 tile row by row."""
+    tile = tid / TILE_PIXELS
+    local = tid - tile * TILE_PIXELS
+    ty = tile / tiles_x
+    tx = tile - ty * tiles_x
+    return wp.vec3i(tile, tx * TILE + local % TILE, ty * TILE + local / TILE)
+
+
+@wp.kernel
+def rasterize_tiles(
+    cam: wp.array(dtype=float),
+    width: int,
+    height: int,
+    tiles_x: int,
+    ranges: wp.array(dtype=wp.vec2i),
+    sorted_ids: wp.array(dtype=wp.int32),
+    proj: wp.array(dtype=Projected),
+    rotations: wp.array(dtype=wp.quat),
+    grazing_cos: float,
+    count_weight: float,
+    with_counts: int,
+    color: wp.array(dtype=wp.vec3),
+    alpha: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    normal: wp.array(dtype=wp.vec3),
+    front_id: wp.array(dtype=wp.int32),
+    final_t: wp.array(dtype=float),
+    n_contrib: wp.array(dtype=wp.int32),
+    contrib_count: wp.array(dtype=wp.int32),
+    depth_win_count: wp.array(dtype=wp.int32),
+):
+    """Blend one pixel front to back; images are flat row-major (y * width + x)."""
+    tp = tile_pixel(wp.tid(), tiles_x)
+    x = tp[1]
+    y = tp[2]
+    if x >= width or y >= height:
+        return
+    pix = y * width + x
+    d = pixel_ray(cam, x, y)
+    rng = ranges[tp[0]]
+    T = float(1.0)
+    c = wp.vec3(0.0)
+    last = int(0)
+    front = int(-1)
+    z = float(0.0)
+    for k in range(rng[0], rng[1]):
+        sid = sorted_ids[k]
+        s = proj[sid]
+        hit = surfel_hit(s, d)
+        a = wp.min(s.opacity * hit[3], ALPHA_MAX)
+        if a < ALPHA_MIN:
+            continue
+        t_next = T * (1.0 - a)
+        if t_next < T_MIN:
+            break
+        c += s.color * (a * T)
+        if with_counts != 0 and a * T >= count_weight:
+            wp.atomic_add(contrib_count, sid, 1)
+        if front < 0 and s.opaque != 0:
+            front = sid
+            z = plane_depth(s, d, hit[0], grazing_cos)
+        T = t_next
+        last = k - rng[0] + 1
+    bg = wp.vec3(cam[16], cam[17], cam[18])
+    color[pix] = c + T * bg
+    alpha[pix] = 1.0 - T
+    final_t[pix] = T
+    n_contrib[pix] = last
+    front_id[pix] = front
+    depth[pix] = z
+    nrm = wp.vec3(0.0)
+    if front >= 0:
+        r = rotation_matrix(rotations[front])
+        nrm = wp.vec3(r[0, 2], r[1, 2], r[2, 2])
+        if wp.dot(proj[front].n, d) > 0.0:  # face the camera
+            nrm = -nrm
+        if with_counts != 0:
+            wp.atomic_add(depth_win_count, front, 1)
+    normal[pix] = nrm
+
+
+@wp.kernel
+def gather(src: wp.array(dtype=Any), index: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
+    """out[i] = src[index[i]]: compacts per-surfel arrays when surfels are pruned."""
+    i = wp.tid()
+    out[i] = src[index[i]]

@@ -1,0 +1,200 @@
+"""Hand-written backward of kernels/splat.py.
+
+Two stages, as in the forward:
+1. Per pixel (`rasterize_tiles_grad`, `depth_grad`): walk the pixel's contributors back to front from the
+   stored final transmittance and contributor count, and accumulate (atomics) gradients with respect to each
+   surfel's camera-frame record: centre p, scaled axes a = tu / s1 and b = tv / s2, normal n, opacity, colour.
+2. Per surfel (`surfel_param_grad`): chain those to the stored parameters (means, unnormalized quaternion,
+   log-scales, opacity logit, colour) and add them to the `SurfelGrads` arrays.
+
+Derivation of the per-pixel terms, with dn = d . n, t = (p . n) / dn, u = t (d . a) - p . a, v likewise:
+  dC/dalpha_i = T_i (c_i - C_behind_i), dA/dalpha_i = T_i (1 - A_behind_i), where T_i is the transmittance in
+  front of i and C_behind_i the colour (incl. background) composited behind i, seen from just behind i.
+  alpha = opacity G unless clamped at ALPHA_MAX (then no gradient); dG/du = -u G, dG/dv = -v G.
+  du/da = t d - p, du/dt = d . a, dt/dp = n / dn, dt/dn = (p - t d) / dn, du/dp|t = -a.
+"""
+
+import warp as wp
+
+from warpgs.kernels.splat import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    Projected,
+    camera_rotation,
+    pixel_ray,
+    rotation_matrix,
+    surfel_hit,
+    tile_pixel,
+)
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def add_hit_grad(
+    sid: int,
+    s: Projected,
+    d: wp.vec3,
+    t: float,
+    gu: float,
+    gv: float,
+    gt: float,
+    grad_p: wp.array(dtype=wp.vec3),
+    grad_a: wp.array(dtype=wp.vec3),
+    grad_b: wp.array(dtype=wp.vec3),
+    grad_n: wp.array(dtype=wp.vec3),
+):
+    """Accumulate gradients given dL/du, dL/dv (at fixed t) and dL/dt of the hit of ray d on surfel s."""
+    dn = wp.dot(d, s.n)
+    gt_total = gt + gu * wp.dot(d, s.a) + gv * wp.dot(d, s.b)
+    rel = t * d - s.p
+    wp.atomic_add(grad_p, sid, -gu * s.a - gv * s.b + (gt_total / dn) * s.n)
+    wp.atomic_add(grad_n, sid, (-gt_total / dn) * rel)
+    wp.atomic_add(grad_a, sid, gu * rel)
+    wp.atomic_add(grad_b, sid, gv * rel)
+
+
+@wp.kernel
+def rasterize_tiles_grad(
+    cam: wp.array(dtype=float),
+    width: int,
+    height: int,
+    tiles_x: int,
+    ranges: wp.array(dtype=wp.vec2i),
+    sorted_ids: wp.array(dtype=wp.int32),
+    proj: wp.array(dtype=Projected),
+    final_t: wp.array(dtype=float),
+    n_contrib: wp.array(dtype=wp.int32),
+    grad_color: wp.array(dtype=wp.vec3),
+    grad_alpha: wp.array(dtype=float),
+    grad_p: wp.array(dtype=wp.vec3),
+    grad_a: wp.array(dtype=wp.vec3),
+    grad_b: wp.array(dtype=wp.vec3),
+    grad_n: wp.array(dtype=wp.vec3),
+    grad_opacity: wp.array(dtype=float),
+    grad_rgb: wp.array(dtype=wp.vec3),
+):
+    """Colour and alpha gradients of one pixel, contributors walked back to front."""
+    tp = tile_pixel(wp.tid(), tiles_x)
+    x = tp[1]
+    y = tp[2]
+    if x >= width or y >= height:
+        return
+    pix = y * width + x
+    gc = grad_color[pix]
+    ga = grad_alpha[pix]
+    d = pixel_ray(cam, x, y)
+    start = ranges[tp[0]][0]
+    T = final_t[pix]
+    behind = wp.vec3(cam[16], cam[17], cam[18])
+    behind_a = float(0.0)
+    for j in range(n_contrib[pix]):
+        k = start + n_contrib[pix] - 1 - j
+        sid = sorted_ids[k]
+        s = proj[sid]
+        hit = surfel_hit(s, d)
+        raw = s.opacity * hit[3]
+        a = wp.min(raw, ALPHA_MAX)
+        if a < ALPHA_MIN:
+            continue
+        T = T / (1.0 - a)
+        wp.atomic_add(grad_rgb, sid, gc * (a * T))
+        g_alpha = T * (wp.dot(gc, s.color - behind) + ga * (1.0 - behind_a))
+        behind = a * s.color + (1.0 - a) * behind
+        behind_a = a + (1.0 - a) * behind_a
+        if raw < ALPHA_MAX:
+            wp.atomic_add(grad_opacity, sid, g_alpha * hit[3])
+            g_g = g_alpha * s.opacity * hit[3]  # dL/dG * G
+            add_hit_grad(sid, s, d, hit[0], -g_g * hit[1], -g_g * hit[2], 0.0, grad_p, grad_a, grad_b, grad_n)
+
+
+@wp.kernel
+def depth_grad(
+    cam: wp.array(dtype=float),
+    width: int,
+    proj: wp.array(dtype=Projected),
+    front_id: wp.array(dtype=wp.int32),
+    grazing_cos: float,
+    grad_depth: wp.array(dtype=float),
+    grad_p: wp.array(dtype=wp.vec3),
+    grad_a: wp.array(dtype=wp.vec3),
+    grad_b: wp.array(dtype=wp.vec3),
+    grad_n: wp.array(dtype=wp.vec3),
+):
+    """Eq. 3 gradient: through the plane hit t of the front opaque surfel, or its centre depth when grazing."""
+    pix = wp.tid()
+    sid = front_id[pix]
+    g = grad_depth[pix]
+    if sid < 0 or g == 0.0:
+        return
+    y = pix / width
+    d = pixel_ray(cam, pix - y * width, y)
+    s = proj[sid]
+    if wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
+        add_hit_grad(sid, s, d, s.pn / wp.dot(d, s.n), 0.0, 0.0, g, grad_p, grad_a, grad_b, grad_n)
+    else:
+        wp.atomic_add(grad_p, sid, wp.vec3(0.0, 0.0, g))
+
+
+@wp.func
+def quat_grad_from_matrix_grad(q: wp.quat, gr: wp.mat33):
+    """dL/dq for the raw quaternion q given dL/dR of R = rotation_matrix(q) (normalization included)."""
+    qn = wp.normalize(q)
+    x = qn[0]
+    y = qn[1]
+    z = qn[2]
+    w = qn[3]
+    gx = 2.0 * (y * (gr[0, 1] + gr[1, 0]) + z * (gr[0, 2] + gr[2, 0]) + w * (gr[2, 1] - gr[1, 2])
+                - 2.0 * x * (gr[1, 1] + gr[2, 2]))
+    gy = 2.0 * (x * (gr[0, 1] + gr[1, 0]) + z * (gr[1, 2] + gr[2, 1]) + w * (gr[0, 2] - gr[2, 0])
+                - 2.0 * y * (gr[0, 0] + gr[2, 2]))
+    gz = 2.0 * (x * (gr[0, 2] + gr[2, 0]) + y * (gr[1, 2] + gr[2, 1]) + w * (gr[1, 0] - gr[0, 1])
+                - 2.0 * z * (gr[0, 0] + gr[1, 1]))
+    gw = 2.0 * (x * (gr[2, 1] - gr[1, 2]) + y * (gr[0, 2] - gr[2, 0]) + z * (gr[1, 0] - gr[0, 1]))
+    gn = wp.quat(gx, gy, gz, gw)
+    radial = gx * x + gy * y + gz * z + gw * w
+    return (gn - radial * qn) * (1.0 / wp.length(q))
+
+
+@wp.kernel
+def surfel_param_grad(
+    rotations: wp.array(dtype=wp.quat),
+    log_scales: wp.array(dtype=wp.vec2),
+    opacity_logits: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.int32),
+    frozen_flag: int,
+    cam: wp.array(dtype=float),
+    grad_p: wp.array(dtype=wp.vec3),
+    grad_a: wp.array(dtype=wp.vec3),
+    grad_b: wp.array(dtype=wp.vec3),
+    grad_n: wp.array(dtype=wp.vec3),
+    grad_opacity: wp.array(dtype=float),
+    grad_rgb: wp.array(dtype=wp.vec3),
+    out_means: wp.array(dtype=wp.vec3),
+    out_rotations: wp.array(dtype=wp.quat),
+    out_log_scales: wp.array(dtype=wp.vec2),
+    out_opacity_logits: wp.array(dtype=float),
+    out_colors: wp.array(dtype=wp.vec3),
+):
+    """Chain camera-frame record gradients to the stored parameters and add them (frozen surfels get none)."""
+    i = wp.tid()
+    if (flags[i] & frozen_flag) != 0:
+        return
+    r_wc = wp.transpose(camera_rotation(cam))
+    r = rotation_matrix(rotations[i])
+    ls = log_scales[i]
+    s = wp.vec2(wp.exp(ls[0]), wp.exp(ls[1]))
+    ga = r_wc * grad_a[i]  # world-frame gradients of a = tu / s1, b = tv / s2, n = tz
+    gb = r_wc * grad_b[i]
+    gn = r_wc * grad_n[i]
+    tu = wp.vec3(r[0, 0], r[1, 0], r[2, 0])
+    tv = wp.vec3(r[0, 1], r[1, 1], r[2, 1])
+    gtu = ga / s[0]
+    gtv = gb / s[1]
+    gr = wp.mat33(gtu[0], gtv[0], gn[0], gtu[1], gtv[1], gn[1], gtu[2], gtv[2], gn[2])
+    out_means[i] = out_means[i] + r_wc * grad_p[i]
+    out_rotations[i] = out_rotations[i] + quat_grad_from_matrix_grad(rotations[i], gr)
+    out_log_scales[i] = out_log_scales[i] + wp.vec2(-wp.dot(gtu, tu), -wp.dot(gtv, tv))
+    opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
+    out_opacity_logits[i] = out_opacity_logits[i] + grad_opacity[i] * opacity * (1.0 - opacity)
+    out_colors[i] = out_colors[i] + grad_rgb[i]

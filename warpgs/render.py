@@ -1,0 +1,218 @@
+"""Host side of the differentiable surfel rasterizer: owns the buffers and orders the launches.
+
+    raster = Rasterizer(device, width, height)
+    out = raster.forward(surfels, K, T_wc, background=(0, 0, 0))
+    raster.backward(out, grads, grad_color=..., grad_depth=..., grad_alpha=None)
+
+Images are flat row-major wp.arrays of length H*W (pixel (x, y) at y * W + x; `.numpy().reshape(H, W, ...)`):
+  color   vec3   RGB, composited over the background (eq. 2)
+  alpha   float  accumulated opacity 1 - T
+  depth   float  metres, z in the camera frame of the front opaque surfel's plane hit (eq. 3); 0 = none
+  normal  vec3   world-frame unit normal of that surfel, oriented towards the camera; 0 where none
+  front_id int32 index of that surfel, -1 where none
+Per surfel (length = surfel capacity, first `count` live), filled when `with_counts=True`:
+  contrib_count   pixels where the surfel's blending weight alpha * T was >= `count_weight`
+  depth_win_count pixels where it gave the depth
+See kernels/splat.py for the exact model (ray-plane hit, cut-offs, opaque threshold, grazing rule).
+
+Host syncs: `forward` reads one int (the number of tile keys) to size the sort. With `max_keys=N` it never
+syncs: keys beyond N are dropped (counted in `overflow`, read it lazily with `overflow_count()`), the sort runs
+over all N slots. In that mode `forward` + `backward` are capture-safe (wp.ScopedCapture) as long as the
+surfel capacity and count stay the same between capture and replay; write the camera for a replay with
+`set_camera(K, T_wc, background)` (an in-place copy into the device camera buffer) before `wp.capture_launch`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from warpgs.errors import DataError
+from warpgs.kernels import splat, splat_grad
+from warpgs.surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
+
+__all__ = ["Rasterizer", "RenderOutputs"]
+
+
+@dataclass
+class RenderOutputs:
+    """Device images and per-surfel counts of one forward pass (buffers owned by the Rasterizer, reused)."""
+
+    color: wp.array
+    alpha: wp.array
+    depth: wp.array
+    normal: wp.array
+    front_id: wp.array
+    contrib_count: wp.array
+    depth_win_count: wp.array
+    width: int
+    height: int
+    surfels: Surfels
+
+    def color_image(self) -> np.ndarray:
+        return self.color.numpy().reshape(self.height, self.width, 3)
+
+    def depth_image(self) -> np.ndarray:
+        return self.depth.numpy().reshape(self.height, self.width)
+
+
+class Rasterizer:
+    """Tile-based surfel rasterizer for W x H images on one device.
+
+    near: metres; surfels whose footprint reaches closer are culled. opaque_threshold: opacity from which a
+    (non-transparent) surfel gives depth. grazing_cos: |cos| between ray and normal below which eq. 3 falls
+    back to the centre depth. count_weight: blending weight from which a pixel counts as contributed to.
+    max_keys: fixed tile-key capacity with no host sync (see the module docstring); None sizes it per frame.
+    """
+
+    def __init__(self, device, width: int, height: int, *, near: float = 0.01, opaque_threshold: float = 0.5,
+                 grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, max_keys: int | None = None):
+        if width <= 0 or height <= 0:
+            raise DataError(f"render size must be positive, got {width}x{height}")
+        self.device = wp.get_device(device)
+        self.width, self.height = int(width), int(height)
+        self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
+        self.count_weight = float(count_weight)
+        self.tiles_x = -(-self.width // splat.TILE)
+        self.tiles_y = -(-self.height // splat.TILE)
+        self.num_tiles = self.tiles_x * self.tiles_y
+        # keys sort on the depth bits and just enough tile bits to hold the sentinel tile id num_tiles
+        self._end_bit = 32 + int(self.num_tiles).bit_length()
+        self._sentinel = self.num_tiles << 32
+        self.fixed_keys = max_keys is not None
+        n = self.width * self.height
+        dev = self.device
+        self.camera = wp.zeros(splat.CAMERA_FLOATS, dtype=float, device=dev)
+        self.color = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.alpha = wp.zeros(n, dtype=float, device=dev)
+        self.depth = wp.zeros(n, dtype=float, device=dev)
+        self.normal = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.front_id = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.final_t = wp.zeros(n, dtype=float, device=dev)
+        self.n_contrib = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.zero_alpha_grad = wp.zeros(n, dtype=float, device=dev)
+        self.zero_color_grad = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.ranges = wp.zeros(self.num_tiles, dtype=wp.vec2i, device=dev)
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.surfel_capacity = 0
+        self.key_capacity = 0
+        self.num_keys = 0
+        self._grow_keys(max_keys if max_keys is not None else 1 << 16)
+
+    # ---- buffers -------------------------------------------------------------------------------------------
+
+    def _grow_keys(self, capacity: int):
+        self.key_capacity = int(capacity)
+        self.keys = wp.zeros(2 * self.key_capacity, dtype=wp.int64, device=self.device)
+        self.values = wp.zeros(2 * self.key_capacity, dtype=wp.int32, device=self.device)
+
+    def _grow_surfels(self, capacity: int):
+        if capacity == self.surfel_capacity:
+            return
+        dev = self.device
+        self.surfel_capacity = capacity
+        self.proj = wp.zeros(capacity, dtype=splat.Projected, device=dev)
+        self.tile_rect = wp.zeros(capacity, dtype=wp.vec4i, device=dev)
+        self.tile_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
+        self.tile_offset = wp.zeros(capacity, dtype=wp.int32, device=dev)
+        self.contrib_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
+        self.depth_win_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
+        self.grad_p = wp.zeros(capacity, dtype=wp.vec3, device=dev)
+        self.grad_a = wp.zeros(capacity, dtype=wp.vec3, device=dev)
+        self.grad_b = wp.zeros(capacity, dtype=wp.vec3, device=dev)
+        self.grad_n = wp.zeros(capacity, dtype=wp.vec3, device=dev)
+        self.grad_opacity = wp.zeros(capacity, dtype=float, device=dev)
+        self.grad_rgb = wp.zeros(capacity, dtype=wp.vec3, device=dev)
+
+    def overflow_count(self) -> int:
+        """Tile keys dropped since the last forward because max_keys was too small (host sync)."""
+        return int(self.overflow.numpy()[0])
+
+    # ---- camera --------------------------------------------------------------------------------------------
+
+    def set_camera(self, K, T_wc, background=(0.0, 0.0, 0.0)):
+        """Copy intrinsics K (3x3, pixels), pose T_wc (4x4 camera-to-world, metres) and background RGB into
+        the device camera buffer in place."""
+        K = np.asarray(K, np.float64)
+        T_wc = np.asarray(T_wc, np.float64)
+        if K.shape != (3, 3) or T_wc.shape != (4, 4) or not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise DataError(f"camera needs K 3x3 with positive focal lengths and T_wc 4x4, got {K.shape}, {T_wc.shape}")
+        bg = np.asarray(background, np.float64).reshape(3)
+        r_cw = T_wc[:3, :3].T
+        values = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], r_cw.reshape(9), T_wc[:3, 3], bg, [0.0]])
+        self.camera.assign(values.astype(np.float32))
+
+    # ---- passes --------------------------------------------------------------------------------------------
+
+    def forward(self, surfels: Surfels, K=None, T_wc=None, background=(0.0, 0.0, 0.0), *,
+                with_counts: bool = True) -> RenderOutputs:
+        """Render `surfels` from camera (K, T_wc); with K and T_wc None, the camera buffer is used as set."""
+        if surfels.device != self.device:
+            raise DataError(f"surfels live on {surfels.device}, rasterizer on {self.device}")
+        if K is not None or T_wc is not None:
+            self.set_camera(K, T_wc, background)
+        self._grow_surfels(surfels.capacity)
+        dev, n = self.device, surfels.count
+        if with_counts:
+            self.contrib_count.zero_()
+            self.depth_win_count.zero_()
+        self.ranges.zero_()
+        self.overflow.zero_()
+        if n > 0:
+            wp.launch(splat.project_surfels, dim=n, device=dev, inputs=[
+                surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
+                surfels.flags, self.camera, self.width, self.height, self.near, self.opaque_threshold, TRANSPARENT,
+                self.proj, self.tile_rect, self.tile_count])
+            wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
+            if self.fixed_keys:
+                self.num_keys = self.key_capacity
+                self.keys.fill_(self._sentinel)
+            else:
+                self.num_keys = int(self.tile_offset[n - 1 : n].numpy()[0])  # the one host sync
+                if self.num_keys > self.key_capacity:
+                    self._grow_keys(max(self.num_keys, self.key_capacity * 3 // 2))
+            wp.launch(splat.emit_tile_keys, dim=n, device=dev, inputs=[
+                self.tile_rect, self.tile_count, self.tile_offset, self.proj, self.tiles_x, self.key_capacity,
+                self.keys, self.values, self.overflow])
+            if self.num_keys > 0:
+                wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
+                wp.launch(splat.tile_ranges_from_keys, dim=self.num_keys, device=dev,
+                          inputs=[self.keys, self.num_keys, self.num_tiles, self.ranges])
+        wp.launch(splat.rasterize_tiles, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
+            self.camera, self.width, self.height, self.tiles_x, self.ranges, self.values, self.proj,
+            surfels.rotations, self.grazing_cos, self.count_weight, int(with_counts),
+            self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
+            self.contrib_count, self.depth_win_count])
+        return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
+                             self.depth_win_count, self.width, self.height, surfels)
+
+    def backward(self, outputs: RenderOutputs, grads: SurfelGrads, grad_color: wp.array | None = None,
+                 grad_depth: wp.array | None = None, grad_alpha: wp.array | None = None):
+        """Add dL/d(parameters) into `grads` given dL/d(color) (vec3 per pixel), dL/d(depth) (per pixel,
+        per metre) and optionally dL/d(alpha), flat H*W arrays like the outputs. Must follow the forward
+        that produced `outputs` with no other forward in between (it reuses its sorted lists)."""
+        surfels = outputs.surfels
+        dev, n = self.device, surfels.count
+        if grads.capacity != surfels.capacity:
+            raise DataError(f"gradient capacity {grads.capacity} does not match surfel capacity {surfels.capacity}")
+        if n == 0:
+            return
+        for g in (self.grad_p, self.grad_a, self.grad_b, self.grad_n, self.grad_opacity, self.grad_rgb):
+            g.zero_()
+        acc = [self.grad_p, self.grad_a, self.grad_b, self.grad_n]
+        if grad_color is not None or grad_alpha is not None:
+            wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
+                self.camera, self.width, self.height, self.tiles_x, self.ranges, self.values, self.proj,
+                self.final_t, self.n_contrib,
+                grad_color if grad_color is not None else self.zero_color_grad,
+                grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
+                *acc, self.grad_opacity, self.grad_rgb])
+        if grad_depth is not None:
+            wp.launch(splat_grad.depth_grad, dim=self.width * self.height, device=dev, inputs=[
+                self.camera, self.width, self.proj, self.front_id, self.grazing_cos, grad_depth, *acc])
+        wp.launch(splat_grad.surfel_param_grad, dim=n, device=dev, inputs=[
+            surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.flags, FROZEN, self.camera,
+            *acc, self.grad_opacity, self.grad_rgb,
+            grads.means, grads.rotations, grads.log_scales, grads.opacity_logits, grads.colors])
