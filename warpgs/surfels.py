@@ -92,16 +92,24 @@ class Surfels:
         scales = scales.reshape(n, -1)[:, :2] if n else scales.reshape(0, 2)
         if np.any(~(scales > 0)):
             raise DataError("surfel scales must be positive and finite")
+        opacities = _as_numpy("opacity_logits", opacities, n)
+        return self.append_params(means, rotations, np.log(scales), _logit(opacities), colors, flags)
+
+    def append_params(self, means, rotations, log_scales, opacity_logits, colors, flags=None) -> slice:
+        """Append M surfels given in the stored parametrization (log-scales Mx2, opacity logits M)."""
+        n = int(np.shape(log_scales.numpy() if isinstance(log_scales, wp.array) else log_scales)[0])
         values = {
             "means": _as_numpy("means", means, n),
             "rotations": _as_numpy("rotations", rotations, n),
-            "log_scales": np.log(scales).astype(np.float32),
-            "opacity_logits": _logit(_as_numpy("opacity_logits", opacities, n)),
+            "log_scales": _as_numpy("log_scales", log_scales, n),
+            "opacity_logits": _as_numpy("opacity_logits", opacity_logits, n),
             "colors": _as_numpy("colors", colors, n),
             "flags": np.zeros(n, np.int32) if flags is None else _as_numpy("flags", flags, n),
         }
         if np.any(np.linalg.norm(values["rotations"], axis=1) < 1e-12):
             raise DataError("surfel rotations must be non-zero quaternions")
+        if not all(np.all(np.isfinite(v)) for v in values.values()):
+            raise DataError("surfel parameters must be finite")
         start = self.count
         self.reserve(start + n)
         for name, value in values.items():

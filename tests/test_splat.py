@@ -1,0 +1,179 @@
+"""Forward rasterizer against the slow NumPy reference, the surfel map's bookkeeping, and graph capture."""
+
+import numpy as np
+import pytest
+import warp as wp
+from splat_reference import quat_to_matrix, random_scene, render
+
+from warpgs.errors import DataError
+from warpgs.render import Rasterizer
+from warpgs.surfels import FROZEN, Surfels
+
+W, H = 32, 24
+FIELDS = ("means", "rotations", "log_scales", "opacity_logits", "colors")
+
+
+def upload(params, device, capacity=None) -> Surfels:
+    surfels = Surfels(capacity or len(params["means"]), device=device)
+    surfels.append_params(*(params[f] for f in FIELDS), params["flags"])
+    return surfels
+
+
+def stored(surfels: Surfels) -> dict:
+    """The float32 parameters as stored, for the reference to render exactly what the kernels see."""
+    params = {f: getattr(surfels, f).numpy()[: surfels.count].astype(np.float64) for f in FIELDS}
+    params["flags"] = surfels.flags.numpy()[: surfels.count]
+    return params
+
+
+def render_both(device, seed, n=40, **options):
+    params, K, T_wc, bg = random_scene(np.random.default_rng(seed), n, W, H)
+    surfels = upload(params, device)
+    raster = Rasterizer(device, W, H, **options)
+    out = raster.forward(surfels, K, T_wc, bg)
+    ref = render(stored(surfels), K, T_wc, W, H, bg, **options)
+    return out, ref, raster
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_forward_matches_reference(device, seed):
+    out, ref, _ = render_both(device, seed)
+    np.testing.assert_allclose(out.color_image(), ref["color"], atol=2e-4)
+    np.testing.assert_allclose(out.alpha.numpy().reshape(H, W), ref["alpha"], atol=2e-4)
+    np.testing.assert_array_equal(out.front_id.numpy().reshape(H, W), ref["front_id"])
+    np.testing.assert_allclose(out.depth_image(), ref["depth"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out.normal.numpy().reshape(H, W, 3), ref["normal"], atol=1e-4)
+    assert (ref["front_id"] >= 0).mean() > 0.3, "scene should cover a good part of the image with depth"
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_counts_match_reference(device, seed):
+    out, ref, _ = render_both(device, seed, count_weight=0.05)
+    np.testing.assert_array_equal(out.contrib_count.numpy()[:40], ref["contrib_count"])
+    np.testing.assert_array_equal(out.depth_win_count.numpy()[:40], ref["depth_win_count"])
+    assert ref["depth_win_count"].sum() == (ref["front_id"] >= 0).sum()
+
+
+def test_grazing_rule_and_opaque_threshold(device):
+    """One opaque surfel 2 m ahead, filling the view: facing the camera, depth is the plane hit; tilted so that every ray
+    meets it beyond the grazing cosine, depth is its centre's depth; below the opaque threshold, no depth."""
+    f = 60.0
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]])
+    ys, xs = np.mgrid[0:H, 0:W]
+    rays = np.stack([(xs - K[0, 2]) / f, (ys - K[1, 2]) / f, np.ones((H, W))], -1)
+    raster = Rasterizer(device, W, H)
+    for angle, opacity, expect in ((0.0, 0.9, "plane"), (np.radians(75), 0.9, "centre"), (0.0, 0.4, "none")):
+        surfels = Surfels(1, device=device)
+        # a half turn about the camera's x axis makes the normal (local Z) face the camera; angle tilts it
+        q = np.array([[np.sin((np.pi + angle) / 2), 0, 0, np.cos((np.pi + angle) / 2)]])
+        surfels.append([[0.0, 0.0, 2.0]], q, [[0.5, 0.5]], [opacity], [[1.0, 0.5, 0.2]])
+        out = raster.forward(surfels, K, np.eye(4))
+        depth, hit = out.depth_image(), out.front_id.numpy().reshape(H, W) == 0
+        n = quat_to_matrix(q)[0, :, 2]
+        plane = 2.0 * n[2] / (rays @ n)
+        cos = np.abs(rays @ n) / np.linalg.norm(rays, axis=-1)
+        if expect == "plane":
+            assert hit.all()
+            np.testing.assert_allclose(depth, plane, rtol=1e-5)
+        elif expect == "centre":
+            assert hit.mean() > 0.1 and cos.max() < 0.5
+            np.testing.assert_allclose(depth[hit], 2.0, rtol=1e-5)
+            assert np.abs(plane[hit] - 2.0).max() > 0.1
+        else:
+            assert not hit.any() and np.all(depth == 0.0) and out.alpha.numpy().min() > 0.1
+
+
+def test_transparent_flag_gives_no_depth(device):
+    params, K, T_wc, bg = random_scene(np.random.default_rng(7), 30, W, H)
+    params["flags"][:] = 2
+    out = Rasterizer(device, W, H).forward(upload(params, device), K, T_wc, bg)
+    assert np.all(out.front_id.numpy() == -1) and np.all(out.depth.numpy() == 0.0)
+    assert out.alpha.numpy().max() > 0.5
+
+
+def test_surfels_behind_or_across_the_near_plane_are_culled(device):
+    """Behind the camera, closer than the near plane, or tilted across it: none of them may show."""
+    K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
+    surfels = Surfels(4, device=device)
+    facing = [1.0, 0, 0, 0]  # half turn about x: normal along -z
+    tilted = [np.sin(np.radians(120)), 0, 0, np.cos(np.radians(120))]  # 60 degrees further
+    surfels.append([[0, 0, -1.0], [0, 0, 0.005], [0, 0, 0.2], [0.0, 0.0, 3.0]], [facing, facing, tilted, facing],
+                   [[0.5, 0.5]] * 3 + [[3.0, 3.0]], [0.9] * 4, [[1, 0, 0]] * 4)
+    out = Rasterizer(device, W, H).forward(surfels, K, np.eye(4))
+    assert set(np.unique(out.front_id.numpy())) == {3}
+    np.testing.assert_allclose(out.depth.numpy(), 3.0, rtol=1e-5)
+
+
+def test_key_buffer_grows_and_fixed_capacity_reports_overflow(device):
+    params, K, T_wc, bg = random_scene(np.random.default_rng(3), 40, W, H)
+    surfels = upload(params, device)
+    grown = Rasterizer(device, W, H)
+    grown._grow_keys(4)
+    ref = grown.forward(surfels, K, T_wc, bg).color_image()
+    assert grown.key_capacity >= grown.num_keys > 4
+    fixed = Rasterizer(device, W, H, max_keys=grown.num_keys)
+    np.testing.assert_allclose(fixed.forward(surfels, K, T_wc, bg).color_image(), ref, atol=1e-6)
+    assert fixed.overflow_count() == 0
+    small = Rasterizer(device, W, H, max_keys=grown.num_keys - 3)
+    small.forward(surfels, K, T_wc, bg)
+    assert small.overflow_count() == 3
+
+
+def test_captured_forward_replays_for_a_new_camera(device):
+    rng = np.random.default_rng(11)
+    params, K, T_wc, bg = random_scene(rng, 30, W, H)
+    surfels = upload(params, device)
+    raster = Rasterizer(device, W, H, max_keys=4096)
+    raster.set_camera(K, T_wc, bg)
+    raster.forward(surfels)  # compile and warm up outside the capture
+    with wp.ScopedCapture(device=device) as capture:
+        out = raster.forward(surfels)
+    T_other = T_wc.copy()
+    T_other[:3, 3] += 0.1 * rng.normal(size=3)
+    raster.set_camera(K, T_other, bg)
+    wp.capture_launch(capture.graph)
+    ref = render(stored(surfels), K, T_other, W, H, bg)
+    np.testing.assert_allclose(out.color_image(), ref["color"], atol=2e-4)
+
+
+def test_cpu_and_cuda_agree():
+    if not wp.is_cuda_available():
+        pytest.skip("no CUDA device")
+    images = []
+    for device in ("cpu", "cuda:0"):
+        out, _, _ = render_both(device, 4)
+        images.append((out.color_image(), out.depth_image(), out.contrib_count.numpy()))
+    for a, b in zip(*images):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_surfels_append_compact_and_cloud_round_trip(device):
+    rng = np.random.default_rng(0)
+    params, *_ = random_scene(rng, 10, W, H)
+    surfels = Surfels(2, device=device)
+    surfels.append_params(*(params[f] for f in FIELDS))
+    assert surfels.count == 10 and surfels.capacity >= 10
+    cloud = surfels.to_cloud()
+    again = Surfels.from_cloud(cloud, device=device)
+    np.testing.assert_allclose(again.to_cloud().positions, cloud.positions)
+    np.testing.assert_allclose(again.to_cloud().scales, cloud.scales, rtol=1e-5)
+    np.testing.assert_allclose(again.to_cloud().opacities, cloud.opacities, rtol=1e-5)
+    np.testing.assert_allclose(np.abs(np.sum(cloud.rotations * again.to_cloud().rotations, 1)), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(cloud.normals(), again.to_cloud().normals(), atol=1e-5)
+    surfels.flags.assign(np.arange(surfels.capacity, dtype=np.int32) % 2 * FROZEN)
+    keep = np.arange(10) % 3 != 0
+    old = surfels.compact(keep)
+    np.testing.assert_array_equal(old, np.flatnonzero(keep))
+    assert surfels.count == keep.sum()
+    np.testing.assert_allclose(surfels.to_cloud().positions, cloud.positions[keep])
+    np.testing.assert_array_equal(surfels.flags.numpy()[: surfels.count], np.flatnonzero(keep) % 2 * FROZEN)
+
+
+def test_surfels_reject_bad_input(device):
+    surfels = Surfels(4, device=device)
+    with pytest.raises(DataError, match="scales"):
+        surfels.append([[0, 0, 1.0]], [[0, 0, 0, 1.0]], [[-1.0, 1.0]], [0.5], [[1, 1, 1]])
+    with pytest.raises(DataError, match="means"):
+        surfels.append([[0, 0]], [[0, 0, 0, 1.0]], [[1.0, 1.0]], [0.5], [[1, 1, 1]])
+    with pytest.raises(DataError, match="keep mask"):
+        surfels.compact(np.ones(3, bool))
