@@ -302,6 +302,16 @@ def test_malformed_json_is_a_data_error_naming_file(tmp_path):
         open_("scannetpp", tmp_path)
 
 
+def test_malformed_iphone_pose_is_a_data_error_naming_file_and_frame(tmp_path):
+    fixtures.write_scannetpp_iphone(tmp_path, n=2)
+    path = tmp_path / "iphone" / "pose_intrinsic_imu.json"
+    meta = json.loads(path.read_text())
+    meta["frame_000010"]["aligned_pose"] = [[1, 0, 0], [0, 1, 0]]
+    path.write_text(json.dumps(meta))
+    with pytest.raises(DataError, match="pose_intrinsic_imu.json: frame 'frame_000010': aligned_pose: expected a 4x4"):
+        open_("scannetpp", tmp_path)
+
+
 def test_bad_camera_json_is_a_data_error_naming_file(tmp_path):
     fixtures.write_redwood(tmp_path, n=1)
     (tmp_path / "camera.json").write_text(json.dumps({"width": 32, "height": 24, "intrinsic_matrix": [1, 2]}))
