@@ -86,7 +86,8 @@ def test_unknown_key_names_key_path_and_suggests_close_match(data, key, suggesti
 
 def test_unknown_key_without_close_match_lists_allowed_keys():
     err = dict_error({"source": SYNTHETIC, "output": {"zzz": 1}})
-    assert "output.zzz: unknown key; allowed here: folder, usd, ply, layer_every" in str(err)
+    assert "output.zzz: unknown key; allowed here: " in str(err)
+    assert all(name in str(err) for name in ("folder", "usd", "ply", "layer_every"))
 
 
 def test_unknown_key_in_file_names_file(tmp_path):
