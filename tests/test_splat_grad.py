@@ -1,0 +1,125 @@
+"""Hand-written rasterizer backward against central finite differences of the float64 reference, and a fit."""
+
+import numpy as np
+import pytest
+import warp as wp
+from splat_reference import random_scene, render
+from test_splat import FIELDS, H, W, stored, upload
+
+from warpgs.render import Rasterizer
+from warpgs.surfels import FROZEN, SurfelGrads
+
+WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3}
+STEP = 1e-6
+# parameters an output does not depend on (the plane-hit depth depends on them only through which surfel
+# wins a pixel, a step): their finite differences are exactly zero, so checking them proves nothing
+INDEPENDENT = {"color": (), "depth": ("colors", "opacity_logits", "log_scales"), "alpha": ("colors",)}
+
+
+def losses(out: dict, target: dict, term: str) -> float:
+    """Sum of squares against the target of one output ('color', 'depth' or 'alpha')."""
+    return float(np.sum((out[term] - target[term]) ** 2))
+
+
+def analytic_grads(device, surfels, K, T_wc, bg, target, term):
+    raster = Rasterizer(device, W, H)
+    out = raster.forward(surfels, K, T_wc, bg)
+    images = {"color": out.color_image(), "depth": out.depth_image(), "alpha": out.alpha.numpy().reshape(H, W)}
+    g = 2.0 * (images[term] - target[term])
+    kwargs = {"color": {"grad_color": wp.array(g.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=device)},
+              "depth": {"grad_depth": wp.array(g.reshape(-1).astype(np.float32), dtype=float, device=device)},
+              "alpha": {"grad_alpha": wp.array(g.reshape(-1).astype(np.float32), dtype=float, device=device)}}[term]
+    grads = SurfelGrads(surfels)
+    raster.backward(out, grads, **kwargs)
+    return {f: getattr(grads, f).numpy()[: surfels.count].reshape(surfels.count, -1) for f in FIELDS}, out
+
+
+@pytest.mark.parametrize("term", ["color", "depth", "alpha"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gradients_match_finite_differences(device, term, seed):
+    rng = np.random.default_rng(100 + seed)
+    params, K, T_wc, bg = random_scene(rng, 25, W, H)
+    surfels = upload(params, device)
+    base = stored(surfels)
+    target = {k: v + 0.3 * rng.normal(size=v.shape) for k, v in render(base, K, T_wc, W, H, bg).items()
+              if k in ("color", "depth", "alpha")}
+    analytic, out = analytic_grads(device, surfels, K, T_wc, bg, target, term)
+    # check surfels that matter for this term: contributors, or depth winners for the depth loss
+    counts = (out.depth_win_count if term == "depth" else out.contrib_count).numpy()[: surfels.count]
+    candidates = np.flatnonzero(counts > 0)
+    assert len(candidates) >= 5
+    chosen = rng.choice(candidates, size=5, replace=False)
+    for field in FIELDS:
+        if field in INDEPENDENT[term]:
+            continue
+        fd, an = [], []
+        for i in chosen:
+            for c in range(WIDTH[field]):
+                values = []
+                for sign in (1.0, -1.0):
+                    p = {k: v.copy() for k, v in base.items()}
+                    p[field].reshape(len(p[field]), -1)[i, c] += sign * STEP
+                    values.append(losses(render(p, K, T_wc, W, H, bg), target, term))
+                fd.append((values[0] - values[1]) / (2 * STEP))
+                an.append(analytic[field][i, c])
+        fd, an = np.array(fd), np.array(an)
+        scale = np.abs(fd).max()
+        assert scale > 1e-3, f"{field}: finite differences are all ~0, the check would be vacuous"
+        np.testing.assert_allclose(an, fd, rtol=2e-3, atol=2e-3 * scale, err_msg=f"{term} gradient of {field}")
+
+
+def test_frozen_surfels_get_no_gradient(device):
+    rng = np.random.default_rng(3)
+    params, K, T_wc, bg = random_scene(rng, 20, W, H)
+    params["flags"][:] = FROZEN
+    surfels = upload(params, device)
+    target = {"color": np.zeros((H, W, 3))}
+    grads, _ = analytic_grads(device, surfels, K, T_wc, bg, target, "color")
+    assert all(np.all(g == 0.0) for g in grads.values())
+
+
+# depth is per metre and changes in steps where the front surfel changes: weight it like a photometric term
+DEPTH_WEIGHT = 0.1
+
+
+def adam_fit(device, surfels, K, T_wc, bg, target, iterations):
+    """Plain Adam in NumPy on the stored parameters; returns the loss history: colour L2 + DEPTH_WEIGHT * depth L2
+    on the pixels where both the render and the target have depth, as a depth loss on sensor data would be."""
+    raster = Rasterizer(device, W, H)
+    grads = SurfelGrads(surfels)
+    lr = {"means": 0.01, "rotations": 0.02, "log_scales": 0.02, "opacity_logits": 0.05, "colors": 0.02}
+    state = {f: [0.0, 0.0] for f in FIELDS}
+    history = []
+    for step in range(1, iterations + 1):
+        out = raster.forward(surfels, K, T_wc, bg, with_counts=False)
+        dc = out.color_image() - target["color"]
+        depth = out.depth_image()
+        dd = np.where((depth > 0) & (target["depth"] > 0), depth - target["depth"], 0.0)
+        history.append(float(np.sum(dc**2) + DEPTH_WEIGHT * np.sum(dd**2)))
+        grads.zero_()
+        raster.backward(out, grads, grad_color=wp.array(2 * dc.reshape(-1, 3), dtype=wp.vec3, device=device),
+                        grad_depth=wp.array(2 * DEPTH_WEIGHT * dd.reshape(-1).astype(np.float32), dtype=float, device=device))
+        for f in FIELDS:
+            g = getattr(grads, f).numpy()[: surfels.count]
+            m, v = state[f]
+            m = 0.9 * m + 0.1 * g
+            v = 0.999 * v + 0.001 * g * g
+            state[f] = [m, v]
+            update = lr[f] * (m / (1 - 0.9**step)) / (np.sqrt(v / (1 - 0.999**step)) + 1e-8)
+            arr = getattr(surfels, f)
+            arr.assign(np.concatenate([arr.numpy()[: surfels.count] - update, arr.numpy()[surfels.count :]]))
+    return history
+
+
+def test_fitting_reduces_loss(device):
+    rng = np.random.default_rng(21)
+    params, K, T_wc, bg = random_scene(rng, 30, W, H, n_grazing=0, n_behind=0)
+    params["flags"][:] = 0
+    target = render(params, K, T_wc, W, H, bg)
+    start = {k: v.copy() for k, v in params.items()}
+    start["means"] += rng.normal(scale=0.05, size=start["means"].shape)
+    start["colors"] = rng.uniform(0, 1, start["colors"].shape)
+    start["log_scales"] += rng.normal(scale=0.2, size=start["log_scales"].shape)
+    start["opacity_logits"] += rng.normal(scale=0.5, size=start["opacity_logits"].shape)
+    history = adam_fit(device, upload(start, device), K, T_wc, bg, target, iterations=150)
+    assert history[-1] < 0.1 * history[0], f"loss {history[0]:.3f} -> {history[-1]:.3f}"
