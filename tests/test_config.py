@@ -200,8 +200,6 @@ def test_missing_data_folder_names_the_resolved_path(tmp_path):
     assert str(tmp_path / "no" / "such" / "folder") in str(err) and "does not exist" in str(err)
 
 
-@pytest.mark.xfail(strict=True, reason="config._check_source keeps a relative base: load_config('scene.yaml') run "
-                                       "from the file's folder leaves source.path relative")
 def test_data_path_is_absolute_when_scene_file_path_is_relative(tmp_path, monkeypatch):
     (tmp_path / "data").mkdir()
     write(tmp_path, "source:\n  type: tum\n  path: data\n")
@@ -219,8 +217,6 @@ def test_intrinsics_override_is_parsed(tmp_path):
     assert (cfg.source.intrinsics.width, cfg.source.intrinsics.fx) == (640, 525.0)
 
 
-@pytest.mark.xfail(strict=True, reason="config._convert replaces errors inside an optional mapping "
-                                       "(source.intrinsics) by a generic 'expected a mapping' message")
 @pytest.mark.parametrize("change, key, expected", [
     ({"fyy": 525.0}, "source.intrinsics.fyy", "unknown key (did you mean 'fy'?)"),
     ({"fx": -1.0}, "source.intrinsics.fx", "expected a value > 0"),
@@ -252,7 +248,7 @@ def test_non_mapping_top_level(tmp_path, text, kind):
 
 def test_empty_file_is_an_error(tmp_path):
     err = load_error(write(tmp_path, ""))
-    assert "expected a mapping at the top level" in str(err)
+    assert "scene file is empty" in str(err)
 
 
 def test_missing_scene_file(tmp_path):

@@ -73,7 +73,15 @@ class SourceConfig:
 
 @dataclass
 class MappingConfig:
-    """Online mapping (paper §3.2-3.3, §4.1). window/iterations default to 6/50, and to 3/75 for ScanNet++."""
+    """Online mapping (paper §3.2-3.3, §4.1). window/iterations default to 6/50, and to 3/75 for ScanNet++.
+
+    lambda_*: loss weights (eq. 4-7). knn / init_scale: eq. 1 (scale = init_scale x the largest distance to
+    the knn nearest new points, searched within knn_radius metres). n_obs / eps_gs: a region freezes once its
+    surfels were observed n_obs times on average and its mean per-pixel loss is below eps_gs.
+    add_depth_threshold: relative depth disagreement (of the sensor depth) above which an opaque surfel is added;
+    add_color_threshold: mean absolute RGB residual above which a transparent one is added (opacity
+    transparent_opacity); add_stride: only every n-th pixel in each direction may add a surfel.
+    seed: the choice of window frame per iteration."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -88,6 +96,11 @@ class MappingConfig:
     transparent_opacity: float = field(default=0.1, metadata=_range(0, 1, lo_open=True))
     n_obs: int = field(default=10, metadata=_range(1))
     eps_gs: float = field(default=0.1, metadata=_range(0))
+    add_depth_threshold: float = field(default=0.05, metadata=_range(0, lo_open=True))
+    add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
+    add_stride: int = field(default=1, metadata=_range(1))
+    knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
+    seed: int = 0
 
 
 @dataclass
@@ -174,7 +187,9 @@ def _convert(value: Any, tp, file: str, key: str):
         if len(inner) == 1:
             try:
                 return _convert(value, inner[0], file, key)
-            except ConfigError:
+            except ConfigError as err:
+                if err.key != key:  # the problem is deeper inside (e.g. source.intrinsics.fx): keep its message
+                    raise
                 bad()
         bad()
     if origin is Literal:
@@ -264,7 +279,7 @@ def _check_source(src: SourceConfig, file: str, base: Path):
         raise ConfigError(file, "source.path", f"missing: a {src.type} source needs the dataset folder")
     path = Path(os.path.expanduser(src.path))
     if not path.is_absolute():
-        path = base / path
+        path = (base / path).absolute()
     if not path.is_dir():
         raise ConfigError(file, "source.path", f"folder {str(path)!r} does not exist")
     src.path = str(path)
@@ -272,6 +287,8 @@ def _check_source(src: SourceConfig, file: str, base: Path):
 
 def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, name: str | None = None) -> Config:
     """Validate a parsed scene file. Relative data paths resolve against `base` (the file's folder)."""
+    if data is None:
+        raise ConfigError(file, "", "the scene file is empty; it needs at least `source: {type: ..., path: ...}`")
     if not isinstance(data, dict):
         raise ConfigError(file, "", f"expected a mapping at the top level, got {type(data).__name__}")
     data = dict(data)

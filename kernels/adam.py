@@ -1,0 +1,50 @@
+"""Fused Adam step over a flat float view of one surfel parameter (`width` floats per surfel).
+
+Each surfel keeps its own step count, so surfels added late get Adam's bias correction from their first
+step rather than the map's. Frozen surfels are skipped: their parameters and moments stay as they are.
+"""
+
+import warp as wp
+
+__all__ = ["adam_step", "count_steps"]
+
+
+@wp.kernel(enable_backward=False)
+def adam_step(
+    count: int,
+    width: int,
+    params: wp.array(dtype=float),
+    grads: wp.array(dtype=float),
+    m: wp.array(dtype=float),
+    v: wp.array(dtype=float),
+    steps: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    frozen_bit: int,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+):
+    """params -= lr * m_hat / (sqrt(v_hat) + eps); the gradient is consumed (reset to 0)."""
+    j = wp.tid()
+    i = j / width
+    if i >= count or (flags[i] & frozen_bit) != 0:
+        return
+    g = grads[j]
+    grads[j] = 0.0
+    mj = beta1 * m[j] + (1.0 - beta1) * g
+    vj = beta2 * v[j] + (1.0 - beta2) * g * g
+    m[j] = mj
+    v[j] = vj
+    t = float(steps[i] + 1)
+    m_hat = mj / (1.0 - wp.pow(beta1, t))
+    v_hat = vj / (1.0 - wp.pow(beta2, t))
+    params[j] = params[j] - lr * m_hat / (wp.sqrt(v_hat) + eps)
+
+
+@wp.kernel(enable_backward=False)
+def count_steps(count: int, steps: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), frozen_bit: int):
+    """Advance the per-surfel step counts after every parameter took its step."""
+    i = wp.tid()
+    if i < count and (flags[i] & frozen_bit) == 0:
+        steps[i] = steps[i] + 1

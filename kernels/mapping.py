@@ -1,0 +1,167 @@
+"""Per-pixel and per-surfel bookkeeping of online mapping (paper §3.2-3.4): where to add surfels, how to
+initialise them, what each surfel has seen, and which surfels are geometrically reliable (eq. 8)."""
+
+import warp as wp
+
+__all__ = ["mark_additions", "init_surfels", "quat_from_normal", "observe_surfels", "accumulate_counts",
+           "geometric_residual", "ADD_NONE", "ADD_OPAQUE", "ADD_TRANSPARENT"]
+
+ADD_NONE = wp.constant(0)
+ADD_OPAQUE = wp.constant(1)
+ADD_TRANSPARENT = wp.constant(2)
+
+
+@wp.kernel(enable_backward=False)
+def mark_additions(
+    width: int,
+    stride: int,
+    valid: wp.array(dtype=wp.int32),
+    depth: wp.array(dtype=float),
+    rgb: wp.array(dtype=wp.vec3),
+    rendered_depth: wp.array(dtype=float),
+    rendered_alpha: wp.array(dtype=float),
+    rendered_color: wp.array(dtype=wp.vec3),
+    depth_rel_threshold: float,
+    color_threshold: float,
+    kind: wp.array(dtype=wp.int32),
+    is_added: wp.array(dtype=wp.int32),
+):
+    """Opaque where the map gives no depth, a depth far from the sensor's, or an uncovered pixel;
+    transparent where the geometry is right but the colour residual (mean over RGB) is large.
+    Only every `stride`-th pixel in each direction is a candidate (surfel density control)."""
+    i = wp.tid()
+    u = i % width
+    v = i / width
+    k = ADD_NONE
+    if valid[i] != 0 and u % stride == 0 and v % stride == 0:
+        d = depth[i]
+        dr = rendered_depth[i]
+        if dr <= 0.0 or wp.abs(dr - d) > depth_rel_threshold * d or rendered_alpha[i] < 0.5:
+            k = ADD_OPAQUE
+        else:
+            r = rgb[i] - rendered_color[i]
+            if (wp.abs(r[0]) + wp.abs(r[1]) + wp.abs(r[2])) / 3.0 > color_threshold:
+                k = ADD_TRANSPARENT
+    kind[i] = k
+    is_added[i] = wp.where(k != ADD_NONE, 1, 0)
+
+
+@wp.func
+def quat_from_normal(n: wp.vec3):
+    """A unit quaternion (x, y, z, w) whose rotation maps local +Z onto n (the shortest arc)."""
+    c = n[2]
+    if c < -0.999999:
+        return wp.quat(1.0, 0.0, 0.0, 0.0)  # half turn about X
+    axis = wp.vec3(-n[1], n[0], 0.0)  # cross(z, n)
+    q = wp.quat(axis[0], axis[1], axis[2], 1.0 + c)
+    return wp.normalize(q)
+
+
+@wp.kernel(enable_backward=False)
+def init_surfels(
+    offsets: wp.array(dtype=wp.int32),
+    is_added: wp.array(dtype=wp.int32),
+    kind: wp.array(dtype=wp.int32),
+    pixel_points: wp.array(dtype=wp.vec3),
+    pixel_normals: wp.array(dtype=wp.vec3),
+    rgb: wp.array(dtype=wp.vec3),
+    point_index: wp.array(dtype=wp.int32),
+    points: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    colors: wp.array(dtype=wp.vec3),
+    transparent: wp.array(dtype=wp.int32),
+):
+    """Gather the marked pixels into the new surfels' point, normal, colour and kind (dense, by offsets)."""
+    i = wp.tid()
+    if is_added[i] == 0:
+        return
+    j = offsets[i]
+    point_index[j] = i
+    points[j] = pixel_points[i]
+    normals[j] = pixel_normals[i]
+    colors[j] = rgb[i]
+    transparent[j] = wp.where(kind[i] == ADD_TRANSPARENT, 1, 0)
+
+
+@wp.kernel(enable_backward=False)
+def observe_surfels(
+    front_id: wp.array(dtype=wp.int32),
+    rendered_depth: wp.array(dtype=float),
+    rendered_color: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+    rgb: wp.array(dtype=wp.vec3),
+    lambda_color: float,
+    lambda_depth: float,
+    pixel_hits: wp.array(dtype=wp.int32),
+    pixel_loss: wp.array(dtype=float),
+):
+    """Per surfel: the pixels where it is the front surface in this frame and their summed image loss
+    (the paper's colour and depth terms), the raw material of observation counts and convergence."""
+    i = wp.tid()
+    s = front_id[i]
+    if s < 0 or depth[i] <= 0.0:
+        return
+    r = rgb[i] - rendered_color[i]
+    l = lambda_color * (wp.abs(r[0]) + wp.abs(r[1]) + wp.abs(r[2])) / 3.0
+    l = l + lambda_depth * wp.abs(rendered_depth[i] - depth[i])
+    wp.atomic_add(pixel_hits, s, 1)
+    wp.atomic_add(pixel_loss, s, l)
+
+
+@wp.kernel(enable_backward=False)
+def accumulate_counts(
+    count: int,
+    contrib: wp.array(dtype=wp.int32),
+    depth_win: wp.array(dtype=wp.int32),
+    total_contrib: wp.array(dtype=wp.int32),
+    total_depth_win: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    if i < count:
+        total_contrib[i] = total_contrib[i] + contrib[i]
+        total_depth_win[i] = total_depth_win[i] + depth_win[i]
+
+
+@wp.kernel(enable_backward=False)
+def geometric_residual(
+    count: int,
+    means: wp.array(dtype=wp.vec3),
+    depth: wp.array2d(dtype=float),
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    R_cw: wp.mat33,
+    t_cw: wp.vec3,
+    residual: wp.array(dtype=float),
+    seen: wp.array(dtype=wp.int32),
+):
+    """eq. 8's depth fidelity: |(T_cw mu)_z - D| at the pixel the surfel centre projects to, for surfels
+    in view of this frame (others keep their last residual; `seen` marks the ones updated)."""
+    i = wp.tid()
+    seen[i] = 0
+    if i >= count:
+        return
+    pc = R_cw * means[i] + t_cw
+    if pc[2] <= 0.0:
+        return
+    # Inverse depth is affine in pixel coordinates on a plane, so its bilinear interpolation is exact there;
+    # nearest-pixel depth would be off by the slope times half a pixel, far above tau on tilted surfaces.
+    x = fx * pc[0] / pc[2] + cx
+    y = fy * pc[1] / pc[2] + cy
+    u = int(wp.floor(x))
+    v = int(wp.floor(y))
+    if u < 0 or v < 0 or u + 1 >= depth.shape[1] or v + 1 >= depth.shape[0]:
+        return
+    a = x - float(u)
+    b = y - float(v)
+    d00 = depth[v, u]
+    d10 = depth[v, u + 1]
+    d01 = depth[v + 1, u]
+    d11 = depth[v + 1, u + 1]
+    if d00 <= 0.0 or d10 <= 0.0 or d01 <= 0.0 or d11 <= 0.0:
+        return
+    inv = (1.0 - b) * ((1.0 - a) / d00 + a / d10) + b * ((1.0 - a) / d01 + a / d11)
+    d = 1.0 / inv
+    residual[i] = wp.abs(pc[2] - d)
+    seen[i] = 1

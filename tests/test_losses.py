@@ -1,0 +1,132 @@
+"""Gradients of the mapping loss terms (eq. 5-7 and the L1 image terms) against central finite differences,
+and the Adam step against a NumPy reference."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warpgs.kernels import adam, losses
+from warpgs.optimizer import SurfelAdam
+from warpgs.surfels import FROZEN, SurfelGrads, Surfels
+
+N = 7
+
+
+def _random_state(seed):
+    rng = np.random.default_rng(seed)
+    normals = rng.normal(size=(N, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return {
+        "means": rng.normal(size=(N, 3)).astype(np.float32),
+        # unnormalized on purpose: the gradient includes the normalization
+        "rotations": (rng.normal(size=(N, 4)) * 1.3).astype(np.float32),
+        "logits": rng.normal(size=N).astype(np.float32),
+        "anchors": rng.normal(size=(N, 3)).astype(np.float32),
+        "anchor_normals": normals.astype(np.float32),
+    }
+
+
+def _surfel_loss(state, device, flags=None, weights=(0.05, 0.2, 0.001)):
+    """(total loss, grad means, grad rotations, grad logits) from the kernel."""
+    arr = lambda a, t: wp.array(a, dtype=t, device=device)
+    loss = wp.zeros(5, dtype=float, device=device)
+    g_means = wp.zeros(N, dtype=wp.vec3, device=device)
+    g_rot = wp.zeros(N, dtype=wp.quat, device=device)
+    g_logit = wp.zeros(N, dtype=float, device=device)
+    flags = np.zeros(N, np.int32) if flags is None else flags
+    wp.launch(losses.surfel_loss_grad, dim=N, device=device, inputs=[
+        N, arr(state["means"], wp.vec3), arr(state["rotations"], wp.quat), arr(state["logits"], float),
+        arr(flags, wp.int32), FROZEN, arr(state["anchors"], wp.vec3), arr(state["anchor_normals"], wp.vec3),
+        *weights, 1.0 / N, loss, g_means, g_rot, g_logit])
+    return float(loss.numpy().sum()), g_means.numpy(), g_rot.numpy(), g_logit.numpy()
+
+
+def _reference_loss(state, weights=(0.05, 0.2, 0.001)):
+    """The same loss in float64 NumPy, written from the paper's equations."""
+    lp, ln, ls = weights
+    q = state["rotations"].astype(np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    n_g = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+    n_p = state["anchor_normals"].astype(np.float64)
+    plane = np.abs(np.einsum("ij,ij->i", n_p, state["means"] - state["anchors"].astype(np.float64)))
+    normal = 1 - np.abs(np.einsum("ij,ij->i", n_g, n_p))
+    a = 1 / (1 + np.exp(-state["logits"].astype(np.float64)))
+    sparse = np.log(a) + np.log(1 - a)
+    return (lp * plane.sum() + ln * normal.sum() + ls * sparse.sum()) / N
+
+
+def test_surfel_loss_value_matches_reference(device):
+    state = _random_state(0)
+    value, *_ = _surfel_loss(state, device)
+    assert value == pytest.approx(_reference_loss(state), rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize("name, grad_index", [("means", 1), ("rotations", 2), ("logits", 3)])
+def test_surfel_loss_gradients_match_finite_differences(device, name, grad_index):
+    state = _random_state(1)
+    weights = (1.0, 1.0, 1.0)  # unit weights so that every term's gradient is well above round-off
+    grad = _surfel_loss(state, device, weights=weights)[grad_index].reshape(N, -1)
+    h = 1e-4
+    numeric = np.zeros_like(grad, dtype=np.float64)
+    for i in range(N):
+        for c in range(grad.shape[1]):
+            plus = {k: v.astype(np.float64).copy() for k, v in state.items()}
+            minus = {k: v.astype(np.float64).copy() for k, v in state.items()}
+            plus[name].reshape(N, -1)[i, c] += h
+            minus[name].reshape(N, -1)[i, c] -= h
+            numeric[i, c] = (_reference_loss(plus, weights) - _reference_loss(minus, weights)) / (2 * h)
+    assert np.abs(grad - numeric).max() < 2e-4 * np.abs(numeric).max()
+    assert np.abs(numeric).max() > 1e-2  # the check is not vacuous
+
+
+def test_frozen_surfels_get_no_gradient(device):
+    state = _random_state(2)
+    flags = np.zeros(N, np.int32)
+    flags[3] = FROZEN
+    _, gm, gr, gl = _surfel_loss(state, device, flags=flags)
+    assert not gm[3].any() and not gr[3].any() and gl[3] == 0
+    assert gm[2].any()
+
+
+def test_image_loss_gradient_is_sign_of_residual(device):
+    rng = np.random.default_rng(3)
+    n = 50
+    color, target = rng.random((n, 3)).astype(np.float32), rng.random((n, 3)).astype(np.float32)
+    depth, target_depth = rng.random(n).astype(np.float32) + 0.5, rng.random(n).astype(np.float32) + 0.5
+    depth[:5] = 0.0  # no render: no depth term
+    target_depth[5:10] = 0.0  # no sensor depth: no depth term
+    arr = lambda a, t: wp.array(a, dtype=t, device=device)
+    loss = wp.zeros(5, dtype=float, device=device)
+    gc, gd = wp.zeros(n, dtype=wp.vec3, device=device), wp.zeros(n, dtype=float, device=device)
+    wp.launch(losses.image_loss_grad, dim=n, device=device, inputs=[
+        arr(color, wp.vec3), arr(depth, float), arr(target, wp.vec3), arr(target_depth, float), 0.8, 1.0, 1.0 / n,
+        loss, gc, gd])
+    both = (depth > 0) & (target_depth > 0)
+    expected_loss = 0.8 * np.abs(color - target).sum() / (3 * n) + np.abs(depth - target_depth)[both].sum() / n
+    assert loss.numpy()[:2].sum() == pytest.approx(expected_loss, rel=1e-5)
+    assert np.allclose(gc.numpy(), 0.8 / (3 * n) * np.sign(color - target))
+    assert np.allclose(gd.numpy(), np.where(both, np.sign(depth - target_depth) / n, 0.0))
+
+
+def test_adam_step_matches_reference(device):
+    rng = np.random.default_rng(4)
+    surfels = Surfels(8, device=device)
+    surfels.append(rng.normal(size=(5, 3)), rng.normal(size=(5, 4)), rng.random((5, 2)) + 0.1,
+                   rng.random(5) * 0.8 + 0.1, rng.random((5, 3)), flags=np.array([0, 0, FROZEN, 0, 0]))
+    grads = SurfelGrads(surfels)
+    opt = SurfelAdam(surfels, grads, learning_rates={"means": 0.01})
+    means0 = surfels.means.numpy()[:5].astype(np.float64)
+    m = v = np.zeros((5, 3))
+    p = means0.copy()
+    for t in range(1, 4):
+        g = rng.normal(size=(5, 3))
+        grads.means.assign(np.concatenate([g, np.zeros((3, 3))]).astype(np.float32))
+        opt.step()
+        m = 0.9 * m + 0.1 * g
+        v = 0.999 * v + 0.001 * g * g
+        p = p - 0.01 * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + 1e-15)
+    got = surfels.means.numpy()[:5]
+    assert np.allclose(got[[0, 1, 3, 4]], p[[0, 1, 3, 4]], atol=1e-5)
+    assert np.array_equal(got[2], means0[2].astype(np.float32))  # frozen: untouched
+    assert not grads.means.numpy()[[0, 1, 3, 4]].any()  # consumed

@@ -1,0 +1,74 @@
+"""Adam over the surfel parameters, one fused launch per parameter kind, moments kept per surfel slot.
+
+Learning rates (per step, in the parameter's own units):
+  means           2e-4 m        a converged surfel moves well under a millimetre per frame
+  rotations       2e-3          on the stored (unnormalized) quaternion
+  log_scales      5e-3          about 0.5 % of the size per step
+  opacity_logits  2e-2
+  colors          5e-3          linear RGB
+They follow the usual 3D Gaussian splatting choices, scaled for surfels that start on the measured surface.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .kernels import adam
+from .per_surfel import PerSurfelArrays
+from .surfels import FROZEN, SurfelGrads, Surfels
+
+__all__ = ["SurfelAdam", "DEFAULT_LEARNING_RATES"]
+
+DEFAULT_LEARNING_RATES = {"means": 2e-4, "rotations": 2e-3, "log_scales": 5e-3, "opacity_logits": 2e-2,
+                          "colors": 5e-3}
+_PARAMS = {"means": wp.vec3, "rotations": wp.quat, "log_scales": wp.vec2, "opacity_logits": wp.float32,
+           "colors": wp.vec3}
+
+
+def _flat(a: wp.array) -> wp.array:
+    """The same memory seen as floats, so one scalar kernel serves every parameter kind."""
+    width = wp.types.type_size(a.dtype)
+    return wp.array(ptr=a.ptr, dtype=wp.float32, shape=(a.shape[0] * width,), device=a.device, copy=False)
+
+
+class SurfelAdam:
+    """Adam for `Surfels` using the gradients in `SurfelGrads`; the gradients are zeroed by each step."""
+
+    def __init__(self, surfels: Surfels, grads: SurfelGrads, *, learning_rates: dict | None = None,
+                 beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15):
+        self.surfels, self.grads = surfels, grads
+        self.lr = {**DEFAULT_LEARNING_RATES, **(learning_rates or {})}
+        self.beta1, self.beta2, self.eps = beta1, beta2, eps
+        specs = {"steps": wp.int32}
+        for name, dtype in _PARAMS.items():
+            specs[f"m_{name}"] = dtype
+            specs[f"v_{name}"] = dtype
+        self.state = PerSurfelArrays(surfels.device, specs)
+        self._views_for = None
+        self.sync_capacity()
+
+    def sync_capacity(self):
+        """Follow a grown surfel capacity (gradients and moments), keeping the live moments."""
+        s = self.surfels
+        self.grads.resize(s.capacity)
+        self.state.match(s.capacity, s.count)
+        key = (s.capacity, self.surfels.means.ptr, self.grads.means.ptr, self.state.steps.ptr)
+        if key != self._views_for:
+            self._views = {
+                name: (_flat(getattr(s, name)), _flat(getattr(self.grads, name)),
+                       _flat(getattr(self.state, f"m_{name}")), _flat(getattr(self.state, f"v_{name}")),
+                       wp.types.type_size(dtype))
+                for name, dtype in _PARAMS.items()
+            }
+            self._views_for = key
+
+    def step(self):
+        s = self.surfels
+        n = s.count
+        if n == 0:
+            return
+        for name, (p, g, m, v, width) in self._views.items():
+            wp.launch(adam.adam_step, dim=n * width, device=s.device, inputs=[
+                n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
+                self.beta1, self.beta2, self.eps])
+        wp.launch(adam.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])
