@@ -262,6 +262,18 @@ def test_bad_input_raises_clear_errors(tmp_path):
         writer.write_update(0, {}, cameras=[(3, np.eye(4), np.zeros((3, 3)), WIDTH, HEIGHT)])
     with pytest.raises(DataError, match="no such USD stage"):
         read_surfels(tmp_path / "missing.usda")
+    (tmp_path / "broken.usda").write_text("#usda 1.0\ndef Xform (\n")
+    with pytest.raises(DataError, match="cannot open"):
+        read_surfels(tmp_path / "broken.usda")
+
+
+def test_read_surfels_refuses_transformed_prims(tmp_path):
+    StageWriter(tmp_path).write_update(0, {}, surfels={1: random_surfels(3, seed=13)})
+    stage = open_stage(tmp_path / "scene.usda")
+    UsdGeom.Xformable(stage.GetPrimAtPath("/World")).AddTranslateOp().Set(Gf.Vec3d(1, 0, 0))
+    stage.GetRootLayer().Save()
+    with pytest.raises(DataError, match="chunk_1 has a transform"):
+        read_surfels(tmp_path / "scene.usda")
 
 
 def test_importing_the_writers_loads_neither_usd_nor_trimesh():

@@ -440,9 +440,10 @@ def read_surfels(stage_path) -> SurfelCloud:
     path = Path(stage_path)
     if not path.is_file():
         raise DataError(f"{path}: no such USD stage")
-    stage = Usd.Stage.Open(str(path))
-    if stage is None:
-        raise DataError(f"{path}: USD cannot open this stage")
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Exception as err:  # pxr raises Tf.ErrorException with the reason
+        raise DataError(f"{path}: USD cannot open this stage: {str(err).strip()}") from err
     stage.Reload()  # layers this process already holds open may predate the latest files
     prims = [prim for prim in stage.Traverse() if prim.IsA(UsdVol.ParticleField)]
     reader = _cloud_from_particle_field
