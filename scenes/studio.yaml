@@ -1,0 +1,3 @@
+source:
+  type: synthetic
+  scene: studio
