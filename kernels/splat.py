@@ -324,3 +324,7 @@ def gather(src: wp.array(dtype=Any), index: wp.array(dtype=wp.int32), out: wp.ar
     """out[i] = src[index[i]]: compacts per-surfel arrays when surfels are pruned."""
     i = wp.tid()
     out[i] = src[index[i]]
+
+
+for _dtype in (wp.vec3, wp.quat, wp.vec2, wp.float32, wp.int32):  # the Surfels field types
+    wp.overload(gather, {"src": wp.array(dtype=_dtype), "out": wp.array(dtype=_dtype)})

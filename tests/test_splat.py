@@ -177,3 +177,12 @@ def test_surfels_reject_bad_input(device):
         surfels.append([[0, 0]], [[0, 0, 0, 1.0]], [[1.0, 1.0]], [0.5], [[1, 1, 1]])
     with pytest.raises(DataError, match="keep mask"):
         surfels.compact(np.ones(3, bool))
+
+
+def test_kernels_compile_for_cuda(tmp_path):
+    """CUDA-only compile errors show up here even on machines without a GPU (sm_90 cubins)."""
+    from warpgs.kernels import splat, splat_grad
+
+    for module in (splat, splat_grad):
+        files = wp.compile_aot_module(module, arch=90, module_dir=tmp_path)
+        assert files and all(f.exists() for f in files)
