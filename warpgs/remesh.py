@@ -25,8 +25,8 @@ Boundary
 Attributes (normals, colours: any (V, k) float arrays)
     A split vertex gets the mean of the edge's two endpoints, a collapse keeps the kept vertex's
     value (or the mean, when both move to the midpoint). The smoothing step projects every free
-    vertex back onto the input surface and reads its attributes there by barycentric interpolation,
-    so after `remesh` each free vertex carries the input's attribute field at its own position.
+    interior vertex back onto the input surface and reads its attributes there by barycentric
+    interpolation, so after `remesh` it carries the input's attribute field at its own position.
     Interpolated unit vectors (normals) come out slightly shorter than 1: renormalize them.
 
 What runs where
@@ -103,10 +103,8 @@ class _Topology:
         half_edge_face = np.repeat(np.arange(f, dtype=np.int32), 3)
         key = np.minimum(tail, head) * n + np.maximum(tail, head)
         order = np.argsort(key, kind="stable")
+        # Input validation (each directed edge once) guarantees at most two faces per edge.
         keys, first, counts = np.unique(key[order], return_index=True, return_counts=True)
-        if np.any(counts > 2):
-            bad = keys[counts > 2][0]
-            raise DataError(f"remesh: edge ({bad // n}, {bad % n}) is shared by more than two faces")
         edges = np.stack([keys // n, keys % n], axis=1).astype(np.int32)
         edge_faces = np.full((len(keys), 2), -1, dtype=np.int32)
         edge_faces[:, 0] = half_edge_face[order[first]]
@@ -267,12 +265,13 @@ class SeamRemesher:
 
     def smooth_tangential(self) -> None:
         """Move every free interior vertex half-way to its neighbours' centroid within its tangent
-        plane (undoing moves that would turn a face by more than 60 degrees), then project every
-        free vertex onto the input surface and resample its attributes there."""
+        plane (undoing moves that would turn a face by more than 60 degrees), then project it onto
+        the input surface and resample its attributes there. Boundary vertices do not move."""
         topology, positions = self._upload()
         n = len(self.positions)
         faces = self._array(self.faces, wp.int32)
-        movable = self._array(self.free & self._alive & (topology.boundary == 0), wp.int32)
+        interior = self.free & self._alive & (topology.boundary == 0)
+        movable = self._array(interior, wp.int32)
         normals = wp.zeros(n, dtype=wp.vec3, device=self.device)
         smoothed = wp.empty(n, dtype=wp.vec3, device=self.device)
         wp.launch(kernels.face_normal_sums, dim=len(self.faces), inputs=[positions, faces, normals], device=self.device)
@@ -281,8 +280,9 @@ class SeamRemesher:
                           self._array(topology.nbrs, wp.int32), movable, SMOOTHING_STEP, smoothed])
         self._undo_folds(positions, smoothed, faces, movable)
 
-        # Every free vertex goes back onto the input surface; none moved farther than about L.
-        on_surface = self._array(self.free & self._alive, wp.int32)
+        # Every free interior vertex goes back onto the input surface (none moved farther than
+        # about L); boundary vertices lie on boundary edges of the input or on chords between them.
+        on_surface = self._array(interior, wp.int32)
         projected = wp.empty(n, dtype=wp.vec3, device=self.device)
         face = wp.empty(n, dtype=wp.int32, device=self.device)
         barycentric = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -409,7 +409,8 @@ def _validated(vertices, faces, region, attributes):
         raise DataError("remesh: a face repeats a vertex")
     directed = faces.reshape(-1).astype(np.int64) * n + faces[:, [1, 2, 0]].reshape(-1)
     if len(np.unique(directed)) != len(directed):
-        raise DataError("remesh: faces are duplicated or inconsistently wound (a directed edge occurs twice)")
+        raise DataError("remesh: a directed edge occurs twice: faces are duplicated, inconsistently wound, "
+                        "or an edge is shared by more than two faces")
     if region.shape != (n,) or region.dtype != np.bool_:
         raise DataError(f"remesh: region must be a ({n},) bool array, got {region.dtype} {region.shape}")
     for name, a in attributes.items():
