@@ -217,9 +217,14 @@ def fill_keys(keys: wp.array(dtype=wp.int64), value: wp.int64):
 
 @wp.kernel
 def tile_ranges_from_keys(
-    keys: wp.array(dtype=wp.int64), num_keys: int, num_tiles: int, ranges: wp.array(dtype=wp.vec2i)
+    keys: wp.array(dtype=wp.int64),
+    num_keys: int,
+    num_tiles: int,
+    tile_start: wp.array(dtype=wp.int32),
+    tile_end: wp.array(dtype=wp.int32),
 ):
-    """ranges[tile] = [first, last + 1) of the tile's keys in the sorted list (ranges zeroed beforehand)."""
+    """[tile_start, tile_end) of each tile's keys in the sorted list (both zeroed beforehand). Start and end
+    are separate arrays because the first and the last key of a tile are written by different threads."""
     k = wp.tid()
     if k >= num_keys:
         return
@@ -227,13 +232,13 @@ def tile_ranges_from_keys(
     if tile >= num_tiles:
         return
     if k == 0:
-        ranges[tile] = wp.vec2i(k, ranges[tile][1])
+        tile_start[tile] = k
     elif int(keys[k - 1] >> wp.int64(32)) != tile:
-        ranges[tile] = wp.vec2i(k, ranges[tile][1])
+        tile_start[tile] = k
     if k == num_keys - 1:
-        ranges[tile] = wp.vec2i(ranges[tile][0], k + 1)
+        tile_end[tile] = k + 1
     elif int(keys[k + 1] >> wp.int64(32)) != tile:
-        ranges[tile] = wp.vec2i(ranges[tile][0], k + 1)
+        tile_end[tile] = k + 1
 
 
 @wp.func
@@ -252,7 +257,8 @@ def rasterize_tiles(
     width: int,
     height: int,
     tiles_x: int,
-    ranges: wp.array(dtype=wp.vec2i),
+    tile_start: wp.array(dtype=wp.int32),
+    tile_end: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
     rotations: wp.array(dtype=wp.quat),
@@ -277,13 +283,13 @@ def rasterize_tiles(
         return
     pix = y * width + x
     d = pixel_ray(cam, x, y)
-    rng = ranges[tp[0]]
     T = float(1.0)
     c = wp.vec3(0.0)
     last = int(0)
     front = int(-1)
     z = float(0.0)
-    for k in range(rng[0], rng[1]):
+    start = tile_start[tp[0]]
+    for k in range(start, tile_end[tp[0]]):
         sid = sorted_ids[k]
         s = proj[sid]
         hit = surfel_hit(s, d)
@@ -300,7 +306,7 @@ def rasterize_tiles(
             front = sid
             z = plane_depth(s, d, hit[0], grazing_cos)
         T = t_next
-        last = k - rng[0] + 1
+        last = k - start + 1
     bg = wp.vec3(cam[16], cam[17], cam[18])
     color[pix] = c + T * bg
     alpha[pix] = 1.0 - T

@@ -60,7 +60,7 @@ def rasterize_tiles_grad(
     width: int,
     height: int,
     tiles_x: int,
-    ranges: wp.array(dtype=wp.vec2i),
+    tile_start: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
     final_t: wp.array(dtype=float),
@@ -84,7 +84,7 @@ def rasterize_tiles_grad(
     gc = grad_color[pix]
     ga = grad_alpha[pix]
     d = pixel_ray(cam, x, y)
-    start = ranges[tp[0]][0]
+    start = tile_start[tp[0]]
     T = final_t[pix]
     behind = wp.vec3(cam[16], cam[17], cam[18])
     behind_a = float(0.0)

@@ -20,6 +20,7 @@ syncs: keys beyond N are dropped (counted in `overflow`, read it lazily with `ov
 over all N slots. In that mode `forward` + `backward` are capture-safe (wp.ScopedCapture) as long as the
 surfel capacity and count stay the same between capture and replay; write the camera for a replay with
 `set_camera(K, T_wc, background)` (an in-place copy into the device camera buffer) before `wp.capture_launch`.
+On CUDA the radix sort takes scratch memory from the stream-ordered mempool (on by default), which capture allows.
 """
 
 from __future__ import annotations
@@ -94,7 +95,8 @@ class Rasterizer:
         self.n_contrib = wp.zeros(n, dtype=wp.int32, device=dev)
         self.zero_alpha_grad = wp.zeros(n, dtype=float, device=dev)
         self.zero_color_grad = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.ranges = wp.zeros(self.num_tiles, dtype=wp.vec2i, device=dev)
+        self.tile_start = wp.zeros(self.num_tiles, dtype=wp.int32, device=dev)
+        self.tile_end = wp.zeros(self.num_tiles, dtype=wp.int32, device=dev)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
         self.surfel_capacity = 0
         self.key_capacity = 0
@@ -158,7 +160,8 @@ class Rasterizer:
         if with_counts:
             self.contrib_count.zero_()
             self.depth_win_count.zero_()
-        self.ranges.zero_()
+        self.tile_start.zero_()
+        self.tile_end.zero_()
         self.overflow.zero_()
         if n > 0:
             wp.launch(splat.project_surfels, dim=n, device=dev, inputs=[
@@ -179,10 +182,10 @@ class Rasterizer:
             if self.num_keys > 0:
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
                 wp.launch(splat.tile_ranges_from_keys, dim=self.num_keys, device=dev,
-                          inputs=[self.keys, self.num_keys, self.num_tiles, self.ranges])
+                          inputs=[self.keys, self.num_keys, self.num_tiles, self.tile_start, self.tile_end])
         wp.launch(splat.rasterize_tiles, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
-            self.camera, self.width, self.height, self.tiles_x, self.ranges, self.values, self.proj,
-            surfels.rotations, self.grazing_cos, self.count_weight, int(with_counts),
+            self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.tile_end, self.values,
+            self.proj, surfels.rotations, self.grazing_cos, self.count_weight, int(with_counts),
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
             self.contrib_count, self.depth_win_count])
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
@@ -192,7 +195,9 @@ class Rasterizer:
                  grad_depth: wp.array | None = None, grad_alpha: wp.array | None = None):
         """Add dL/d(parameters) into `grads` given dL/d(color) (vec3 per pixel), dL/d(depth) (per pixel,
         per metre) and optionally dL/d(alpha), flat H*W arrays like the outputs. Must follow the forward
-        that produced `outputs` with no other forward in between (it reuses its sorted lists)."""
+        that produced `outputs` with no other forward in between (it reuses its sorted lists). The normal map,
+        front ids and counts carry no gradient; depth carries it only to the front surfel's mean and rotation.
+        Frozen surfels receive nothing. Gradients add up: zero `grads` before a new iteration."""
         surfels = outputs.surfels
         dev, n = self.device, surfels.count
         if grads.capacity != surfels.capacity:
@@ -204,7 +209,7 @@ class Rasterizer:
         acc = [self.grad_p, self.grad_a, self.grad_b, self.grad_n]
         if grad_color is not None or grad_alpha is not None:
             wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
-                self.camera, self.width, self.height, self.tiles_x, self.ranges, self.values, self.proj,
+                self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.values, self.proj,
                 self.final_t, self.n_contrib,
                 grad_color if grad_color is not None else self.zero_color_grad,
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
