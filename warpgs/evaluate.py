@@ -1,0 +1,104 @@
+"""Mesh accuracy and completion as the RGB-D reconstruction literature computes them.
+
+Both meshes are sampled uniformly by area. Accuracy: distance from reconstructed samples to the
+ground-truth mesh; completion: distance from ground-truth samples to the reconstruction. Ratios are the
+fractions below a threshold (1, 3, 5 cm); F-score is their harmonic mean. Ground truth that no camera saw
+is culled first: a ground-truth sample counts only if at least one frame saw it (inside the frustum, not
+occluded: its depth agrees with the frame's depth at its pixel), see `VisibilityTracker`.
+Distances are exact point-to-triangle distances (wp.Mesh queries), not sample-to-sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels import evaluate as kernels
+
+__all__ = ["sample_surface", "distance_to_mesh", "VisibilityTracker", "mesh_metrics", "THRESHOLDS_CM"]
+
+THRESHOLDS_CM = (1.0, 3.0, 5.0)
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """`count` points uniformly distributed over the mesh surface (area-weighted), Nx3 float32."""
+    v = np.asarray(vertices, np.float64)
+    tri = v[np.asarray(faces, np.int64)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if len(tri) == 0 or area.sum() <= 0:
+        return np.zeros((0, 3), np.float32)
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(tri), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    a, b, c = 1 - s, s * (1 - r2), s * r2
+    t = tri[face]
+    return (a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]).astype(np.float32)
+
+
+def _wp_mesh(vertices, faces, device) -> wp.Mesh:
+    return wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device),
+                   indices=wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=device))
+
+
+def distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *, device=None,
+                     max_distance: float = 10.0) -> np.ndarray:
+    """Unsigned distance in metres from each point to the mesh (max_distance where farther or no mesh)."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    if len(faces) == 0:
+        return np.full(len(points), max_distance, np.float32)
+    mesh = _wp_mesh(vertices, faces, device)
+    out = wp.zeros(len(points), dtype=float, device=mesh.device)
+    if len(points):
+        wp.launch(kernels.distance_to_mesh, dim=len(points), device=mesh.device,
+                  inputs=[mesh.id, wp.array(points, dtype=wp.vec3, device=mesh.device), max_distance, out])
+    return out.numpy()
+
+
+class VisibilityTracker:
+    """Marks the ground-truth samples that some frame saw; call `observe` once per frame (cheap: one kernel).
+
+    tolerance: metres of depth disagreement still taken as 'this surface point is what the pixel shows'."""
+
+    def __init__(self, points: np.ndarray, *, device=None, tolerance: float = 0.05):
+        self.device = wp.get_device(device)
+        self.points = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=self.device)
+        self.seen = wp.zeros(len(points), dtype=wp.int32, device=self.device)
+        self.tolerance = tolerance
+
+    def observe(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
+        R_cw = T_wc[:3, :3].T
+        t_cw = -R_cw @ T_wc[:3, 3]
+        wp.launch(kernels.mark_visible, dim=self.points.shape[0], device=self.device, inputs=[
+            self.points, wp.array(np.asarray(depth, np.float32), dtype=float, device=self.device),
+            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)),
+            wp.vec3(t_cw.astype(np.float32)), self.tolerance, self.seen])
+
+    def visible_points(self) -> np.ndarray:
+        return self.points.numpy()[self.seen.numpy().astype(bool)]
+
+
+def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray, *,
+                 gt_points: np.ndarray | None = None, samples: int = 200_000, seed: int = 0,
+                 device=None) -> dict[str, float]:
+    """Accuracy / completion (cm), their ratios below 1, 3 and 5 cm (fractions in [0, 1]) and F-scores.
+
+    gt_points: the (culled) ground-truth samples to complete against; default: `samples` points of the
+    whole ground truth. The reconstruction is sampled with `samples` points.
+    """
+    if gt_points is None:
+        gt_points = sample_surface(gt_vertices, gt_faces, samples, seed)
+    rec_points = sample_surface(vertices, faces, samples, seed + 1)
+    if len(rec_points) == 0 or len(gt_points) == 0:
+        return {"accuracy_cm": float("nan"), "completion_cm": float("nan"), "accuracy_ratio": 0.0,
+                "completion_ratio": 0.0}
+    acc = distance_to_mesh(rec_points, gt_vertices, gt_faces, device=device) * 100.0
+    comp = distance_to_mesh(gt_points, vertices, faces, device=device) * 100.0
+    out = {"accuracy_cm": float(acc.mean()), "completion_cm": float(comp.mean())}
+    for t in THRESHOLDS_CM:
+        a, c = float((acc < t).mean()), float((comp < t).mean())
+        suffix = "" if t == 5.0 else f"_{t:g}cm"
+        out[f"accuracy_ratio{suffix}"] = a
+        out[f"completion_ratio{suffix}"] = c
+        out[f"fscore{suffix}"] = 2 * a * c / (a + c) if a + c > 0 else 0.0
+    return out

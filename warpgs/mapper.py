@@ -1,0 +1,276 @@
+"""Online mapping, one frame at a time (paper §3.2-3.3 and the freezing of §3.4).
+
+    render the map from the new pose -> count observations -> add opaque / transparent surfels where it
+    disagrees with the frame -> optimise over the keyframe window (one random window frame per iteration:
+    render, losses, backward, Adam) -> prune -> freeze converged regions -> residuals for eq. 8.
+
+All per-pixel and per-surfel work runs in Warp kernels on the map's device. The host reads a few numbers
+per frame (how many surfels to add, what to prune, which regions froze), never inside the iteration loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .config import Config
+from .frame import Frame
+from .kernels import losses, mapping
+from .knn import knn, knn_distance_stats
+from .optimizer import SurfelAdam
+from .per_surfel import PerSurfelArrays
+from .pointcloud import OrientedPoints
+from .render import Rasterizer
+from .surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
+
+__all__ = ["Mapper", "FrameStats"]
+
+
+@dataclass
+class FrameStats:
+    """What one mapping step did. loss: mean total loss per iteration of the last iteration's terms."""
+
+    added_opaque: int
+    added_transparent: int
+    pruned: int
+    frozen: int
+    loss: dict[str, float]
+
+
+class _Keyframes:
+    """The active window: device copies of the last `size` frames, in preallocated slots."""
+
+    def __init__(self, size: int, width: int, height: int, device):
+        n = width * height
+        self.rgb = [wp.zeros(n, dtype=wp.vec3, device=device) for _ in range(size)]
+        self.depth = [wp.zeros(n, dtype=float, device=device) for _ in range(size)]
+        self.depth2d = [d.reshape((height, width)) for d in self.depth]
+        self.cameras: list[tuple[np.ndarray, np.ndarray] | None] = [None] * size
+        self.next = 0
+
+    def push(self, frame: Frame) -> int:
+        slot = self.next
+        self.rgb[slot].assign(np.ascontiguousarray(frame.rgb, np.float32).reshape(-1, 3))
+        self.depth[slot].assign(np.ascontiguousarray(frame.depth, np.float32).reshape(-1))
+        self.cameras[slot] = (frame.K, frame.T_wc)
+        self.next = (slot + 1) % len(self.rgb)
+        return slot
+
+    def filled(self) -> list[int]:
+        return [i for i, c in enumerate(self.cameras) if c is not None]
+
+
+def _quat_from_normals(n: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) quaternions taking local +Z to each normal (the shortest arc), as in kernels/mapping.py."""
+    q = np.stack([-n[:, 1], n[:, 0], np.zeros(len(n)), 1.0 + n[:, 2]], axis=1)
+    flipped = n[:, 2] < -0.999999
+    q[flipped] = [1.0, 0.0, 0.0, 0.0]
+    return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+
+
+class Mapper:
+    """The surfel map and everything that optimises it, for frames of one size on one device."""
+
+    def __init__(self, config: Config, width: int, height: int, *, device=None, capacity: int = 1 << 16):
+        self.cfg = config.mapping
+        self.device = wp.get_device(device)
+        self.width, self.height = width, height
+        self.iterations = config.resolved_iterations()
+        self.region_size = config.meshing.chunk_size
+        self.surfels = Surfels(capacity, device=self.device)
+        self.grads = SurfelGrads(self.surfels)
+        self.optimizer = SurfelAdam(self.surfels, self.grads)
+        self.raster = Rasterizer(self.device, width, height)
+        self.window = _Keyframes(config.resolved_window(), width, height, self.device)
+        # Per-surfel state beside the parameters: the oriented point each surfel came from (eq. 5, 6),
+        # observation bookkeeping (freezing) and the depth residual of eq. 8.
+        self.state = PerSurfelArrays(self.device, {
+            "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
+            "loss_sum": float, "loss_hits": wp.int32, "pixel_hits": wp.int32, "pixel_loss": float,
+            "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float, "seen": wp.int32})
+        self.state.match(self.surfels.capacity, 0)
+        n = width * height
+        self._kind = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._is_added = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._offsets = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._new_pixel = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._new_points = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._new_normals = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._new_colors = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._new_transparent = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._grad_color = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
+        self._loss = wp.zeros(5, dtype=float, device=self.device)
+        self._rng = np.random.default_rng(self.cfg.seed)
+        self.frozen_regions: set[tuple[int, int, int]] = set()
+
+    # ---- one frame --------------------------------------------------------------------------------------------
+
+    def step(self, frame: Frame, points: OrientedPoints) -> FrameStats:
+        slot = self.window.push(frame)
+        rgb, depth = self.window.rgb[slot], self.window.depth[slot]
+        rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc)
+        self._observe(rendered, rgb, depth)
+        added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
+        loss = self._optimise()
+        pruned = self._prune()
+        self._update_residuals(frame, slot)
+        frozen = self._freeze()
+        return FrameStats(added_opaque, added_transparent, pruned, frozen, loss)
+
+    def _sync_capacity(self):
+        self.optimizer.sync_capacity()
+        self.state.match(self.surfels.capacity, self.surfels.count)
+
+    def _observe(self, rendered, rgb, depth):
+        """Count, per surfel, the frames in which it is the visible surface, and the loss it shows there."""
+        n = self.surfels.count
+        if n == 0:
+            return
+        st = self.state
+        st.pixel_hits.zero_()
+        st.pixel_loss.zero_()
+        wp.launch(mapping.observe_surfels, dim=self.width * self.height, device=self.device, inputs=[
+            rendered.front_id, rendered.depth, rendered.color, depth, rgb, self.cfg.lambda_color,
+            self.cfg.lambda_depth, st.pixel_hits, st.pixel_loss])
+        hits = st.pixel_hits.numpy()[:n]
+        seen = hits > 0
+        obs = st.observations.numpy()[:n]
+        obs[seen] += 1
+        st.observations.assign(np.concatenate([obs, np.zeros(st.capacity - n, np.int32)]))
+        wp.copy(st.loss_sum, st.pixel_loss, count=n)
+        wp.copy(st.loss_hits, st.pixel_hits, count=n)
+
+    def _add(self, frame: Frame, points: OrientedPoints, rendered, rgb, depth) -> tuple[int, int]:
+        """Surfels where the map misses the frame's geometry (opaque) or colour (transparent), eq. 1 scales."""
+        n_pix = self.width * self.height
+        wp.launch(mapping.mark_additions, dim=n_pix, device=self.device, inputs=[
+            self.width, self.cfg.add_stride, points.pixel_valid.flatten(), depth, rgb, rendered.depth,
+            rendered.alpha, rendered.color, self.cfg.add_depth_threshold, self.cfg.add_color_threshold,
+            self._kind, self._is_added])
+        wp.utils.array_scan(self._is_added, self._offsets, inclusive=False)
+        count = int(self._offsets[-1:].numpy()[0] + self._is_added[-1:].numpy()[0])
+        if count == 0:
+            return 0, 0
+        wp.launch(mapping.init_surfels, dim=n_pix, device=self.device, inputs=[
+            self._offsets, self._is_added, self._kind, points.pixel_points.flatten(),
+            points.pixel_normals.flatten(), rgb, self._new_pixel, self._new_points, self._new_normals,
+            self._new_colors, self._new_transparent])
+        new_points = self._new_points[:count]
+        _, dist = knn(new_points, k=self.cfg.knn, radius=self.cfg.knn_radius)
+        _, largest = knn_distance_stats(dist)
+        pts = new_points.numpy()
+        normals = self._new_normals[:count].numpy()
+        transparent = self._new_transparent[:count].numpy().astype(bool)
+        scale = self.cfg.init_scale * largest.numpy()
+        # An isolated point has no neighbours within the radius: give it the footprint of its pixel block.
+        focal = 0.5 * (frame.K[0, 0] + frame.K[1, 1])
+        pixel_size = np.linalg.norm(pts - frame.T_wc[:3, 3], axis=1) / focal * self.cfg.add_stride
+        scale = np.where(scale > 0, scale, self.cfg.init_scale * pixel_size).astype(np.float32)
+        opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
+        start = self.surfels.count
+        self.surfels.append(pts, _quat_from_normals(normals), np.stack([scale, scale], axis=1), opacity,
+                            self._new_colors[:count].numpy(), np.where(transparent, TRANSPARENT, 0).astype(np.int32))
+        self._sync_capacity()
+        wp.copy(self.state.anchor_points, new_points, dest_offset=start, count=count)
+        wp.copy(self.state.anchor_normals, self._new_normals, dest_offset=start, count=count)
+        n_transparent = int(transparent.sum())
+        return count - n_transparent, n_transparent
+
+    def _optimise(self) -> dict[str, float]:
+        """`iterations` steps, each on one random frame of the window; returns the last step's loss terms."""
+        n = self.surfels.count
+        slots = self.window.filled()
+        st = self.state
+        st.total_contrib.zero_()
+        st.total_depth_win.zero_()
+        if n == 0 or self.iterations == 0:
+            return {}
+        inv_pixels = 1.0 / (self.width * self.height)
+        inv_active = 1.0 / n
+        cfg = self.cfg
+        for slot in self._rng.choice(slots, size=self.iterations):
+            K, T = self.window.cameras[slot]
+            self._loss.zero_()
+            out = self.raster.forward(self.surfels, K, T)
+            wp.launch(losses.image_loss_grad, dim=self.width * self.height, device=self.device, inputs=[
+                out.color, out.depth, self.window.rgb[slot], self.window.depth[slot], cfg.lambda_color,
+                cfg.lambda_depth, inv_pixels, self._loss, self._grad_color, self._grad_depth])
+            self.raster.backward(out, self.grads, grad_color=self._grad_color, grad_depth=self._grad_depth)
+            s = self.surfels
+            wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
+                n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
+                cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, inv_active, self._loss,
+                self.grads.means, self.grads.rotations, self.grads.opacity_logits])
+            self.optimizer.step()
+            wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
+                n, out.contrib_count, out.depth_win_count, st.total_contrib, st.total_depth_win])
+        terms = self._loss.numpy()
+        return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
+
+    def _prune(self) -> int:
+        """Drop opaque surfels that were in view but never gave the depth, and transparent ones that barely
+        contributed, among the surfels being optimised (frozen ones stay)."""
+        n = self.surfels.count
+        if n == 0 or self.iterations == 0:
+            return 0
+        contrib = self.state.total_contrib.numpy()[:n]
+        wins = self.state.total_depth_win.numpy()[:n]
+        flags = self.surfels.flags.numpy()[:n]
+        active = (flags & FROZEN) == 0
+        transparent = (flags & TRANSPARENT) != 0
+        opacity = self.surfels.opacities()
+        useless_opaque = ~transparent & (contrib > 0) & (wins == 0)
+        useless_transparent = transparent & ((contrib < self.iterations) | (opacity < 0.005))
+        drop = active & (useless_opaque | useless_transparent)
+        if not drop.any():
+            return 0
+        index = self.surfels.compact(~drop)
+        index_wp = wp.array(index.astype(np.int32), dtype=wp.int32, device=self.device)
+        self.optimizer.state.compact(index_wp, len(index))
+        self.state.compact(index_wp, len(index))
+        return int(drop.sum())
+
+    def _update_residuals(self, frame: Frame, slot: int):
+        n = self.surfels.count
+        if n == 0:
+            return
+        K, T = frame.K, frame.T_wc
+        R_cw = T[:3, :3].T
+        t_cw = -R_cw @ T[:3, 3]
+        wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
+            n, self.surfels.means, self.window.depth2d[slot], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+            float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
+            self.state.geo_residual, self.state.seen])
+
+    def regions(self) -> np.ndarray:
+        """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
+        return np.floor(self.surfels.means.numpy()[: self.surfels.count] / self.region_size).astype(np.int64)
+
+    def _freeze(self) -> int:
+        """Freeze every region whose surfels were observed n_obs times on average and whose mean per-pixel
+        loss is below eps_gs: they leave the optimisation (their flags get FROZEN)."""
+        n = self.surfels.count
+        if n == 0:
+            return 0
+        cells = self.regions()
+        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        flags = self.surfels.flags.numpy()[:n]
+        obs = self.state.observations.numpy()[:n].astype(np.float64)
+        loss_sum = self.state.loss_sum.numpy()[:n].astype(np.float64)
+        loss_hits = self.state.loss_hits.numpy()[:n].astype(np.float64)
+        mean_obs = np.bincount(inverse, obs) / np.bincount(inverse)
+        hits = np.bincount(inverse, loss_hits)
+        mean_loss = np.bincount(inverse, loss_sum) / np.maximum(hits, 1)
+        ready = (mean_obs >= self.cfg.n_obs) & (hits > 0) & (mean_loss < self.cfg.eps_gs)
+        newly = [tuple(k) for k, r in zip(keys.tolist(), ready) if r and tuple(k) not in self.frozen_regions]
+        if not newly:
+            return 0
+        self.frozen_regions.update(newly)
+        freeze = ready[inverse] & ((flags & FROZEN) == 0)
+        flags = np.where(freeze, flags | FROZEN, flags).astype(np.int32)
+        wp.copy(self.surfels.flags, wp.array(flags, dtype=wp.int32, device=self.device), count=n)
+        return len(newly)
