@@ -33,7 +33,6 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
 CAMERA_FLOATS = 20
-SENTINEL_KEY_SHIFT = 32
 
 wp.set_module_options({"enable_backward": False})
 
