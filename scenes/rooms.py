@@ -59,7 +59,7 @@ def _picture_frame(wall_point, inward, width, height, frame: Texture, canvas: Te
 def room() -> Scene:
     """The default scene: a 4 x 3 x 2.6 m room with a sideboard (drawer fronts 2 cm proud), a bookcase
     with 3 cm shelf lips, a 15 cm step with a cube on it, a turned side table, two framed pictures,
-    spheres and cylinders. 80 frames: one lap of 70 frames and 10 more revisiting the start."""
+    spheres and cylinders. 90 frames: one lap of 80 frames and 10 more revisiting the start."""
     wood = Texture(STRIPES, ((0.55, 0.36, 0.20), (0.66, 0.45, 0.26), (0.45, 0.28, 0.15)), 0.09, (1, 0, 0))
     prims: list = _shell(
         (4.0, 3.0, 2.6),
@@ -103,7 +103,7 @@ def room() -> Scene:
     gilt = Texture(STRIPES, ((0.75, 0.60, 0.25), (0.55, 0.40, 0.15), (0.90, 0.80, 0.45)), 0.03, (1, 1, 1))
     prims += _picture_frame((2.0, 0.3, 1.5), (-1, 0, 0), 0.9, 0.65, gilt, canvas_a)
     prims += _picture_frame((-0.4, -1.5, 1.45), (0, 1, 0), 0.7, 0.9, gilt, canvas_b)
-    return Scene("room", prims, OrbitTrajectory(center=(0.0, 0.0), radii=(0.55, 0.4), height=1.45, period=70, frames=80))
+    return Scene("room", prims, OrbitTrajectory(center=(0.0, 0.0), radii=(1.1, 0.75), height=1.45, period=80, frames=90))
 
 
 def studio() -> Scene:
@@ -125,7 +125,7 @@ def studio() -> Scene:
     fabric = Texture(CHECKER, ((0.25, 0.30, 0.45), (0.35, 0.42, 0.58), (0.70, 0.55, 0.30)), 0.08)
     prims += [
         # Pillar from floor to ceiling, no caps (they would lie inside the floor and ceiling).
-        Cylinder((1.6, 1.2, 0.0), 0.25, 3.0, texture=concrete, caps=()),
+        Cylinder((2.0, 1.5, 0.0), 0.25, 3.0, texture=concrete, caps=()),
         # Pipe along the +y wall under the ceiling, 5 cm off the wall.
         Cylinder((-2.8, 2.15, 2.75), 0.05, 5.6, (1, 0, 0),
                  Texture(STRIPES, ((0.70, 0.25, 0.20), (0.85, 0.80, 0.75), (0.50, 0.15, 0.12)), 0.2, (1, 0, 0))),
@@ -150,7 +150,7 @@ def studio() -> Scene:
     prims += _picture_frame((-3.0, -0.5, 1.6), (1, 0, 0), 1.2, 0.8,
                             Texture(STRIPES, ((0.15, 0.15, 0.15), (0.35, 0.35, 0.35), (0.55, 0.50, 0.40)), 0.03, (0, 1, 1)),
                             Texture(NOISE, ((0.90, 0.55, 0.20), (0.20, 0.45, 0.65), (0.95, 0.90, 0.80)), 0.12))
-    return Scene("studio", prims, OrbitTrajectory(center=(0.0, 0.0), radii=(1.1, 0.7), height=1.5, period=90, frames=100))
+    return Scene("studio", prims, OrbitTrajectory(center=(0.0, 0.0), radii=(1.8, 1.15), height=1.5, period=90, frames=100))
 
 
 # name -> builder of each procedural scene; scene files scenes/<name>.yaml ship beside this module.

@@ -27,13 +27,15 @@ def look_along(eye, forward, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 @dataclass(frozen=True)
 class OrbitTrajectory:
-    """A camera circling the room's centre on an ellipse and looking outwards, so that one lap sees
-    every wall; yaw swings to either side of the outward direction (showing furniture sides), pitch
-    swings down to the floor and up to the ceiling, and the height bobs.
+    """A camera circling the room's centre on an ellipse and looking inwards across the room, so that
+    one lap sees every wall from the far side, the floor and ceiling across the middle, and the
+    furniture from the front; yaw swings to either side of the inward direction (showing the sides of
+    things), pitch swings down to the floor and up to the ceiling, and the height bobs.
 
     The pose is a periodic function of the frame index with `period` frames per lap, so frames past
     one lap revisit the start (loop re-observation); `frames` is the default sequence length.
-    Lengths in metres, angles in radians, pitch positive upwards.
+    Lengths in metres, angles in radians, pitch positive upwards; `yaw_offset` turns the view from the
+    outward radial direction (pi: inwards).
     """
 
     center: tuple[float, float]
@@ -42,11 +44,12 @@ class OrbitTrajectory:
     period: int
     frames: int
     height_swing: float = 0.1
-    yaw_swing: float = 0.5
+    yaw_offset: float = math.pi
+    yaw_swing: float = 0.4
     yaw_cycles: int = 3
-    pitch_mean: float = -0.15
+    pitch_mean: float = -0.2
     pitch_swing: float = 0.6
-    pitch_cycles: int = 2
+    pitch_cycles: int = 3
 
     def __len__(self) -> int:
         return self.frames
@@ -57,7 +60,7 @@ class OrbitTrajectory:
         eye = (self.center[0] + self.radii[0] * math.cos(phi),
                self.center[1] + self.radii[1] * math.sin(phi),
                self.height + self.height_swing * math.sin(3.0 * phi))
-        yaw = phi + self.yaw_swing * math.sin(self.yaw_cycles * phi)
+        yaw = phi + self.yaw_offset + self.yaw_swing * math.sin(self.yaw_cycles * phi)
         pitch = self.pitch_mean + self.pitch_swing * math.sin(self.pitch_cycles * phi + 0.5)
         forward = (math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch))
         return look_along(eye, forward)

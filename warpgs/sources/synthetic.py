@@ -1,7 +1,7 @@
 """Frames of a built-in procedural scene, rendered on the fly by Warp ray casting.
 
 Defaults (per scene, see warpgs.scenes.rooms): 160x120 pixels with fx = fy = 130 px (about 63 deg
-horizontal field of view), one smooth lap around the room plus a revisit of the start (80 frames for
+horizontal field of view), one smooth lap around the room plus a revisit of the start (90 frames for
 `room`, 100 for `studio`), 30 frames per second. `source.intrinsics` replaces the camera;
 `source.max_frames` sets the sequence length (the camera keeps lapping past the default length).
 
