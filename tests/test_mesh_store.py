@@ -1,0 +1,187 @@
+"""Incremental chunked mesh store: locality, agreement with a batch build, stable ids, freezing."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import warp as wp
+
+import surfaces as S
+from warpgs.config import MeshingConfig
+from warpgs.errors import DataError
+from warpgs.mesh_store import MeshStore
+
+MAX_EDGE = 0.03  # metres: about 2.5 spacings of 1 cm surfels
+
+
+def store_for(device, chunk_size=0.1, remesh=False):
+    """remesh=False: no seam remeshing (the surfel triangulation alone)."""
+    return MeshStore(MeshingConfig(chunk_size=chunk_size), device=device, max_edge=MAX_EDGE, remesh=remesh)
+
+
+def colours(n):
+    return np.random.default_rng(0).uniform(0, 1, (n, 3)).astype(np.float32)
+
+
+def batches(surface, count, axis=0):
+    """Spatial batches along one axis (ids are the sample indices)."""
+    x = surface.positions[:, axis]
+    edges = np.linspace(x.min(), x.max() + 1e-6, count + 1)
+    return [np.nonzero((x >= lo) & (x < hi))[0] for lo, hi in zip(edges[:-1], edges[1:])], edges[1:-1]
+
+
+def face_set(faces):
+    return {tuple(f) for f in np.sort(faces, axis=1).tolist()}
+
+
+def check_mesh(surface, store):
+    v, f, n, c = store.mesh()
+    assert S.non_manifold_edge_count(f) == 0
+    assert S.inconsistent_edge_count(f) == 0
+    assert S.duplicate_face_count(f) == 0
+    assert surface.distance(v).max() < 0.002
+    assert np.all((S.face_normals(v, f) * n[f].sum(1)).sum(1) > 0)
+    h = surface.spacing
+    samples = surface.samples(200, 2 * h, np.random.default_rng(1))
+    assert S.distance_to_mesh(samples, v, f, 3 * h).max() < h
+    return v, f
+
+
+@pytest.mark.parametrize("name", ["plane", "sphere"])
+def test_incremental_matches_batch_away_from_seams(device, name):
+    surface = S.plane(size=0.4) if name == "plane" else S.sphere(radius=0.12)
+    col = colours(len(surface.positions))
+    ids = np.arange(len(surface.positions))
+    batch = store_for(device)
+    batch.update(ids, surface.positions, surface.normals, col)
+    inc = store_for(device)
+    parts, seams = batches(surface, 4)
+    for part in parts:
+        delta = inc.update(part, surface.positions[part], surface.normals[part], col[part])
+        assert delta.added or delta.changed
+    check_mesh(surface, inc)
+    check_mesh(surface, batch)
+    fb, fi = batch.surfel_faces(), inc.surfel_faces()
+    far = np.min(np.abs(surface.positions[:, :1] - seams[None, :]), axis=1) > 2 * surface.spacing
+    near_only = lambda faces: {t for t in face_set(faces) if far[list(t)].all()}
+    assert near_only(fb) == near_only(fi)
+    assert len(face_set(fb) ^ face_set(fi)) < 0.02 * len(fb)
+
+
+def test_update_is_local_and_ids_are_stable(device):
+    surface = S.plane(size=0.4)
+    col = colours(len(surface.positions))
+    store = store_for(device)
+    ids = np.arange(len(surface.positions))
+    store.update(ids, surface.positions, surface.normals, col)
+    before = {cid: store.chunk(cid) for cid in store.chunk_ids()}
+    bounds = {cid: store.chunk_bounds(cid) for cid in before}
+    # Move a few surfels near one corner by 0.5 mm along the normal.
+    corner = np.nonzero((surface.positions[:, 0] < 0.05) & (surface.positions[:, 1] < 0.05))[0]
+    moved = surface.positions.copy()
+    moved[corner, 2] += 0.0005
+    changed = np.zeros(len(ids), bool)
+    changed[corner] = True
+    delta = store.update(ids, moved, surface.normals, col, changed=changed)
+    touched = set(delta.added + delta.changed + delta.removed)
+    assert touched and not delta.added and not delta.removed
+    assert len(touched) < len(before)
+    for cid, chunk in before.items():
+        np.testing.assert_array_equal(store.chunk_bounds(cid), bounds[cid])  # same id, same cube
+        if cid not in touched:
+            np.testing.assert_array_equal(store.chunk(cid).faces, chunk.faces)
+            np.testing.assert_array_equal(store.chunk(cid).vertices, chunk.vertices)
+    # Faces far from the change are untouched, surfels near it moved with it.
+    v, f = check_mesh(surface, store)
+    assert v[:, 2].max() > 0.0003
+
+
+def test_frozen_chunks_never_change(device):
+    surface = S.plane(size=0.4)
+    col = colours(len(surface.positions))
+    parts, _ = batches(surface, 3)
+    store = store_for(device)
+    store.update(parts[0], surface.positions[parts[0]], surface.normals[parts[0]], col[parts[0]])
+    frozen = store.chunk_ids()
+    snapshot = {cid: store.chunk(cid) for cid in frozen}
+    store.freeze(frozen)
+    for part in parts[1:]:
+        delta = store.update(part, surface.positions[part], surface.normals[part], col[part])
+        assert not set(delta.added + delta.changed + delta.removed) & set(frozen)
+    for cid in frozen:
+        np.testing.assert_array_equal(store.chunk(cid).faces, snapshot[cid].faces)
+        np.testing.assert_array_equal(store.chunk(cid).vertices, snapshot[cid].vertices)
+    v, f, _, _ = store.mesh()
+    assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
+
+
+def test_removed_surfels_leave_the_mesh(device):
+    surface = S.plane(size=0.3)
+    col = colours(len(surface.positions))
+    ids = np.arange(len(surface.positions))
+    store = store_for(device)
+    store.update(ids, surface.positions, surface.normals, col)
+    hole = np.nonzero(np.linalg.norm(surface.positions[:, :2] - 0.15, axis=1) < 0.04)[0]
+    delta = store.update(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), removed=hole)
+    assert delta.changed
+    assert not np.isin(store.surfel_faces(), hole).any()
+    _, f, _, _ = store.mesh()
+    assert S.non_manifold_edge_count(f) == 0
+
+
+def smooth_unlocked(vertices, faces, *, region, target_length, iterations, attributes):
+    """Stand-in remesher with the `warpgs.remesh.remesh` contract: one Laplacian step of the free
+    vertices, same faces, plus one new vertex splitting the first face."""
+    v = vertices.copy()
+    nbr_sum = np.zeros_like(v)
+    deg = np.zeros(len(v))
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        np.add.at(nbr_sum, faces[:, a], vertices[faces[:, b]])
+        np.add.at(deg, faces[:, a], 1)
+    free = region & (deg > 0)
+    v[free] = nbr_sum[free] / deg[free, None]
+    a, b, c = faces[0]
+    centre = len(v)
+    v = np.vstack([v, v[faces[0]].mean(0)])
+    faces = np.vstack([faces[1:], [[a, b, centre], [b, c, centre], [c, a, centre]]])
+    attrs = {k: np.vstack([x, x[[a, b, c]].mean(0)]) for k, x in attributes.items()}
+    return SimpleNamespace(vertices=v, faces=faces, vertex_map=np.arange(len(vertices)), attributes=attrs,
+                           calls=(int((~region).sum()), target_length, iterations))
+
+
+@pytest.mark.parametrize("remesher", ["stand-in", "warpgs.remesh"])
+def test_seam_goes_through_the_remesher(device, remesher):
+    calls = []
+    if remesher == "stand-in":
+        def fn(*args, **kwargs):
+            out = smooth_unlocked(*args, **kwargs)
+            calls.append(out.calls)
+            return out
+    else:
+        fn = pytest.importorskip("warpgs.remesh").remesh
+    surface = S.plane(size=0.3)
+    col = colours(len(surface.positions))
+    parts, _ = batches(surface, 2)
+    store = store_for(device, remesh=fn)
+    for part in parts:
+        store.update(part, surface.positions[part], surface.normals[part], col[part])
+    if calls:
+        assert calls[-1][2] == MeshingConfig().remesh_iterations and calls[-1][0] > 0
+        assert (store.surfel_faces() < 0).any()  # the split vertex is a mesh-only vertex
+    v, f, n, _ = store.mesh()
+    assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
+    assert np.abs(v[:, 2]).max() < 1e-5
+    assert np.all((S.face_normals(v, f) * n[f].sum(1)).sum(1) > 0)
+
+
+def test_wp_mesh_and_bad_input(device):
+    surface = S.plane(size=0.2)
+    store = store_for(device)
+    store.update(np.arange(len(surface.positions)), surface.positions, surface.normals, colours(len(surface.positions)))
+    mesh = store.wp_mesh(device)
+    v, f, _, _ = store.mesh()
+    assert mesh.points.shape[0] == len(v) and mesh.indices.shape[0] == 3 * len(f)
+    with pytest.raises(DataError, match="positions"):
+        store.update([0, 1], np.zeros((3, 3)), np.zeros((2, 3)), np.zeros((2, 3)))
+    with pytest.raises(DataError, match="non-negative"):
+        store.update([-1], np.zeros((1, 3)), np.ones((1, 3)), np.zeros((1, 3)))

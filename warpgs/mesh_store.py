@@ -1,0 +1,408 @@
+"""The incremental mesh: spatial chunks with stable ids, re-triangulated only where surfels changed.
+
+    store = MeshStore(config.meshing, device="cuda:0")
+    delta = store.update(ids, positions, normals, colors, changed=mask)   # MeshDelta
+    for cid in delta.added + delta.changed: write(store.chunk(cid))     # MeshChunk
+    store.freeze(converged_chunk_ids)                                    # never change again
+
+How an update stays local (lengths in metres; R = `max_edge`, the cap on the triangulation's adaptive
+radius and so on every edge):
+  * core: stored vertices within 3 R of a changed surfel (new or old position). A surfel's fan depends on
+    the data within 2 R (refinement of its neighbours, then the second search) and a face's votes on its
+    vertices' fans, so faces with no core vertex would come out the same and are kept as they are.
+  * context: surfels within 3 R + 4 R of a change. The context is triangulated (one `Triangulator` call)
+    so that every core vertex sees its whole neighbourhood; of the result only faces touching a core
+    vertex are used, and core surfels take their refined positions from it.
+  * stitch: old faces touching a core vertex are replaced by the new ones, except in frozen chunks. A new
+    face that shares a directed half-edge with a kept face (a seam conflict: overlap or flipped
+    orientation) is dropped, so the union stays edge-manifold and consistently oriented.
+  * seam remesh: the faces around the ring vertices where new meets old (the seam band) are handed to
+    `remesh(vertices, faces, region=free, target_length=, iterations=, attributes=)` (the contract of
+    `warpgs.remesh.remesh`, used by default) with the band vertices that also belong to faces outside
+    the band, or to frozen faces, locked; its `vertex_map` maps surviving vertices back to their slots
+    and new vertices become mesh-only vertices.
+Faces belong to the chunk (a cube of `chunk_size` metres) holding their centroid; chunk ids are assigned
+once per cube, in order of first use, and never reused. Frozen chunks are never edited again, and their
+vertices never move.
+
+Host work per update is proportional to the touched chunks (NumPy, no Python loop over surfels); the
+triangulation runs on the device.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .arrays import MeshChunk
+from .config import MeshingConfig
+from .errors import DataError
+from .knn import knn
+from .triangulate import Triangulator, TriangulationOptions
+
+__all__ = ["MeshDelta", "MeshStore"]
+
+CORE_REACH = 3.0  # x max_edge: vertices whose faces may change
+CONTEXT_REACH = 4.0  # x max_edge beyond the core: data the core's faces depend on
+
+
+@dataclass
+class MeshDelta:
+    """Chunk ids touched by one update: added (became non-empty), changed (faces or vertex positions
+    changed), removed (became empty). Fetch the content with `MeshStore.chunk(id)`."""
+
+    added: list[int] = field(default_factory=list)
+    changed: list[int] = field(default_factory=list)
+    removed: list[int] = field(default_factory=list)
+
+    def __bool__(self) -> bool:
+        return bool(self.added or self.changed or self.removed)
+
+
+def _edge_keys(faces: np.ndarray) -> np.ndarray:
+    """Directed half-edge keys (u << 32 | v) of (F, 3) int64 faces, shape (F, 3)."""
+    f = faces.astype(np.int64)
+    return np.stack([(f[:, 0] << 32) | f[:, 1], (f[:, 1] << 32) | f[:, 2], (f[:, 2] << 32) | f[:, 0]], axis=1)
+
+
+def _default_remesh():
+    try:
+        from .remesh import remesh  # written alongside; optional
+    except ImportError:
+        return None
+    return remesh
+
+
+class MeshStore:
+    """Chunked triangle mesh over stored vertices (surfels and mesh-only vertices made by remeshing)."""
+
+    def __init__(self, meshing: MeshingConfig | None = None, *, device=None, max_edge: float = 0.05,
+                 remesh=None, options: TriangulationOptions | None = None):
+        self.meshing = meshing or MeshingConfig()
+        self.device = wp.get_device(device)
+        if not max_edge > 0:
+            raise ValueError(f"max_edge must be a positive length in metres, got {max_edge!r}")
+        self.max_edge = float(max_edge)
+        self.options = options or TriangulationOptions.from_config(self.meshing, max_radius=self.max_edge)
+        self.options.max_radius = self.max_edge
+        # remesh: a callable with the warpgs.remesh.remesh contract, None for that one, False for none.
+        self.remesh = _default_remesh() if remesh is None else (remesh or None)
+        self._triangulator = Triangulator(self.device, self.options)
+        # Vertex table (slots). Surfel slots come from surfel ids; mesh-only slots are appended.
+        self._slot_of_id = np.full(0, -1, np.int64)
+        self._raw = np.zeros((0, 3), np.float32)  # surfel means as given (triangulation input)
+        self._pos = np.zeros((0, 3), np.float32)  # vertex positions (refined means)
+        self._nrm = np.zeros((0, 3), np.float32)
+        self._col = np.zeros((0, 3), np.float32)
+        self._surfel = np.zeros(0, bool)  # slot is a surfel currently in the geometric set
+        self._used = np.zeros(0, bool)  # slot holds a vertex (surfel or mesh-only)
+        self._locked = np.zeros(0, bool)  # vertex of a frozen face: never moves
+        self._count = 0
+        # Chunks.
+        self._chunk_id: dict[tuple[int, int, int], int] = {}
+        self._chunk_key: list[tuple[int, int, int]] = []
+        self._faces: dict[int, np.ndarray] = {}  # chunk id -> (F, 3) int64 slots
+        self._frozen: set[int] = set()
+        self._wp_mesh = None
+
+    # ----------------------------------------------------------------------------------- vertex table
+    def _grow(self, need: int):
+        cap = len(self._raw)
+        if need <= cap:
+            return
+        cap = max(need, 2 * cap, 1024)
+        for name, fill in (("_raw", 0.0), ("_pos", 0.0), ("_nrm", 0.0), ("_col", 0.0)):
+            old = getattr(self, name)
+            new = np.full((cap, 3), fill, np.float32)
+            new[: len(old)] = old
+            setattr(self, name, new)
+        for name in ("_surfel", "_used", "_locked"):
+            old = getattr(self, name)
+            new = np.zeros(cap, bool)
+            new[: len(old)] = old
+            setattr(self, name, new)
+
+    def _slots_for(self, ids: np.ndarray) -> np.ndarray:
+        """Slots of surfel ids, allocating slots for ids seen for the first time."""
+        if len(ids) and ids.max() >= len(self._slot_of_id):
+            grown = np.full(max(int(ids.max()) + 1, 2 * len(self._slot_of_id)), -1, np.int64)
+            grown[: len(self._slot_of_id)] = self._slot_of_id
+            self._slot_of_id = grown
+        slots = self._slot_of_id[ids]
+        fresh = np.unique(ids[slots < 0])
+        if len(fresh):
+            self._slot_of_id[fresh] = self._new_slots(len(fresh))
+            slots = self._slot_of_id[ids]
+        return slots
+
+    def _new_slots(self, count: int) -> np.ndarray:
+        self._grow(self._count + count)
+        slots = np.arange(self._count, self._count + count)
+        self._count += count
+        return slots
+
+    # ----------------------------------------------------------------------------------------- chunks
+    def _chunk_keys(self, points: np.ndarray) -> np.ndarray:
+        return np.floor(points / self.meshing.chunk_size).astype(np.int64)
+
+    def _ids_for_keys(self, keys: np.ndarray, create: bool) -> np.ndarray:
+        out = np.empty(len(keys), np.int64)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        ids = []
+        for k in map(tuple, uniq.tolist()):
+            cid = self._chunk_id.get(k, -1)
+            if cid < 0 and create:
+                cid = len(self._chunk_key)
+                self._chunk_id[k] = cid
+                self._chunk_key.append(k)
+            ids.append(cid)
+        out[:] = np.asarray(ids, np.int64)[inverse.ravel()]
+        return out
+
+    def _chunks_near(self, points: np.ndarray, reach: float) -> np.ndarray:
+        """Existing chunk ids of cubes within `reach` (per axis) of any point."""
+        if len(points) == 0:
+            return np.zeros(0, np.int64)
+        keys = [self._chunk_keys(points + (np.array(o) - 1) * reach) for o in np.ndindex(3, 3, 3)]
+        ids = self._ids_for_keys(np.unique(np.concatenate(keys), axis=0), create=False)
+        return np.unique(ids[ids >= 0])
+
+    # ----------------------------------------------------------------------------------------- update
+    def update(self, ids, positions, normals, colors, changed=None, removed=None) -> MeshDelta:
+        """Bring the mesh up to date with the geometric set of the region a frame touched.
+
+        ids: (N,) non-negative int surfel ids (stable across calls). positions, normals, colors: (N, 3)
+        metres / unit / RGB. changed: (N,) bool, the surfels that are new or moved (default: all).
+        removed: ids that left the geometric set. Returns the chunks this update touched."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        n = len(ids)
+        arrays = []
+        for name, a in (("positions", positions), ("normals", normals), ("colors", colors)):
+            a = np.asarray(a, dtype=np.float32)
+            if a.shape != (n, 3):
+                raise DataError(f"mesh update: {name} must have shape ({n}, 3), got {a.shape}")
+            if not np.isfinite(a).all():
+                raise DataError(f"mesh update: {name} holds NaN or infinite values")
+            arrays.append(a)
+        positions, normals, colors = arrays
+        if n and ids.min() < 0:
+            raise DataError("mesh update: surfel ids must be non-negative")
+        changed = np.ones(n, bool) if changed is None else np.asarray(changed, bool).reshape(-1)
+        if changed.shape != (n,):
+            raise DataError(f"mesh update: changed must have shape ({n},), got {changed.shape}")
+        removed = np.asarray([] if removed is None else removed, dtype=np.int64).reshape(-1)
+
+        slots = self._slots_for(ids)
+        # Where changes happened: old and new positions of changed surfels, positions of removed ones.
+        gone = self._slot_of_id[removed[removed < len(self._slot_of_id)]] if len(removed) else np.zeros(0, np.int64)
+        gone = gone[gone >= 0]
+        moved = slots[changed]
+        was = moved[self._surfel[moved]]
+        sites = np.concatenate([positions[changed], self._raw[was], self._raw[gone]])
+        self._raw[slots] = positions
+        self._nrm[slots] = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        self._col[slots] = colors
+        fresh = ~self._used[slots]
+        self._pos[slots[fresh]] = positions[fresh]
+        self._surfel[slots] = True
+        self._used[slots] = True
+        self._surfel[gone] = False
+        if len(sites) == 0:
+            return MeshDelta()
+        return self._retriangulate(sites)
+
+    def _near_sites(self, sites: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """Used slots within `reach` of any site, and their distance to the nearest site."""
+        chunk_keys = self._chunk_keys(self._pos[: self._count])
+        lo = self._chunk_keys(sites.min(0) - reach)
+        hi = self._chunk_keys(sites.max(0) + reach)
+        box = np.all((chunk_keys >= lo) & (chunk_keys <= hi), axis=1) & self._used[: self._count]
+        cand = np.nonzero(box)[0]
+        if len(cand) == 0:
+            return cand, np.zeros(0, np.float32)
+        # Distance from both the vertex position and the raw mean, whichever is nearer.
+        q = np.concatenate([self._pos[cand], self._raw[cand]])
+        _, d = knn(wp.array(sites, dtype=wp.vec3, device=self.device), wp.array(q, dtype=wp.vec3, device=self.device),
+                   k=1, radius=reach, start_radius=min(reach, 4.0 * self.max_edge))
+        d = d.numpy()[:, 0]
+        d = np.minimum(d[: len(cand)], d[len(cand):])
+        keep = d <= reach
+        return cand[keep], d[keep]
+
+    def _retriangulate(self, sites: np.ndarray) -> MeshDelta:
+        R = self.max_edge
+        region, dist = self._near_sites(sites, (CORE_REACH + CONTEXT_REACH) * R)
+        core_mask = np.zeros(self._count, bool)
+        core_mask[region[dist <= CORE_REACH * R]] = True
+        context = region[self._surfel[region]]
+        # Triangulate the context on the device.
+        dev = self.device
+        tri = self._triangulator.run(wp.array(self._raw[context], dtype=wp.vec3, device=dev),
+                                     wp.array(self._nrm[context], dtype=wp.vec3, device=dev))
+        refined = tri.vertices.numpy()
+        new_faces = context[tri.faces.numpy().reshape(-1, 3)]
+        new_faces = new_faces[core_mask[new_faces].any(1)]
+        # Core surfels take their refined means unless a frozen face pins them.
+        movable = core_mask[context] & ~self._locked[context]
+        moved_slots = context[movable]
+        moved = np.any(self._pos[moved_slots] != refined[movable], axis=1)
+        self._pos[moved_slots] = refined[movable]
+        moved_slots = moved_slots[moved]
+
+        # Chunks whose faces may touch the core, and (wider) those whose faces may conflict at the seam.
+        core_pts = self._pos[core_mask[: self._count].nonzero()[0]]
+        examined = self._chunks_near(np.concatenate([core_pts, sites]), 2.0 * R)
+        before = {cid: self._faces.get(cid, np.zeros((0, 3), np.int64)) for cid in examined.tolist()}
+        kept = {}
+        for cid, faces in before.items():
+            kept[cid] = faces if cid in self._frozen else faces[~core_mask[faces].any(1)]
+        kept_all = np.concatenate(list(kept.values())) if kept else np.zeros((0, 3), np.int64)
+        # New faces: drop seam conflicts with kept faces and faces landing in frozen chunks.
+        if len(new_faces) and len(kept_all):
+            clash = np.isin(_edge_keys(new_faces), _edge_keys(kept_all).ravel()).any(1)
+            new_faces = new_faces[~clash]
+        new_cids = self._ids_for_keys(self._chunk_keys(self._pos[new_faces].mean(1)), create=True) \
+            if len(new_faces) else np.zeros(0, np.int64)
+        frozen = np.isin(new_cids, list(self._frozen)) if self._frozen else np.zeros(len(new_cids), bool)
+        new_faces, new_cids = new_faces[~frozen], new_cids[~frozen]
+        after = dict(kept)
+        for cid in np.unique(new_cids).tolist():
+            old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
+            after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
+        if self.remesh is not None and len(new_faces):
+            self._remesh_seam(after, core_mask, new_faces)
+        return self._commit(before, after, moved_slots)
+
+    def _remesh_seam(self, after: dict[int, np.ndarray], core_mask: np.ndarray, new_faces: np.ndarray):
+        """Hand the seam band (faces around the non-core vertices of new faces) to the remesher."""
+        ring = np.unique(new_faces[~core_mask[new_faces]])
+        if len(ring) == 0:
+            return
+        ring_mask = np.zeros(self._count, bool)
+        ring_mask[ring] = True
+        editable = [cid for cid in after if cid not in self._frozen]
+        band_parts, rest_parts = {}, []
+        for cid in editable:
+            f = after[cid]
+            in_band = ring_mask[f].any(1)
+            band_parts[cid] = f[in_band]
+            after[cid] = f[~in_band]
+            rest_parts.append(after[cid])
+        rest_parts += [after[cid] for cid in after if cid in self._frozen]
+        band = np.concatenate(list(band_parts.values()))
+        if len(band) == 0:
+            return
+        verts, local = np.unique(band, return_inverse=True)
+        local = local.reshape(-1, 3)
+        outside = np.concatenate(rest_parts) if rest_parts else np.zeros((0, 3), np.int64)
+        locked = np.isin(verts, outside) | self._locked[verts]
+        p = self._pos[verts]
+        target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
+        result = self.remesh(p.copy(), local.astype(np.int32), region=~locked, target_length=target,
+                             iterations=self.meshing.remesh_iterations,
+                             attributes={"normals": self._nrm[verts], "colors": self._col[verts]})
+        out_v = np.asarray(result.vertices, np.float32).reshape(-1, 3)
+        out_f = np.asarray(result.faces, np.int64).reshape(-1, 3)
+        # Surviving input vertices keep their slots (free ones may have moved); new ones get slots.
+        slot = np.full(len(out_v), -1, np.int64)
+        survived = result.vertex_map >= 0
+        slot[result.vertex_map[survived]] = verts[survived]
+        fresh = slot < 0
+        if fresh.any():
+            slot[fresh] = self._new_slots(int(fresh.sum()))
+            self._raw[slot[fresh]] = out_v[fresh]
+            self._used[slot[fresh]] = True
+        nrm = np.asarray(result.attributes["normals"], np.float32)
+        self._pos[slot] = out_v
+        self._nrm[slot] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        self._col[slot] = result.attributes["colors"]
+        faces = slot[out_f]
+        cids = self._ids_for_keys(self._chunk_keys(self._pos[faces].mean(1)), create=True)
+        for cid in np.unique(cids).tolist():
+            if cid in self._frozen:
+                continue
+            old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
+            after[cid] = np.concatenate([old, faces[cids == cid]])
+
+    def _commit(self, before, after, moved_slots) -> MeshDelta:
+        delta = MeshDelta()
+        moved = np.zeros(self._count, bool)
+        moved[moved_slots] = True
+        for cid in sorted(set(before) | set(after)):
+            old = before.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
+            new = after.get(cid, old)
+            if cid in self._frozen:
+                continue
+            same = len(old) == len(new) and np.array_equal(np.sort(np.sort(old, 1), 0), np.sort(np.sort(new, 1), 0))
+            if same and not moved[new].any():
+                continue
+            if len(new):
+                self._faces[cid] = new
+                (delta.added if len(old) == 0 else delta.changed).append(cid)
+            elif len(old):
+                self._faces.pop(cid, None)
+                delta.removed.append(cid)
+        self._wp_mesh = None
+        return delta
+
+    # ---------------------------------------------------------------------------------------- queries
+    def freeze(self, chunk_ids) -> None:
+        """Chunks whose faces and vertex positions never change again."""
+        for cid in np.asarray(list(chunk_ids), np.int64).tolist():
+            if not 0 <= cid < len(self._chunk_key):
+                raise KeyError(f"no mesh chunk with id {cid}")
+            self._frozen.add(cid)
+            faces = self._faces.get(cid)
+            if faces is not None:
+                self._locked[faces.ravel()] = True
+
+    @property
+    def frozen(self) -> frozenset[int]:
+        return frozenset(self._frozen)
+
+    def chunk_ids(self) -> list[int]:
+        """Ids of the non-empty chunks."""
+        return sorted(self._faces)
+
+    def chunk_bounds(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
+        """(min corner, max corner) of chunk `cid` in metres."""
+        lo = np.asarray(self._chunk_key[cid], np.float64) * self.meshing.chunk_size
+        return lo, lo + self.meshing.chunk_size
+
+    def chunk(self, cid: int) -> MeshChunk:
+        """The mesh of one chunk with its own compact vertex arrays (vertices on chunk borders repeat)."""
+        if not 0 <= cid < len(self._chunk_key):
+            raise KeyError(f"no mesh chunk with id {cid}")
+        faces = self._faces.get(cid, np.zeros((0, 3), np.int64))
+        verts, local = np.unique(faces, return_inverse=True)
+        return MeshChunk(self._pos[verts].copy(), local.reshape(-1, 3).astype(np.int32),
+                         self._nrm[verts].copy(), self._col[verts].copy())
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The whole map: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3))."""
+        faces = np.concatenate([self._faces[c] for c in sorted(self._faces)]) if self._faces \
+            else np.zeros((0, 3), np.int64)
+        verts, local = np.unique(faces, return_inverse=True)
+        return (self._pos[verts].copy(), local.reshape(-1, 3).astype(np.int32), self._nrm[verts].copy(),
+                self._col[verts].copy())
+
+    def surfel_faces(self) -> np.ndarray:
+        """All faces as (F, 3) surfel ids (-1 for mesh-only vertices), for tests and diagnostics."""
+        faces = np.concatenate([self._faces[c] for c in sorted(self._faces)]) if self._faces \
+            else np.zeros((0, 3), np.int64)
+        id_of_slot = np.full(self._count, -1, np.int64)
+        valid = self._slot_of_id >= 0
+        id_of_slot[self._slot_of_id[valid]] = np.nonzero(valid)[0]
+        return id_of_slot[faces]
+
+    def wp_mesh(self, device=None) -> wp.Mesh:
+        """The whole map as a `wp.Mesh` (for ray casts and collision queries); rebuilt after updates."""
+        device = wp.get_device(device or self.device)
+        if self._wp_mesh is None or self._wp_mesh[0] != device:
+            v, f, _, _ = self.mesh()
+            points = wp.array(v, dtype=wp.vec3, device=device)
+            indices = wp.array(f.ravel(), dtype=wp.int32, device=device)
+            self._wp_mesh = (device, wp.Mesh(points=points, indices=indices), points, indices)
+        return self._wp_mesh[1]
