@@ -196,7 +196,8 @@ class Triangulator:
             stats["faces"] = 0
             return wp.empty((0, 3), dtype=wp.int32, device=dev)
         # (a) local spacing from the k nearest, adaptive radius, duplicates.
-        start = o.max_radius / 8.0
+        # Hash-grid cells of half the radius cap: an adaptive-radius query visits about 4^3 cells.
+        start = o.max_radius / 2.0
         cap = self._buf.get("cap_radius", m, wp.float32)
         cap.fill_(o.max_radius)
         idx4, dist4 = self._neighbours(pos, cap, o.k, start, "knn4")

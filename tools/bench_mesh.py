@@ -1,0 +1,115 @@
+"""Gaussian-to-mesh benchmark: batch triangulation of a room's surfels and incremental store updates.
+
+    python tools/bench_mesh.py --device cuda:0                 # 1M surfels, targets: < 0.5 s, < 10 ms/frame
+    python tools/bench_mesh.py --device cpu --surfels 20000    # quick check
+
+Surfels are sampled from the six walls of a box room (jittered grid, spacing chosen so the room holds
+`--surfels`). Batch: median wall time of `Triangulator.run` over `--runs` after one warm-up (includes
+its three count read-backs). Incremental: a camera-sized window sweeps along the walls; each frame the
+surfels inside it are updated (moved by up to 0.2 mm along the normal, as the optimizer would) and
+`MeshStore.update` runs; median per-frame time after warm-up frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import warp as wp
+
+from warpgs.config import MeshingConfig
+from warpgs.mesh_store import MeshStore
+from warpgs.triangulate import TriangulationOptions, Triangulator
+
+
+def room_surfels(count: int, size=(5.0, 4.0, 2.6), jitter=0.3, seed=0):
+    """Jittered-grid surfels on the inside of a box room; returns positions, normals, colours, spacing."""
+    rng = np.random.default_rng(seed)
+    sx, sy, sz = size
+    area = 2 * (sx * sy + sx * sz + sy * sz)
+    h = float(np.sqrt(area / count))
+    pos, nrm = [], []
+    for axis, (a, b) in enumerate(((sy, sz), (sx, sz), (sx, sy))):
+        for side in (0.0, size[axis]):
+            u, v = np.meshgrid(np.arange(0.5 * h, a, h), np.arange(0.5 * h, b, h), indexing="ij")
+            uv = np.stack([u.ravel(), v.ravel()], 1) + rng.uniform(-jitter * h, jitter * h, (u.size, 2))
+            p = np.empty((len(uv), 3))
+            others = [i for i in range(3) if i != axis]
+            p[:, axis] = side
+            p[:, others[0]], p[:, others[1]] = uv[:, 0], uv[:, 1]
+            n = np.zeros_like(p)
+            n[:, axis] = 1.0 if side == 0.0 else -1.0
+            pos.append(p)
+            nrm.append(n)
+    pos = np.concatenate(pos).astype(np.float32)
+    return pos, np.concatenate(nrm).astype(np.float32), rng.uniform(0, 1, pos.shape).astype(np.float32), h
+
+
+def bench_batch(device, pos, nrm, col, h, runs):
+    options = TriangulationOptions(max_radius=3.0 * h)
+    tri = Triangulator(device, options)
+    arrays = [wp.array(a, dtype=wp.vec3, device=device) for a in (pos, nrm, col)]
+    times = []
+    for r in range(runs + 1):
+        wp.synchronize_device(device)
+        t = time.perf_counter()
+        res = tri.run(*arrays)
+        wp.synchronize_device(device)
+        if r:
+            times.append(time.perf_counter() - t)
+    return float(np.median(times)), res.stats
+
+
+def bench_incremental(device, pos, nrm, col, h, frames, window, warmup=3):
+    """A window of `window` metres slides along the walls; each frame updates the surfels inside it."""
+    store = MeshStore(MeshingConfig(), device=device, max_edge=3.0 * h)
+    ids = np.arange(len(pos))
+    rng = np.random.default_rng(1)
+    # Sweep the window centre along the room's perimeter at mid height, 5 cm per frame.
+    lo, hi = pos.min(0), pos.max(0)
+    perimeter = np.concatenate([np.linspace([lo[0], lo[1]], [hi[0], lo[1]], 100),
+                                np.linspace([hi[0], lo[1]], [hi[0], hi[1]], 80)])
+    times, touched = [], []
+    current = pos.copy()
+    for f in range(frames + warmup):
+        cx, cy = perimeter[(5 * f) % len(perimeter)]
+        centre = np.array([cx, cy, 0.5 * (lo[2] + hi[2])])
+        inside = np.all(np.abs(pos - centre) < 0.5 * window, axis=1)
+        sel = ids[inside]
+        current[sel] += nrm[sel] * rng.uniform(-2e-4, 2e-4, (len(sel), 1)).astype(np.float32)
+        wp.synchronize_device(device)
+        t = time.perf_counter()
+        store.update(sel, current[sel], nrm[sel], col[sel])
+        wp.synchronize_device(device)
+        if f >= warmup:
+            times.append(time.perf_counter() - t)
+            touched.append(len(sel))
+    return float(np.median(times)), int(np.median(touched)), len(store.mesh()[1])
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--surfels", type=int, default=1_000_000)
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--window", type=float, default=None,
+                        help="side of the per-frame update window in metres (default: 100 spacings, at most 1 m)")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device)
+    pos, nrm, col, h = room_surfels(args.surfels)
+    batch_s, stats = bench_batch(device, pos, nrm, col, h, args.runs)
+    window = args.window or float(min(100.0 * h, 1.0))
+    inc_s, per_frame, faces = bench_incremental(device, pos, nrm, col, h, args.frames, window)
+    report = {"device": str(device), "surfels": len(pos), "spacing_m": h, "batch_s": batch_s,
+              "faces": stats["faces"], "candidate_faces": stats.get("candidate_faces"),
+              "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "store_faces": faces}
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
