@@ -113,7 +113,7 @@ def procedural_albedo(p: wp.vec3, n: wp.vec3, kind: int, colors: wp.mat33, scale
         i = ((int(band) % 3) + 3) % 3
         c = wp.lerp(colors[i], colors[(i + 1) % 3], wp.smoothstep(0.85, 1.0, s - band))
         # A faint brightness noise, so faces lying across the stripe axis are not one flat colour.
-        return c * (0.8 + 0.35 * fractal_noise(q * 0.5, seed))
+        return wp.min(c * (0.8 + 0.35 * fractal_noise(q * 0.5, seed)), wp.vec3(1.0))
     v = wp.clamp((fractal_noise(q, seed) - 0.5) * 2.2 + 0.5, 0.0, 1.0)
     if v < 0.5:
         return wp.lerp(colors[0], colors[1], 2.0 * v)
