@@ -129,7 +129,7 @@ def test_removed_surfels_leave_the_mesh(device):
     assert S.non_manifold_edge_count(f) == 0
 
 
-def smooth_unlocked(vertices, faces, *, region, target_length, iterations, attributes):
+def smooth_unlocked(vertices, faces, *, region, target_length, iterations, attributes, device):
     """Stand-in remesher with the `warpgs.remesh.remesh` contract: one Laplacian step of the free
     vertices, same faces, plus one new vertex splitting the first face."""
     v = vertices.copy()

@@ -62,9 +62,9 @@ def bench_batch(device, pos, nrm, col, h, runs):
     return float(np.median(times)), res.stats
 
 
-def bench_incremental(device, pos, nrm, col, h, frames, window, warmup=3):
+def bench_incremental(device, pos, nrm, col, h, frames, window, remesh=True, warmup=3):
     """A window of `window` metres slides along the walls; each frame updates the surfels inside it."""
-    store = MeshStore(MeshingConfig(), device=device, max_edge=3.0 * h)
+    store = MeshStore(MeshingConfig(), device=device, max_edge=3.0 * h, remesh=None if remesh else False)
     ids = np.arange(len(pos))
     rng = np.random.default_rng(1)
     # Sweep the window centre along the room's perimeter at mid height, 5 cm per frame.
@@ -97,6 +97,7 @@ def main(argv=None):
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--window", type=float, default=None,
                         help="side of the per-frame update window in metres (default: 100 spacings, at most 1 m)")
+    parser.add_argument("--no-remesh", action="store_true", help="skip the seam remeshing in the store")
     args = parser.parse_args(argv)
     wp.config.quiet = True
     wp.init()
@@ -104,10 +105,12 @@ def main(argv=None):
     pos, nrm, col, h = room_surfels(args.surfels)
     batch_s, stats = bench_batch(device, pos, nrm, col, h, args.runs)
     window = args.window or float(min(100.0 * h, 1.0))
-    inc_s, per_frame, faces = bench_incremental(device, pos, nrm, col, h, args.frames, window)
+    inc_s, per_frame, faces = bench_incremental(device, pos, nrm, col, h, args.frames, window,
+                                                  remesh=not args.no_remesh)
     report = {"device": str(device), "surfels": len(pos), "spacing_m": h, "batch_s": batch_s,
               "faces": stats["faces"], "candidate_faces": stats.get("candidate_faces"),
-              "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "store_faces": faces}
+              "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "store_faces": faces,
+              "seam_remesh": not args.no_remesh}
     print(json.dumps(report, indent=2))
 
 

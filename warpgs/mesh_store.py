@@ -162,11 +162,17 @@ class MeshStore:
         return out
 
     def _chunks_near(self, points: np.ndarray, reach: float) -> np.ndarray:
-        """Existing chunk ids of cubes within `reach` (per axis) of any point."""
+        """Existing chunk ids of the cubes within `reach` (per axis) of any point: the cubes holding the
+        points and their neighbours out to ceil(reach / chunk_size) cubes."""
         if len(points) == 0:
             return np.zeros(0, np.int64)
-        keys = [self._chunk_keys(points + (np.array(o) - 1) * reach) for o in np.ndindex(3, 3, 3)]
-        ids = self._ids_for_keys(np.unique(np.concatenate(keys), axis=0), create=False)
+        keys = self._chunk_keys(points)
+        packed = np.unique(((keys[:, 0] + 2**20) << 42) | ((keys[:, 1] + 2**20) << 21) | (keys[:, 2] + 2**20))
+        keys = np.stack([(packed >> 42) - 2**20, ((packed >> 21) & (2**21 - 1)) - 2**20,
+                         (packed & (2**21 - 1)) - 2**20], axis=1)
+        r = int(np.ceil(reach / self.meshing.chunk_size))
+        offsets = np.stack(np.meshgrid(*[np.arange(-r, r + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        ids = self._ids_for_keys(np.unique((keys[:, None] + offsets[None]).reshape(-1, 3), axis=0), create=False)
         return np.unique(ids[ids >= 0])
 
     # ----------------------------------------------------------------------------------------- update
@@ -302,7 +308,8 @@ class MeshStore:
         target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
         result = self.remesh(p.copy(), local.astype(np.int32), region=~locked, target_length=target,
                              iterations=self.meshing.remesh_iterations,
-                             attributes={"normals": self._nrm[verts], "colors": self._col[verts]})
+                             attributes={"normals": self._nrm[verts], "colors": self._col[verts]},
+                             device=self.device)
         out_v = np.asarray(result.vertices, np.float32).reshape(-1, 3)
         out_f = np.asarray(result.faces, np.int64).reshape(-1, 3)
         # Surviving input vertices keep their slots (free ones may have moved); new ones get slots.
