@@ -1,10 +1,10 @@
 """Warp kernels for local isotropic remeshing (split / collapse / flip / tangential smoothing).
 
-Every operation runs as "claim, then resolve": each candidate edge writes a priority into the
-rows it would read or change (`wp.atomic_max` on a uint32 claim array), and a candidate wins only
-if it holds every one of its rows afterwards. Winners therefore touch disjoint faces (splits) or
-disjoint vertex neighbourhoods (collapses, flips), so applying them all at once gives the same mesh
-as applying them one after another. Priorities are bit-reversed edge ids: unique, never 0 (the
+Splits choose edges that are the longest of their faces, which never share a face. Collapses and
+flips run as "claim, then resolve": each candidate edge writes a priority into the rows it would
+read or change (`wp.atomic_max` on a uint32 claim array), and a candidate wins only if it holds
+every one of its rows afterwards. Winners therefore touch disjoint vertex neighbourhoods, so
+applying them all at once gives the same mesh as applying them one after another. Priorities are bit-reversed edge ids: unique, never 0 (the
 "unclaimed" value), and not correlated with the spatial order of the ids, so long chains of
 conflicting candidates resolve in parallel instead of one winner per pass.
 
@@ -18,8 +18,7 @@ import warp as wp
 
 __all__ = [
     "edge_lengths",
-    "claim_splits",
-    "resolve_splits",
+    "mark_splits",
     "claim_collapses",
     "resolve_collapses",
     "claim_flips",
@@ -130,50 +129,55 @@ def edge_lengths(positions: wp.array(dtype=wp.vec3), edges: wp.array2d(dtype=wp.
 
 
 # ---------------------------------------------------------------------------------------------
-# Split: an edge longer than max_length with a free endpoint claims its one or two faces.
+# Split: longest-edge bisection (Rivara). An edge is split only when it is the longest edge of each
+# of its faces, so splitting never makes slivers and always terminates: bisecting a face's shorter
+# edge while a longer one stays (say a locked one) would make a new edge about as long as the one
+# split, again and again. A face has one longest edge, so the chosen edges never share a face.
 # ---------------------------------------------------------------------------------------------
 
 
+@wp.func
+def longer_edge(positions: wp.array(dtype=wp.vec3), a: wp.int32, b: wp.int32, c: wp.int32, d: wp.int32) -> bool:
+    """Whether edge (a, b) is longer than edge (c, d); equal lengths are ordered by the sorted
+    endpoint ids, so every face has exactly one longest edge."""
+    la = wp.length(positions[b] - positions[a])
+    lc = wp.length(positions[d] - positions[c])
+    if la != lc:
+        return la > lc
+    a_lo = wp.min(a, b)
+    c_lo = wp.min(c, d)
+    if a_lo != c_lo:
+        return a_lo > c_lo
+    return wp.max(a, b) > wp.max(c, d)
+
+
 @wp.kernel(enable_backward=False)
-def claim_splits(
+def mark_splits(
+    positions: wp.array(dtype=wp.vec3),
+    faces: wp.array2d(dtype=wp.int32),
     edges: wp.array2d(dtype=wp.int32),
     edge_faces: wp.array2d(dtype=wp.int32),
-    lengths: wp.array(dtype=float),
     free: wp.array(dtype=wp.int32),
     max_length: float,
-    candidate: wp.array(dtype=wp.int32),
-    face_claim: wp.array(dtype=wp.uint32),
+    split: wp.array(dtype=wp.int32),
 ):
+    """split[e] = 1 for every edge with a free endpoint, longer than max_length, that is the longest
+    edge of each of its faces."""
     e = wp.tid()
-    candidate[e] = 0
-    if free[edges[e, 0]] == 0 and free[edges[e, 1]] == 0:
+    split[e] = 0
+    a = edges[e, 0]
+    b = edges[e, 1]
+    if free[a] == 0 and free[b] == 0:
         return
-    if lengths[e] <= max_length:
+    if wp.length(positions[b] - positions[a]) <= max_length:
         return
-    candidate[e] = 1
-    prio = edge_priority(e)
-    wp.atomic_max(face_claim, edge_faces[e, 0], prio)
-    if edge_faces[e, 1] >= 0:
-        wp.atomic_max(face_claim, edge_faces[e, 1], prio)
-
-
-@wp.kernel(enable_backward=False)
-def resolve_splits(
-    edge_faces: wp.array2d(dtype=wp.int32),
-    candidate: wp.array(dtype=wp.int32),
-    face_claim: wp.array(dtype=wp.uint32),
-    won: wp.array(dtype=wp.int32),
-):
-    e = wp.tid()
-    won[e] = 0
-    if candidate[e] == 0:
-        return
-    prio = edge_priority(e)
-    if face_claim[edge_faces[e, 0]] != prio:
-        return
-    if edge_faces[e, 1] >= 0 and face_claim[edge_faces[e, 1]] != prio:
-        return
-    won[e] = 1
+    for k in range(2):
+        f = edge_faces[e, k]
+        if f >= 0:
+            c = third_vertex(faces, f, a, b)
+            if longer_edge(positions, a, c, a, b) or longer_edge(positions, b, c, a, b):
+                return
+    split[e] = 1
 
 
 # ---------------------------------------------------------------------------------------------

@@ -160,35 +160,31 @@ class SeamRemesher:
         # Areas below this (in cross-product units, twice the area) count as degenerate.
         self._area_eps = 1e-8 * self.target_length**2
 
-        # The input surface, for projecting smoothed vertices back and reading attributes there.
+        # The input surface, for projecting smoothed vertices back and reading attributes there;
+        # its BVH is built on the first smoothing step.
         self._reference_points = wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=self.device)
         self._reference_faces = wp.array(faces, dtype=wp.int32, device=self.device)
-        self._reference = wp.Mesh(points=self._reference_points, indices=self._reference_faces.flatten())
+        self._reference: wp.Mesh | None = None
         self._reference_attributes = {name: wp.array(a.astype(np.float32), dtype=float, device=self.device)
                                       for name, a in attributes.items()}
 
     # -- the four operations ----------------------------------------------------------------------
 
     def split_long_edges(self) -> int:
-        """Split every editable edge longer than 1.5 L at its midpoint; returns the number of splits."""
+        """Split editable edges longer than 1.5 L at their midpoints, longest edge of each face
+        first (see `warpgs.kernels.remesh.mark_splits`); returns the number of splits."""
         total = 0
         for _ in range(MAX_PASSES):
             topology, positions = self._upload()
             n_edges = len(topology.edges)
             if n_edges == 0 or self.target_length == 0.0:
                 break
-            edges = self._array(topology.edges, wp.int32)
-            edge_faces = self._array(topology.edge_faces, wp.int32)
-            lengths = self._lengths(positions, edges)
-            candidate = wp.empty(n_edges, dtype=wp.int32, device=self.device)
-            face_claim = wp.zeros(len(self.faces), dtype=wp.uint32, device=self.device)
-            won = wp.empty(n_edges, dtype=wp.int32, device=self.device)
-            wp.launch(kernels.claim_splits, dim=n_edges, device=self.device,
-                      inputs=[edges, edge_faces, lengths, self._array(self.free, wp.int32),
-                              SPLIT_RATIO * self.target_length, candidate, face_claim])
-            wp.launch(kernels.resolve_splits, dim=n_edges, device=self.device,
-                      inputs=[edge_faces, candidate, face_claim, won])
-            chosen = np.flatnonzero(won.numpy())
+            split = wp.empty(n_edges, dtype=wp.int32, device=self.device)
+            wp.launch(kernels.mark_splits, dim=n_edges, device=self.device,
+                      inputs=[positions, self._array(self.faces, wp.int32), self._array(topology.edges, wp.int32),
+                              self._array(topology.edge_faces, wp.int32), self._array(self.free, wp.int32),
+                              SPLIT_RATIO * self.target_length, split])
+            chosen = np.flatnonzero(split.numpy())
             if len(chosen) == 0:
                 break
             self._apply_splits(topology.edges[chosen], topology.edge_faces[chosen])
@@ -267,6 +263,10 @@ class SeamRemesher:
         """Move every free interior vertex half-way to its neighbours' centroid within its tangent
         plane (undoing moves that would turn a face by more than 60 degrees), then project it onto
         the input surface and resample its attributes there. Boundary vertices do not move."""
+        if len(self.faces) == 0:
+            return
+        if self._reference is None:
+            self._reference = wp.Mesh(points=self._reference_points, indices=self._reference_faces.flatten())
         topology, positions = self._upload()
         n = len(self.positions)
         faces = self._array(self.faces, wp.int32)
@@ -325,6 +325,8 @@ class SeamRemesher:
     # -- helpers -----------------------------------------------------------------------------------
 
     def _array(self, values: np.ndarray, dtype) -> wp.array:
+        if values.dtype == np.bool_:
+            values = values.astype(np.int32)  # the kernels take masks as int32
         return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device)
 
     def _upload(self) -> tuple[_Topology, wp.array]:
