@@ -106,6 +106,17 @@ def assert_valid(vertices, faces):
     assert len(np.unique(faces)) == len(vertices), "unreferenced vertex"
 
 
+def min_angle(vertices, faces):
+    """Smallest interior angle of any face, radians."""
+    p = vertices[faces]
+    angles = []
+    for k in range(3):
+        u, w = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
+        cos = np.einsum("ij,ij->i", u, w) / (np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1))
+        angles.append(np.arccos(np.clip(cos, -1, 1)))
+    return float(np.min(angles))
+
+
 def face_normals(vertices, faces):
     return np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
 
@@ -164,6 +175,25 @@ def test_split_shortens_long_edges_and_interpolates(device):
     np.testing.assert_array_equal(result.vertex_map, np.arange(len(vertices)))
     assert euler_characteristic(result.faces) == 1 and boundary_loops(result.faces) == 1
     assert_locked_kept(vertices, faces, region, result)
+    # Longest-edge bisection keeps at least half the smallest angle (Rivara).
+    assert min_angle(result.vertices, result.faces) >= 0.5 * min_angle(vertices, faces) - 1e-9
+
+
+def test_split_stops_at_a_long_locked_edge(device):
+    """Free faces on a locked 0.6 m edge: once the locked edge is the longest of its face nothing
+    there is split, instead of bisecting the free edges toward it without end (which would squeeze
+    the new vertices together: the angle bound catches that)."""
+    vertices, faces = grid(np.array([0.0, 0.6]), np.arange(7) * 0.1)
+    region = vertices[:, 1] > 0.05
+    remesher = SeamRemesher(vertices, faces, region=region, target_length=L, device=device)
+    splits = remesher.split_long_edges()
+    result = remesher.result()
+    assert splits > 0
+    assert_valid(result.vertices, result.faces)
+    assert_locked_kept(vertices, faces, region, result)
+    assert min_angle(result.vertices, result.faces) >= 0.5 * min_angle(vertices, faces) - 1e-9
+    lengths = region_edge_lengths(result.vertices, result.faces, result.region)
+    assert np.mean(lengths <= 1.5 * L) > 0.9
 
 
 def test_collapse_removes_short_edges_and_keeps_the_disc(device):
@@ -332,6 +362,24 @@ def test_empty_region_changes_nothing(device):
     np.testing.assert_array_equal(result.vertices, vertices)
     np.testing.assert_array_equal(result.faces, faces)
     assert sum(result.counts.values()) == 0
+
+
+def test_float32_input_keeps_dtype_and_locked_ids_through_vertex_map(device):
+    """Free vertices numbered before locked ones: a collapse shifts the locked ids, vertex_map says where."""
+    vertices, faces = grid(np.cumsum([0, 0.1, 0.08, 0.02, 0.08, 0.1]), np.arange(6) * 0.1)
+    vertices = vertices.astype(np.float32)
+    region = vertices[:, 1] < 0.25
+    result = remesh(vertices, faces, region=region, target_length=L, iterations=1, device=device)
+    assert result.vertices.dtype == np.float32 and result.counts["collapses"] > 0
+    assert_valid(result.vertices, result.faces)
+    assert_locked_kept(vertices, faces, region, result)
+    assert np.all(result.vertex_map[~region] < np.flatnonzero(~region))
+
+
+def test_no_faces_gives_the_input_back(device):
+    vertices = np.zeros((3, 3))
+    result = remesh(vertices, np.zeros((0, 3), dtype=np.int32), region=np.ones(3, dtype=bool), device=device)
+    assert len(result.faces) == 0 and sum(result.counts.values()) == 0
 
 
 @pytest.mark.parametrize("case", ["inconsistent winding", "edge in three faces", "region shape", "index range",
