@@ -13,7 +13,7 @@ The last two are the independent truth the ray caster and the tessellation are t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

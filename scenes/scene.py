@@ -8,7 +8,7 @@ import numpy as np
 
 from warpgs.config import Intrinsics
 
-from .primitives import Box, Cylinder, Rect, Sphere, TriangleSoup
+from .primitives import Box, Cylinder, Sphere, TriangleSoup
 from .trajectory import OrbitTrajectory
 
 __all__ = ["Scene", "DEFAULT_CAMERA"]
