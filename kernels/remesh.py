@@ -1,10 +1,11 @@
 """Warp kernels for local isotropic remeshing (split / collapse / flip / tangential smoothing).
 
 Splits choose edges that are the longest of their faces, which never share a face. Collapses and
-flips run as "claim, then resolve": each candidate edge writes a priority into the rows it would
-read or change (`wp.atomic_max` on a uint32 claim array), and a candidate wins only if it holds
-every one of its rows afterwards. Winners therefore touch disjoint vertex neighbourhoods, so
-applying them all at once gives the same mesh as applying them one after another. Priorities are bit-reversed edge ids: unique, never 0 (the
+flips run as "claim, then resolve" (the scheme of `warp.geometry.delaunay_edge_flip`): each
+candidate edge writes a priority into the vertices it would read or change (`wp.atomic_max` on a
+uint32 claim array), and a candidate wins only if it holds every one of them afterwards. Winners
+therefore touch disjoint vertex neighbourhoods, so applying them all at once gives the same mesh
+as applying them one after another. Priorities are bit-reversed edge ids: unique, never 0 (the
 "unclaimed" value), and not correlated with the spatial order of the ids, so long chains of
 conflicting candidates resolve in parallel instead of one winner per pass.
 
