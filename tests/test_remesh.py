@@ -356,6 +356,28 @@ def test_remesh_free_boundary_keeps_one_loop(device):
     assert np.mean((lengths >= 0.5 * L) & (lengths <= 1.5 * L)) > 0.95
 
 
+def test_remesh_annulus_keeps_both_boundary_loops(device):
+    """A plane with a square hole (Euler characteristic 0, two boundary loops), every vertex free."""
+    xs = np.cumsum([0, 0.1, 0.25, 0.02, 0.1, 0.1, 0.1, 0.3, 0.03, 0.1, 0.1])
+    vertices, faces = grid(xs, xs)
+    cell_centre = np.repeat(vertices[faces].reshape(-1, 6, 3).mean(axis=1), 2, axis=0)  # two faces a cell
+    hole = np.all(np.abs(cell_centre[:, :2] - xs[-1] / 2) < 0.25, axis=1)
+    used = np.unique(faces[~hole])
+    renumber = np.zeros(len(vertices), dtype=np.int32)
+    renumber[used] = np.arange(len(used))
+    vertices, faces = vertices[used], renumber[faces[~hole]]
+    assert euler_characteristic(faces) == 0 and boundary_loops(faces) == 2
+    region = np.ones(len(vertices), dtype=bool)
+    result = remesh(vertices, faces, region=region, target_length=L, attributes={"field": linear_field(vertices)},
+                    device=device)
+    assert_valid(result.vertices, result.faces)
+    assert euler_characteristic(result.faces) == 0 and boundary_loops(result.faces) == 2
+    assert np.all(face_normals(result.vertices, result.faces)[:, 2] > 0)
+    lengths = region_edge_lengths(result.vertices, result.faces, result.region)
+    assert np.mean((lengths >= 0.5 * L) & (lengths <= 1.5 * L)) > 0.95
+    np.testing.assert_allclose(result.attributes["field"], linear_field(result.vertices), atol=1e-5)
+
+
 def test_empty_region_changes_nothing(device):
     vertices, faces = uneven_grid()
     result = remesh(vertices, faces, region=np.zeros(len(vertices), dtype=bool), device=device)
