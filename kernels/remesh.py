@@ -50,7 +50,9 @@ def valence(nbr_offsets: wp.array(dtype=wp.int32), v: wp.int32) -> wp.int32:
 
 
 @wp.func
-def is_neighbor(nbr_offsets: wp.array(dtype=wp.int32), nbrs: wp.array(dtype=wp.int32), a: wp.int32, b: wp.int32) -> bool:
+def is_neighbor(
+    nbr_offsets: wp.array(dtype=wp.int32), nbrs: wp.array(dtype=wp.int32), a: wp.int32, b: wp.int32
+) -> bool:
     for i in range(nbr_offsets[a], nbr_offsets[a + 1]):
         if nbrs[i] == b:
             return True
@@ -510,7 +512,9 @@ def apply_won_flips(
 
 
 @wp.kernel(enable_backward=False)
-def face_normal_sums(positions: wp.array(dtype=wp.vec3), faces: wp.array2d(dtype=wp.int32), normals: wp.array(dtype=wp.vec3)):
+def face_normal_sums(
+    positions: wp.array(dtype=wp.vec3), faces: wp.array2d(dtype=wp.int32), normals: wp.array(dtype=wp.vec3)
+):
     """Area-weighted vertex normals (unnormalized): each face adds twice its area times its unit normal."""
     f = wp.tid()
     i0 = faces[f, 0]

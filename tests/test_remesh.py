@@ -235,7 +235,8 @@ def test_flips_equalize_valences_without_moving_anything(device):
     np.testing.assert_array_equal(result.vertices, vertices)
     assert len(result.faces) == len(faces)
     everything = np.ones(len(vertices), dtype=bool)
-    before, after = valence_deviation(faces, len(vertices), everything), valence_deviation(result.faces, len(vertices), everything)
+    before = valence_deviation(faces, len(vertices), everything)
+    after = valence_deviation(result.faces, len(vertices), everything)
     assert after < 0.5 * before
     # Boundary edges are never flipped, no face folds over.
     np.testing.assert_array_equal(boundary_edges(result.faces), boundary_edges(faces))
