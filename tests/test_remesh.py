@@ -127,6 +127,16 @@ def region_edge_lengths(vertices, faces, region):
     return np.linalg.norm(vertices[e[:, 1]] - vertices[e[:, 0]], axis=1)
 
 
+def in_range(lengths, target):
+    """Fraction of the lengths within [0.5, 1.5] times the target."""
+    return float(np.mean((lengths >= 0.5 * target) & (lengths <= 1.5 * target)))
+
+
+def free_interior(faces, free):
+    """The free vertices that are not on the boundary."""
+    return free & ~np.isin(np.arange(len(free)), boundary_edges(faces))
+
+
 def valence_deviation(faces, vertex_count, mask):
     """Mean squared deviation of the valences of the masked vertices from 6 (4 on the boundary)."""
     e = edges_of(faces)
@@ -307,10 +317,7 @@ def test_remesh_plane_seam(device):
     assert_valid(result.vertices, result.faces)
     assert min(result.counts.values()) > 0
     lengths = region_edge_lengths(result.vertices, result.faces, result.region)
-    assert np.mean((lengths >= 0.5 * L) & (lengths <= 1.5 * L)) > 0.95
-    assert np.mean((lengths >= 0.5 * L) & (lengths <= 1.5 * L)) > \
-        np.mean((region_edge_lengths(vertices, faces, region) >= 0.5 * L)
-                & (region_edge_lengths(vertices, faces, region) <= 1.5 * L))
+    assert in_range(lengths, L) > 0.95 and in_range(region_edge_lengths(vertices, faces, region), L) < 0.85
     assert np.all(result.vertices[:, 2] == 0)
     assert np.all(face_normals(result.vertices, result.faces)[:, 2] > 0)
     assert euler_characteristic(result.faces) == 1 and boundary_loops(result.faces) == 1
@@ -330,11 +337,10 @@ def test_remesh_irregular_sphere_patch(device):
     assert euler_characteristic(result.faces) == 1 and boundary_loops(result.faces) == 1
     target = region_edge_lengths(vertices, faces, region).mean()
     lengths = region_edge_lengths(result.vertices, result.faces, result.region)
-    assert np.mean((lengths >= 0.5 * target) & (lengths <= 1.5 * target)) > 0.95
-    interior_free = lambda f, free: free & ~np.isin(np.arange(len(free)), boundary_edges(f))  # noqa: E731
-    before = valence_deviation(faces, len(vertices), interior_free(faces, region))
-    after = valence_deviation(result.faces, len(result.vertices), interior_free(result.faces, result.region))
-    assert after < before
+    assert in_range(lengths, target) > 0.95 and in_range(region_edge_lengths(vertices, faces, region), target) < 0.8
+    before = valence_deviation(faces, len(vertices), free_interior(faces, region))
+    after = valence_deviation(result.faces, len(result.vertices), free_interior(result.faces, result.region))
+    assert after < 0.5 * before
     assert np.abs(np.linalg.norm(result.vertices, axis=1) - RADIUS).max() < 0.25**2 / 8
     normals = face_normals(result.vertices, result.faces)
     assert np.all(np.einsum("ij,ij->i", normals, result.vertices[result.faces[:, 0]]) > 0)
@@ -354,7 +360,7 @@ def test_remesh_free_boundary_keeps_one_loop(device):
     on_outline = np.isclose(x, 0) | np.isclose(x, vertices[:, 0].max()) | np.isclose(y, 0) | np.isclose(y, 0.9)
     assert np.all(on_outline)
     lengths = region_edge_lengths(result.vertices, result.faces, result.region)
-    assert np.mean((lengths >= 0.5 * L) & (lengths <= 1.5 * L)) > 0.95
+    assert in_range(lengths, L) > 0.95
 
 
 def test_remesh_annulus_keeps_both_boundary_loops(device):
@@ -375,7 +381,7 @@ def test_remesh_annulus_keeps_both_boundary_loops(device):
     assert euler_characteristic(result.faces) == 0 and boundary_loops(result.faces) == 2
     assert np.all(face_normals(result.vertices, result.faces)[:, 2] > 0)
     lengths = region_edge_lengths(result.vertices, result.faces, result.region)
-    assert np.mean((lengths >= 0.5 * L) & (lengths <= 1.5 * L)) > 0.95
+    assert in_range(lengths, L) > 0.95
     np.testing.assert_allclose(result.attributes["field"], linear_field(result.vertices), atol=1e-5)
 
 
