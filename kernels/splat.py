@@ -14,8 +14,9 @@ Model (paper §3.1, eq. 2 and eq. 3):
   corners bound it on screen. Surfels whose rectangle reaches behind the near plane are culled.
 - Colour: front-to-back blending in the order of the centres' z-depth (eq. 2), background behind.
   Blending stops before a contribution that would bring the transmittance below T_MIN.
-- Depth (eq. 3): the first contributing surfel that is opaque (opacity >= the opaque threshold and not flagged
-  transparent). If the ray meets its plane at |cos| = |n . d| / |d| >= the grazing cosine, the depth is t;
+- Depth (eq. 3): the first contributing surfel that is opaque where the ray meets it (alpha = opacity * G >= the
+  opaque threshold, and not flagged transparent). Requiring opacity at the hit point rather than only at the
+  centre keeps a foreground surfel's faint Gaussian tail from claiming the depth of background pixels beside it. If the ray meets its plane at |cos| = |n . d| / |d| >= the grazing cosine, the depth is t;
   at more grazing angles the intersection is ill-conditioned and the depth is the centre's z-depth.
   Pixels without an opaque surfel get depth 0 (the depth-image convention: 0 = missing) and front id -1.
 
@@ -79,6 +80,12 @@ def pixel_ray(cam: wp.array(dtype=float), x: int, y: int):
 
 
 @wp.func
+def inside(rect: wp.vec4i, x: int, y: int):
+    """Whether pixel (x, y) lies in the inclusive rectangle (x0, y0, x1, y1): outside it alpha < ALPHA_MIN."""
+    return x >= rect[0] and x <= rect[2] and y >= rect[1] and y <= rect[3]
+
+
+@wp.func
 def surfel_hit(s: Projected, d: wp.vec3):
     """(t, u, v, G) of the ray d against surfel s; G = 0 where the ray is parallel or hits behind the camera."""
     dn = wp.dot(d, s.n)
@@ -117,8 +124,10 @@ def project_surfels(
     proj: wp.array(dtype=Projected),
     tile_rect: wp.array(dtype=wp.vec4i),
     tile_count: wp.array(dtype=wp.int32),
+    pixel_rect: wp.array(dtype=wp.vec4i),
 ):
-    """Camera-frame record, tile rectangle (x0, y0, x1, y1 inclusive) and tile count of each surfel (0 = culled)."""
+    """Camera-frame record, pixel and tile rectangles (x0, y0, x1, y1 inclusive) and tile count of each surfel
+    (0 = culled). The pixel rectangle lets the per-pixel loops skip a surfel with four integer compares."""
     i = wp.tid()
     tile_count[i] = 0
     opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
@@ -174,6 +183,7 @@ def project_surfels(
     if opacity >= opaque_threshold and (flags[i] & transparent_flag) == 0:
         rec.opaque = 1
     proj[i] = rec
+    pixel_rect[i] = wp.vec4i(px0, py0, px1, py1)
     rect = wp.vec4i(px0 / TILE, py0 / TILE, px1 / TILE, py1 / TILE)
     tile_rect[i] = rect
     tile_count[i] = (rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1)
@@ -260,8 +270,10 @@ def rasterize_tiles(
     tile_end: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
+    pixel_rect: wp.array(dtype=wp.vec4i),
     rotations: wp.array(dtype=wp.quat),
     grazing_cos: float,
+    opaque_threshold: float,
     count_weight: float,
     with_counts: int,
     color: wp.array(dtype=wp.vec3),
@@ -290,6 +302,8 @@ def rasterize_tiles(
     start = tile_start[tp[0]]
     for k in range(start, tile_end[tp[0]]):
         sid = sorted_ids[k]
+        if not inside(pixel_rect[sid], x, y):
+            continue
         s = proj[sid]
         hit = surfel_hit(s, d)
         a = wp.min(s.opacity * hit[3], ALPHA_MAX)
@@ -301,7 +315,7 @@ def rasterize_tiles(
         c += s.color * (a * T)
         if with_counts != 0 and a * T >= count_weight:
             wp.atomic_add(contrib_count, sid, 1)
-        if front < 0 and s.opaque != 0:
+        if front < 0 and s.opaque != 0 and a >= opaque_threshold:
             front = sid
             z = plane_depth(s, d, hit[0], grazing_cos)
         T = t_next

@@ -21,6 +21,7 @@ from warpgs.kernels.splat import (
     ALPHA_MIN,
     Projected,
     camera_rotation,
+    inside,
     pixel_ray,
     rotation_matrix,
     surfel_hit,
@@ -63,6 +64,7 @@ def rasterize_tiles_grad(
     tile_start: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
+    pixel_rect: wp.array(dtype=wp.vec4i),
     final_t: wp.array(dtype=float),
     n_contrib: wp.array(dtype=wp.int32),
     grad_color: wp.array(dtype=wp.vec3),
@@ -91,6 +93,8 @@ def rasterize_tiles_grad(
     for j in range(n_contrib[pix]):
         k = start + n_contrib[pix] - 1 - j
         sid = sorted_ids[k]
+        if not inside(pixel_rect[sid], x, y):
+            continue
         s = proj[sid]
         hit = surfel_hit(s, d)
         raw = s.opacity * hit[3]

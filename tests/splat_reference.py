@@ -82,8 +82,8 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
         weight = np.where(use, a * T, 0.0)
         color += weight[..., None] * colors[i]
         contrib[i] = np.count_nonzero(use & (weight >= count_weight))
-        if opacity[i] >= opaque_threshold and not (int(flags[i]) & TRANSPARENT):
-            wins_here = use & (front < 0)
+        if not (int(flags[i]) & TRANSPARENT):
+            wins_here = use & (front < 0) & (a >= opaque_threshold)
             grazing = np.abs(dn) < grazing_cos * np.linalg.norm(d, axis=-1)
             depth = np.where(wins_here, np.where(grazing, p[i, 2], t), depth)
             front = np.where(wins_here, i, front)

@@ -19,8 +19,8 @@ from .surfels import FROZEN, SurfelGrads, Surfels
 
 __all__ = ["SurfelAdam", "DEFAULT_LEARNING_RATES"]
 
-DEFAULT_LEARNING_RATES = {"means": 2e-4, "rotations": 2e-3, "log_scales": 5e-3, "opacity_logits": 2e-2,
-                          "colors": 5e-3}
+DEFAULT_LEARNING_RATES = {"means": 2e-4, "rotations": 2e-3, "log_scales": 2e-2, "opacity_logits": 5e-2,
+                          "colors": 2e-2}
 _PARAMS = {"means": wp.vec3, "rotations": wp.quat, "log_scales": wp.vec2, "opacity_logits": wp.float32,
            "colors": wp.vec3}
 

@@ -118,6 +118,7 @@ class Rasterizer:
         self.proj = wp.zeros(capacity, dtype=splat.Projected, device=dev)
         self.tile_rect = wp.zeros(capacity, dtype=wp.vec4i, device=dev)
         self.tile_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
+        self.pixel_rect = wp.zeros(capacity, dtype=wp.vec4i, device=dev)
         self.tile_offset = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.contrib_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.depth_win_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
@@ -167,7 +168,7 @@ class Rasterizer:
             wp.launch(splat.project_surfels, dim=n, device=dev, inputs=[
                 surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
                 surfels.flags, self.camera, self.width, self.height, self.near, self.opaque_threshold, TRANSPARENT,
-                self.proj, self.tile_rect, self.tile_count])
+                self.proj, self.tile_rect, self.tile_count, self.pixel_rect])
             wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
             if self.fixed_keys:
                 self.num_keys = self.key_capacity
@@ -185,7 +186,7 @@ class Rasterizer:
                           inputs=[self.keys, self.num_keys, self.num_tiles, self.tile_start, self.tile_end])
         wp.launch(splat.rasterize_tiles, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
             self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.tile_end, self.values,
-            self.proj, surfels.rotations, self.grazing_cos, self.count_weight, int(with_counts),
+            self.proj, self.pixel_rect, surfels.rotations, self.grazing_cos, self.opaque_threshold, self.count_weight, int(with_counts),
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
             self.contrib_count, self.depth_win_count])
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
@@ -210,7 +211,7 @@ class Rasterizer:
         if grad_color is not None or grad_alpha is not None:
             wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
                 self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.values, self.proj,
-                self.final_t, self.n_contrib,
+                self.pixel_rect, self.final_t, self.n_contrib,
                 grad_color if grad_color is not None else self.zero_color_grad,
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                 *acc, self.grad_opacity, self.grad_rgb])
