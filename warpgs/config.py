@@ -105,7 +105,10 @@ class MappingConfig:
 
 @dataclass
 class MeshingConfig:
-    """Gaussian triangulation and local remeshing (paper §3.4, §4.1). Lengths in metres, angles in degrees."""
+    """Gaussian triangulation and local remeshing (paper §3.4, §4.1). Lengths in metres, angles in degrees.
+
+    tau / opacity_min: the geometric set (eq. 8). k: neighbours setting the adaptive radius. chunk_size: the
+    mesh chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps wider than this stay open."""
 
     tau: float = field(default=0.001, metadata=_range(0, lo_open=True))
     opacity_min: float = field(default=0.9, metadata=_range(0, 1))
@@ -114,6 +117,7 @@ class MeshingConfig:
     min_angle_deg: float = field(default=10.0, metadata=_range(0, 60))
     remesh_iterations: int = field(default=3, metadata=_range(0))
     chunk_size: float = field(default=1.0, metadata=_range(0, lo_open=True))
+    max_edge: float = field(default=0.05, metadata=_range(0, lo_open=True))
 
 
 @dataclass

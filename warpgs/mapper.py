@@ -84,10 +84,11 @@ class Mapper:
         self.optimizer = SurfelAdam(self.surfels, self.grads)
         self.raster = Rasterizer(self.device, width, height)
         self.window = _Keyframes(config.resolved_window(), width, height, self.device)
-        # Per-surfel state beside the parameters: the oriented point each surfel came from (eq. 5, 6),
+        # Per-surfel state beside the parameters: a stable id (slots move when pruning compacts the
+        # arrays, the mesh store needs ids that do not), the oriented point each surfel came from (eq. 5, 6),
         # observation bookkeeping (freezing) and the depth residual of eq. 8.
         self.state = PerSurfelArrays(self.device, {
-            "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
+            "uid": wp.int32, "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
             "loss_sum": float, "loss_hits": wp.int32, "pixel_hits": wp.int32, "pixel_loss": float,
             "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float, "seen": wp.int32})
         self.state.match(self.surfels.capacity, 0)
@@ -105,6 +106,7 @@ class Mapper:
         self._loss = wp.zeros(5, dtype=float, device=self.device)
         self._rng = np.random.default_rng(self.cfg.seed)
         self.frozen_regions: set[tuple[int, int, int]] = set()
+        self.next_uid = 0
 
     # ---- one frame --------------------------------------------------------------------------------------------
 
@@ -176,6 +178,9 @@ class Mapper:
         self._sync_capacity()
         wp.copy(self.state.anchor_points, new_points, dest_offset=start, count=count)
         wp.copy(self.state.anchor_normals, self._new_normals, dest_offset=start, count=count)
+        uids = np.arange(self.next_uid, self.next_uid + count, dtype=np.int32)
+        wp.copy(self.state.uid, wp.array(uids, dtype=wp.int32, device=self.device), dest_offset=start, count=count)
+        self.next_uid += count
         n_transparent = int(transparent.sum())
         return count - n_transparent, n_transparent
 

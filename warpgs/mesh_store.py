@@ -78,9 +78,10 @@ def _default_remesh():
 class MeshStore:
     """Chunked triangle mesh over stored vertices (surfels and mesh-only vertices made by remeshing)."""
 
-    def __init__(self, meshing: MeshingConfig | None = None, *, device=None, max_edge: float = 0.05,
+    def __init__(self, meshing: MeshingConfig | None = None, *, device=None, max_edge: float | None = None,
                  remesh=None, options: TriangulationOptions | None = None):
         self.meshing = meshing or MeshingConfig()
+        max_edge = self.meshing.max_edge if max_edge is None else max_edge
         self.device = wp.get_device(device)
         if not max_edge > 0:
             raise ValueError(f"max_edge must be a positive length in metres, got {max_edge!r}")
@@ -365,6 +366,14 @@ class MeshStore:
             if faces is not None:
                 self._locked[faces.ravel()] = True
 
+    def chunk_ids_at(self, points: np.ndarray, create: bool = True) -> np.ndarray:
+        """Chunk id of the cube holding each point (metres), so other per-chunk data (surfels, freezing) uses
+        the mesh's ids; create=False gives -1 for cubes that have no id yet."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return np.zeros(0, np.int64)
+        return self._ids_for_keys(self._chunk_keys(points), create)
+
     @property
     def frozen(self) -> frozenset[int]:
         return frozenset(self._frozen)
@@ -372,6 +381,9 @@ class MeshStore:
     def chunk_ids(self) -> list[int]:
         """Ids of the non-empty chunks."""
         return sorted(self._faces)
+
+    def triangle_count(self) -> int:
+        return int(sum(len(f) for f in self._faces.values()))
 
     def chunk_bounds(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
         """(min corner, max corner) of chunk `cid` in metres."""

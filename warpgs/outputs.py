@@ -1,0 +1,104 @@
+"""What a run writes while it goes and at the end: USD layers, the final mesh and surfels, accuracy figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .arrays import SurfelCloud
+from .config import Config
+from .evaluate import VisibilityTracker, mesh_metrics, sample_surface
+from .frame import Frame
+from .mesh_store import MeshDelta
+
+__all__ = ["RunOutputs"]
+
+GT_SAMPLES = 200_000
+
+
+class RunOutputs:
+    """Owns the output folder of one run.
+
+    Every `layer_every` frames the mesh chunks that changed since the last layer and the surfels of the
+    regions still being optimised (plus those that froze since) go into a new USD sublayer; frozen regions
+    are never written again. `finish` writes the last layer, mesh.ply and surfels.ply, and scores the mesh
+    against the ground truth when the source has one (ground truth no frame saw is culled).
+    """
+
+    def __init__(self, cfg: Config, folder: Path, reconstructor, ground_truth=None):
+        self.cfg, self.folder, self.rec = cfg, Path(folder), reconstructor
+        self.writer = None
+        if cfg.output.usd:
+            from .usd import StageWriter
+
+            self.writer = StageWriter(self.folder, surfels_as_points=cfg.output.surfels_as_points)
+        self.changed: set[int] = set()  # chunks to write in the next layer
+        self.removed: set[int] = set()  # chunks to hide in the next layer
+        self.cameras: list[tuple] = []
+        self.frames = 0
+        self.updates = 0
+        self.written_frozen: set[int] = set()
+        self.ground_truth = ground_truth
+        self.visibility = None
+        if ground_truth is not None:
+            gt_points = sample_surface(*ground_truth, GT_SAMPLES, seed=0)
+            self.visibility = VisibilityTracker(gt_points, device=reconstructor.device)
+
+    def after_frame(self, frame: Frame, delta: MeshDelta):
+        self.frames += 1
+        for cid in (*delta.added, *delta.changed):
+            self.changed.add(cid)
+            self.removed.discard(cid)
+        for cid in delta.removed:
+            self.removed.add(cid)
+            self.changed.discard(cid)
+        self.cameras.append((frame.index, frame.T_wc, frame.K, frame.width, frame.height))
+        if self.visibility is not None:
+            self.visibility.observe(frame.depth, frame.K, frame.T_wc)
+        if self.writer is not None and self.frames % self.cfg.output.layer_every == 0:
+            self._write_layer()
+
+    def _surfels_by_chunk(self) -> dict[int, SurfelCloud]:
+        """Surfels of every chunk that is not frozen, or froze since its last layer, keyed by chunk id."""
+        cloud = self.rec.surfels()
+        store = self.rec.store
+        ids = store.chunk_ids_at(cloud.positions)
+        out = {}
+        for chunk_id in np.unique(ids):
+            frozen = int(chunk_id) in store.frozen
+            if frozen and int(chunk_id) in self.written_frozen:
+                continue
+            out[int(chunk_id)] = cloud.subset(ids == chunk_id)
+            if frozen:
+                self.written_frozen.add(int(chunk_id))
+        return out
+
+    def _write_layer(self):
+        store = self.rec.store
+        chunks = {i: store.chunk(i) for i in sorted(self.changed)}
+        self.writer.write_update(self.updates, chunks, sorted(self.removed), self._surfels_by_chunk(), self.cameras)
+        self.updates += 1
+        self.changed, self.removed = set(), set()
+        self.cameras = []
+
+    def finish(self) -> dict:
+        """Write the final outputs; returns summary entries (files written, accuracy where known)."""
+        from .export import write_mesh, write_surfels_ply
+
+        written = []
+        if self.writer is not None:
+            if self.changed or self.removed or self.cameras or self.updates == 0:
+                self._write_layer()
+            written.append(str(self.writer.finish(flatten=self.cfg.output.flatten)))
+        vertices, faces, normals, colors = self.rec.store.mesh()
+        if self.cfg.output.ply:
+            written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
+            written.append(str(write_surfels_ply(self.folder / "surfels.ply", self.rec.surfels())))
+        summary = {"outputs": written, "usd_layers": self.updates}
+        if self.ground_truth is not None and len(faces):
+            seen = self.visibility.visible_points()
+            summary.update(mesh_metrics(vertices, faces, *self.ground_truth, gt_points=seen,
+                                        device=self.rec.device))
+            summary["ground_truth_seen_fraction"] = len(seen) / GT_SAMPLES
+        return summary

@@ -1,0 +1,87 @@
+"""The command line: `python -m warpgs.run SCENE.yaml [--out DIR] [--max-frames N] [--device cpu|cuda:0]`.
+
+Every error caused by the input ends in one line on stderr naming the file and what is wrong, and a
+non-zero exit code (2: scene file or options, 3: data); output already written stays valid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import ConfigError, WarpgsError
+
+__all__ = ["main"]
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse exits with 2 too; keep our one-line format
+        self.print_usage(sys.stderr)
+        raise ConfigError("command line", "", message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _ArgumentParser(prog="python -m warpgs.run", description=__doc__.splitlines()[0])
+    p.add_argument("scene", help="scene file (YAML), or the name of a built-in scene such as 'room'")
+    p.add_argument("--out", help="output folder (default: output.folder of the scene file, else out/<scene>)")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default: device of the scene file)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
+    return p
+
+
+def _load(args):
+    from pathlib import Path
+
+    from .config import builtin_scene_path, config_from_dict, load_config
+    from .scenes import scene_names
+
+    path = Path(args.scene)
+    if not path.exists() and args.scene in scene_names():
+        path = builtin_scene_path(args.scene)
+    cfg = load_config(path)
+    overrides = {}
+    if args.max_frames is not None:
+        overrides["source.max_frames"] = args.max_frames
+    if args.device is not None:
+        overrides["device"] = args.device
+    if args.out is not None:
+        overrides["output.folder"] = args.out
+    if args.no_progress:
+        overrides["output.progress"] = False
+    if not overrides:
+        return cfg
+    # Re-validate with the overrides applied so a bad option gets the same checks as a bad file entry.
+    import yaml
+
+    data = yaml.safe_load(path.read_text())
+    for dotted, value in overrides.items():
+        section, _, key = dotted.rpartition(".")
+        (data.setdefault(section, {}) if section else data)[key] = value
+    return config_from_dict(data, f"{path} (with command-line options)", path.parent, name=path.stem)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import warp as wp
+
+    wp.config.quiet = True  # kernel-cache chatter is not output
+    try:
+        args = _parser().parse_args(argv)
+        cfg = _load(args)
+        from .pipeline import run_scene
+
+        summary = run_scene(cfg)
+    except WarpgsError as err:
+        print(f"warpgs: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("warpgs: interrupted; output written so far is kept", file=sys.stderr)
+        return 130
+    from .pipeline import format_summary
+
+    print(format_summary(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
