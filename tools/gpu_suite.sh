@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
+# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|all]
+# Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
+set -uo pipefail
+out=${1:?output folder}; what=${2:-all}
+mkdir -p "$out"
+if ! python3 -c "import warpgs.kernels" 2>/dev/null; then
+  stage=$(mktemp -d)
+  cp -r warpgs "$stage/" && cp -r kernels "$stage/warpgs/kernels" && cp -r scenes "$stage/warpgs/scenes"
+  export PYTHONPATH="$stage:${PYTHONPATH:-}"
+fi
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+if [[ $what == tests || $what == all ]]; then
+  python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_splat.py tests/test_splat_grad.py tests/test_knn.py \
+    tests/test_triangulate.py tests/test_pointcloud.py tests/test_losses.py tests/test_raycast.py tests/test_remesh.py \
+    tests/test_mesh_store.py tests/test_synthetic.py 2>&1 | tail -25 | tee "$out/tests.txt"
+fi
+if [[ $what == run || $what == all ]]; then
+  python3 -m warpgs.run scenes/room.yaml --device cuda:0 --out "$out/room" --no-progress 2>&1 | tail -15
+fi
+if [[ $what == bench || $what == all ]]; then
+  export MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0
+  python3 tools/bench_splat.py --device cuda:0 --gsplat --out "$out/bench_splat.json" 2>&1 | tail -20
+  python3 tools/bench_mesh.py --device cuda:0 --surfels 1000000 2>&1 | tail -20 | tee "$out/bench_mesh.txt"
+fi
