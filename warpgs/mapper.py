@@ -279,3 +279,68 @@ class Mapper:
         flags = np.where(freeze, flags | FROZEN, flags).astype(np.int32)
         wp.copy(self.surfels.flags, wp.array(flags, dtype=wp.int32, device=self.device), count=n)
         return len(newly)
+
+    # ---- checkpoints ------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything a resumed run needs to continue exactly as this one would: parameters, gradients, Adam
+        moments and per-surfel state (whole capacity, so slot contents match), the keyframe window, the
+        window-choice RNG, frozen regions and the next surfel id. Flat dict of NumPy arrays (see checkpoint.py)."""
+        import json
+
+        s = self.surfels
+        out = {"count": np.array(s.count), "capacity": np.array(s.capacity), "next_uid": np.array(self.next_uid),
+               "size": np.array([self.width, self.height]),
+               "rng": np.array(json.dumps(self._rng.bit_generator.state)),
+               "frozen_regions": np.array(sorted(self.frozen_regions), np.int64).reshape(-1, 3),
+               "window_next": np.array(self.window.next),
+               "window_rgb": np.stack([a.numpy() for a in self.window.rgb]),
+               "window_depth": np.stack([a.numpy() for a in self.window.depth])}
+        filled = np.array([c is not None for c in self.window.cameras])
+        out["window_filled"] = filled
+        out["window_K"] = np.stack([c[0] if c is not None else np.zeros((3, 3)) for c in self.window.cameras])
+        out["window_T"] = np.stack([c[1] if c is not None else np.zeros((4, 4)) for c in self.window.cameras])
+        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors", "flags"):
+            out[f"surfels/{name}"] = getattr(s, name).numpy()
+        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors"):
+            out[f"grads/{name}"] = getattr(self.grads, name).numpy()
+        for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
+            for name in arrays.specs:
+                out[f"{prefix}/{name}"] = getattr(arrays, name).numpy()
+        return out
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        """Restore what `state_dict` returned (same frame size and window length; DataError otherwise)."""
+        import json
+
+        from .errors import DataError
+
+        if tuple(int(v) for v in d["size"]) != (self.width, self.height):
+            raise DataError(f"checkpoint is for {tuple(d['size'])} frames, this mapper for {self.width}x{self.height}")
+        if len(d["window_rgb"]) != len(self.window.rgb):
+            raise DataError(f"checkpoint has a window of {len(d['window_rgb'])} frames, the config asks for "
+                            f"{len(self.window.rgb)}")
+        def put(dest: wp.array, values: np.ndarray):  # the saved slots; a larger capacity keeps zeros past them
+            dest.zero_()
+            wp.copy(dest, wp.array(values, dtype=dest.dtype, device=self.device), count=len(values))
+
+        s = self.surfels
+        s.count = 0
+        s.reserve(int(d["capacity"]))
+        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors", "flags"):
+            put(getattr(s, name), d[f"surfels/{name}"])
+        s.count = int(d["count"])
+        self._sync_capacity()
+        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors"):
+            put(getattr(self.grads, name), d[f"grads/{name}"])
+        for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
+            for name in arrays.specs:
+                put(getattr(arrays, name), d[f"{prefix}/{name}"])
+        self.next_uid = int(d["next_uid"])
+        self._rng.bit_generator.state = json.loads(str(d["rng"]))
+        self.frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
+        self.window.next = int(d["window_next"])
+        for slot, filled in enumerate(d["window_filled"]):
+            self.window.rgb[slot].assign(d["window_rgb"][slot])
+            self.window.depth[slot].assign(d["window_depth"][slot])
+            self.window.cameras[slot] = (d["window_K"][slot].copy(), d["window_T"][slot].copy()) if filled else None

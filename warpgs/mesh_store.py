@@ -425,3 +425,40 @@ class MeshStore:
             indices = wp.array(f.ravel(), dtype=wp.int32, device=device)
             self._wp_mesh = (device, wp.Mesh(points=points, indices=indices), points, indices)
         return self._wp_mesh[1]
+
+    # ------------------------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The whole store as a flat dict of NumPy arrays: vertex table, chunk keys in id order, faces per chunk
+        (concatenated, with their chunk ids) and the frozen chunk ids. `load_state_dict` restores it exactly."""
+        n = self._count
+        cids = sorted(self._faces)
+        faces = [self._faces[c] for c in cids]
+        return {
+            "count": np.array(n), "slot_of_id": self._slot_of_id.copy(),
+            "raw": self._raw[:n].copy(), "pos": self._pos[:n].copy(), "nrm": self._nrm[:n].copy(),
+            "col": self._col[:n].copy(), "surfel": self._surfel[:n].copy(), "used": self._used[:n].copy(),
+            "locked": self._locked[:n].copy(),
+            "chunk_keys": np.asarray(self._chunk_key, np.int64).reshape(-1, 3),
+            "faces": np.concatenate(faces).astype(np.int64) if faces else np.zeros((0, 3), np.int64),
+            "face_chunks": np.repeat(np.asarray(cids, np.int64), [len(f) for f in faces]),
+            "frozen": np.asarray(sorted(self._frozen), np.int64),
+        }
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        """Restore what `state_dict` returned."""
+        n = int(d["count"])
+        self._count = 0
+        self._raw = np.zeros((0, 3), np.float32)
+        self._pos, self._nrm, self._col = (np.zeros((0, 3), np.float32) for _ in range(3))
+        self._surfel, self._used, self._locked = (np.zeros(0, bool) for _ in range(3))
+        self._grow(n)
+        self._count = n
+        for name in ("raw", "pos", "nrm", "col", "surfel", "used", "locked"):
+            getattr(self, f"_{name}")[:n] = d[name]
+        self._slot_of_id = np.asarray(d["slot_of_id"], np.int64).copy()
+        self._chunk_key = [tuple(int(v) for v in k) for k in d["chunk_keys"]]
+        self._chunk_id = {k: i for i, k in enumerate(self._chunk_key)}
+        faces, face_chunks = np.asarray(d["faces"], np.int64), np.asarray(d["face_chunks"], np.int64)
+        self._faces = {int(c): faces[face_chunks == c] for c in np.unique(face_chunks)}
+        self._frozen = {int(c) for c in d["frozen"]}
+        self._wp_mesh = None
