@@ -9,6 +9,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import warp as wp
 
@@ -139,6 +142,81 @@ class Reconstructor:
     def quality(self) -> dict[str, float]:
         """Rendering quality on the training views seen so far (PSNR, depth error), see _QualityTracker."""
         return self._quality.summary()
+
+    # ---- checkpoints ---------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The whole reconstruction (map, optimiser, mesh store, bookkeeping) as a flat dict of NumPy arrays,
+        with the settings it depends on, so `load_state_dict` can refuse a config that would not continue it."""
+        from .checkpoint import nest
+
+        q = self._quality
+        out = {"frames": np.array(self.frames), "settings": np.array(_settings_json(self.config)),
+               "in_store": self._in_store.copy(), "store_pos": self._store_pos.copy(),
+               "frozen_regions": np.array(sorted(self._frozen_regions), np.int64).reshape(-1, 3),
+               "quality/mse": np.asarray(q.mse, np.float64),
+               "quality/depth_error_sizes": np.array([len(e) for e in q.depth_errors], np.int64),
+               "quality/depth_errors": np.concatenate(q.depth_errors) if q.depth_errors else np.zeros(0, np.float32),
+               **nest("store", self.store.state_dict())}
+        if self._mapper is not None:
+            out.update(nest("mapper", self._mapper.state_dict()))
+        return out
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        """Continue from `state_dict()` output. ConfigError if this reconstructor's mapping, meshing or source
+        settings differ from the ones the state was made with (source.max_frames may differ)."""
+        from .checkpoint import section
+        from .errors import ConfigError
+
+        saved, mine = json.loads(str(d["settings"])), json.loads(_settings_json(self.config))
+        differ = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+        if differ:
+            raise ConfigError(self.config.file, differ[0], "differs from the checkpoint (" + "; ".join(
+                f"{k}: checkpoint {saved.get(k)!r}, now {mine.get(k)!r}" for k in differ[:3]) + ")")
+        mapper = section(d, "mapper")
+        if mapper:
+            width, height = (int(v) for v in mapper["size"])
+            self._points = PointCloudBuilder(width, height, device=self.device)
+            self._mapper = Mapper(self.config, width, height, device=self.device)
+            self._mapper.load_state_dict(mapper)
+        self.store.load_state_dict(section(d, "store"))
+        self.frames = int(d["frames"])
+        self._in_store = d["in_store"].astype(bool)
+        self._store_pos = d["store_pos"].astype(np.float32)
+        self._frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
+        self._quality.mse = [float(v) for v in d["quality/mse"]]
+        ends = np.cumsum(d["quality/depth_error_sizes"])
+        self._quality.depth_errors = np.split(d["quality/depth_errors"], ends[:-1]) if len(ends) else []
+
+    def save(self, path) -> Path:
+        """Write the reconstruction to `path` (a .npz checkpoint, written atomically); returns the path."""
+        from .checkpoint import write_checkpoint
+
+        return write_checkpoint(path, self.state_dict())
+
+    @classmethod
+    def load(cls, path, config: Config, *, device=None) -> Reconstructor:
+        """A reconstructor that continues from a checkpoint written by `save` (DataError if unreadable,
+        ConfigError if `config` maps or meshes differently)."""
+        from .checkpoint import read_checkpoint
+
+        rec = cls(config, device=device)
+        rec.load_state_dict(read_checkpoint(path))
+        return rec
+
+
+def _settings_json(config: Config) -> str:
+    """The settings a saved reconstruction depends on, as JSON of dotted keys: mapping, meshing and the source
+    (except max_frames, so a scan can be continued for longer, and on_bad_frame)."""
+    import dataclasses
+
+    flat = {}
+    for name in ("mapping", "meshing", "source"):
+        for key, value in dataclasses.asdict(getattr(config, name)).items():
+            if (name, key) not in (("source", "max_frames"), ("source", "on_bad_frame")):
+                flat[f"{name}.{key}"] = value
+    flat["mapping.window"], flat["mapping.iterations"] = config.resolved_window(), config.resolved_iterations()
+    return json.dumps(flat, sort_keys=True)
 
 
 class _QualityTracker:
