@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .checkpoint import CHECKPOINT_NAME, nest, read_checkpoint, section, write_checkpoint
 from .config import Config
 from .device import peak_memory_mb, resolve_device
 from .errors import WarpgsError
@@ -33,12 +36,12 @@ def _json_default(value):
 class _Progress:
     """A tqdm bar with live figures, or nothing when progress is off."""
 
-    def __init__(self, enabled: bool, total: int, name: str):
+    def __init__(self, enabled: bool, total: int, name: str, initial: int = 0):
         self.bar = None
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, desc=name, unit="frame", dynamic_ncols=True)
+            self.bar = tqdm(total=total, initial=initial, desc=name, unit="frame", dynamic_ncols=True)
 
     def update(self, figures: dict):
         if self.bar is not None:
@@ -50,35 +53,61 @@ class _Progress:
             self.bar.close()
 
 
-def run_scene(cfg: Config) -> dict:
+def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     """Reconstruct the scene of `cfg`, writing into its output folder; returns the summary.
 
     If a frame fails midway, everything finished before it is still written (stage, mesh, summary
-    with the error), then the error is raised again.
+    with the error), then the error is raised again. Every `output.layer_every` frames, right after the
+    USD layer, the whole run state goes into `checkpoint.npz` in the output folder; with `resume` the run
+    continues from that checkpoint (from the first frame, with a note, if there is none). A run without
+    `resume` deletes an earlier run's checkpoint first, so it cannot be resumed into the wrong stage.
     """
     from .api import Reconstructor
-    from .outputs import RunOutputs
 
     device = resolve_device(cfg.device, cfg.file)
     source = open_source(cfg.source, device=device)
     out_dir = cfg.output_folder()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    rec = Reconstructor(cfg, device=device)
-    outputs = RunOutputs(cfg, out_dir, rec, source.ground_truth_mesh())
-    progress = _Progress(cfg.output.progress, len(source), cfg.name)
-    frames, start, error = 0, time.perf_counter(), None
     try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise WarpgsError(f"{out_dir}: cannot create the output folder: {err.strerror or err}") from None
+    checkpoint_path = out_dir / CHECKPOINT_NAME
+    saved = None
+    if resume and checkpoint_path.is_file():
+        saved = read_checkpoint(checkpoint_path)
+    elif resume:
+        print(f"warpgs: no checkpoint in {out_dir}; starting from the first frame", file=sys.stderr)
+    else:
+        checkpoint_path.unlink(missing_ok=True)
+    rec = Reconstructor(cfg, device=device)
+    if saved is not None:
+        rec.load_state_dict(section(saved, "reconstructor"))
+    outputs = _open_outputs(cfg, out_dir, rec, source, saved)
+    frames = int(saved["run/frames"]) if saved is not None else 0
+    done_index = int(saved["run/last_index"]) if saved is not None else -1
+    seconds_before = float(saved["run/seconds"]) if saved is not None else 0.0
+    progress = _Progress(cfg.output.progress, len(source), cfg.name, initial=frames)
+    start, error = time.perf_counter(), None
+    fresh = 0
+    try:
+        # A resumed run reads the frames it already mapped again (sources stream) but does not map them.
         for frame in source:
+            if frame.index <= done_index:
+                continue
             delta = rec.step(frame)
             frames += 1
+            fresh += 1
             outputs.after_frame(frame, delta)
+            if frames % cfg.output.layer_every == 0:
+                _write_run_checkpoint(checkpoint_path, rec, outputs, frames, frame.index,
+                                      seconds_before + time.perf_counter() - start)
             elapsed = time.perf_counter() - start
-            progress.update({**rec.counts(), "fps": f"{frames / elapsed:.1f}", **_short_memory(device)})
+            progress.update({**rec.counts(), "fps": f"{fresh / elapsed:.1f}", **_short_memory(device)})
     except WarpgsError as err:
         error = err
     finally:
         progress.close()
-    seconds = time.perf_counter() - start
+    seconds = seconds_before + time.perf_counter() - start
     summary = {
         "scene": cfg.name,
         "scene_file": cfg.file,
@@ -91,6 +120,8 @@ def run_scene(cfg: Config) -> dict:
         **peak_memory_mb(device),
         **rec.quality(),
     }
+    if saved is not None:
+        summary["resumed_at_frame"] = int(saved["run/frames"])
     summary.update(outputs.finish())
     if error is not None:
         summary["error"] = str(error)
@@ -98,6 +129,71 @@ def run_scene(cfg: Config) -> dict:
     if error is not None:
         raise error
     return summary
+
+
+def _open_outputs(cfg: Config, out_dir: Path, rec, source, saved):
+    """The run's outputs, fresh or as the checkpoint left them. A resumed stage writer takes over the layers
+    and cameras already on disk without rewriting the root first (which would briefly list no layers)."""
+    from .outputs import RunOutputs
+
+    if saved is None:
+        return RunOutputs(cfg, out_dir, rec, source.ground_truth_mesh())
+    state = section(saved, "outputs")
+    outputs = RunOutputs(dataclasses.replace(cfg, output=dataclasses.replace(cfg.output, usd=False)), out_dir,
+                         rec, source.ground_truth_mesh())
+    outputs.cfg = cfg
+    if cfg.output.usd:
+        outputs.writer = _reopen_stage_writer(cfg, out_dir, state)
+    outputs.frames, outputs.updates = int(state["frames"]), int(state["updates"])
+    outputs.written_frozen = {int(c) for c in state["written_frozen"]}
+    outputs.changed = {int(c) for c in state["changed"]}
+    outputs.removed = {int(c) for c in state["removed"]}
+    outputs.cameras = _cameras_from_arrays(section(state, "pending_cameras"))
+    if outputs.visibility is not None and len(state["visibility_seen"]):
+        outputs.visibility.seen.assign(state["visibility_seen"].astype(np.int32))
+    return outputs
+
+
+def _reopen_stage_writer(cfg: Config, out_dir: Path, state: dict):
+    import tempfile
+
+    from .usd import StageWriter
+
+    with tempfile.TemporaryDirectory() as scratch:  # the constructor writes an empty root: let it write there
+        writer = StageWriter(scratch, surfels_as_points=cfg.output.surfels_as_points)
+    writer.folder = out_dir
+    writer._layers = {int(k): v for k, v in json.loads(str(state["layers"])).items()}
+    writer._cameras = {c[0]: c for c in _cameras_from_arrays(section(state, "stage_cameras"))}
+    return writer
+
+
+def _camera_arrays(cameras) -> dict[str, np.ndarray]:
+    """(frame index, T_wc, K, width, height) tuples as arrays (the inverse of _cameras_from_arrays)."""
+    cameras = list(cameras)
+    return {"index": np.array([c[0] for c in cameras], np.int64),
+            "T_wc": np.array([c[1] for c in cameras], np.float64).reshape(-1, 4, 4),
+            "K": np.array([c[2] for c in cameras], np.float64).reshape(-1, 3, 3),
+            "size": np.array([(c[3], c[4]) for c in cameras], np.int64).reshape(-1, 2)}
+
+
+def _cameras_from_arrays(d: dict[str, np.ndarray]) -> list[tuple]:
+    return [(int(i), T, K, int(w), int(h)) for i, T, K, (w, h) in zip(d["index"], d["T_wc"], d["K"], d["size"])]
+
+
+def _write_run_checkpoint(path: Path, rec, outputs, frames: int, last_index: int, seconds: float):
+    writer = outputs.writer
+    out = {"frames": np.array(outputs.frames), "updates": np.array(outputs.updates),
+           "written_frozen": np.array(sorted(outputs.written_frozen), np.int64),
+           "changed": np.array(sorted(outputs.changed), np.int64),
+           "removed": np.array(sorted(outputs.removed), np.int64),
+           "layers": np.array(json.dumps(writer._layers if writer is not None else {})),
+           "visibility_seen": (outputs.visibility.seen.numpy().astype(np.uint8) if outputs.visibility is not None
+                               else np.zeros(0, np.uint8)),
+           **nest("pending_cameras", _camera_arrays(outputs.cameras)),
+           **nest("stage_cameras", _camera_arrays(writer._cameras.values() if writer is not None else []))}
+    write_checkpoint(path, {**nest("reconstructor", rec.state_dict()), **nest("outputs", out),
+                            "run/frames": np.array(frames), "run/last_index": np.array(last_index),
+                            "run/seconds": np.array(seconds)})
 
 
 def _short_memory(device) -> dict:

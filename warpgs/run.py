@@ -1,4 +1,4 @@
-"""The command line: `python -m warpgs.run SCENE.yaml [--out DIR] [--max-frames N] [--device cpu|cuda:0]`.
+"""The command line: `python -m warpgs.run SCENE.yaml [--out DIR] [--max-frames N] [--device cpu|cuda:0] [--resume]`.
 
 Every error caused by the input ends in one line on stderr naming the file and what is wrong, and a
 non-zero exit code (2: scene file or options, 3: data); output already written stays valid.
@@ -27,6 +27,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default: device of the scene file)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoint in the output folder (written every output.layer_every frames)")
     return p
 
 
@@ -70,12 +72,12 @@ def main(argv: list[str] | None = None) -> int:
         cfg = _load(args)
         from .pipeline import run_scene
 
-        summary = run_scene(cfg)
+        summary = run_scene(cfg, resume=args.resume)
     except WarpgsError as err:
         print(f"warpgs: error: {err}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
-        print("warpgs: interrupted; output written so far is kept", file=sys.stderr)
+        print("warpgs: interrupted; output written so far is kept (continue with --resume)", file=sys.stderr)
         return 130
     from .pipeline import format_summary
 
