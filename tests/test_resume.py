@@ -1,0 +1,171 @@
+"""Checkpoints and resuming: a reconstruction saved and loaded continues as if never stopped, and a run killed
+with SIGKILL at random moments leaves a stage that opens and a checkpoint that `--resume` finishes from."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from warpgs.api import Reconstructor
+from warpgs.checkpoint import CHECKPOINT_NAME, read_checkpoint, write_checkpoint
+from warpgs.config import config_from_dict
+from warpgs.errors import ConfigError, DataError
+from warpgs.export import read_surfels_ply
+from warpgs.sources import open_source
+
+# A tiny scene (CPU CI): 48x36 pixels, 5 iterations, edges up to 20 cm so even 12 frames give ~1000 triangles.
+TINY = {"source": {"type": "synthetic", "scene": "room", "max_frames": 12,
+                   "intrinsics": {"width": 48, "height": 36, "fx": 40, "fy": 40, "cx": 23.5, "cy": 17.5}},
+        "mapping": {"iterations": 5}, "meshing": {"max_edge": 0.2}, "output": {"layer_every": 2, "progress": False}}
+
+# Tolerances of a resumed run against an uninterrupted one. On the CPU a resumed run is bit-identical; on a
+# GPU the order of atomic additions in the backward pass varies, so only these bounds hold.
+TRIANGLE_COUNT_TOLERANCE = 0.05
+MEAN_DISTANCE_TOLERANCE = 0.001  # metres
+
+
+def _config(**output):
+    data = {**TINY, "output": {**TINY["output"], **output}}
+    return config_from_dict(data)
+
+
+def _mean_vertex_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric mean nearest-vertex distance between two vertex sets (metres), brute force (they are small)."""
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return 0.5 * (d.min(1).mean() + d.min(0).mean())
+
+
+def _assert_meshes_match(vertices_a, faces_a, vertices_b, faces_b):
+    assert len(faces_a) > 100
+    assert abs(len(faces_a) - len(faces_b)) <= TRIANGLE_COUNT_TOLERANCE * len(faces_a)
+    assert _mean_vertex_distance(vertices_a, vertices_b) < MEAN_DISTANCE_TOLERANCE
+
+
+def test_saved_and_loaded_reconstructor_continues_like_an_uninterrupted_one(tmp_path, device):
+    cfg = _config()
+    frames = list(open_source(cfg.source, device=device))
+    whole = Reconstructor(cfg, device=device)
+    for f in frames:
+        whole.step(f)
+    first = Reconstructor(cfg, device=device)
+    for f in frames[:5]:
+        first.step(f)
+    path = first.save(tmp_path / "rec.npz")
+    resumed = Reconstructor.load(path, cfg, device=device)
+    assert resumed.counts() == first.counts()
+    for f in frames[5:]:
+        resumed.step(f)
+    va, fa, _, _ = whole.store.mesh()
+    vb, fb, _, _ = resumed.store.mesh()
+    _assert_meshes_match(va, fa, vb, fb)
+    if device == "cpu":  # serial kernels: nothing differs at all
+        assert np.array_equal(fa, fb) and np.array_equal(va, vb)
+        assert np.array_equal(whole.surfels().positions, resumed.surfels().positions)
+        assert whole.quality() == resumed.quality()
+
+
+def test_load_refuses_a_config_that_maps_differently(tmp_path):
+    cfg = _config()
+    rec = Reconstructor(cfg, device="cpu")
+    rec.step(next(iter(open_source(cfg.source, device="cpu"))))
+    path = rec.save(tmp_path / "rec.npz")
+    other = config_from_dict({**TINY, "mapping": {"iterations": 7}})
+    with pytest.raises(ConfigError, match="mapping.iterations"):
+        Reconstructor.load(path, other, device="cpu")
+    longer = config_from_dict({**TINY, "source": {**TINY["source"], "max_frames": 40}})
+    assert Reconstructor.load(path, longer, device="cpu").frames == 1  # a longer scan may continue
+
+
+def test_checkpoint_of_another_version_or_garbage_is_a_data_error(tmp_path):
+    path = write_checkpoint(tmp_path / "c.npz", {"x": np.arange(3)})
+    assert read_checkpoint(path)["x"].tolist() == [0, 1, 2]
+    with np.load(path) as data:
+        entries = dict(data)
+    entries["version"] = np.array(99)
+    np.savez(tmp_path / "v.npz", **entries)
+    with pytest.raises(DataError, match="version 99"):
+        read_checkpoint(tmp_path / "v.npz")
+    (tmp_path / "g.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(DataError, match="not a readable checkpoint"):
+        read_checkpoint(tmp_path / "g.npz")
+    with pytest.raises(DataError, match="does not exist"):
+        read_checkpoint(tmp_path / "none.npz")
+
+
+# ---- the command line, killed and resumed ----------------------------------------------------------------------
+
+def _scene_file(tmp_path: Path) -> Path:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(TINY))
+    return path
+
+
+def _command(scene: Path, out: Path, device: str, *extra) -> list[str]:
+    return [sys.executable, "-m", "warpgs.run", str(scene), "--out", str(out), "--device", device, *extra]
+
+
+def _stage_layers(root: Path) -> list[str]:
+    """Open the stage as a viewer would; every sublayer it lists must open too. Returns the layer paths."""
+    from pxr import Sdf, Usd
+
+    stage = Usd.Stage.Open(str(root))
+    assert stage is not None and stage.GetPrimAtPath("/World")
+    layers = list(Sdf.Layer.FindOrOpen(str(root)).subLayerPaths)
+    for rel in layers:
+        assert Sdf.Layer.FindOrOpen(str(root.parent / rel)) is not None, rel
+    return layers
+
+
+def _run_and_kill(command, out: Path, delay: float) -> bool:
+    """Start a run, wait until it has written its first layer, wait `delay` s more and SIGKILL it.
+    Returns whether the kill came before the run ended by itself."""
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    first_layer = out / "layers" / "update_0000.usdc"
+    while proc.poll() is None and not first_layer.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(delay)
+    killed = proc.poll() is None
+    if killed:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc.stderr.close()
+    return killed
+
+
+def test_run_killed_at_random_moments_keeps_a_valid_stage_and_resumes_to_the_same_mesh(tmp_path, device):
+    scene = _scene_file(tmp_path)
+    reference = tmp_path / "reference"
+    done = subprocess.run(_command(scene, reference, device), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    out = tmp_path / "killed"
+    rng = np.random.default_rng(3)
+    kills = 0
+    for attempt in range(3):
+        extra = ("--resume",) if attempt else ()
+        kills += _run_and_kill(_command(scene, out, device, *extra), out, float(rng.uniform(0.0, 1.0)))
+        layers_on_stage = _stage_layers(out / "scene.usda")
+        if (out / CHECKPOINT_NAME).exists():
+            saved = read_checkpoint(out / CHECKPOINT_NAME)
+            # every layer the checkpoint counts was on the stage before the checkpoint was written
+            assert len([p for p in layers_on_stage if "update_" in p]) >= int(saved["outputs/updates"])
+    assert kills >= 1
+    done = subprocess.run(_command(scene, out, device, "--resume"), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == TINY["source"]["max_frames"] and summary["resumed_at_frame"] > 0
+    import trimesh
+
+    a = trimesh.load(reference / "mesh.ply", process=False)
+    b = trimesh.load(out / "mesh.ply", process=False)
+    _assert_meshes_match(np.asarray(a.vertices), np.asarray(a.faces), np.asarray(b.vertices), np.asarray(b.faces))
+    assert len(_stage_layers(out / "scene.usda")) == len(_stage_layers(reference / "scene.usda"))
+    assert len(read_surfels_ply(out / "surfels.ply")) == len(read_surfels_ply(reference / "surfels.ply"))
