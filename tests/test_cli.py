@@ -1,0 +1,143 @@
+"""The command line on bad input: one clear line on stderr, the documented exit code, never a traceback, and the
+output written before a failure stays readable."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from fixtures import intrinsics_config, write_replica
+from warpgs.run import main
+
+ROOM = {"source": {"type": "synthetic", "scene": "room", "max_frames": 2,
+                   "intrinsics": {"width": 32, "height": 24, "fx": 28, "fy": 28, "cx": 15.5, "cy": 11.5}},
+        "mapping": {"iterations": 2}, "meshing": {"max_edge": 0.2}, "output": {"progress": False}, "device": "cpu"}
+
+
+def _write(tmp_path, data, name="scene.yaml"):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _cli(*args, timeout=120):
+    """Run `python -m warpgs.run` in a fresh process: (exit code, stderr)."""
+    done = subprocess.run([sys.executable, "-m", "warpgs.run", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+    assert "Traceback" not in done.stderr, done.stderr
+    return done.returncode, done.stderr
+
+
+def _main(capsys, *args):
+    """Run `warpgs.run.main` in this process: (exit code, stderr)."""
+    code = main([str(a) for a in args])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+def _replica(tmp_path, n=4, **source):
+    """A tiny Replica-format dataset and a scene file reading it (CPU, 2 iterations, a layer per frame). Depth is
+    a wall 1.5 m in front of every camera, so the run has a mesh to write."""
+    frames = write_replica(tmp_path / "data", n=n)
+    for f in frames:
+        cv2.imwrite(f.files[1], np.full(f.depth.shape, round(1.5 * 6553.5), np.uint16))
+    intr = {k: (int(v) if k in ("width", "height") else float(v))
+            for k, v in dataclasses.asdict(intrinsics_config(frames[0])).items()}
+    scene = _write(tmp_path, {"source": {"type": "replica", "path": "data", "intrinsics": intr, **source},
+                              "mapping": {"iterations": 2}, "meshing": {"max_edge": 0.2},
+                              "output": {"progress": False, "layer_every": 1},
+                              "device": "cpu"})
+    return scene, frames
+
+
+def test_misspelt_key_exits_2_and_names_the_key(tmp_path, capsys):
+    scene = _write(tmp_path, {**ROOM, "maping": {"iterations": 2}})
+    for code, err in (_cli(scene), _main(capsys, scene)):
+        assert code == 2
+        assert "maping" in err and "did you mean 'mapping'" in err and str(scene) in err
+
+
+def test_missing_data_folder_names_the_path(tmp_path, capsys):
+    scene = _write(tmp_path, {"source": {"type": "tum", "path": "no/such/folder"}})
+    for code, err in (_cli(scene), _main(capsys, scene)):
+        assert code == 2
+        assert str(tmp_path / "no" / "such" / "folder") in err
+
+
+def test_missing_scene_file_exits_2(tmp_path, capsys):
+    code, err = _main(capsys, tmp_path / "nothing.yaml")
+    assert code == 2 and "does not exist" in err
+
+
+@pytest.mark.parametrize("device", ["cuda:7", "tpu"])
+def test_unknown_device_exits_2_with_a_message(tmp_path, capsys, device):
+    # cuda:7 exists on no machine this runs on; tpu is not a device name at all
+    scene = _write(tmp_path, ROOM)
+    for code, err in (_cli(scene, "--device", device, "--out", tmp_path / "o"),
+                      _main(capsys, scene, "--device", device, "--out", tmp_path / "o")):
+        assert code == 2
+        assert device in err and "device" in err
+
+
+@pytest.mark.parametrize("value, expected", [("abc", "invalid int value"), ("0", "max_frames"),
+                                             ("-3", "max_frames"), ("1.5", "invalid int value")])
+def test_bad_max_frames_exits_2(tmp_path, capsys, value, expected):
+    scene = _write(tmp_path, ROOM)
+    code, err = _main(capsys, scene, "--max-frames", value, "--out", tmp_path / "o")
+    assert code == 2 and expected in err
+
+
+def test_bad_max_frames_from_a_subprocess(tmp_path):
+    code, err = _cli(_write(tmp_path, ROOM), "--max-frames", "zero")
+    assert code == 2 and "--max-frames" in err
+
+
+def test_corrupt_frame_stops_with_the_file_named_and_keeps_valid_outputs(tmp_path):
+    from pxr import Usd
+
+    scene, frames = _replica(tmp_path)
+    bad = tmp_path / "data" / "results" / "frame000002.jpg"
+    bad.write_bytes(b"\xff\xd8\xff\xe0 this is not the rest of a JPEG")
+    out = tmp_path / "out"
+    code, err = _cli(scene, "--out", out)
+    assert code == 3
+    assert str(bad) in err and "frame 2" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 2 and str(bad) in summary["error"]
+    stage = Usd.Stage.Open(str(out / "scene.usda"))
+    assert stage.GetPrimAtPath("/World/Surfels")
+    assert len([p for p in stage.GetRootLayer().subLayerPaths if "update_" in p]) >= 2
+
+
+def test_on_bad_frame_skip_continues_past_a_corrupt_frame(tmp_path, capsys):
+    scene, frames = _replica(tmp_path, on_bad_frame="skip")
+    bad = tmp_path / "data" / "results" / "depth000001.png"
+    bad.write_bytes(bad.read_bytes()[:40])  # truncated
+    out = tmp_path / "out"
+    code, err = _main(capsys, scene, "--out", out)
+    assert code == 0
+    assert "skipping" in err and str(bad) in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == len(frames) - 1 and summary["frames_skipped"] == 1
+
+
+def test_resume_without_a_checkpoint_starts_from_the_first_frame(tmp_path, capsys):
+    scene = _write(tmp_path, ROOM)
+    code, err = _main(capsys, scene, "--resume", "--out", tmp_path / "o")
+    assert code == 0 and "no checkpoint" in err
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["frames"] == 2
+
+
+def test_resume_with_other_settings_exits_2_naming_the_setting(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert _main(capsys, _write(tmp_path, {**ROOM, "output": {"progress": False, "layer_every": 1}}),
+                 "--out", out)[0] == 0
+    changed = _write(tmp_path, {**ROOM, "mapping": {"iterations": 3}}, "changed.yaml")
+    code, err = _main(capsys, changed, "--resume", "--out", out)
+    assert code == 2 and "mapping.iterations" in err and "checkpoint" in err
