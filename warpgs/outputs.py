@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,8 @@ from .mesh_store import MeshDelta
 __all__ = ["RunOutputs"]
 
 GT_SAMPLES = 200_000
+SUMMARY_PNG = "summary.png"
+SUMMARY_PANEL_SIZE = (480, 360)  # pixels (width, height) of each mesh picture in summary.png
 
 
 class RunOutputs:
@@ -22,8 +25,9 @@ class RunOutputs:
 
     Every `layer_every` frames the mesh chunks that changed since the last layer and the surfels of the
     regions still being optimised (plus those that froze since) go into a new USD sublayer; frozen regions
-    are never written again. `finish` writes the last layer, mesh.ply and surfels.ply, and scores the mesh
-    against the ground truth when the source has one (ground truth no frame saw is culled).
+    are never written again. `finish` writes the last layer, mesh.ply and surfels.ply, scores the mesh
+    against the ground truth when the source has one (ground truth no frame saw is culled) and draws
+    summary.png (the mesh, its error, the last input frame beside the surfel render of its pose).
     """
 
     def __init__(self, cfg: Config, folder: Path, reconstructor, ground_truth=None):
@@ -41,12 +45,14 @@ class RunOutputs:
         self.written_frozen: set[int] = set()
         self.ground_truth = ground_truth
         self.visibility = None
+        self.last_frame: Frame | None = None  # for the picture of the surfel render beside its input
         if ground_truth is not None:
             gt_points = sample_surface(*ground_truth, GT_SAMPLES, seed=0)
             self.visibility = VisibilityTracker(gt_points, device=reconstructor.device)
 
     def after_frame(self, frame: Frame, delta: MeshDelta):
         self.frames += 1
+        self.last_frame = frame
         for cid in (*delta.added, *delta.changed):
             self.changed.add(cid)
             self.removed.discard(cid)
@@ -101,4 +107,26 @@ class RunOutputs:
             summary.update(mesh_metrics(vertices, faces, *self.ground_truth, gt_points=seen,
                                         device=self.rec.device))
             summary["ground_truth_seen_fraction"] = len(seen) / GT_SAMPLES
+        picture = self._write_summary_png(vertices, faces)
+        if picture is not None:
+            written.append(str(picture))
         return summary
+
+    def _write_summary_png(self, vertices, faces) -> Path | None:
+        """summary.png, or None with a warning on stderr where it cannot be drawn (no working VTK/OpenGL):
+        a picture is never worth losing the run's other outputs."""
+        try:
+            from .pictures import write_summary_png
+
+            views = []
+            frame = self.last_frame
+            if frame is not None:
+                rgb, _ = self.rec.render(frame.T_wc, frame.K, frame.width, frame.height)
+                views = [(f"input frame {frame.index}", frame.rgb), ("surfel render of its pose", rgb)]
+            up = self.writer.up_axis if self.writer is not None else "Z"
+            return write_summary_png(self.folder / SUMMARY_PNG, vertices, faces, ground_truth=self.ground_truth,
+                                     views=views, size=SUMMARY_PANEL_SIZE, up=(0, 0, 1) if up == "Z" else (0, 1, 0),
+                                     device=self.rec.device, title=f"{self.cfg.name}: {self.frames} frames")
+        except Exception as err:  # noqa: BLE001 - any rendering failure (VTK, OpenGL, fonts) only costs the picture
+            print(f"warpgs: warning: could not draw {SUMMARY_PNG}: {type(err).__name__}: {err}", file=sys.stderr)
+            return None
