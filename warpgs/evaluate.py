@@ -1,11 +1,18 @@
-"""Mesh accuracy and completion as the RGB-D reconstruction literature computes them.
+"""Mesh accuracy and completion as the RGB-D reconstruction literature computes them (NICE-SLAM, RTG-SLAM).
 
-Both meshes are sampled uniformly by area. Accuracy: distance from reconstructed samples to the
-ground-truth mesh; completion: distance from ground-truth samples to the reconstruction. Ratios are the
-fractions below a threshold (1, 3, 5 cm); F-score is their harmonic mean. Ground truth that no camera saw
-is culled first: a ground-truth sample counts only if at least one frame saw it (inside the frustum, not
-occluded: its depth agrees with the frame's depth at its pixel), see `VisibilityTracker`.
-Distances are exact point-to-triangle distances (wp.Mesh queries), not sample-to-sample.
+Both meshes are sampled uniformly by area (200,000 points each by default). Accuracy: mean distance from
+the reconstruction's samples to the ground-truth mesh; completion: mean distance from the ground-truth
+samples to the reconstruction; both in cm. Ratios are the fractions of those distances below 1, 3 and 5 cm;
+the F-score at a threshold is the harmonic mean of the two ratios there. Distances are exact
+point-to-triangle distances (wp.Mesh closest-point queries), not sample-to-sample nearest neighbours, so a
+mesh scored against itself gives exactly zero.
+
+Ground truth that no camera saw would count as incomplete for every method; it is culled first. A
+ground-truth sample is kept when at least one frame saw it: it lies in front of that camera, projects inside
+its image (frustum test), and its depth along the optical axis agrees with the frame's depth at its pixel
+to within `tolerance` (5 cm; occlusion test: a point behind the visible surface, or where the sensor gave
+no depth, is not seen). See `VisibilityTracker` and `seen_ground_truth`. The reconstruction is not
+culled: surface it adds where the ground truth has none lowers its accuracy.
 """
 
 from __future__ import annotations
@@ -15,9 +22,11 @@ import warp as wp
 
 from .kernels import evaluate as kernels
 
-__all__ = ["sample_surface", "distance_to_mesh", "VisibilityTracker", "mesh_metrics", "THRESHOLDS_CM"]
+__all__ = ["sample_surface", "distance_to_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
+           "THRESHOLDS_CM", "GT_SAMPLES"]
 
 THRESHOLDS_CM = (1.0, 3.0, 5.0)
+GT_SAMPLES = 200_000
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
@@ -78,6 +87,19 @@ class VisibilityTracker:
         return self.points.numpy()[self.seen.numpy().astype(bool)]
 
 
+def seen_ground_truth(gt_vertices: np.ndarray, gt_faces: np.ndarray, frames, *, samples: int = GT_SAMPLES,
+                      seed: int = 0, device=None, tolerance: float = 0.05) -> tuple[np.ndarray, int]:
+    """The ground-truth samples some frame saw, and how many were drawn.
+
+    frames: an iterable of objects with `depth` (HxW metres, 0 = none), `K` (3x3) and `T_wc` (4x4
+    camera-to-world), e.g. warpgs Frames: the frames the method mapped."""
+    tracker = VisibilityTracker(sample_surface(gt_vertices, gt_faces, samples, seed), device=device,
+                                tolerance=tolerance)
+    for frame in frames:
+        tracker.observe(frame.depth, frame.K, frame.T_wc)
+    return tracker.visible_points(), samples
+
+
 def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray, *,
                  gt_points: np.ndarray | None = None, samples: int = 200_000, seed: int = 0,
                  device=None) -> dict[str, float]:
@@ -90,8 +112,11 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarra
         gt_points = sample_surface(gt_vertices, gt_faces, samples, seed)
     rec_points = sample_surface(vertices, faces, samples, seed + 1)
     if len(rec_points) == 0 or len(gt_points) == 0:
-        return {"accuracy_cm": float("nan"), "completion_cm": float("nan"), "accuracy_ratio": 0.0,
-                "completion_ratio": 0.0}
+        out = {"accuracy_cm": float("nan"), "completion_cm": float("nan")}
+        for t in THRESHOLDS_CM:
+            suffix = "" if t == 5.0 else f"_{t:g}cm"
+            out.update({f"accuracy_ratio{suffix}": 0.0, f"completion_ratio{suffix}": 0.0, f"fscore{suffix}": 0.0})
+        return out
     acc = distance_to_mesh(rec_points, gt_vertices, gt_faces, device=device) * 100.0
     comp = distance_to_mesh(gt_points, vertices, faces, device=device) * 100.0
     out = {"accuracy_cm": float(acc.mean()), "completion_cm": float(comp.mean())}

@@ -1,0 +1,204 @@
+"""End-to-end benchmark of one scene: speed, memory, output size and quality, as one JSON record.
+
+    python tools/bench.py --scene room --device cuda:0 --holdout 8 --out out/bench/room
+    python tools/bench.py --scene room --device cpu --frames 5 --width 64 --iterations 5   # quick check
+
+Frames stream through a Reconstructor exactly as `python -m warpgs.run` does. Each stage of
+Reconstructor.step is timed with the device synchronised before and after it (so stages do not hide
+asynchronous work of the one before); per-frame figures are medians over the frames after `--warmup`
+(the first frames compile kernels). Stages, milliseconds per frame:
+  points       oriented point cloud of the frame (PointCloudBuilder.build)
+  map_render   the map rendered from the new pose (the rest of Mapper.step besides the stages below)
+  observe      observation counts; add: new surfels (with their knn scales); optimise: the iterations over
+               the keyframe window; prune; residuals (eq. 8); freeze (converged regions)
+  quality      the training-view render behind the run's PSNR figure
+  mesh         the geometric set handed to the mesh store (includes store_update)
+  store_update MeshStore.update: local re-triangulation and remeshing
+FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
+Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RSS. Afterwards mesh.ply and
+surfels.ply are written (their sizes reported), the mesh is scored against the ground truth where the source
+has one (warpgs.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
+the final map and scored with PSNR / SSIM / LPIPS (warpgs.image_metrics) over the pixels with sensor depth;
+the renders are kept in heldout.npz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
+                        scene_frames, write_result)
+
+# Mapper methods timed inside Mapper.step, and their stage names
+MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
+                 "_update_residuals": "residuals", "_freeze": "freeze"}
+
+
+class StageTimer:
+    """Milliseconds per named stage of the current frame; wraps bound methods of live objects."""
+
+    def __init__(self, device):
+        self.device = device
+        self.frame: dict[str, float] = {}
+        self.frames: list[dict[str, float]] = []
+
+    def wrap(self, obj, attr: str, name: str):
+        inner = getattr(obj, attr)
+
+        @functools.wraps(inner)
+        def timed(*args, **kwargs):
+            wp.synchronize_device(self.device)
+            start = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                wp.synchronize_device(self.device)
+                self.frame[name] = self.frame.get(name, 0.0) + 1e3 * (time.perf_counter() - start)
+
+        setattr(obj, attr, timed)
+
+    def end_frame(self):
+        f = self.frame
+        inner = sum(f.get(name, 0.0) for name in MAPPER_STAGES.values())
+        f["map_render"] = f.pop("mapper_step", 0.0) - inner
+        self.frames.append(f)
+        self.frame = {}
+
+    def medians(self, skip: int) -> dict[str, float]:
+        frames = self.frames[skip:] or self.frames
+        keys = sorted({k for f in frames for k in f})
+        return {k: float(np.median([f.get(k, 0.0) for f in frames])) for k in keys}
+
+
+def instrument(rec, timer: StageTimer):
+    timer.wrap(rec._points, "build", "points")
+    timer.wrap(rec._mapper, "step", "mapper_step")
+    for method, name in MAPPER_STAGES.items():
+        timer.wrap(rec._mapper, method, name)
+    timer.wrap(rec._quality, "add", "quality")
+    timer.wrap(rec, "_update_mesh", "mesh")
+    timer.wrap(rec.store, "update", "store_update")
+
+
+def render_scores(rec, held_out: list, out_dir: Path) -> dict:
+    """PSNR / SSIM (/ LPIPS where its weights are installed) of the held-out views rendered from the final
+    map, over the pixels with sensor depth; means over the views. Renders go to heldout.npz."""
+    if not held_out:
+        return {}
+    renders = [rec.render(f.T_wc, f.K, f.width, f.height)[0] for f in held_out]
+    targets = [f.rgb for f in held_out]
+    valid = [f.depth > 0 for f in held_out]
+    np.savez_compressed(out_dir / "heldout.npz", render=np.stack(renders), target=np.stack(targets),
+                        valid=np.stack(valid), index=np.array([f.index for f in held_out]))
+    return score_renders(renders, targets, valid)
+
+
+def score_renders(renders, targets, valid) -> dict:
+    from warpgs.image_metrics import Lpips, lpips_available, psnr, ssim
+
+    out = {"heldout_views": len(renders),
+           "heldout_psnr": float(np.mean([psnr(r, t, v) for r, t, v in zip(renders, targets, valid)])),
+           "heldout_ssim": float(np.mean([ssim(r, t, v) for r, t, v in zip(renders, targets, valid)]))}
+    if lpips_available():
+        metric = Lpips()
+        out["heldout_lpips"] = float(np.mean([metric(r, t) for r, t in zip(renders, targets)]))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_scene_arguments(p)
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--iterations", type=int, help="mapping iterations per frame (default: the scene's)")
+    p.add_argument("--warmup", type=int, default=3, help="frames left out of the per-frame medians")
+    p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, surfels.ply, heldout.npz)")
+    args = p.parse_args(argv)
+
+    from warpgs.api import Reconstructor
+    from warpgs.device import peak_memory_mb, resolve_device
+    from warpgs.evaluate import mesh_metrics, seen_ground_truth
+    from warpgs.export import write_mesh, write_surfels_ply
+    from warpgs.sources import open_source
+
+    cfg = load_scene(args)
+    if args.iterations is not None:
+        cfg.mapping.iterations = args.iterations
+    device = resolve_device(args.device)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    source = open_source(cfg.source, device=device)
+    rec = Reconstructor(cfg, device=device)
+    timer = StageTimer(device)
+    mapped, held_out, step_seconds = [], [], []
+    for frame, hold in scene_frames(cfg, args, source):
+        if hold:
+            held_out.append(frame)
+            continue
+        if rec.frames == 0:
+            rec._ensure_size(frame)
+            instrument(rec, timer)
+        wp.synchronize_device(device)
+        start = time.perf_counter()
+        rec.step(frame)
+        wp.synchronize_device(device)
+        step_seconds.append(time.perf_counter() - start)
+        timer.end_frame()
+        # what culling needs of a mapped frame; colour is not kept
+        mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
+        print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
+
+    warm = step_seconds[args.warmup:] or step_seconds
+    result = {
+        "method": "warpgs",
+        "scene": cfg.name,
+        "device": f"{device} ({_device_name(device)})",
+        "commit": git_commit(),
+        "command": command_line(),
+        "settings": {"frames": len(mapped), "held_out": len(held_out), "stride": cfg.source.stride,
+                     "width": mapped[0].depth.shape[1] if mapped else None,
+                     "height": mapped[0].depth.shape[0] if mapped else None,
+                     "iterations": cfg.resolved_iterations(), "window": cfg.resolved_window(),
+                     "depth_noise": cfg.source.depth_noise, "warmup": args.warmup},
+        "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
+        "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
+        "stage_ms_median": timer.medians(args.warmup),
+        **peak_memory_mb(device),
+        **rec.counts(),
+        **{f"train_{k}": v for k, v in rec.quality().items()},
+    }
+    vertices, faces, normals, colors = rec.store.mesh()
+    mesh_path = write_mesh(out_dir / "mesh.ply", vertices, faces, normals, colors)
+    surfel_path = write_surfels_ply(out_dir / "surfels.ply", rec.surfels())
+    result["mesh_mb"] = mesh_path.stat().st_size / 2**20
+    result["surfels_mb"] = surfel_path.stat().st_size / 2**20
+    gt = source.ground_truth_mesh()
+    if gt is not None:
+        seen, drawn = seen_ground_truth(*gt, mapped, device=device)
+        result.update(mesh_metrics(vertices, faces, *gt, gt_points=seen, device=device))
+        result["ground_truth_seen_fraction"] = len(seen) / drawn
+    result.update(render_scores(rec, held_out, out_dir))
+    print(write_result(out_dir / "bench.json", result))
+    return 0
+
+
+class _DepthView:
+    def __init__(self, depth, K, T_wc):
+        self.depth, self.K, self.T_wc = depth, K, T_wc
+
+
+def _device_name(device) -> str:
+    return device.name if device.is_cuda else (platform.processor() or platform.machine())
+
+
+if __name__ == "__main__":
+    run_tool(main)

@@ -1,0 +1,142 @@
+"""The scene options shared by the evaluation tools (bench.py, baseline_tsdf.py, evaluate.py).
+
+A scene is a scene file, a built-in scene name, or a Redwood / ICL-NUIM folder (one holding trajectory.log).
+Options narrow it the same way in every tool, so a method and its baseline see the same frames and poses:
+--frames (after --stride), --noise (synthetic depth noise), --width (smaller images: synthetic scenes render
+at that size, real frames are resized with the intrinsics scaled), --holdout N (every N-th frame, positions
+N-1, 2N-1, ..., is held back from mapping and only used to score renderings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+from warpgs.config import Config, builtin_scene_path, config_from_dict
+from warpgs.errors import ConfigError, WarpgsError
+from warpgs.frame import Frame
+
+__all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "run_tool", "write_result", "git_commit",
+           "command_line"]
+
+
+def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", required=True,
+                        help="scene file (YAML), built-in scene name (room, studio) or a Redwood/ICL-NUIM folder")
+    parser.add_argument("--frames", type=int, help="use at most this many frames (after --stride)")
+    parser.add_argument("--stride", type=int, help="use every n-th frame of the sequence")
+    parser.add_argument("--noise", action="store_true", help="synthetic scenes: Kinect-like depth noise")
+    parser.add_argument("--width", type=int, help="image width in pixels (height and intrinsics scale with it)")
+    parser.add_argument("--holdout", type=int, default=0,
+                        help="hold back every N-th frame (positions N-1, 2N-1, ...) from mapping, for rendering metrics")
+
+
+def load_scene(args: argparse.Namespace) -> Config:
+    """The scene's Config with the command-line options applied (validated like a scene file)."""
+    import yaml
+
+    path = Path(args.scene)
+    if path.is_dir():
+        if not (path / "trajectory.log").is_file():
+            raise ConfigError("command line", "--scene", f"folder {str(path)!r} has no trajectory.log (Redwood layout)")
+        data, file, base, name = {"source": {"type": "redwood", "path": str(path.resolve())}}, str(path), Path.cwd(), path.name
+    else:
+        if not path.exists():
+            path = builtin_scene_path(args.scene)
+            if not path.is_file():
+                raise ConfigError("command line", "--scene", f"{args.scene!r} is no scene file, folder or built-in scene")
+        data, file, base, name = yaml.safe_load(path.read_text()) or {}, str(path), path.parent, path.stem
+    source = data.setdefault("source", {})
+    if args.frames is not None:
+        source["max_frames"] = args.frames
+    if args.stride is not None:
+        source["stride"] = args.stride
+    if args.noise:
+        source["depth_noise"] = True
+        name += "_noisy"
+    if args.width is not None and source.get("type") == "synthetic":
+        source["intrinsics"] = _scaled_synthetic_camera(source.get("scene", "room"), args.width)
+    cfg = config_from_dict(data, f"{file} (with command-line options)", base, name=name)
+    if args.holdout == 1 or args.holdout < 0:
+        raise ConfigError("command line", "--holdout", f"got {args.holdout}, expected 0 (none) or at least 2")
+    return cfg
+
+
+def _scaled_synthetic_camera(scene: str, width: int) -> dict:
+    from warpgs.scenes import get_scene
+
+    cam = get_scene(scene).camera
+    s = width / cam.width
+    return {"width": width, "height": max(1, round(cam.height * s)), "fx": cam.fx * s, "fy": cam.fy * s,
+            "cx": (cam.cx + 0.5) * s - 0.5, "cy": (cam.cy + 0.5) * s - 0.5}
+
+
+def _resized(frame: Frame, width: int) -> Frame:
+    """The frame at `width` pixels: colour area-averaged, depth nearest (no mixed depths at edges), K scaled."""
+    import cv2
+
+    s = width / frame.width
+    size = (width, max(1, round(frame.height * s)))
+    K = frame.K.copy()
+    K[0, 0] *= s
+    K[1, 1] *= s
+    K[0, 2] = (K[0, 2] + 0.5) * s - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * s - 0.5
+    rgb = cv2.resize(frame.rgb, size, interpolation=cv2.INTER_AREA)
+    depth = cv2.resize(frame.depth, size, interpolation=cv2.INTER_NEAREST)
+    return Frame(frame.index, frame.timestamp, rgb, depth, K, frame.T_wc, frame.files)
+
+
+def is_held_out(position: int, holdout: int) -> bool:
+    return holdout > 0 and position % holdout == holdout - 1
+
+
+def scene_frames(cfg: Config, args: argparse.Namespace, source) -> Iterator[tuple[Frame, bool]]:
+    """(frame, held_out) for every frame of the source, resized to --width for real data."""
+    resize = args.width is not None and cfg.source.type != "synthetic"
+    for position, frame in enumerate(source):
+        if resize and frame.width != args.width:
+            frame = _resized(frame, args.width)
+        yield frame, is_held_out(position, args.holdout)
+
+
+def run_tool(main) -> None:
+    """Run a tool's main(); input errors end in one line on stderr and the error's exit code."""
+    try:
+        sys.exit(main())
+    except WarpgsError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(err.exit_code)
+
+
+def write_result(path: Path, result: dict) -> Path:
+    from warpgs.pipeline import write_json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, result)
+    return path
+
+
+def git_commit() -> str:
+    """The repository's HEAD commit (short), with '+dirty' if tracked files differ; 'unknown' outside git."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def command_line() -> str:
+    """The command that ran, for the results table."""
+    import shlex
+
+    return "python " + " ".join(shlex.quote(a) for a in sys.argv)
+
