@@ -231,7 +231,7 @@ def test_every_surface_is_textured(name, device):
 
 def test_colour_is_albedo_times_lambert_shading(device):
     scene = get_scene("room")
-    renderer = SceneRenderer(scene, SMALL, device)
+    renderer = SceneRenderer(scene, SMALL, device, supersample=1)
     T_wc = scene.trajectory.pose(5)
     view = renderer.render(T_wc)
     hits = renderer.raycaster.cast(renderer.K, T_wc)
@@ -241,3 +241,18 @@ def test_colour_is_albedo_times_lambert_shading(device):
     shade = (synthetic.AMBIENT + synthetic.KEY * np.maximum(normals @ synthetic.KEY_LIGHT, 0)
              + synthetic.FILL * np.maximum(normals @ synthetic.FILL_LIGHT, 0))
     np.testing.assert_allclose(view.rgb[planar], np.clip(albedo * shade[:, None], 0, 1), atol=1e-5)
+
+
+def test_supersampled_colour_is_the_pixel_area_mean(device):
+    """Colour averages 3x3 rays over each pixel (a camera integrates over its pixels); depth is the centre ray's."""
+    scene = get_scene("room")
+    T_wc = scene.trajectory.pose(12)
+    view = SceneRenderer(scene, SMALL, device, supersample=3).render(T_wc)
+    fine_camera = type(SMALL)(width=3 * SMALL.width, height=3 * SMALL.height, fx=3 * SMALL.fx, fy=3 * SMALL.fy,
+                              cx=3 * (SMALL.cx + 0.5) - 0.5, cy=3 * (SMALL.cy + 0.5) - 0.5)
+    fine = SceneRenderer(scene, fine_camera, device, supersample=1).render(T_wc)
+    block_mean = fine.rgb.reshape(SMALL.height, 3, SMALL.width, 3, 3).mean(axis=(1, 3))
+    np.testing.assert_allclose(view.rgb, block_mean, atol=1e-5)
+    np.testing.assert_array_equal(view.depth, fine.depth[1::3, 1::3])
+    centre = SceneRenderer(scene, SMALL, device, supersample=1).render(T_wc)
+    np.testing.assert_allclose(view.depth, centre.depth, atol=1e-5)

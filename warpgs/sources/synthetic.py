@@ -55,15 +55,25 @@ class SceneRenderer:
 
     intrinsics: the camera (pixels); device: Warp device (default: Warp's default device);
     seed: selects the texture noise (the geometry never changes).
+    supersample: colour is the mean of supersample x supersample rays spread over each pixel, as a camera
+    integrates light over the pixel's area; without it, textures finer than a pixel alias differently in
+    every view and no map could be photo-consistent with them. Depth, normals and incidence come from the
+    ray through the pixel centre (the middle one of an odd supersample), as a depth sensor measures them.
     """
 
-    def __init__(self, scene: Scene, intrinsics: Intrinsics, device=None, seed: int = 0):
+    def __init__(self, scene: Scene, intrinsics: Intrinsics, device=None, seed: int = 0, supersample: int = 3):
+        if supersample < 1 or supersample % 2 == 0:
+            raise ValueError(f"supersample must be a positive odd number, got {supersample}")
         self.scene = scene
         self.width, self.height = intrinsics.width, intrinsics.height
         self.K = intrinsics_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+        self.supersample = s = supersample
+        # the camera of the fine grid: pixel (x, y) covers fine pixels s x .. s x + s - 1
+        self.K_fine = intrinsics_matrix(s * intrinsics.fx, s * intrinsics.fy, s * (intrinsics.cx + 0.5) - 0.5,
+                                        s * (intrinsics.cy + 0.5) - 0.5)
         self.device = wp.get_device(device)
         self.seed = _warp_seed(seed)
-        self.raycaster = MeshRaycaster((scene.vertices, scene.faces), self.width, self.height, self.device)
+        self.raycaster = MeshRaycaster((scene.vertices, scene.faces), s * self.width, s * self.height, self.device)
         tex = scene.texture_table()
         with wp.ScopedDevice(self.device):
             self.indices = self.raycaster.mesh.indices
@@ -73,7 +83,7 @@ class SceneRenderer:
             self.tex_colors = wp.array(tex["colors"], dtype=wp.mat33)
             self.tex_scale = wp.array(tex["scale"], dtype=wp.float32)
             self.tex_axis = wp.array(tex["axis"], dtype=wp.vec3)
-            self.rgb = wp.zeros((self.height, self.width), dtype=wp.vec3)
+            self.rgb = wp.zeros((s * self.height, s * self.width), dtype=wp.vec3)
         # Unit ray directions in the camera frame, for the incidence angle of the noise model.
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], -1)
@@ -83,10 +93,11 @@ class SceneRenderer:
         """Render the view of camera-to-world pose T_wc (4x4, OpenCV axes)."""
         from ..kernels.raycast import shade_hits
 
-        hits = self.raycaster.cast(self.K, T_wc)
+        s, c = self.supersample, self.supersample // 2
+        hits = self.raycaster.cast(self.K_fine, T_wc)
         wp.launch(
             shade_hits,
-            dim=(self.height, self.width),
+            dim=(s * self.height, s * self.width),
             inputs=[hits.face, hits.bary, hits.point, hits.normal, self.indices, self.vertex_normals,
                     self.face_primitive, self.tex_kind, self.tex_colors, self.tex_scale, self.tex_axis,
                     self.seed, wp.vec3(*KEY_LIGHT), wp.vec3(*FILL_LIGHT), AMBIENT, KEY, FILL],
@@ -94,13 +105,15 @@ class SceneRenderer:
             device=self.device,
         )
         # .numpy() of a CPU array is a view of the reused buffer: copy, so views outlive the next render.
-        face = hits.face.numpy().copy()
-        normal = hits.normal.numpy().copy()
+        face = hits.face.numpy()[c::s, c::s].copy()
+        normal = hits.normal.numpy()[c::s, c::s].copy()
         hit = face >= 0
         primitive = np.where(hit, self.scene.face_primitive[np.where(hit, face, 0)], -1).astype(np.int32)
         ray_world = self.rays_cam @ np.asarray(T_wc, dtype=np.float64)[:3, :3].T
         cos_incidence = np.abs(np.sum(normal * ray_world, axis=-1)).astype(np.float32)
-        return RenderedView(self.rgb.numpy().copy(), hits.depth.numpy().copy(), normal, primitive, cos_incidence)
+        rgb = self.rgb.numpy().reshape(self.height, s, self.width, s, 3).mean(axis=(1, 3), dtype=np.float64)
+        depth = hits.depth.numpy()[c::s, c::s].copy()
+        return RenderedView(rgb.astype(np.float32), depth, normal, primitive, cos_incidence)
 
     def albedo(self, points: np.ndarray, normals: np.ndarray, primitive: np.ndarray) -> np.ndarray:
         """Procedural albedo (Nx3 float32 in [0, 1]) of world points (Nx3, metres) with unit normals on
