@@ -1,0 +1,89 @@
+"""Moving frozen surfels off the device: the device map stays under its budget, nothing is lost, and a region that
+comes back is exactly what left (same parameters, state and ids, so the same rendering)."""
+
+import numpy as np
+import pytest
+
+from warpgs.config import config_from_dict
+from warpgs.mapper import Mapper
+from warpgs.offload import LOW_WATER, SurfelOffload, device_bytes_per_surfel
+from warpgs.pointcloud import PointCloudBuilder
+from warpgs.sources import open_source
+from warpgs.surfels import FROZEN
+
+# Freezes regions after one observation, so a few frames give frozen regions to move.
+SCENE = {"source": {"type": "synthetic", "scene": "room", "max_frames": 4,
+                    "intrinsics": {"width": 48, "height": 36, "fx": 40, "fy": 40, "cx": 23.5, "cy": 17.5}},
+         "mapping": {"iterations": 2, "n_obs": 1, "eps_gs": 10.0}}
+
+
+@pytest.fixture
+def mapped(device):
+    cfg = config_from_dict(SCENE)
+    frames = list(open_source(cfg.source, device=device))
+    mapper = Mapper(cfg, 48, 36, device=device)
+    points = PointCloudBuilder(48, 36, device=device)
+    for f in frames:
+        mapper.step(f, points.build(f))
+    return mapper, frames
+
+
+def _all_rows(mapper) -> dict[str, np.ndarray]:
+    """Every per-surfel array of the live surfels, sorted by stable id."""
+    from warpgs.offload import _rows
+
+    rows = _rows(mapper, np.ones(mapper.surfels.count, bool))
+    order = np.argsort(rows["state/uid"])
+    return {k: v[order] for k, v in rows.items()}
+
+
+def test_over_budget_frozen_regions_leave_the_device_and_come_back_exactly(mapped, tmp_path):
+    mapper, frames = mapped
+    n = mapper.surfels.count
+    assert ((mapper.surfels.flags.numpy()[:n] & FROZEN) != 0).sum() > n // 3
+    before = _all_rows(mapper)
+    far_away = np.eye(4)
+    far_away[:3, 3] = [100.0, 0.0, 0.0]  # every region is far from this camera
+    budget_mb = 0.8 * n * device_bytes_per_surfel(mapper) / 2**20
+    offload = SurfelOffload(device_budget_mb=budget_mb, keep_radius=1.0)
+    moved = offload.after_step(mapper, far_away)
+    assert moved > 0 and mapper.surfels.count == n - moved
+    assert mapper.surfels.count * device_bytes_per_surfel(mapper) <= LOW_WATER * budget_mb * 2**20
+    assert offload.counts() == {"host": moved, "disk": 0}
+    live = mapper.state.uid.numpy()[: mapper.surfels.count]
+    assert sorted(np.concatenate([live, offload.uids()]).tolist()) == sorted(before["state/uid"].tolist())
+    assert len(offload.cloud()) == moved
+    # a camera at the map comes back to every region within the keep radius: here the whole room
+    home = np.eye(4)
+    home[:3, 3] = frames[0].T_wc[:3, 3]
+    offload.keep_radius = 100.0
+    assert offload.before_step(mapper, home) == moved
+    after = _all_rows(mapper)
+    for key in before:
+        np.testing.assert_array_equal(before[key], after[key], err_msg=key)
+
+
+def test_regions_near_the_camera_stay_on_the_device(mapped):
+    mapper, frames = mapped
+    n = mapper.surfels.count
+    offload = SurfelOffload(device_budget_mb=1e-6, keep_radius=100.0)
+    assert offload.after_step(mapper, frames[-1].T_wc) == 0
+    assert mapper.surfels.count == n and offload.over_budget
+
+
+def test_past_the_host_budget_regions_go_to_disk_and_come_back(mapped, tmp_path):
+    mapper, frames = mapped
+    before = _all_rows(mapper)
+    far_away = np.eye(4)
+    far_away[:3, 3] = [100.0, 0.0, 0.0]
+    offload = SurfelOffload(device_budget_mb=1e-6, host_budget_mb=1e-6, spill_folder=tmp_path, keep_radius=1.0)
+    moved = offload.after_step(mapper, far_away)
+    assert offload.counts() == {"host": 0, "disk": moved} and offload.host_bytes() == 0
+    files = list(tmp_path.glob("region_*.npz"))
+    assert files and len(offload.cloud()) == moved
+    offload.keep_radius = 1000.0
+    offload.before_step(mapper, far_away)
+    assert not list(tmp_path.glob("region_*.npz")) and offload.counts() == {"host": 0, "disk": 0}
+    after = _all_rows(mapper)
+    for key in before:
+        np.testing.assert_array_equal(before[key], after[key], err_msg=key)
