@@ -1,6 +1,8 @@
 """What a run writes, read back with pxr, trimesh and PIL: a tiny synthetic scene through `warpgs.run.main`."""
 
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from warpgs.outputs import RunOutputs
 from warpgs.run import main
 from warpgs.usd import CAMERA_PATH, read_surfels
 
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
 FRAMES = 4
 LAYER_EVERY = 2
 SCENE = {"source": {"type": "synthetic", "scene": "room", "max_frames": FRAMES,
@@ -120,3 +123,32 @@ def test_stage_opened_between_updates_is_valid_and_complete(tmp_path, device):
         assert faces == rec.counts()["triangles"]
         assert len(read_surfels(tmp_path / "scene.usda")) == rec.counts()["surfels"]
     assert layers == FRAMES // LAYER_EVERY
+
+
+def test_pictures_tool_draws_an_output_folder(run, tmp_path):
+    out, _, _ = run
+    spec = importlib.util.spec_from_file_location("pictures_tool", TOOLS / "pictures.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    target = tmp_path / "room.png"
+    assert tool.main([str(out), "--scene", "room", "--size", "160", "120", "--out", str(target)]) == 0
+    with Image.open(target) as image:
+        assert image.format == "PNG" and image.width >= 2 * 160  # the mesh and its error side by side
+    assert tool.main([str(tmp_path / "missing"), "--out", str(target)]) == 3  # DataError: no mesh.ply
+
+
+def test_error_picture_colours_follow_the_scale():
+    """A level square seen from above: zero error draws the bottom colour of the map, the scale's top the top."""
+    import matplotlib
+
+    from warpgs.pictures import MAX_ERROR_CM, mesh_image
+
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    cmap = matplotlib.colormaps["viridis"]
+    for error, expected in ((0.0, cmap(0.0)), (MAX_ERROR_CM, cmap(1.0))):
+        image = mesh_image(vertices, faces, errors_cm=np.full(4, error), size=(160, 120)).astype(np.float64)
+        centre = image[50:70, 70:90].reshape(-1, 3).mean(axis=0) / 255.0
+        # lit from the viewer, so the colour keeps its hue but not exactly its brightness
+        direction = np.asarray(expected[:3]) / np.linalg.norm(expected[:3])
+        assert centre @ direction / np.linalg.norm(centre) > 0.98
