@@ -59,7 +59,10 @@ class Reconstructor:
                              f"scan started at {self._mapper.width}x{self._mapper.height}")
 
     def step(self, frame: Frame) -> MeshDelta:
-        """Map one frame and update the mesh where it changed."""
+        """Map one frame (warpgs.Frame: rgb, depth in metres, K in pixels, T_wc camera-to-world in OpenCV
+        axes) and update the mesh where it changed. Returns the MeshDelta of chunk ids added, changed and
+        removed by this frame (contents: `self.store.chunk(id)`). FrameError if the frame's size differs
+        from the first frame's."""
         self._ensure_size(frame)
         points = self._points.build(frame)
         self.last_stats = self._mapper.step(frame, points)
@@ -115,22 +118,29 @@ class Reconstructor:
     # ---- views ---------------------------------------------------------------------------------------------------
 
     def counts(self) -> dict[str, int]:
+        """{"surfels": live surfels in the map, "triangles": faces of the whole mesh}."""
         surfels = self._mapper.surfels.count if self._mapper else 0
         return {"surfels": surfels, "triangles": self.store.triangle_count()}
 
     def surfels(self) -> SurfelCloud:
-        """Host copy of the whole surfel map."""
+        """Host copy (SurfelCloud of NumPy arrays, world frame, metres) of the whole surfel map; a snapshot,
+        so later steps do not change it. Its length is counts()["surfels"]."""
         if self._mapper is None:
             return SurfelCloud(*(np.zeros((0, w), np.float32) for w in (3, 4, 3)), np.zeros(0, np.float32),
                                np.zeros((0, 3), np.float32))
         return self._mapper.surfels.to_cloud()
 
     def mesh(self) -> wp.Mesh:
-        """The whole mesh as a wp.Mesh on the reconstructor's device (for collision and ray queries)."""
+        """The whole mesh as a wp.Mesh on the reconstructor's device (world frame, metres), for
+        wp.mesh_query_point / wp.mesh_query_ray in user kernels (pass `mesh.id`). Built once per mesh
+        change and cached: call again after `step` for the current mesh; keep a reference while a kernel
+        uses it. `mesh.indices` holds 3 * counts()["triangles"] vertex indices."""
         return self.store.wp_mesh(self.device)
 
     def render(self, T_wc, K, width: int, height: int, background=(0.0, 0.0, 0.0)):
-        """Render the surfel map: (rgb HxWx3 float32 in [0, 1], depth HxW float32 metres, 0 where empty)."""
+        """Render the surfel map from camera-to-world pose T_wc (4x4, OpenCV axes) with pinhole K (3x3,
+        pixels) at width x height pixels over `background` (RGB in [0, 1]): returns (rgb HxWx3 float32 in
+        [0, 1], depth HxW float32 metres along the optical axis, 0 where no opaque surfel)."""
         if self._mapper is None:
             return np.zeros((height, width, 3), np.float32), np.zeros((height, width), np.float32)
         raster = self._mapper.raster
