@@ -1,0 +1,156 @@
+"""A long synthetic scan with its memory recorded per frame: does memory stay bounded as the scan goes on?
+
+    python tools/long_scan.py --frames 3000 --width 24 --height 18 --iterations 2 --device cpu --out out/long_scan
+    python tools/long_scan.py --frames 3000 --device cuda:0 --device-budget-mb 500 --out out/long_scan_gpu
+
+The built-in room's camera laps the room again and again (`source.max_frames` past one lap keeps lapping),
+so a long scan revisits the same surfaces: a map whose memory keeps growing there is not bounded.
+Per frame it records host RSS (MiB, current, from /proc), the device memory pool in use (MiB, CUDA only),
+surfels on the device and, with --device-budget-mb, surfels moved to host memory / disk by
+`warpgs.offload.SurfelOffload`, triangles and seconds per frame. It writes `memory.json` (rewritten every
+50 frames, so a long run killed midway still leaves its record) and `memory.png` (drawn with OpenCV).
+
+With a device budget the offload runs around `Reconstructor.step`; the Reconstructor does not yet keep moved
+surfels' ids in the mesh, so faces of non-frozen chunks next to moved regions may be re-triangulated without them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process in MiB (Linux /proc; peak RSS elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def device_mb(device) -> float | None:
+    import warp as wp
+
+    if device.is_cuda and wp.is_mempool_enabled(device):
+        return wp.get_mempool_used_mem_current(device) / 2**20
+    return None
+
+
+def draw_plot(records: list[dict], path: Path, width: int = 900, height: int = 420):
+    """Lines of host RSS, device pool and surfel count (each scaled to its own maximum) against frame index."""
+    import cv2
+
+    image = np.full((height, width, 3), 255, np.uint8)
+    left, right, top, bottom = 60, 20, 40, 40
+    cv2.rectangle(image, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
+    frames = np.array([r["frame"] for r in records], np.float64)
+    series = [("host RSS MiB", "host_rss_mb", (200, 60, 0)), ("device pool MiB", "device_mb", (0, 0, 200)),
+              ("surfels on device", "surfels", (0, 150, 0)), ("surfels off device", "offloaded", (150, 0, 150))]
+    legend_x = left
+    for label, key, colour in series:
+        values = np.array([r.get(key) if r.get(key) is not None else np.nan for r in records], np.float64)
+        if not np.isfinite(values).any() or np.nanmax(values) <= 0:
+            continue
+        peak = np.nanmax(values)
+        x = left + (frames - frames.min()) / max(np.ptp(frames), 1) * (width - left - right)
+        y = height - bottom - np.nan_to_num(values / peak) * (height - top - bottom)
+        pts = np.stack([x, y], 1).round().astype(np.int32)
+        cv2.polylines(image, [pts], False, colour, 1, cv2.LINE_AA)
+        text = f"{label} (max {peak:.0f})"
+        cv2.putText(image, text, (legend_x, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        legend_x += cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 15
+    cv2.putText(image, f"frame {int(frames.min())}", (left, height - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(image, f"frame {int(frames.max())}", (width - right - 90, height - 15), cv2.FONT_HERSHEY_SIMPLEX,
+                0.45, (0, 0, 0), 1)
+    cv2.imwrite(str(path), image)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--width", type=int, default=24)
+    p.add_argument("--height", type=int, default=18)
+    p.add_argument("--iterations", type=int, default=2)
+    p.add_argument("--scene", default="room")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--device-budget-mb", type=float, default=None, help="move frozen regions off the device past this")
+    p.add_argument("--host-budget-mb", type=float, default=None, help="spill moved regions to disk past this")
+    p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (the record is kept)")
+    p.add_argument("--out", default="out/long_scan")
+    args = p.parse_args(argv)
+
+    import warp as wp
+
+    wp.config.quiet = True
+    from warpgs.api import Reconstructor
+    from warpgs.config import config_from_dict
+    from warpgs.device import resolve_device
+    from warpgs.offload import SurfelOffload
+    from warpgs.sources import open_source
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    focal = 0.8 * args.width
+    cfg = config_from_dict({"source": {"type": "synthetic", "scene": args.scene, "max_frames": args.frames,
+                                       "intrinsics": {"width": args.width, "height": args.height, "fx": focal,
+                                                      "fy": focal, "cx": (args.width - 1) / 2,
+                                                      "cy": (args.height - 1) / 2}},
+                            "mapping": {"iterations": args.iterations}, "meshing": {"max_edge": 0.2}})
+    device = resolve_device(args.device)
+    rec = Reconstructor(cfg, device=device)
+    offload = None
+    if args.device_budget_mb is not None:
+        offload = SurfelOffload(device_budget_mb=args.device_budget_mb, host_budget_mb=args.host_budget_mb,
+                                spill_folder=out / "spill", region_size=cfg.meshing.chunk_size)
+    records: list[dict] = []
+    start = time.perf_counter()
+
+    def save():
+        summary = {"frames": len(records), "device": str(device), "width": args.width, "height": args.height,
+                   "iterations": args.iterations, "device_budget_mb": args.device_budget_mb,
+                   "seconds": time.perf_counter() - start,
+                   "peak_host_rss_mb": max(r["host_rss_mb"] for r in records),
+                   "final_host_rss_mb": records[-1]["host_rss_mb"], "final_surfels": records[-1]["surfels"],
+                   "final_triangles": records[-1]["triangles"]}
+        if records[-1]["device_mb"] is not None:
+            summary["peak_device_mb"] = max(r["device_mb"] for r in records)
+            summary["final_device_mb"] = records[-1]["device_mb"]
+        tmp = out / ".memory.json.tmp"
+        tmp.write_text(json.dumps({"summary": summary, "per_frame": records}, indent=1))
+        os.replace(tmp, out / "memory.json")
+        return summary
+
+    for frame in open_source(cfg.source, device=device):
+        t = time.perf_counter()
+        if offload is not None and rec._mapper is not None:
+            offload.before_step(rec._mapper, frame.T_wc)
+        rec.step(frame)
+        if offload is not None:
+            offload.after_step(rec._mapper, frame.T_wc)
+        counts = rec.counts()
+        off = offload.counts() if offload is not None else {"host": 0, "disk": 0}
+        records.append({"frame": frame.index, "seconds": time.perf_counter() - t, "host_rss_mb": rss_mb(),
+                        "device_mb": device_mb(device), "surfels": counts["surfels"], "triangles": counts["triangles"],
+                        "offloaded": off["host"] + off["disk"], "on_disk": off["disk"]})
+        if len(records) % 50 == 0:
+            save()
+            print(f"frame {frame.index}: {records[-1]}", file=sys.stderr, flush=True)
+        if args.max_seconds is not None and time.perf_counter() - start > args.max_seconds:
+            break
+    summary = save()
+    draw_plot(records, out / "memory.png")
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
