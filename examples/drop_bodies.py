@@ -101,7 +101,6 @@ def reconstruct(args) -> warpgs.Reconstructor:
                    "intrinsics": {"width": width, "height": height, "fx": focal, "fy": focal,
                                   "cx": (width - 1) / 2, "cy": (height - 1) / 2}},
         "mapping": {"iterations": args.iterations},
-        "device": args.device,
     }, "drop_bodies options")
     rec = warpgs.Reconstructor(cfg, device=args.device)
     # The trajectory starts looking across the room; from its 12th frame it pitches down at the floor.
@@ -186,7 +185,7 @@ def simulate_newton(mesh: wp.Mesh, start: np.ndarray, radius: float, args) -> np
 
 def write_stage(path: Path, rec: warpgs.Reconstructor, trajectory: np.ndarray, radius: float, fps: float) -> Path:
     """bodies.usda: the reconstructed mesh and the spheres' time-sampled translations (time code = frame)."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+    from pxr import Gf, Usd, UsdGeom, Vt
 
     vertices, faces, _, colors = rec.store.mesh()
     stage = Usd.Stage.CreateInMemory(path.name)
@@ -216,7 +215,6 @@ def write_stage(path: Path, rec: warpgs.Reconstructor, trajectory: np.ndarray, r
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     stage.GetRootLayer().Export(str(tmp))
     os.replace(tmp, path)
-    Sdf.Layer.FindOrOpen(str(path))  # the written file parses
     return path
 
 
