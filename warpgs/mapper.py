@@ -70,6 +70,21 @@ def _quat_from_normals(n: np.ndarray) -> np.ndarray:
     return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
 
 
+def _grouped_median(group: np.ndarray, values: np.ndarray, use: np.ndarray, groups: int) -> np.ndarray:
+    """Median of `values[use]` per group id (0 for groups with none)."""
+    g, v = group[use], values[use]
+    order = np.lexsort((v, g))
+    g, v = g[order], v[order]
+    counts = np.bincount(g, minlength=groups)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.zeros(groups)
+    has = counts > 0
+    lo = starts[has] + (counts[has] - 1) // 2
+    hi = starts[has] + counts[has] // 2
+    out[has] = 0.5 * (v[lo] + v[hi])
+    return out
+
+
 class Mapper:
     """The surfel map and everything that optimises it, for frames of one size on one device."""
 
@@ -178,6 +193,7 @@ class Mapper:
         self._sync_capacity()
         wp.copy(self.state.anchor_points, new_points, dest_offset=start, count=count)
         wp.copy(self.state.anchor_normals, self._new_normals, dest_offset=start, count=count)
+        self.state.observations[start : start + count].fill_(1)  # the frame it is made from is its first observation
         uids = np.arange(self.next_uid, self.next_uid + count, dtype=np.int32)
         wp.copy(self.state.uid, wp.array(uids, dtype=wp.int32, device=self.device), dest_offset=start, count=count)
         self.next_uid += count
@@ -255,8 +271,10 @@ class Mapper:
         return np.floor(self.surfels.means.numpy()[: self.surfels.count] / self.region_size).astype(np.int64)
 
     def _freeze(self) -> int:
-        """Freeze every region whose surfels were observed n_obs times on average and whose mean per-pixel
-        loss is below eps_gs: they leave the optimisation (their flags get FROZEN)."""
+        """Freeze every region whose opaque surfels were observed n_obs times (median) and whose mean
+        per-pixel loss is below eps_gs: its surfels (transparent ones too) leave the optimisation. Surfels
+        added later to a frozen region freeze once the region meets the test again. Returns the number of
+        regions frozen for the first time."""
         n = self.surfels.count
         if n == 0:
             return 0
@@ -264,20 +282,22 @@ class Mapper:
         keys, inverse = np.unique(cells, axis=0, return_inverse=True)
         inverse = inverse.reshape(-1)
         flags = self.surfels.flags.numpy()[:n]
+        opaque = ((flags & TRANSPARENT) == 0).astype(np.float64)
         obs = self.state.observations.numpy()[:n].astype(np.float64)
         loss_sum = self.state.loss_sum.numpy()[:n].astype(np.float64)
         loss_hits = self.state.loss_hits.numpy()[:n].astype(np.float64)
-        mean_obs = np.bincount(inverse, obs) / np.bincount(inverse)
+        # the median, not the mean: surfels just added to fill a hole must not hold a well-seen region back
+        median_obs = _grouped_median(inverse, obs, opaque > 0, len(keys))
         hits = np.bincount(inverse, loss_hits)
         mean_loss = np.bincount(inverse, loss_sum) / np.maximum(hits, 1)
-        ready = (mean_obs >= self.cfg.n_obs) & (hits > 0) & (mean_loss < self.cfg.eps_gs)
-        newly = [tuple(k) for k, r in zip(keys.tolist(), ready) if r and tuple(k) not in self.frozen_regions]
-        if not newly:
-            return 0
-        self.frozen_regions.update(newly)
+        ready = (median_obs >= self.cfg.n_obs) & (hits > 0) & (mean_loss < self.cfg.eps_gs)
         freeze = ready[inverse] & ((flags & FROZEN) == 0)
+        if not freeze.any():
+            return 0
         flags = np.where(freeze, flags | FROZEN, flags).astype(np.int32)
         wp.copy(self.surfels.flags, wp.array(flags, dtype=wp.int32, device=self.device), count=n)
+        newly = {tuple(k) for k in keys[ready].tolist()} - self.frozen_regions
+        self.frozen_regions |= newly
         return len(newly)
 
     # ---- checkpoints ------------------------------------------------------------------------------------------

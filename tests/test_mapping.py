@@ -1,0 +1,90 @@
+"""Online mapping on a built-in synthetic scene (small images): render quality on the training views,
+bounded surfel count when the camera stays, freezing of regions observed often enough."""
+
+import numpy as np
+import pytest
+
+from warpgs.config import config_from_dict
+from warpgs.frame import Frame
+from warpgs.mapper import Mapper
+from warpgs.pointcloud import PointCloudBuilder
+from warpgs.sources import open_source
+from warpgs.surfels import FROZEN
+
+W, H = 64, 48
+CAMERA = {"width": W, "height": H, "fx": 52.0, "fy": 52.0, "cx": 31.5, "cy": 23.5}
+
+
+def _config(frames, **mapping):
+    return config_from_dict({"source": {"type": "synthetic", "scene": "room", "max_frames": frames,
+                                        "intrinsics": CAMERA}, "mapping": mapping})
+
+
+def _map(cfg, frames, device):
+    points = PointCloudBuilder(W, H, device=device)
+    mapper = Mapper(cfg, W, H, device=device)
+    stats = [mapper.step(frame, points.build(frame)) for frame in frames]
+    return mapper, stats
+
+
+def _render_errors(mapper, frame):
+    out = mapper.raster.forward(mapper.surfels, frame.K, frame.T_wc, with_counts=False)
+    rgb = np.clip(out.color_image(), 0, 1)
+    psnr = 10 * np.log10(1.0 / np.mean((rgb - frame.rgb) ** 2))
+    depth = out.depth_image()
+    both = (depth > 0) & (frame.depth > 0)
+    return psnr, np.abs(depth[both] - frame.depth[both]), both.sum() / (frame.depth > 0).sum()
+
+
+def test_training_views_are_reproduced(device):
+    """Every frame, rendered right after it was mapped (paper defaults: window 6, 50 iterations)."""
+    cfg = _config(24)
+    points = PointCloudBuilder(W, H, device=device)
+    mapper = Mapper(cfg, W, H, device=device)
+    psnrs, errors, coverage = [], [], []
+    for frame in open_source(cfg.source, device=device):
+        mapper.step(frame, points.build(frame))
+        psnr, err, cov = _render_errors(mapper, frame)
+        psnrs.append(psnr)
+        errors.append(err)
+        coverage.append(cov)
+    errors = np.concatenate(errors)
+    assert np.median(errors) < 0.01  # metres
+    assert np.mean(psnrs) > 30.0
+    assert min(coverage) > 0.95  # the render has depth wherever the sensor has
+
+
+def _static_frames(count, device):
+    cfg = _config(1)
+    frame = next(iter(open_source(cfg.source, device=device)))
+    return [Frame(i, i / 30.0, frame.rgb, frame.depth, frame.K, frame.T_wc) for i in range(count)]
+
+
+def test_surfel_count_stays_bounded_when_the_camera_stays(device):
+    cfg = _config(1)
+    mapper, stats = _map(cfg, [], device)
+    points = PointCloudBuilder(W, H, device=device)
+    counts = []
+    for frame in _static_frames(8, device):
+        mapper.step(frame, points.build(frame))
+        counts.append(mapper.surfels.count)
+    assert counts[-1] <= 1.1 * counts[1]
+    assert counts[-1] <= W * H  # never more than one surfel per pixel of the one view
+
+
+def test_regions_freeze_after_enough_observations(device):
+    cfg = _config(1, iterations=20, n_obs=4)
+    mapper, stats = _map(cfg, _static_frames(7, device), device)
+    assert sum(s.frozen for s in stats) > 0 and mapper.frozen_regions
+    flags = mapper.surfels.flags.numpy()[: mapper.surfels.count]
+    frozen = (flags & FROZEN) != 0
+    assert frozen.mean() > 0.2
+    # frozen surfels are no longer optimised: another frame leaves their parameters untouched
+    n = mapper.surfels.count
+    uid = mapper.state.uid.numpy()[:n]
+    before = dict(zip(uid[frozen], mapper.surfels.means.numpy()[:n][frozen]))
+    frame = _static_frames(1, device)[0]
+    mapper.step(frame, PointCloudBuilder(W, H, device=device).build(frame))
+    n = mapper.surfels.count
+    after = dict(zip(mapper.state.uid.numpy()[:n], mapper.surfels.means.numpy()[:n]))
+    assert all(u in after and np.array_equal(after[u], m) for u, m in before.items())
