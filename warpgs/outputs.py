@@ -43,6 +43,7 @@ class RunOutputs:
         self.frames = 0
         self.updates = 0
         self.written_frozen: set[int] = set()
+        self.chunks_with_surfels: set[int] = set()  # chunks whose surfel prim the stage shows
         self.ground_truth = ground_truth
         self.visibility = None
         self.last_frame: Frame | None = None  # for the picture of the surfel render beside its input
@@ -66,18 +67,21 @@ class RunOutputs:
             self._write_layer()
 
     def _surfels_by_chunk(self) -> dict[int, SurfelCloud]:
-        """Surfels of every chunk that is not frozen, or froze since its last layer, keyed by chunk id."""
+        """Surfels of every chunk that is not frozen, or froze since its last layer, keyed by chunk id; an
+        empty cloud for a chunk whose surfels were all pruned since, so that its old prim is hidden."""
         cloud = self.rec.surfels()
         store = self.rec.store
         ids = store.chunk_ids_at(cloud.positions)
-        out = {}
-        for chunk_id in np.unique(ids):
-            frozen = int(chunk_id) in store.frozen
-            if frozen and int(chunk_id) in self.written_frozen:
+        present = {int(i) for i in np.unique(ids)}
+        out = {cid: cloud.subset(np.zeros(0, np.int64)) for cid in self.chunks_with_surfels - present}
+        for chunk_id in present:
+            frozen = chunk_id in store.frozen
+            if frozen and chunk_id in self.written_frozen:
                 continue
-            out[int(chunk_id)] = cloud.subset(ids == chunk_id)
+            out[chunk_id] = cloud.subset(ids == chunk_id)
             if frozen:
-                self.written_frozen.add(int(chunk_id))
+                self.written_frozen.add(chunk_id)
+        self.chunks_with_surfels = present
         return out
 
     def _write_layer(self):
