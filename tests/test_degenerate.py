@@ -61,7 +61,6 @@ def _zero_depth_dataset(tmp_path, on_bad_frame):
     return config_from_dict(data), frames
 
 
-@pytest.mark.xfail(strict=True, reason="export.write_mesh fails on a mesh with no vertices (trimesh vertex normals)")
 def test_depth_missing_everywhere_stops_with_a_message(tmp_path):
     cfg, frames = _zero_depth_dataset(tmp_path, "error")
     with pytest.raises(FrameError, match="depth map is empty") as err:
@@ -71,7 +70,6 @@ def test_depth_missing_everywhere_stops_with_a_message(tmp_path):
     assert summary["frames"] == 0 and "depth map is empty" in summary["error"]
 
 
-@pytest.mark.xfail(strict=True, reason="export.write_mesh fails on a mesh with no vertices (trimesh vertex normals)")
 def test_depth_missing_everywhere_with_skip_finishes_with_nothing_mapped(tmp_path):
     cfg, frames = _zero_depth_dataset(tmp_path, "skip")
     summary = run_scene(cfg)

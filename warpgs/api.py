@@ -50,7 +50,9 @@ class Reconstructor:
 
     def _ensure_size(self, frame: Frame):
         if self._mapper is None:
-            self._points = PointCloudBuilder(frame.width, frame.height, device=self.device)
+            src = self.config.source
+            self._points = PointCloudBuilder(frame.width, frame.height, device=self.device,
+                                             min_depth=src.min_depth, max_depth=src.max_depth)
             self._mapper = Mapper(self.config, frame.width, frame.height, device=self.device)
         elif (frame.width, frame.height) != (self._mapper.width, self._mapper.height):
             from .errors import FrameError
@@ -160,14 +162,10 @@ class Reconstructor:
         with the settings it depends on, so `load_state_dict` can refuse a config that would not continue it."""
         from .checkpoint import nest
 
-        q = self._quality
         out = {"frames": np.array(self.frames), "settings": np.array(_settings_json(self.config)),
                "in_store": self._in_store.copy(), "store_pos": self._store_pos.copy(),
                "frozen_regions": np.array(sorted(self._frozen_regions), np.int64).reshape(-1, 3),
-               "quality/mse": np.asarray(q.mse, np.float64),
-               "quality/depth_error_sizes": np.array([len(e) for e in q.depth_errors], np.int64),
-               "quality/depth_errors": np.concatenate(q.depth_errors) if q.depth_errors else np.zeros(0, np.float32),
-               **nest("store", self.store.state_dict())}
+               **nest("quality", self._quality.state_dict()), **nest("store", self.store.state_dict())}
         if self._mapper is not None:
             out.update(nest("mapper", self._mapper.state_dict()))
         return out
@@ -186,7 +184,9 @@ class Reconstructor:
         mapper = section(d, "mapper")
         if mapper:
             width, height = (int(v) for v in mapper["size"])
-            self._points = PointCloudBuilder(width, height, device=self.device)
+            src = self.config.source
+            self._points = PointCloudBuilder(width, height, device=self.device, min_depth=src.min_depth,
+                                             max_depth=src.max_depth)
             self._mapper = Mapper(self.config, width, height, device=self.device)
             self._mapper.load_state_dict(mapper)
         self.store.load_state_dict(section(d, "store"))
@@ -194,9 +194,7 @@ class Reconstructor:
         self._in_store = d["in_store"].astype(bool)
         self._store_pos = d["store_pos"].astype(np.float32)
         self._frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
-        self._quality.mse = [float(v) for v in d["quality/mse"]]
-        ends = np.cumsum(d["quality/depth_error_sizes"])
-        self._quality.depth_errors = np.split(d["quality/depth_errors"], ends[:-1]) if len(ends) else []
+        self._quality.load_state_dict(section(d, "quality"))
 
     def save(self, path) -> Path:
         """Write the reconstruction to `path` (a .npz checkpoint, written atomically); returns the path."""
@@ -230,30 +228,46 @@ def _settings_json(config: Config) -> str:
 
 
 class _QualityTracker:
-    """Renders each frame after it was mapped and compares it with the input: PSNR over all pixels and the
-    absolute depth error over pixels where both the sensor and the map have depth."""
+    """Renders each frame after it was mapped and compares it with the input: mean PSNR over the frames,
+    and the absolute depth error over pixels where both the sensor and the map have depth. Constant memory
+    on any scan length: running sums, and a log-spaced histogram of depth errors (1.2 % wide bins from
+    10 um to 10 m) for the median."""
+
+    EDGES = np.logspace(-5, 1, 1201)
 
     def __init__(self):
-        self.mse: list[float] = []
-        self.depth_errors: list[np.ndarray] = []
+        self.frames = 0
+        self.psnr_sum = 0.0
+        self.error_sum = 0.0
+        self.histogram = np.zeros(len(self.EDGES) + 1, np.int64)
 
     def add(self, mapper: Mapper, frame: Frame):
         out = mapper.raster.forward(mapper.surfels, frame.K, frame.T_wc, with_counts=False)
         rgb = np.clip(out.color_image(), 0.0, 1.0)
-        self.mse.append(float(np.mean((rgb - frame.rgb) ** 2)))
+        self.frames += 1
+        self.psnr_sum += 10 * np.log10(1.0 / max(float(np.mean((rgb - frame.rgb) ** 2)), 1e-12))
         depth = out.depth_image()
         both = (depth > 0) & (frame.depth > 0)
-        err = np.abs(depth[both] - frame.depth[both])
-        # keep a bounded sample per frame so long scans do not grow memory
-        self.depth_errors.append(err[:: max(1, err.size // 4096)])
+        err = np.abs(depth[both] - frame.depth[both]).astype(np.float64)
+        self.error_sum += float(err.sum())
+        self.histogram += np.bincount(np.searchsorted(self.EDGES, err), minlength=len(self.histogram))
 
     def summary(self) -> dict[str, float]:
-        if not self.mse:
+        if not self.frames:
             return {}
-        errors = np.concatenate(self.depth_errors) if self.depth_errors else np.zeros(0)
-        psnr = float(np.mean([10 * np.log10(1.0 / max(m, 1e-12)) for m in self.mse]))
-        out = {"psnr": psnr}
-        if errors.size:
-            out["depth_error_median_cm"] = float(np.median(errors) * 100)
-            out["depth_error_mean_cm"] = float(np.mean(errors) * 100)
+        out = {"psnr": self.psnr_sum / self.frames}
+        count = int(self.histogram.sum())
+        if count:
+            b = int(np.searchsorted(np.cumsum(self.histogram), (count + 1) / 2))
+            lo, hi = self.EDGES[max(b - 1, 0)], self.EDGES[min(b, len(self.EDGES) - 1)]
+            out["depth_error_median_cm"] = float(np.sqrt(lo * hi) * 100)
+            out["depth_error_mean_cm"] = self.error_sum / count * 100
         return out
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"frames": np.array(self.frames), "psnr_sum": np.array(self.psnr_sum),
+                "error_sum": np.array(self.error_sum), "histogram": self.histogram.copy()}
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        self.frames, self.psnr_sum = int(d["frames"]), float(d["psnr_sum"])
+        self.error_sum, self.histogram = float(d["error_sum"]), d["histogram"].astype(np.int64)

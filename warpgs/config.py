@@ -56,6 +56,7 @@ class SourceConfig:
     max_frames: stop after this many frames (after the stride). depth_scale: depth-image units per metre
     (the format's default when omitted). intrinsics: override the format's camera.
     on_bad_frame: error (stop with a message) or skip (warn and go on).
+    min_depth / max_depth: metres; depth outside is ignored, and a frame with none inside is a bad frame.
     depth_noise: synthetic only, add realistic sensor noise. seed: synthetic only, for noise and texture.
     """
 
@@ -67,6 +68,8 @@ class SourceConfig:
     depth_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))
     intrinsics: Intrinsics | None = None
     on_bad_frame: Literal["error", "skip"] = "error"
+    min_depth: float = field(default=0.1, metadata=_range(0))
+    max_depth: float = field(default=20.0, metadata=_range(0, lo_open=True))
     depth_noise: bool = False
     seed: int = 0
 

@@ -123,6 +123,8 @@ def write_mesh(path, vertices, faces, normals=None, colors=None) -> Path:
     if kind not in ("ply", "obj"):
         raise ConfigError(str(path), "", "mesh files must end in .ply or .obj")
     v, f, n, c = checked_mesh(vertices, faces, normals, colors, str(path))
+    if len(v) == 0:
+        n = c = None  # trimesh cannot derive per-vertex data of an empty mesh; the file is still valid
     mesh = trimesh.Trimesh(vertices=v, faces=f, vertex_normals=n,
                            vertex_colors=None if c is None else _rgba8(c), process=False)
     if kind == "ply":

@@ -45,8 +45,9 @@ class Frame:
     def describe(self) -> str:
         return ", ".join(self.files) if self.files else f"frame {self.index}"
 
-    def validate(self) -> Frame:
-        """Raise FrameError naming the frame and its files if anything in it is unusable."""
+    def validate(self, min_depth: float = 0.0, max_depth: float = float("inf")) -> Frame:
+        """Raise FrameError naming the frame and its files if anything in it is unusable, including a depth
+        map with no pixel in [min_depth, max_depth] metres."""
         where = self.describe()
 
         def fail(message: str):
@@ -67,4 +68,8 @@ class Frame:
             fail("depth map is empty (no pixel has depth > 0)")
         if not np.all(np.isfinite(self.depth)):
             fail("depth map contains NaN or inf")
+        if not np.any((self.depth >= min_depth) & (self.depth <= max_depth)):
+            fail(f"no depth within the usable range [{min_depth}, {max_depth}] m "
+                 f"(depth spans {self.depth[self.depth > 0].min():.3g} to {self.depth.max():.3g} m; "
+                 "see source.min_depth / source.max_depth and source.depth_scale)")
         return self

@@ -61,7 +61,7 @@ class FrameSource(abc.ABC):
     def __iter__(self) -> Iterator[Frame]:
         for i in self._indices():
             try:
-                yield self._override_intrinsics(self._load(i)).validate()
+                yield self._override_intrinsics(self._load(i)).validate(self.config.min_depth, self.config.max_depth)
             except FrameError as err:
                 if self.config.on_bad_frame == "error":
                     raise
