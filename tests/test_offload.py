@@ -87,3 +87,24 @@ def test_past_the_host_budget_regions_go_to_disk_and_come_back(mapped, tmp_path)
     after = _all_rows(mapper)
     for key in before:
         np.testing.assert_array_equal(before[key], after[key], err_msg=key)
+
+
+def test_a_run_with_a_tiny_device_budget_moves_frozen_regions_and_keeps_them_in_the_outputs(tmp_path):
+    """End to end: with a device budget far below the map, frozen regions leave the device, the run goes on,
+    and the summary's surfel count (device + host + disk) equals what the USD stage holds."""
+    from warpgs.run import main
+
+    scene = tmp_path / "scene.yaml"
+    scene.write_text(
+        "source: {type: synthetic, scene: room, max_frames: 6, intrinsics: {width: 32, height: 24, fx: 26, fy: 26,"
+        " cx: 15.5, cy: 11.5}}\nmapping: {iterations: 5, n_obs: 2}\noutput: {layer_every: 3}\n"
+        "memory: {device_budget_mb: 0.01, keep_radius: 0.5}\ndevice: cpu\n")
+    assert main([str(scene), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    import json
+
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["surfels_on_host"] > 0
+    assert summary["surfels"] == summary["surfels_on_device"] + summary["surfels_on_host"] + summary["surfels_on_disk"]
+    from warpgs.usd import read_surfels
+
+    assert len(read_surfels(tmp_path / "out" / "scene.usda")) == summary["surfels"]

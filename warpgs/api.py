@@ -90,6 +90,8 @@ class Reconstructor:
         member = np.where(frozen, self._in_store[uid], geo)
         alive = np.zeros(len(self._in_store), bool)
         alive[uid[member]] = True
+        if m.offload is not None:
+            alive[m.offload.uids()] = True  # moved off the device, still part of the mesh
         removed = np.flatnonzero(self._in_store & ~alive)
         moved = np.linalg.norm(cloud.positions - self._store_pos[uid], axis=1) > self.config.meshing.tau
         send = member & ~frozen & (~self._in_store[uid] | moved)
@@ -121,8 +123,15 @@ class Reconstructor:
 
     def counts(self) -> dict[str, int]:
         """{"surfels": live surfels in the map, "triangles": faces of the whole mesh}."""
-        surfels = self._mapper.surfels.count if self._mapper else 0
-        return {"surfels": surfels, "triangles": self.store.triangle_count()}
+        m = self._mapper
+        if m is None:
+            return {"surfels": 0, "triangles": self.store.triangle_count()}
+        counts = {"surfels": m.surfels.count, "triangles": self.store.triangle_count()}
+        if m.offload is not None:
+            off = m.offload.counts()
+            counts.update(surfels=m.surfels.count + off["host"] + off["disk"], surfels_on_device=m.surfels.count,
+                          surfels_on_host=off["host"], surfels_on_disk=off["disk"])
+        return counts
 
     def surfels(self) -> SurfelCloud:
         """Host copy (SurfelCloud of NumPy arrays, world frame, metres) of the whole surfel map; a snapshot,
@@ -130,7 +139,9 @@ class Reconstructor:
         if self._mapper is None:
             return SurfelCloud(*(np.zeros((0, w), np.float32) for w in (3, 4, 3)), np.zeros(0, np.float32),
                                np.zeros((0, 3), np.float32))
-        return self._mapper.surfels.to_cloud()
+        live = self._mapper.surfels.to_cloud()
+        offload = self._mapper.offload
+        return live if offload is None else SurfelCloud.concatenate([live, offload.cloud()])
 
     def mesh(self) -> wp.Mesh:
         """The whole mesh as a wp.Mesh on the reconstructor's device (world frame, metres), for

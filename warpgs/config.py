@@ -21,6 +21,7 @@ __all__ = [
     "MappingConfig",
     "MeshingConfig",
     "OutputConfig",
+    "MemoryConfig",
     "Config",
     "load_config",
     "config_from_dict",
@@ -138,6 +139,18 @@ class OutputConfig:
 
 
 @dataclass
+class MemoryConfig:
+    """Memory budgets (MiB, null for none). Past device_budget_mb, frozen regions farther than keep_radius
+    metres from the camera move to host memory; past host_budget_mb, on to disk in spill_folder (default
+    <output folder>/spill). They stay in the mesh and the exports, and come back when the camera returns."""
+
+    device_budget_mb: float | None = field(default=None, metadata=_range(0, lo_open=True))
+    host_budget_mb: float | None = field(default=None, metadata=_range(0, lo_open=True))
+    keep_radius: float = field(default=4.0, metadata=_range(0, lo_open=True))
+    spill_folder: str | None = None
+
+
+@dataclass
 class Config:
     """A whole scene file. Only `source` is required."""
 
@@ -145,6 +158,7 @@ class Config:
     mapping: MappingConfig = field(default_factory=MappingConfig)
     meshing: MeshingConfig = field(default_factory=MeshingConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
     device: str = "auto"
     name: str = "scene"
     file: str = field(default="<dict>", metadata={"internal": True})

@@ -70,6 +70,18 @@ def _quat_from_normals(n: np.ndarray) -> np.ndarray:
     return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
 
 
+def _offload_for(config: Config):
+    """The memory manager for the budgets of config.memory, or None when there are none."""
+    mem = config.memory
+    if mem.device_budget_mb is None and mem.host_budget_mb is None:
+        return None
+    from .offload import SurfelOffload
+
+    spill = mem.spill_folder or str(config.output_folder() / "spill")
+    return SurfelOffload(device_budget_mb=mem.device_budget_mb, host_budget_mb=mem.host_budget_mb,
+                         spill_folder=spill, keep_radius=mem.keep_radius, region_size=config.meshing.chunk_size)
+
+
 def _grouped_median(group: np.ndarray, values: np.ndarray, use: np.ndarray, groups: int) -> np.ndarray:
     """Median of `values[use]` per group id (0 for groups with none)."""
     g, v = group[use], values[use]
@@ -122,10 +134,13 @@ class Mapper:
         self._rng = np.random.default_rng(self.cfg.seed)
         self.frozen_regions: set[tuple[int, int, int]] = set()
         self.next_uid = 0
+        self.offload = _offload_for(config)
 
     # ---- one frame --------------------------------------------------------------------------------------------
 
     def step(self, frame: Frame, points: OrientedPoints) -> FrameStats:
+        if self.offload is not None:
+            self.offload.before_step(self, frame.T_wc)
         slot = self.window.push(frame)
         rgb, depth = self.window.rgb[slot], self.window.depth[slot]
         rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc)
@@ -135,6 +150,8 @@ class Mapper:
         pruned = self._prune()
         self._update_residuals(frame, slot)
         frozen = self._freeze()
+        if self.offload is not None:
+            self.offload.after_step(self, frame.T_wc)
         return FrameStats(added_opaque, added_transparent, pruned, frozen, loss)
 
     def _sync_capacity(self):

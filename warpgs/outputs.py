@@ -42,8 +42,7 @@ class RunOutputs:
         self.cameras: list[tuple] = []
         self.frames = 0
         self.updates = 0
-        self.written_frozen: set[int] = set()
-        self.chunks_with_surfels: set[int] = set()  # chunks whose surfel prim the stage shows
+        self.written_surfels: dict[int, tuple] = {}  # chunk id -> signature of the surfels its prim holds
         self.ground_truth = ground_truth
         self.visibility = None
         self.last_frame: Frame | None = None  # for the picture of the surfel render beside its input
@@ -67,22 +66,46 @@ class RunOutputs:
             self._write_layer()
 
     def _surfels_by_chunk(self) -> dict[int, SurfelCloud]:
-        """Surfels of every chunk that is not frozen, or froze since its last layer, keyed by chunk id; an
-        empty cloud for a chunk whose surfels were all pruned since, so that its old prim is hidden."""
+        """The surfels of every chunk whose surfels changed since its last layer (an empty cloud where all
+        were pruned, which hides the old prim), keyed by chunk id. Chunks that did not change, frozen ones
+        above all, are not written again."""
         cloud = self.rec.surfels()
-        store = self.rec.store
-        ids = store.chunk_ids_at(cloud.positions)
-        present = {int(i) for i in np.unique(ids)}
-        out = {cid: cloud.subset(np.zeros(0, np.int64)) for cid in self.chunks_with_surfels - present}
-        for chunk_id in present:
-            frozen = chunk_id in store.frozen
-            if frozen and chunk_id in self.written_frozen:
-                continue
-            out[chunk_id] = cloud.subset(ids == chunk_id)
-            if frozen:
-                self.written_frozen.add(chunk_id)
-        self.chunks_with_surfels = present
+        ids = self.rec.store.chunk_ids_at(cloud.positions)
+        order = np.argsort(ids, kind="stable")
+        chunk_ids, starts = np.unique(ids[order], return_index=True)
+        out = {}
+        signatures = {}
+        for cid, part in zip(chunk_ids.tolist(), np.split(order, starts[1:])):
+            chunk = cloud.subset(part)
+            # count and coordinate sums: any surfel added, pruned or moved changes them
+            signatures[cid] = (len(part), float(chunk.positions.astype(np.float64).sum()),
+                               float(chunk.colors.astype(np.float64).sum()))
+            if self.written_surfels.get(cid) != signatures[cid]:
+                out[cid] = chunk
+        for cid in set(self.written_surfels) - set(signatures):
+            out[cid] = cloud.subset(np.zeros(0, np.int64))
+        self.written_surfels = signatures
         return out
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """What a resumed run needs to go on writing the same stage (cameras of the pending layer excluded)."""
+        ids = np.array(sorted(self.written_surfels), np.int64)
+        seen = self.visibility.seen.numpy().astype(np.uint8) if self.visibility is not None else np.zeros(0, np.uint8)
+        return {"frames": np.array(self.frames), "updates": np.array(self.updates),
+                "changed": np.array(sorted(self.changed), np.int64), "removed": np.array(sorted(self.removed), np.int64),
+                "written_surfel_chunks": ids,
+                "written_surfel_signatures": np.array([self.written_surfels[i] for i in ids.tolist()],
+                                                      np.float64).reshape(-1, 3),
+                "visibility_seen": seen}
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        self.frames, self.updates = int(d["frames"]), int(d["updates"])
+        self.changed = {int(c) for c in d["changed"]}
+        self.removed = {int(c) for c in d["removed"]}
+        self.written_surfels = {int(c): (int(sig[0]), float(sig[1]), float(sig[2]))
+                                for c, sig in zip(d["written_surfel_chunks"], d["written_surfel_signatures"])}
+        if self.visibility is not None and len(d["visibility_seen"]):
+            self.visibility.seen.assign(d["visibility_seen"].astype(np.int32))
 
     def _write_layer(self):
         store = self.rec.store

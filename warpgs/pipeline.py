@@ -144,13 +144,8 @@ def _open_outputs(cfg: Config, out_dir: Path, rec, source, saved):
     outputs.cfg = cfg
     if cfg.output.usd:
         outputs.writer = _reopen_stage_writer(cfg, out_dir, state)
-    outputs.frames, outputs.updates = int(state["frames"]), int(state["updates"])
-    outputs.written_frozen = {int(c) for c in state["written_frozen"]}
-    outputs.changed = {int(c) for c in state["changed"]}
-    outputs.removed = {int(c) for c in state["removed"]}
+    outputs.load_state_dict(state)
     outputs.cameras = _cameras_from_arrays(section(state, "pending_cameras"))
-    if outputs.visibility is not None and len(state["visibility_seen"]):
-        outputs.visibility.seen.assign(state["visibility_seen"].astype(np.int32))
     return outputs
 
 
@@ -182,13 +177,8 @@ def _cameras_from_arrays(d: dict[str, np.ndarray]) -> list[tuple]:
 
 def _write_run_checkpoint(path: Path, rec, outputs, frames: int, last_index: int, seconds: float):
     writer = outputs.writer
-    out = {"frames": np.array(outputs.frames), "updates": np.array(outputs.updates),
-           "written_frozen": np.array(sorted(outputs.written_frozen), np.int64),
-           "changed": np.array(sorted(outputs.changed), np.int64),
-           "removed": np.array(sorted(outputs.removed), np.int64),
+    out = {**outputs.state_dict(),
            "layers": np.array(json.dumps(writer._layers if writer is not None else {})),
-           "visibility_seen": (outputs.visibility.seen.numpy().astype(np.uint8) if outputs.visibility is not None
-                               else np.zeros(0, np.uint8)),
            **nest("pending_cameras", _camera_arrays(outputs.cameras)),
            **nest("stage_cameras", _camera_arrays(writer._cameras.values() if writer is not None else []))}
     write_checkpoint(path, {**nest("reconstructor", rec.state_dict()), **nest("outputs", out),
