@@ -131,6 +131,11 @@ class Mapper:
         self._grad_color = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
         self._loss = wp.zeros(5, dtype=float, device=self.device)
+        self._target_rgb = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._target_depth = wp.zeros(n, dtype=float, device=self.device)
+        self._key_capacity = 0
+        # graphs replay an iteration for the cost of one launch; CPU graphs run the same kernels in order
+        self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
         self.frozen_regions: set[tuple[int, int, int]] = set()
         self.next_uid = 0
@@ -218,35 +223,62 @@ class Mapper:
         return count - n_transparent, n_transparent
 
     def _optimise(self) -> dict[str, float]:
-        """`iterations` steps, each on one random frame of the window; returns the last step's loss terms."""
+        """`iterations` steps, each on one random frame of the window; returns the last step's loss terms.
+
+        One iteration (render, losses, backward, Adam) is captured once per frame as a graph and replayed:
+        between replays the host only writes the chosen frame's camera and copies its images into the
+        target buffers, so there is no host sync inside the loop and one launch per iteration. The tile-key
+        buffer has a fixed capacity for that (twice what the newest frame needs); if an iteration needed
+        more, keys were dropped there and the capacity doubles for the next frame.
+        """
         n = self.surfels.count
-        slots = self.window.filled()
         st = self.state
         st.total_contrib.zero_()
         st.total_depth_win.zero_()
         if n == 0 or self.iterations == 0:
             return {}
-        inv_pixels = 1.0 / (self.width * self.height)
-        inv_active = 1.0 / n
-        cfg = self.cfg
-        for slot in self._rng.choice(slots, size=self.iterations):
+        K, T = self.window.cameras[(self.window.next - 1) % len(self.window.cameras)]
+        self.raster.forward(self.surfels, K, T, with_counts=False)  # sized: how many tile keys a view needs
+        self._key_capacity = max(self._key_capacity, 2 * self.raster.num_keys)
+        self.raster.use_fixed_keys(self._key_capacity)
+        graph = self._capture(self._iteration) if self.use_graphs else None
+        for slot in self._rng.choice(self.window.filled(), size=self.iterations):
             K, T = self.window.cameras[slot]
-            self._loss.zero_()
-            out = self.raster.forward(self.surfels, K, T)
-            wp.launch(losses.image_loss_grad, dim=self.width * self.height, device=self.device, inputs=[
-                out.color, out.depth, self.window.rgb[slot], self.window.depth[slot], cfg.lambda_color,
-                cfg.lambda_depth, inv_pixels, self._loss, self._grad_color, self._grad_depth])
-            self.raster.backward(out, self.grads, grad_color=self._grad_color, grad_depth=self._grad_depth)
-            s = self.surfels
-            wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
-                n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
-                cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, inv_active, self._loss,
-                self.grads.means, self.grads.rotations, self.grads.opacity_logits])
-            self.optimizer.step()
-            wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
-                n, out.contrib_count, out.depth_win_count, st.total_contrib, st.total_depth_win])
+            self.raster.set_camera(K, T)
+            wp.copy(self._target_rgb, self.window.rgb[slot])
+            wp.copy(self._target_depth, self.window.depth[slot])
+            if graph is not None:
+                wp.capture_launch(graph)
+            else:
+                self._iteration()
+        if self.raster.overflow_count() > 0:
+            self._key_capacity *= 2
+        self.raster.use_sized_keys()
         terms = self._loss.numpy()
         return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
+
+    def _capture(self, body):
+        with wp.ScopedCapture(device=self.device) as capture:
+            body()
+        return capture.graph
+
+    def _iteration(self):
+        """One optimisation step against the camera and target images already in place."""
+        n = self.surfels.count
+        s, st, cfg = self.surfels, self.state, self.cfg
+        self._loss.zero_()
+        out = self.raster.forward(s)
+        wp.launch(losses.image_loss_grad, dim=self.width * self.height, device=self.device, inputs=[
+            out.color, out.depth, self._target_rgb, self._target_depth, cfg.lambda_color, cfg.lambda_depth,
+            1.0 / (self.width * self.height), self._loss, self._grad_color, self._grad_depth])
+        self.raster.backward(out, self.grads, grad_color=self._grad_color, grad_depth=self._grad_depth)
+        wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
+            n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
+            cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, self._loss,
+            self.grads.means, self.grads.rotations, self.grads.opacity_logits])
+        self.optimizer.step()
+        wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
+            n, out.contrib_count, out.depth_win_count, st.total_contrib, st.total_depth_win])
 
     def _prune(self) -> int:
         """Drop opaque surfels that were in view but never gave the depth, and transparent ones that barely

@@ -129,6 +129,18 @@ class Rasterizer:
         self.grad_opacity = wp.zeros(capacity, dtype=float, device=dev)
         self.grad_rgb = wp.zeros(capacity, dtype=wp.vec3, device=dev)
 
+    def use_fixed_keys(self, capacity: int):
+        """From now on sort a fixed `capacity` of tile keys: no host sync, so forward + backward can be
+        captured in a graph (keys past the capacity are dropped and counted, see overflow_count)."""
+        capacity = 1 << max(int(capacity) - 1, 1).bit_length()  # powers of two: few reallocations
+        if capacity != self.key_capacity:
+            self._grow_keys(capacity)
+        self.fixed_keys = True
+
+    def use_sized_keys(self):
+        """From now on size the key buffer to each frame (one host sync per forward)."""
+        self.fixed_keys = False
+
     def overflow_count(self) -> int:
         """Tile keys dropped since the last forward because max_keys was too small (host sync)."""
         return int(self.overflow.numpy()[0])
