@@ -43,6 +43,10 @@ def _pyvista():
     import pyvista as pv
 
     pv.OFF_SCREEN = True
+    # offscreen rendering without an X server warns that it has none: not something to show the user
+    import vtkmodules.vtkCommonCore as vtk_core
+
+    vtk_core.vtkObject.GlobalWarningDisplayOff()
     return pv
 
 

@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     import warp as wp
 
     wp.config.quiet = True  # kernel-cache chatter is not output
+    wp.config.log_level = wp.LOG_WARNING
     try:
         args = _parser().parse_args(argv)
         cfg = _load(args)
