@@ -6,8 +6,9 @@
 Every mapped frame (the frames bench.py maps for the same --frames / --stride / --width / --holdout) is
 integrated into an `open3d.t.geometry.VoxelBlockGrid` (TSDF, weight and colour per voxel; 16^3-voxel
 blocks; truncation `--trunc` voxels, 8 by default; depth beyond `--depth-max` metres ignored). The mesh
-is extracted with marching cubes over the voxels of weight at least `--weight-threshold` (1 by default: every
-voxel some frame observed; Open3D's own default of 3 drops surface seen by fewer than three frames), written to mesh.ply, and scored against the ground truth where the source
+is extracted with marching cubes over the voxels whose weight (frames integrated) exceeds `--weight-threshold`
+(0.5 by default: every voxel some frame observed; Open3D's own default of 3 drops surface that fewer than four
+frames saw), written to mesh.ply, and scored against the ground truth where the source
 has one, culled by the mapped frames exactly as for warpgs (warpgs.evaluate). Held-out frames are rendered
 by ray casting the grid (its colour at the zero crossing) and scored with PSNR / SSIM / LPIPS over the
 pixels with sensor depth, as bench.py scores warpgs' renders. Pixels the ray cast misses stay black.
@@ -41,9 +42,9 @@ def import_open3d():
 
 class TsdfFusion:
     """Open3D tensor TSDF volume on the CPU. voxel: metres; trunc: truncation in voxels; depth_max: metres;
-    weight_threshold: the least integration weight (frames) of a voxel that meshing and ray casting use."""
+    weight_threshold: meshing and ray casting use the voxels whose integration weight (frames) exceeds it."""
 
-    def __init__(self, voxel: float, trunc: float = 8.0, depth_max: float = 5.0, weight_threshold: float = 1.0,
+    def __init__(self, voxel: float, trunc: float = 8.0, depth_max: float = 5.0, weight_threshold: float = 0.5,
                  block_count: int = 40_000):
         o3d = import_open3d()
         self.o3d, self.core = o3d, o3d.core
@@ -81,11 +82,13 @@ class TsdfFusion:
         """Colour of the grid's surface seen from T_wc (HxWx3 float32 in [0, 1], black where no surface)."""
         intrinsic, extrinsic = self._camera(K, T_wc)
         blocks = self.grid.hashmap().key_tensor()
+        # Open3D's ray cast hangs when its range map's down-sampling factor does not divide the image size
+        factor = next(f for f in (8, 4, 2, 1) if width % f == 0 and height % f == 0)
         # Open3D 0.19 returns an empty image from a ray cast during which it had to grow its range-map
         # buffers (it warns "Could not generate full range map"); the second call has the room.
         for _ in range(2):
             result = self.grid.ray_cast(blocks, intrinsic, extrinsic, width, height, ["color", "depth"], 1.0,
-                                        0.1, self.depth_max, self.weight_threshold, self.trunc)
+                                        0.1, self.depth_max, self.weight_threshold, self.trunc, factor)
             hit = result["depth"].numpy().reshape(height, width) > 0
             if hit.any():
                 break
@@ -99,15 +102,15 @@ def main(argv=None) -> int:
     p.add_argument("--voxel", type=float, default=0.01, help="voxel size in metres (default 0.01)")
     p.add_argument("--trunc", type=float, default=8.0, help="TSDF truncation in voxels (default 8)")
     p.add_argument("--depth-max", type=float, default=5.0, help="ignore depth beyond this many metres (default 5)")
-    p.add_argument("--weight-threshold", type=float, default=1.0,
-                   help="least voxel weight (frames) that is meshed and ray cast (default 1)")
+    p.add_argument("--weight-threshold", type=float, default=0.5,
+                   help="mesh and ray cast the voxels whose weight (frames) exceeds this (default 0.5)")
     p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, heldout.npz)")
     args = p.parse_args(argv)
     if args.voxel <= 0:
         raise ConfigError("command line", "--voxel", f"got {args.voxel}, expected a positive size in metres")
 
     from bench import score_renders
-    from warpgs.device import resolve_device
+    from warpgs.device import peak_memory_mb, resolve_device
     from warpgs.evaluate import mesh_metrics, seen_ground_truth
     from warpgs.export import write_mesh
     from warpgs.sources import open_source
@@ -145,6 +148,7 @@ def main(argv=None) -> int:
         "frame_ms_median": 1e3 * float(np.median(seconds)) if seconds else 0.0,
         "extract_ms": 1e3 * extract_seconds,
         "triangles": len(faces),
+        **peak_memory_mb(device),
     }
     if len(faces):
         result["mesh_mb"] = write_mesh(out_dir / "mesh.ply", vertices, faces, None, colors).stat().st_size / 2**20

@@ -1,0 +1,118 @@
+"""Mesh metrics against analytic geometry: a mesh against itself, a 2 cm shift, culling of unseen ground truth;
+and the TSDF baseline's fusion where Open3D is installed."""
+
+import numpy as np
+import pytest
+
+from warpgs.evaluate import VisibilityTracker, mesh_metrics, sample_surface, seen_ground_truth
+from warpgs.frame import intrinsics_matrix
+
+SAMPLES = 20_000
+
+
+def grid_plane(z: float, half: float = 0.5, n: int = 8, normal_sign: float = -1.0):
+    """A square (2 half metres wide) in the plane z, as an n x n grid of triangle pairs."""
+    u = np.linspace(-half, half, n + 1)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    vertices = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    if normal_sign > 0:
+        faces = faces[:, ::-1]
+    return vertices, faces.astype(np.int32)
+
+
+def merge(*meshes):
+    vertices, faces, offset = [], [], 0
+    for v, f in meshes:
+        vertices.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    return np.concatenate(vertices), np.concatenate(faces)
+
+
+def test_mesh_against_itself_scores_zero(device):
+    v, f = grid_plane(1.0)
+    m = mesh_metrics(v, f, v, f, samples=SAMPLES, device=device)
+    assert m["accuracy_cm"] < 1e-4 and m["completion_cm"] < 1e-4
+    for key in ("accuracy_ratio_1cm", "completion_ratio_1cm", "fscore_1cm", "fscore_3cm", "fscore"):
+        assert m[key] == 1.0
+
+
+def test_shift_by_2cm_is_measured_as_2cm(device):
+    gt_v, gt_f = grid_plane(1.0)
+    v = gt_v + [0.0, 0.0, 0.02]  # along the plane's normal: every point is exactly 2 cm from the other plane
+    m = mesh_metrics(v, gt_f, gt_v, gt_f, samples=SAMPLES, device=device)
+    assert m["accuracy_cm"] == pytest.approx(2.0, abs=1e-3)
+    assert m["completion_cm"] == pytest.approx(2.0, abs=1e-3)
+    assert m["accuracy_ratio_1cm"] == 0.0 and m["completion_ratio_1cm"] == 0.0 and m["fscore_1cm"] == 0.0
+    assert m["accuracy_ratio_3cm"] == 1.0 and m["completion_ratio_3cm"] == 1.0 and m["fscore"] == 1.0
+
+
+def test_distances_are_point_to_triangle_not_point_to_sample(device):
+    # a coarse reconstruction (2 triangles) of the same square: sample-to-sample distances would not be zero
+    gt_v, gt_f = grid_plane(1.0, n=16)
+    v, f = grid_plane(1.0, n=1)
+    m = mesh_metrics(v, f, gt_v, gt_f, samples=2000, device=device)
+    assert m["accuracy_cm"] < 1e-4 and m["completion_cm"] < 1e-4
+
+
+class _View:
+    def __init__(self, depth, K, T_wc):
+        self.depth, self.K, self.T_wc = depth, K, T_wc
+
+
+def _front_camera(z_wall: float, width=32, height=24, focal=20.0):
+    """A camera at the origin looking along +z at a wall at z_wall that fills its view (exact depth image)."""
+    K = intrinsics_matrix(focal, focal, (width - 1) / 2, (height - 1) / 2)
+    return _View(np.full((height, width), z_wall, np.float32), K, np.eye(4))
+
+
+def test_culling_keeps_only_what_a_camera_saw(device):
+    wall = grid_plane(2.0, half=3.0)          # fills the view
+    hidden = grid_plane(3.0, half=0.5)        # right behind the wall: occluded
+    behind = grid_plane(-1.0, half=0.5)       # behind the camera: outside the frustum
+    gt_v, gt_f = merge(wall, hidden, behind)
+    view = _front_camera(2.0)
+    seen, drawn = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device)
+    assert drawn == SAMPLES
+    assert np.all(np.abs(seen[:, 2] - 2.0) < 1e-5)  # nothing of the hidden or the rear square
+    # of the wall, exactly what the frustum covers: |x| / z < (w/2) / f, |y| / z < (h/2) / f
+    x_lim, y_lim = 2.0 * 16 / 20.0, 2.0 * 12 / 20.0
+    wall_points = sample_surface(*merge(wall, hidden, behind), SAMPLES, 0)
+    on_wall = np.abs(wall_points[:, 2] - 2.0) < 1e-5
+    expected = on_wall & (np.abs(wall_points[:, 0]) < x_lim) & (np.abs(wall_points[:, 1]) < y_lim)
+    assert len(seen) == pytest.approx(expected.sum(), rel=0.01)
+    # a reconstruction of just the visible wall is complete against the culled ground truth only
+    rec_v, rec_f = grid_plane(2.0, half=3.0)
+    culled = mesh_metrics(rec_v, rec_f, gt_v, gt_f, gt_points=seen, samples=SAMPLES, device=device)
+    whole = mesh_metrics(rec_v, rec_f, gt_v, gt_f, samples=SAMPLES, device=device)
+    assert culled["completion_ratio"] == 1.0
+    assert whole["completion_ratio"] < 0.95
+
+
+def test_occlusion_tolerance_and_missing_depth(device):
+    points = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.04], [0.0, 0.0, 2.2], [0.3, 0.0, 2.0]], np.float32)
+    view = _front_camera(2.0)
+    view.depth[:, 19] = 0.0  # no sensor depth where the last point projects: u = 15.5 + 20 * 0.3 / 2 = 18.5 -> 19
+    tracker = VisibilityTracker(points, device=device, tolerance=0.05)
+    tracker.observe(view.depth, view.K, view.T_wc)
+    np.testing.assert_array_equal(tracker.visible_points(), points[:2])
+
+
+def test_baseline_tsdf_fuses_a_wall_at_the_right_place():
+    pytest.importorskip("open3d", reason="Open3D not installed (optional baseline: pip install open3d-cpu==0.19.0)")
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    from baseline_tsdf import TsdfFusion
+
+    view = _front_camera(1.0, width=48, height=36, focal=30.0)
+    fusion = TsdfFusion(voxel=0.02)
+    fusion.integrate(np.full((36, 48, 3), 0.5, np.float32), view.depth, view.K, view.T_wc)
+    vertices, faces, colors = fusion.mesh()
+    assert len(faces) > 0
+    assert np.abs(vertices[:, 2] - 1.0).max() < 0.011  # the zero crossing, to half a voxel
+    np.testing.assert_allclose(colors, 0.5, atol=0.01)

@@ -1,0 +1,102 @@
+"""Score a mesh file against a scene's ground truth, or re-score saved held-out renders.
+
+    python tools/evaluate.py --mesh out/room/mesh.ply --scene scenes/room.yaml
+    python tools/evaluate.py --mesh mesh.ply --scene ../shared/data/livingroom1 --gt gt.ply
+    python tools/evaluate.py --renders out/bench/livingroom1/heldout.npz
+
+Mesh mode: the culling of unseen ground truth is recomputed from the scene's frames and poses (the same
+--frames / --stride / --width / --holdout as the run that made the mesh; held-out frames do not count as
+seen). The ground truth is the source's own mesh for synthetic scenes, else --gt. Metrics as in
+warpgs.evaluate: accuracy / completion in cm, their ratios at 1, 3 and 5 cm, F-scores. Renders mode: PSNR,
+SSIM and LPIPS of the views in a heldout.npz written by bench.py or baseline_tsdf.py.
+Prints the figures as JSON (and writes them to --json when given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from scene_args import add_scene_arguments, load_scene, run_tool, scene_frames, write_result  # noqa: E402
+
+from warpgs.errors import ConfigError, DataError  # noqa: E402
+
+
+def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices Vx3 float64, faces Fx3 int32) of a .ply / .obj triangle mesh."""
+    import trimesh
+
+    if not Path(path).is_file():
+        raise DataError(f"{path}: mesh file does not exist")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as err:  # trimesh raises many kinds for unreadable files
+        raise DataError(f"{path}: not a readable triangle mesh: {err}") from None
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)
+
+
+def score_mesh(args) -> dict:
+    from warpgs.device import resolve_device
+    from warpgs.evaluate import mesh_metrics, seen_ground_truth
+    from warpgs.sources import open_source
+
+    cfg = load_scene(args)
+    device = resolve_device(args.device)
+    source = open_source(cfg.source, device=device)
+    gt = read_mesh(args.gt) if args.gt else source.ground_truth_mesh()
+    if gt is None:
+        raise ConfigError("command line", "--gt", f"the {cfg.source.type} source has no ground-truth mesh: pass --gt")
+    vertices, faces = read_mesh(args.mesh)
+    seen_frames = [frame for frame, held in scene_frames(cfg, args, source) if not held]
+    seen, drawn = seen_ground_truth(*gt, seen_frames, samples=args.samples, device=device)
+    result = {"mesh": args.mesh, "scene": cfg.name, "frames": len(seen_frames),
+              **mesh_metrics(vertices, faces, *gt, gt_points=seen, samples=args.samples, device=device),
+              "ground_truth_seen_fraction": len(seen) / drawn}
+    return result
+
+
+def score_saved_renders(path: str) -> dict:
+    from bench import score_renders
+
+    try:
+        data = np.load(path)
+        renders, targets, valid = data["render"], data["target"], data["valid"]
+    except (OSError, KeyError, ValueError) as err:
+        raise DataError(f"{path}: not a heldout.npz (render, target, valid): {err}") from None
+    return {"renders": path, **score_renders(list(renders), list(targets), list(valid))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--mesh", help="reconstructed mesh (.ply or .obj)")
+    p.add_argument("--gt", help="ground-truth mesh (default: the synthetic source's own)")
+    p.add_argument("--samples", type=int, default=200_000, help="points sampled per mesh (default 200000)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--renders", help="a heldout.npz to score instead of a mesh")
+    p.add_argument("--json", help="also write the figures to this file")
+    add_scene_arguments(p)
+    # --scene is needed for meshes only
+    for action in p._actions:
+        if action.dest == "scene":
+            action.required = False
+    args = p.parse_args(argv)
+    if args.renders:
+        result = score_saved_renders(args.renders)
+    elif args.mesh and args.scene:
+        result = score_mesh(args)
+    else:
+        raise ConfigError("command line", "", "give --mesh and --scene, or --renders")
+    if args.json:
+        write_result(Path(args.json), result)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    run_tool(main)
