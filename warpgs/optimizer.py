@@ -1,7 +1,8 @@
 """Adam over the surfel parameters, one fused launch per parameter kind, moments kept per surfel slot.
 
 Learning rates (per step, in the parameter's own units):
-  means           2e-4 m        a converged surfel moves well under a millimetre per frame
+  means           1e-5 m        surfels start on the measured surface; a faster walk would take them
+                                off it by more than the 1 mm of the geometric set (eq. 8)
   rotations       2e-3          on the stored (unnormalized) quaternion
   log_scales      5e-3          about 0.5 % of the size per step
   opacity_logits  2e-2
@@ -19,7 +20,7 @@ from .surfels import FROZEN, SurfelGrads, Surfels
 
 __all__ = ["SurfelAdam", "DEFAULT_LEARNING_RATES"]
 
-DEFAULT_LEARNING_RATES = {"means": 2e-4, "rotations": 2e-3, "log_scales": 2e-2, "opacity_logits": 5e-2,
+DEFAULT_LEARNING_RATES = {"means": 1e-5, "rotations": 2e-3, "log_scales": 2e-2, "opacity_logits": 5e-2,
                           "colors": 2e-2}
 _PARAMS = {"means": wp.vec3, "rotations": wp.quat, "log_scales": wp.vec2, "opacity_logits": wp.float32,
            "colors": wp.vec3}
