@@ -4,9 +4,10 @@ Learning rates (per step, in the parameter's own units):
   means           1e-5 m        surfels start on the measured surface; a faster walk would take them
                                 off it by more than the 1 mm of the geometric set (eq. 8)
   rotations       2e-3          on the stored (unnormalized) quaternion
-  log_scales      5e-3          about 0.5 % of the size per step
-  opacity_logits  2e-2
-  colors          5e-3          linear RGB
+  log_scales      2e-2          about 2 % of the size per step: eq. 1 starts surfels at 1.5x the point
+                                spacing, and 50 iterations must be able to sharpen them
+  opacity_logits  5e-2
+  colors          2e-2          linear RGB
 They follow the usual 3D Gaussian splatting choices, scaled for surfels that start on the measured surface.
 """
 
