@@ -107,7 +107,7 @@ def test_baseline_tsdf_fuses_a_wall_at_the_right_place():
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
-    from baseline_tsdf import TsdfFusion
+    from baseline_tsdf import TsdfFusion, render_mesh
 
     view = _front_camera(1.0, width=48, height=36, focal=30.0)
     fusion = TsdfFusion(voxel=0.02)
@@ -116,3 +116,7 @@ def test_baseline_tsdf_fuses_a_wall_at_the_right_place():
     assert len(faces) > 0
     assert np.abs(vertices[:, 2] - 1.0).max() < 0.011  # the zero crossing, to half a voxel
     np.testing.assert_allclose(colors, 0.5, atol=0.01)
+    rgb = render_mesh(vertices, faces, colors, view.K, view.T_wc, 48, 36, "cpu")
+    covered = rgb.sum(-1) > 0
+    assert covered.mean() > 0.9
+    np.testing.assert_allclose(rgb[covered], 0.5, atol=0.01)

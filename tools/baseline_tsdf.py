@@ -10,8 +10,11 @@ is extracted with marching cubes over the voxels whose weight (frames integrated
 (0.5 by default: every voxel some frame observed; Open3D's own default of 3 drops surface that fewer than four
 frames saw), written to mesh.ply, and scored against the ground truth where the source
 has one, culled by the mapped frames exactly as for warpgs (warpgs.evaluate). Held-out frames are rendered
-by ray casting the grid (its colour at the zero crossing) and scored with PSNR / SSIM / LPIPS over the
-pixels with sensor depth, as bench.py scores warpgs' renders. Pixels the ray cast misses stay black.
+by ray casting the extracted mesh (warpgs.raycast, vertex colours interpolated at the hit) and scored with
+PSNR / SSIM / LPIPS over the pixels with sensor depth, as bench.py scores warpgs' renders; pixels the mesh
+does not cover stay black. (Open3D 0.19's own VoxelBlockGrid.ray_cast is not used: on this data it leaves
+large parts of the image empty whenever it has to grow its range-map buffers, and hangs on image sizes its
+range-map factor does not divide.)
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ def import_open3d():
 
 class TsdfFusion:
     """Open3D tensor TSDF volume on the CPU. voxel: metres; trunc: truncation in voxels; depth_max: metres;
-    weight_threshold: meshing and ray casting use the voxels whose integration weight (frames) exceeds it."""
+    weight_threshold: meshing uses the voxels whose integration weight (frames) exceeds it."""
 
     def __init__(self, voxel: float, trunc: float = 8.0, depth_max: float = 5.0, weight_threshold: float = 0.5,
                  block_count: int = 40_000):
@@ -78,22 +81,17 @@ class TsdfFusion:
         colors = np.asarray(m.vertex_colors) if m.has_vertex_colors() else np.zeros((len(m.vertices), 3))
         return np.asarray(m.vertices, np.float64), np.asarray(m.triangles, np.int32), np.clip(colors, 0.0, 1.0)
 
-    def render(self, K, T_wc, width: int, height: int) -> np.ndarray:
-        """Colour of the grid's surface seen from T_wc (HxWx3 float32 in [0, 1], black where no surface)."""
-        intrinsic, extrinsic = self._camera(K, T_wc)
-        blocks = self.grid.hashmap().key_tensor()
-        # Open3D's ray cast hangs when its range map's down-sampling factor does not divide the image size
-        factor = next(f for f in (8, 4, 2, 1) if width % f == 0 and height % f == 0)
-        # Open3D 0.19 returns an empty image from a ray cast during which it had to grow its range-map
-        # buffers (it warns "Could not generate full range map"); the second call has the room.
-        for _ in range(2):
-            result = self.grid.ray_cast(blocks, intrinsic, extrinsic, width, height, ["color", "depth"], 1.0,
-                                        0.1, self.depth_max, self.weight_threshold, self.trunc, factor)
-            hit = result["depth"].numpy().reshape(height, width) > 0
-            if hit.any():
-                break
-        color = result["color"].numpy().reshape(height, width, 3)
-        return np.where(hit[..., None], np.clip(color, 0.0, 1.0), 0.0).astype(np.float32)
+def render_mesh(vertices, faces, colors, K, T_wc, width: int, height: int, device) -> np.ndarray:
+    """HxWx3 float32 colour of a vertex-coloured mesh seen from T_wc, black where no triangle is hit."""
+    from warpgs.raycast import MeshRaycaster
+
+    hits = MeshRaycaster((vertices, faces), width, height, device).cast(K, T_wc)
+    face, bary = hits.face.numpy(), hits.bary.numpy()
+    hit = face >= 0
+    corners = colors[faces[np.where(hit, face, 0)]]  # HxWx3 corners x 3 channels
+    u, v = bary[..., :1], bary[..., 1:]
+    rgb = u * corners[..., 0, :] + v * corners[..., 1, :] + (1.0 - u - v) * corners[..., 2, :]
+    return np.where(hit[..., None], rgb, 0.0).astype(np.float32)
 
 
 def main(argv=None) -> int:
@@ -103,7 +101,7 @@ def main(argv=None) -> int:
     p.add_argument("--trunc", type=float, default=8.0, help="TSDF truncation in voxels (default 8)")
     p.add_argument("--depth-max", type=float, default=5.0, help="ignore depth beyond this many metres (default 5)")
     p.add_argument("--weight-threshold", type=float, default=0.5,
-                   help="mesh and ray cast the voxels whose weight (frames) exceeds this (default 0.5)")
+                   help="mesh the voxels whose weight (frames) exceeds this (default 0.5)")
     p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, heldout.npz)")
     args = p.parse_args(argv)
     if args.voxel <= 0:
@@ -158,7 +156,7 @@ def main(argv=None) -> int:
         result.update(mesh_metrics(vertices, faces, *gt, gt_points=seen, device=device))
         result["ground_truth_seen_fraction"] = len(seen) / drawn
     if held_out:
-        renders = [fusion.render(f.K, f.T_wc, f.width, f.height) for f in held_out]
+        renders = [render_mesh(vertices, faces, colors, f.K, f.T_wc, f.width, f.height, device) for f in held_out]
         targets, valid = [f.rgb for f in held_out], [f.depth > 0 for f in held_out]
         np.savez_compressed(out_dir / "heldout.npz", render=np.stack(renders), target=np.stack(targets),
                             valid=np.stack(valid), index=np.array([f.index for f in held_out]))
