@@ -53,7 +53,11 @@ class StageTimer:
         self.frames: list[dict[str, float]] = []
 
     def wrap(self, obj, attr: str, name: str):
-        inner = getattr(obj, attr)
+        """Time obj.attr() as stage `name`; a method the code no longer has is left out of the figures."""
+        inner = getattr(obj, attr, None)
+        if inner is None:
+            print(f"bench: no {type(obj).__name__}.{attr}: stage {name!r} not timed", file=sys.stderr)
+            return
 
         @functools.wraps(inner)
         def timed(*args, **kwargs):

@@ -3,9 +3,9 @@
     python tools/results.py docs/results/cpu/*.json                        # print the tables
     python tools/results.py docs/results/*/*.json --update docs/RESULTS.md  # rewrite the generated section
 
-Rows are ordered by scene, then method. Three tables: mesh quality (where the scene has a ground-truth
-mesh), rendering quality on held-out views with speed and size, and how each row was made (device,
-commit, exact command). --update replaces what lies between the markers RESULTS_BEGIN and RESULTS_END.
+Rows are ordered by scene, then method. Four tables: mesh quality (where the scene has a ground-truth
+mesh), rendering quality on held-out views with speed and size, milliseconds per stage (warpgs rows), and
+how each row was made (device, commit, exact command). --update replaces what lies between the markers RESULTS_BEGIN and RESULTS_END.
 """
 
 from __future__ import annotations
@@ -32,6 +32,10 @@ VIEW_COLUMNS = (("heldout_psnr", "PSNR (dB)", "{:.2f}"), ("heldout_ssim", "SSIM"
                 ("heldout_lpips", "LPIPS", "{:.3f}"), ("fps", "FPS", "{:.2f}"), ("frame_ms_median", "ms/frame", "{:.0f}"),
                 ("gpu_peak_mb", "GPU peak (MB)", "{:.0f}"), ("host_peak_mb", "RSS peak (MB)", "{:.0f}"),
                 ("triangles", "triangles", "{:,}"), ("mesh_mb", "mesh (MB)", "{:.1f}"))
+
+# the order of Reconstructor.step (see tools/bench.py)
+STAGE_ORDER = ("points", "map_render", "observe", "add", "optimise", "prune", "residuals", "freeze", "quality", "mesh",
+               "store_update")
 
 
 def load_records(paths) -> list[dict]:
@@ -78,6 +82,14 @@ def tables(records: list[dict]) -> str:
     out += ["", "**Held-out views, speed, size** (PSNR / SSIM / LPIPS over pixels with sensor depth, means over "
             "the held-out views)", ""]
     out += _table(records, VIEW_COLUMNS)
+    staged = [r for r in records if r.get("stage_ms_median")]
+    if staged:
+        stages = [k for k in STAGE_ORDER if any(k in r["stage_ms_median"] for r in staged)]
+        out += ["", "**Milliseconds per frame by stage** (medians after warm-up; store_update is part of mesh)", "",
+                "| Scene | Method | " + " | ".join(stages) + " |", "|" + "|".join("---" for _ in range(len(stages) + 2)) + "|"]
+        for r in staged:
+            ms = r["stage_ms_median"]
+            out.append(f"| {r['scene']} | {r['method']} | " + " | ".join(_cell(ms, k, "{:.1f}") for k in stages) + " |")
     out += ["", "**How each row was made**", "", "| Scene | Method | Settings | Device | Commit | Command |",
             "|---|---|---|---|---|---|"]
     for r in records:
