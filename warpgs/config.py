@@ -121,7 +121,7 @@ class MeshingConfig:
     min_angle_deg: float = field(default=10.0, metadata=_range(0, 60))
     remesh_iterations: int = field(default=3, metadata=_range(0))
     chunk_size: float = field(default=1.0, metadata=_range(0, lo_open=True))
-    max_edge: float = field(default=0.05, metadata=_range(0, lo_open=True))
+    max_edge: float = field(default=0.1, metadata=_range(0, lo_open=True))
 
 
 @dataclass
