@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, write_result)
+                        scene_frames, score_held_out, write_result)
 
 from warpgs.errors import ConfigError  # noqa: E402
 
@@ -39,7 +39,8 @@ def import_open3d():
     try:
         import open3d as o3d
     except ImportError:
-        raise ConfigError("command line", "", "the TSDF baseline needs Open3D: pip install open3d-cpu==0.19.0") from None
+        raise ConfigError("command line", "",
+                          "the TSDF baseline needs Open3D: pip install open3d-cpu==0.19.0") from None
     return o3d
 
 
@@ -107,7 +108,6 @@ def main(argv=None) -> int:
     if args.voxel <= 0:
         raise ConfigError("command line", "--voxel", f"got {args.voxel}, expected a positive size in metres")
 
-    from bench import score_renders
     from warpgs.device import peak_memory_mb, resolve_device
     from warpgs.evaluate import mesh_metrics, seen_ground_truth
     from warpgs.export import write_mesh
@@ -155,12 +155,9 @@ def main(argv=None) -> int:
         seen, drawn = seen_ground_truth(*gt, mapped, device=device)
         result.update(mesh_metrics(vertices, faces, *gt, gt_points=seen, device=device))
         result["ground_truth_seen_fraction"] = len(seen) / drawn
-    if held_out:
+    if held_out and len(faces):
         renders = [render_mesh(vertices, faces, colors, f.K, f.T_wc, f.width, f.height, device) for f in held_out]
-        targets, valid = [f.rgb for f in held_out], [f.depth > 0 for f in held_out]
-        np.savez_compressed(out_dir / "heldout.npz", render=np.stack(renders), target=np.stack(targets),
-                            valid=np.stack(valid), index=np.array([f.index for f in held_out]))
-        result.update(score_renders(renders, targets, valid))
+        result.update(score_held_out(out_dir, held_out, renders))
     print(write_result(out_dir / "bench.json", result))
     return 0
 

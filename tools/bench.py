@@ -37,7 +37,7 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, write_result)
+                        scene_frames, score_held_out, write_result)
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -92,31 +92,6 @@ def instrument(rec, timer: StageTimer):
     timer.wrap(rec._quality, "add", "quality")
     timer.wrap(rec, "_update_mesh", "mesh")
     timer.wrap(rec.store, "update", "store_update")
-
-
-def render_scores(rec, held_out: list, out_dir: Path) -> dict:
-    """PSNR / SSIM (/ LPIPS where its weights are installed) of the held-out views rendered from the final
-    map, over the pixels with sensor depth; means over the views. Renders go to heldout.npz."""
-    if not held_out:
-        return {}
-    renders = [rec.render(f.T_wc, f.K, f.width, f.height)[0] for f in held_out]
-    targets = [f.rgb for f in held_out]
-    valid = [f.depth > 0 for f in held_out]
-    np.savez_compressed(out_dir / "heldout.npz", render=np.stack(renders), target=np.stack(targets),
-                        valid=np.stack(valid), index=np.array([f.index for f in held_out]))
-    return score_renders(renders, targets, valid)
-
-
-def score_renders(renders, targets, valid) -> dict:
-    from warpgs.image_metrics import Lpips, lpips_available, psnr, ssim
-
-    out = {"heldout_views": len(renders),
-           "heldout_psnr": float(np.mean([psnr(r, t, v) for r, t, v in zip(renders, targets, valid)])),
-           "heldout_ssim": float(np.mean([ssim(r, t, v) for r, t, v in zip(renders, targets, valid)]))}
-    if lpips_available():
-        metric = Lpips()
-        out["heldout_lpips"] = float(np.mean([metric(r, t) for r, t in zip(renders, targets)]))
-    return out
 
 
 def main(argv=None) -> int:
@@ -190,7 +165,8 @@ def main(argv=None) -> int:
         seen, drawn = seen_ground_truth(*gt, mapped, device=device)
         result.update(mesh_metrics(vertices, faces, *gt, gt_points=seen, device=device))
         result["ground_truth_seen_fraction"] = len(seen) / drawn
-    result.update(render_scores(rec, held_out, out_dir))
+    renders = [rec.render(f.T_wc, f.K, f.width, f.height)[0] for f in held_out]
+    result.update(score_held_out(out_dir, held_out, renders))
     print(write_result(out_dir / "bench.json", result))
     return 0
 

@@ -62,14 +62,14 @@ def score_mesh(args) -> dict:
 
 
 def score_saved_renders(path: str) -> dict:
-    from bench import score_renders
+    from warpgs.image_metrics import mean_view_metrics
 
     try:
         data = np.load(path)
         renders, targets, valid = data["render"], data["target"], data["valid"]
     except (OSError, KeyError, ValueError) as err:
         raise DataError(f"{path}: not a heldout.npz (render, target, valid): {err}") from None
-    return {"renders": path, **score_renders(list(renders), list(targets), list(valid))}
+    return {"renders": path, **{f"heldout_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}}
 
 
 def main(argv=None) -> int:

@@ -18,8 +18,8 @@ from warpgs.config import Config, builtin_scene_path, config_from_dict
 from warpgs.errors import ConfigError, WarpgsError
 from warpgs.frame import Frame
 
-__all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "run_tool", "write_result", "git_commit",
-           "command_line"]
+__all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "score_held_out", "run_tool",
+           "write_result", "git_commit", "command_line"]
 
 
 def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +30,8 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", action="store_true", help="synthetic scenes: Kinect-like depth noise")
     parser.add_argument("--width", type=int, help="image width in pixels (height and intrinsics scale with it)")
     parser.add_argument("--holdout", type=int, default=0,
-                        help="hold back every N-th frame (positions N-1, 2N-1, ...) from mapping, for rendering metrics")
+                        help="hold back every N-th frame (positions N-1, 2N-1, ...) from mapping, "
+                             "for rendering metrics")
 
 
 def load_scene(args: argparse.Namespace) -> Config:
@@ -41,12 +42,14 @@ def load_scene(args: argparse.Namespace) -> Config:
     if path.is_dir():
         if not (path / "trajectory.log").is_file():
             raise ConfigError("command line", "--scene", f"folder {str(path)!r} has no trajectory.log (Redwood layout)")
-        data, file, base, name = {"source": {"type": "redwood", "path": str(path.resolve())}}, str(path), Path.cwd(), path.name
+        data = {"source": {"type": "redwood", "path": str(path.resolve())}}
+        file, base, name = str(path), Path.cwd(), path.name
     else:
         if not path.exists():
             path = builtin_scene_path(args.scene)
             if not path.is_file():
-                raise ConfigError("command line", "--scene", f"{args.scene!r} is no scene file, folder or built-in scene")
+                raise ConfigError("command line", "--scene",
+                                  f"{args.scene!r} is no scene file, folder or built-in scene")
         data, file, base, name = yaml.safe_load(path.read_text()) or {}, str(path), path.parent, path.stem
     source = data.setdefault("source", {})
     if args.frames is not None:
@@ -100,6 +103,21 @@ def scene_frames(cfg: Config, args: argparse.Namespace, source) -> Iterator[tupl
         if resize and frame.width != args.width:
             frame = _resized(frame, args.width)
         yield frame, is_held_out(position, args.holdout)
+
+
+def score_held_out(out_dir: Path, frames: list[Frame], renders: list) -> dict:
+    """Rendering metrics of the held-out frames (warpgs.image_metrics, over the pixels with sensor depth),
+    keyed heldout_*; the renders and targets are kept in out_dir/heldout.npz for re-scoring."""
+    import numpy as np
+
+    from warpgs.image_metrics import mean_view_metrics
+
+    if not frames:
+        return {}
+    targets, valid = [f.rgb for f in frames], [f.depth > 0 for f in frames]
+    np.savez_compressed(out_dir / "heldout.npz", render=np.stack(renders), target=np.stack(targets),
+                        valid=np.stack(valid), index=np.array([f.index for f in frames]))
+    return {f"heldout_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}
 
 
 def run_tool(main) -> None:

@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import DataError
 
-__all__ = ["psnr", "ssim", "gaussian_window", "Lpips", "lpips_available"]
+__all__ = ["psnr", "ssim", "gaussian_window", "Lpips", "lpips_available", "mean_view_metrics"]
 
 SSIM_SIGMA = 1.5
 SSIM_RADIUS = 5  # int(3.5 * sigma + 0.5): an 11-tap window, as in Wang et al.
@@ -199,3 +199,15 @@ class Lpips:
             b = b / (np.sqrt((b * b).sum(-1, keepdims=True)) + 1e-10)
             total += float((((a - b) ** 2) @ w).mean())
         return total
+
+
+def mean_view_metrics(renders, targets, valid) -> dict[str, float]:
+    """Means over views of PSNR and SSIM over the valid pixels, and of LPIPS over the whole image where its
+    weights are installed. renders, targets: sequences of HxWx3 images in [0, 1]; valid: HxW masks."""
+    out = {"views": len(renders),
+           "psnr": float(np.mean([psnr(r, t, v) for r, t, v in zip(renders, targets, valid)])),
+           "ssim": float(np.mean([ssim(r, t, v) for r, t, v in zip(renders, targets, valid)]))}
+    if lpips_available():
+        metric = Lpips()
+        out["lpips"] = float(np.mean([metric(r, t) for r, t in zip(renders, targets)]))
+    return out
