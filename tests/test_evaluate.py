@@ -120,3 +120,73 @@ def test_baseline_tsdf_fuses_a_wall_at_the_right_place():
     covered = rgb.sum(-1) > 0
     assert covered.mean() > 0.9
     np.testing.assert_allclose(rgb[covered], 0.5, atol=0.01)
+
+
+def _tools():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+
+
+def test_held_out_frames_are_every_nth_after_the_first_n_minus_one():
+    _tools()
+    from scene_args import is_held_out
+
+    assert [i for i in range(20) if is_held_out(i, 8)] == [7, 15]
+    assert not any(is_held_out(i, 0) for i in range(20))
+
+
+def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
+    _tools()
+    import json
+
+    import bench
+
+    out = tmp_path / "bench"
+    assert bench.main(["--scene", "room", "--device", "cpu", "--frames", "4", "--width", "48", "--iterations", "2",
+                       "--holdout", "4", "--warmup", "1", "--out", str(out)]) == 0
+    record = json.loads((out / "bench.json").read_text())
+    assert record["settings"]["frames"] == 3 and record["settings"]["held_out"] == 1
+    assert record["settings"]["width"] == 48 and record["settings"]["height"] == 36
+    assert {"optimise", "mesh", "store_update", "points"} <= set(record["stage_ms_median"])
+    assert record["fps"] > 0 and record["mesh_mb"] == pytest.approx((out / "mesh.ply").stat().st_size / 2**20)
+    assert 0.0 <= record["completion_ratio"] <= 1.0 and np.isfinite(record["heldout_psnr"])
+    saved = np.load(out / "heldout.npz")
+    assert saved["render"].shape == (1, 36, 48, 3) and saved["index"].tolist() == [3]
+    # the mesh file scored again, the culling recomputed from the same frames, gives the same figures
+    import evaluate
+
+    again = tmp_path / "again.json"
+    assert evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
+                          "--holdout", "4", "--device", "cpu", "--json", str(again)]) == 0
+    rescored = json.loads(again.read_text())
+    for key in ("completion_cm", "completion_ratio", "ground_truth_seen_fraction"):
+        assert rescored[key] == pytest.approx(record[key], rel=1e-6)
+
+
+def test_results_table_rows_and_document_update(tmp_path):
+    _tools()
+    import json
+
+    import results
+
+    base = {"settings": {"width": 160, "height": 120, "frames": 27, "held_out": 3, "stride": 3}, "device": "cpu",
+            "commit": "abc1234", "command": "python tools/bench.py --scene room"}
+    paths = []
+    for name, record in (("a", {"scene": "room", "method": "open3d_tsdf_1cm", "accuracy_cm": 0.63, "fps": 9.5}),
+                         ("b", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0181, "heldout_psnr": 21.3,
+                                "stage_ms_median": {"optimise": 3565.5}})):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps({**base, **record}))
+    text = results.tables(results.load_records(paths))
+    mesh_rows = [line for line in text.splitlines() if line.startswith("| room |")]
+    assert mesh_rows[0].startswith("| room | warpgs | 0.02 |")  # warpgs first, then the baseline
+    assert mesh_rows[1].startswith("| room | open3d_tsdf_1cm | 0.63 |")
+    assert "| room | warpgs | 21.30 |" in text and "3565.5" in text and "`python tools/bench.py --scene room`" in text
+    doc = tmp_path / "RESULTS.md"
+    doc.write_text(f"intro\n\n{results.BEGIN}\nold\n{results.END}\n\noutro\n")
+    results.update_document(doc, text)
+    updated = doc.read_text()
+    assert updated.startswith("intro") and updated.rstrip().endswith("outro") and "old" not in updated
+    assert text in updated
