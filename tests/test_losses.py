@@ -130,3 +130,14 @@ def test_adam_step_matches_reference(device):
     assert np.allclose(got[[0, 1, 3, 4]], p[[0, 1, 3, 4]], atol=1e-5)
     assert np.array_equal(got[2], means0[2].astype(np.float32))  # frozen: untouched
     assert not grads.means.numpy()[[0, 1, 3, 4]].any()  # consumed
+
+
+def test_per_surfel_arrays_keep_their_entries_when_the_map_grows_past_them(device):
+    """Growing to a capacity while the surfel count already exceeds the old capacity copies what exists."""
+    from warpgs.per_surfel import PerSurfelArrays
+
+    arrays = PerSurfelArrays(device, {"value": wp.int32})
+    arrays.match(4, 0)
+    arrays.value.assign(np.arange(4, dtype=np.int32))
+    arrays.match(16, 10)  # ten surfels now live, only four of them existed before
+    assert arrays.value.numpy()[:4].tolist() == [0, 1, 2, 3] and not arrays.value.numpy()[4:].any()

@@ -28,7 +28,7 @@ class PerSurfelArrays:
         for name, dtype in self.specs.items():
             new = wp.zeros(capacity, dtype=dtype, device=self.device)
             if self.capacity and count:
-                wp.copy(new, getattr(self, name), count=min(count, capacity))
+                wp.copy(new, getattr(self, name), count=min(count, capacity, self.capacity))
             setattr(self, name, new)
         self.capacity = capacity
 
