@@ -133,11 +133,14 @@ def geometric_residual(
     cy: float,
     R_cw: wp.mat33,
     t_cw: wp.vec3,
+    window: int,
     residual: wp.array(dtype=float),
+    residual_count: wp.array(dtype=wp.int32),
     seen: wp.array(dtype=wp.int32),
 ):
-    """eq. 8's depth fidelity: |(T_cw mu)_z - D| at the pixel the surfel centre projects to, for surfels
-    in view of this frame (others keep their last residual; `seen` marks the ones updated)."""
+    """eq. 8's depth fidelity: (T_cw mu)_z - D at the pixel the surfel centre projects to, for surfels in
+    view of this frame (`seen` marks them). `residual` is its running mean over the last `window` views
+    (signed): sensor noise averages out there, a surfel off the surface does not. Others keep theirs."""
     i = wp.tid()
     seen[i] = 0
     if i >= count:
@@ -163,5 +166,7 @@ def geometric_residual(
         return
     inv = (1.0 - b) * ((1.0 - a) / d00 + a / d10) + b * ((1.0 - a) / d01 + a / d11)
     d = 1.0 / inv
-    residual[i] = wp.abs(pc[2] - d)
+    k = wp.min(residual_count[i] + 1, window)
+    residual[i] = residual[i] + (pc[2] - d - residual[i]) / float(k)
+    residual_count[i] = residual_count[i] + 1
     seen[i] = 1

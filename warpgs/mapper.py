@@ -25,7 +25,10 @@ from .pointcloud import OrientedPoints
 from .render import Rasterizer
 from .surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
-__all__ = ["Mapper", "FrameStats"]
+__all__ = ["Mapper", "FrameStats", "RESIDUAL_WINDOW"]
+
+RESIDUAL_WINDOW = 10
+"""Views over which the depth residual of eq. 8 is averaged (running mean, then exponential)."""
 
 
 @dataclass
@@ -117,7 +120,8 @@ class Mapper:
         self.state = PerSurfelArrays(self.device, {
             "uid": wp.int32, "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
             "loss_sum": float, "loss_hits": wp.int32, "pixel_hits": wp.int32, "pixel_loss": float,
-            "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float, "seen": wp.int32})
+            "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float,
+            "geo_residual_count": wp.int32, "seen": wp.int32})
         self.state.match(self.surfels.capacity, 0)
         n = width * height
         self._kind = wp.zeros(n, dtype=wp.int32, device=self.device)
@@ -313,7 +317,7 @@ class Mapper:
         wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
             n, self.surfels.means, self.window.depth2d[slot], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
-            self.state.geo_residual, self.state.seen])
+            RESIDUAL_WINDOW, self.state.geo_residual, self.state.geo_residual_count, self.state.seen])
 
     def regions(self) -> np.ndarray:
         """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
