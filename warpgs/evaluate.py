@@ -101,7 +101,7 @@ def seen_ground_truth(gt_vertices: np.ndarray, gt_faces: np.ndarray, frames, *, 
 
 
 def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray, *,
-                 gt_points: np.ndarray | None = None, samples: int = 200_000, seed: int = 0,
+                 gt_points: np.ndarray | None = None, samples: int = GT_SAMPLES, seed: int = 0,
                  device=None) -> dict[str, float]:
     """Accuracy / completion (cm), their ratios below 1, 3 and 5 cm (fractions in [0, 1]) and F-scores.
 

@@ -9,13 +9,12 @@ import numpy as np
 
 from .arrays import SurfelCloud
 from .config import Config
-from .evaluate import VisibilityTracker, mesh_metrics, sample_surface
+from .evaluate import GT_SAMPLES, VisibilityTracker, mesh_metrics, sample_surface
 from .frame import Frame
 from .mesh_store import MeshDelta
 
 __all__ = ["RunOutputs"]
 
-GT_SAMPLES = 200_000
 SUMMARY_PNG = "summary.png"
 SUMMARY_PANEL_SIZE = (480, 360)  # pixels (width, height) of each mesh picture in summary.png
 
