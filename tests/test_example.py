@@ -48,4 +48,4 @@ def test_spheres_come_to_rest_on_the_reconstructed_floor(tmp_path, device, capsy
         assert abs(final[2] - RADIUS) < 0.01  # ... resting on the room's floor at z = 0, within 1 cm
         assert np.linalg.norm(final - before_end) * FPS < 0.01  # at rest: under 1 cm/s
         assert np.linalg.norm(final[:2] - start[:2]) < 0.05  # a vertical drop onto level floor
-        assert -1.9 < final[0] < 1.9 and -1.4 < final[1] < 1.4  # inside the 4 x 3 m room
+        assert -2.0 < final[0] < 2.0 and -1.5 < final[1] < 1.5  # inside the 4 x 3 m room

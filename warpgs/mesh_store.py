@@ -279,14 +279,16 @@ class MeshStore:
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
         if self.remesh is not None and len(new_faces):
-            self._remesh_seam(after, core_mask, new_faces)
+            moved_slots = np.concatenate([moved_slots, self._remesh_seam(after, core_mask, new_faces)])
         return self._commit(before, after, moved_slots)
 
-    def _remesh_seam(self, after: dict[int, np.ndarray], core_mask: np.ndarray, new_faces: np.ndarray):
-        """Hand the seam band (faces around the non-core vertices of new faces) to the remesher."""
+    def _remesh_seam(self, after: dict[int, np.ndarray], core_mask: np.ndarray, new_faces: np.ndarray) -> np.ndarray:
+        """Hand the seam band (faces around the non-core vertices of new faces) to the remesher; returns the
+        slots of the existing vertices it moved."""
+        none = np.zeros(0, np.int64)
         ring = np.unique(new_faces[~core_mask[new_faces]])
         if len(ring) == 0:
-            return
+            return none
         ring_mask = np.zeros(self._count, bool)
         ring_mask[ring] = True
         editable = [cid for cid in after if cid not in self._frozen]
@@ -300,7 +302,7 @@ class MeshStore:
         rest_parts += [after[cid] for cid in after if cid in self._frozen]
         band = np.concatenate(list(band_parts.values()))
         if len(band) == 0:
-            return
+            return none
         verts, local = np.unique(band, return_inverse=True)
         local = local.reshape(-1, 3)
         outside = np.concatenate(rest_parts) if rest_parts else np.zeros((0, 3), np.int64)
@@ -323,6 +325,7 @@ class MeshStore:
             self._raw[slot[fresh]] = out_v[fresh]
             self._used[slot[fresh]] = True
         nrm = np.asarray(result.attributes["normals"], np.float32)
+        moved = slot[~fresh][np.any(self._pos[slot[~fresh]] != out_v[~fresh], axis=1)]
         self._pos[slot] = out_v
         self._nrm[slot] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         self._col[slot] = result.attributes["colors"]
@@ -333,12 +336,16 @@ class MeshStore:
                 continue
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, faces[cids == cid]])
+        return moved
 
     def _commit(self, before, after, moved_slots) -> MeshDelta:
         delta = MeshDelta()
         moved = np.zeros(self._count, bool)
         moved[moved_slots] = True
-        for cid in sorted(set(before) | set(after)):
+        # a moved vertex also changes chunks outside the re-triangulated ones whose faces share it
+        sharing = {cid for cid, faces in self._faces.items()
+                   if cid not in before and cid not in after and len(faces) and moved[faces].any()}
+        for cid in sorted(set(before) | set(after) | sharing):
             old = before.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             new = after.get(cid, old)
             if cid in self._frozen:
