@@ -136,14 +136,11 @@ def geometric_residual(
     window: int,
     residual: wp.array(dtype=float),
     residual_count: wp.array(dtype=wp.int32),
-    relative_residual: wp.array(dtype=float),
     seen: wp.array(dtype=wp.int32),
 ):
     """eq. 8's depth fidelity: (T_cw mu)_z - D at the pixel the surfel centre projects to, for surfels in
     view of this frame (`seen` marks them). `residual` is its running mean over the last `window` views
-    (signed): sensor noise averages out there, a surfel off the surface does not. Others keep theirs.
-    relative_residual: this view's residual over D, which tells a surfel on the visible surface (near 0)
-    from one hidden behind it (large, positive)."""
+    (signed): sensor noise averages out there, a surfel off the surface does not. Others keep theirs."""
     i = wp.tid()
     seen[i] = 0
     if i >= count:
@@ -169,7 +166,6 @@ def geometric_residual(
         return
     inv = (1.0 - b) * ((1.0 - a) / d00 + a / d10) + b * ((1.0 - a) / d01 + a / d11)
     d = 1.0 / inv
-    relative_residual[i] = (pc[2] - d) / d
     k = wp.min(residual_count[i] + 1, window)
     residual[i] = residual[i] + (pc[2] - d - residual[i]) / float(k)
     residual_count[i] = residual_count[i] + 1

@@ -121,7 +121,7 @@ class Mapper:
             "uid": wp.int32, "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
             "loss_sum": float, "loss_hits": wp.int32, "pixel_hits": wp.int32, "pixel_loss": float,
             "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float,
-            "geo_residual_count": wp.int32, "relative_residual": float, "seen": wp.int32})
+            "geo_residual_count": wp.int32, "seen": wp.int32})
         self.state.match(self.surfels.capacity, 0)
         n = width * height
         self._kind = wp.zeros(n, dtype=wp.int32, device=self.device)
@@ -156,8 +156,8 @@ class Mapper:
         self._observe(rendered, rgb, depth)
         added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
         loss = self._optimise()
-        self._update_residuals(frame, slot)
         pruned = self._prune()
+        self._update_residuals(frame, slot)
         frozen = self._freeze()
         if self.offload is not None:
             self.offload.after_step(self, frame.T_wc)
@@ -285,10 +285,8 @@ class Mapper:
             n, out.contrib_count, out.depth_win_count, st.total_contrib, st.total_depth_win])
 
     def _prune(self) -> int:
-        """Drop opaque surfels that lie on the surface this frame sees but never gave its depth (duplicates
-        of a surfel that does), and transparent ones that barely contributed, among the surfels being
-        optimised (frozen ones stay). A surfel hidden behind what this frame sees is kept: it is the
-        surface for other views."""
+        """Drop opaque surfels that were in view but never gave the depth, and transparent ones that barely
+        contributed, among the surfels being optimised (frozen ones stay)."""
         n = self.surfels.count
         if n == 0 or self.iterations == 0:
             return 0
@@ -298,9 +296,7 @@ class Mapper:
         active = (flags & FROZEN) == 0
         transparent = (flags & TRANSPARENT) != 0
         opacity = self.surfels.opacities()
-        seen = self.state.seen.numpy()[:n] != 0
-        on_visible_surface = seen & (np.abs(self.state.relative_residual.numpy()[:n]) < self.cfg.add_depth_threshold)
-        useless_opaque = ~transparent & (contrib > 0) & (wins == 0) & on_visible_surface
+        useless_opaque = ~transparent & (contrib > 0) & (wins == 0)
         useless_transparent = transparent & ((contrib < self.iterations) | (opacity < 0.005))
         drop = active & (useless_opaque | useless_transparent)
         if not drop.any():
@@ -321,8 +317,7 @@ class Mapper:
         wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
             n, self.surfels.means, self.window.depth2d[slot], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
-            RESIDUAL_WINDOW, self.state.geo_residual, self.state.geo_residual_count, self.state.relative_residual,
-            self.state.seen])
+            RESIDUAL_WINDOW, self.state.geo_residual, self.state.geo_residual_count, self.state.seen])
 
     def regions(self) -> np.ndarray:
         """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
