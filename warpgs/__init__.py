@@ -15,8 +15,17 @@ Warp, USD or pyvista nor initialises Warp. See docs/API.md for units and convent
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 
 __version__ = "0.1.0"
+
+# kernels/ and scenes/ sit beside this folder in a source checkout and install as warpgs.kernels and
+# warpgs.scenes. Imported from a checkout (python -m warpgs.run in the repository, installed or not),
+# the subpackages are found there.
+_checkout = Path(__file__).resolve().parent.parent
+if not (Path(__file__).parent / "kernels").is_dir() and (_checkout / "kernels" / "__init__.py").is_file() \
+        and (_checkout / "pyproject.toml").is_file():
+    __path__.append(str(_checkout))
 
 # public name -> module (relative to this package) that defines it
 _EXPORTS = {
