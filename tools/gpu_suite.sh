@@ -13,9 +13,8 @@ fi
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 if [[ $what == tests || $what == all ]]; then
-  python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_splat.py tests/test_splat_grad.py tests/test_knn.py \
-    tests/test_triangulate.py tests/test_pointcloud.py tests/test_losses.py tests/test_raycast.py tests/test_remesh.py \
-    tests/test_mesh_store.py tests/test_synthetic.py 2>&1 | tail -25 | tee "$out/tests.txt"
+  # every test parametrized over devices, on cuda:0 only (the CPU half runs in CI)
+  python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tail -25 | tee "$out/tests.txt"
 fi
 if [[ $what == run || $what == all ]]; then
   python3 -m warpgs.run scenes/room.yaml --device cuda:0 --out "$out/room" --no-progress 2>&1 | tail -15
