@@ -3,8 +3,8 @@ initialise them, what each surfel has seen, and which surfels are geometrically 
 
 import warp as wp
 
-__all__ = ["mark_additions", "init_surfels", "quat_from_normal", "observe_surfels", "accumulate_counts",
-           "geometric_residual", "ADD_NONE", "ADD_OPAQUE", "ADD_TRANSPARENT"]
+__all__ = ["mark_additions", "init_surfels", "quat_from_normal", "observe_surfels", "count_observations",
+           "accumulate_counts", "geometric_residual", "ADD_NONE", "ADD_OPAQUE", "ADD_TRANSPARENT"]
 
 ADD_NONE = wp.constant(0)
 ADD_OPAQUE = wp.constant(1)
@@ -106,6 +106,14 @@ def observe_surfels(
     l = l + lambda_depth * wp.abs(rendered_depth[i] - depth[i])
     wp.atomic_add(pixel_hits, s, 1)
     wp.atomic_add(pixel_loss, s, l)
+
+
+@wp.kernel(enable_backward=False)
+def count_observations(pixel_hits: wp.array(dtype=wp.int32), observations: wp.array(dtype=wp.int32)):
+    """One more observation for every surfel that is the front surface of at least one pixel of this frame."""
+    i = wp.tid()
+    if pixel_hits[i] > 0:
+        observations[i] = observations[i] + 1
 
 
 @wp.kernel(enable_backward=False)

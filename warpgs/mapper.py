@@ -119,7 +119,7 @@ class Mapper:
         # observation bookkeeping (freezing) and the depth residual of eq. 8.
         self.state = PerSurfelArrays(self.device, {
             "uid": wp.int32, "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
-            "loss_sum": float, "loss_hits": wp.int32, "pixel_hits": wp.int32, "pixel_loss": float,
+            "loss_sum": float, "loss_hits": wp.int32,
             "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float,
             "geo_residual_count": wp.int32, "seen": wp.int32})
         self.state.match(self.surfels.capacity, 0)
@@ -173,18 +173,12 @@ class Mapper:
         if n == 0:
             return
         st = self.state
-        st.pixel_hits.zero_()
-        st.pixel_loss.zero_()
+        st.loss_hits.zero_()
+        st.loss_sum.zero_()
         wp.launch(mapping.observe_surfels, dim=self.width * self.height, device=self.device, inputs=[
             rendered.front_id, rendered.depth, rendered.color, depth, rgb, self.cfg.lambda_color,
-            self.cfg.lambda_depth, st.pixel_hits, st.pixel_loss])
-        hits = st.pixel_hits.numpy()[:n]
-        seen = hits > 0
-        obs = st.observations.numpy()[:n]
-        obs[seen] += 1
-        st.observations.assign(np.concatenate([obs, np.zeros(st.capacity - n, np.int32)]))
-        wp.copy(st.loss_sum, st.pixel_loss, count=n)
-        wp.copy(st.loss_hits, st.pixel_hits, count=n)
+            self.cfg.lambda_depth, st.loss_hits, st.loss_sum])
+        wp.launch(mapping.count_observations, dim=n, device=self.device, inputs=[st.loss_hits, st.observations])
 
     def _add(self, frame: Frame, points: OrientedPoints, rendered, rgb, depth) -> tuple[int, int]:
         """Surfels where the map misses the frame's geometry (opaque) or colour (transparent), eq. 1 scales."""
