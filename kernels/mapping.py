@@ -121,13 +121,16 @@ def accumulate_counts(
     count: int,
     contrib: wp.array(dtype=wp.int32),
     depth_win: wp.array(dtype=wp.int32),
+    hidden: wp.array(dtype=wp.int32),
     total_contrib: wp.array(dtype=wp.int32),
     total_depth_win: wp.array(dtype=wp.int32),
+    total_hidden: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     if i < count:
         total_contrib[i] = total_contrib[i] + contrib[i]
         total_depth_win[i] = total_depth_win[i] + depth_win[i]
+        total_hidden[i] = total_hidden[i] + hidden[i]
 
 
 @wp.kernel(enable_backward=False)
@@ -142,15 +145,16 @@ def geometric_residual(
     R_cw: wp.mat33,
     t_cw: wp.vec3,
     window: int,
+    occluded: float,
     residual: wp.array(dtype=float),
     residual_count: wp.array(dtype=wp.int32),
-    seen: wp.array(dtype=wp.int32),
 ):
-    """eq. 8's depth fidelity: (T_cw mu)_z - D at the pixel the surfel centre projects to, for surfels in
-    view of this frame (`seen` marks them). `residual` is its running mean over the last `window` views
-    (signed): sensor noise averages out there, a surfel off the surface does not. Others keep theirs."""
+    """eq. 8's depth fidelity: (T_cw mu)_z - D at the pixel the surfel centre projects to, for surfels this
+    frame sees. `residual` is its running mean over the last `window` such views (signed): sensor noise
+    averages out there, a surfel off the surface does not. A surfel more than `occluded` x D behind the
+    measured depth is hidden by a nearer surface in this view (the view says nothing about it) and keeps its
+    residual, as do surfels out of view; one in front of the measured surface is a floater and counts."""
     i = wp.tid()
-    seen[i] = 0
     if i >= count:
         return
     pc = R_cw * means[i] + t_cw
@@ -174,7 +178,8 @@ def geometric_residual(
         return
     inv = (1.0 - b) * ((1.0 - a) / d00 + a / d10) + b * ((1.0 - a) / d01 + a / d11)
     d = 1.0 / inv
+    if pc[2] - d > occluded * d:
+        return
     k = wp.min(residual_count[i] + 1, window)
     residual[i] = residual[i] + (pc[2] - d - residual[i]) / float(k)
     residual_count[i] = residual_count[i] + 1
-    seen[i] = 1

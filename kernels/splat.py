@@ -275,7 +275,9 @@ def rasterize_tiles(
     grazing_cos: float,
     opaque_threshold: float,
     count_weight: float,
+    same_surface: float,
     with_counts: int,
+    target_depth: wp.array(dtype=float),
     color: wp.array(dtype=wp.vec3),
     alpha: wp.array(dtype=float),
     depth: wp.array(dtype=float),
@@ -285,6 +287,7 @@ def rasterize_tiles(
     n_contrib: wp.array(dtype=wp.int32),
     contrib_count: wp.array(dtype=wp.int32),
     depth_win_count: wp.array(dtype=wp.int32),
+    hidden_count: wp.array(dtype=wp.int32),
 ):
     """Blend one pixel front to back; images are flat row-major (y * width + x)."""
     tp = tile_pixel(wp.tid(), tiles_x)
@@ -299,6 +302,11 @@ def rasterize_tiles(
     last = int(0)
     front = int(-1)
     z = float(0.0)
+    # hidden counts need the measured depth: with it, is the depth given so far the true surface?
+    measured = float(0.0)
+    if with_counts != 0 and target_depth.shape[0] > 0:
+        measured = target_depth[pix]
+    front_true = int(0)
     start = tile_start[tp[0]]
     for k in range(start, tile_end[tp[0]]):
         sid = sorted_ids[k]
@@ -315,9 +323,15 @@ def rasterize_tiles(
         c += s.color * (a * T)
         if with_counts != 0 and a * T >= count_weight:
             wp.atomic_add(contrib_count, sid, 1)
+            # a surface hidden behind the true one (not a copy of it on the same surface)
+            if front_true != 0 and s.opaque != 0:
+                if plane_depth(s, d, hit[0], grazing_cos) > z * (1.0 + same_surface):
+                    wp.atomic_add(hidden_count, sid, 1)
         if front < 0 and s.opaque != 0 and a >= opaque_threshold:
             front = sid
             z = plane_depth(s, d, hit[0], grazing_cos)
+            if measured > 0.0 and wp.abs(z - measured) <= same_surface * measured:
+                front_true = 1
         T = t_next
         last = k - start + 1
     bg = wp.vec3(cam[16], cam[17], cam[18])

@@ -27,11 +27,12 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0), *, near=0.01,
-           opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0) -> dict:
-    """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int).
+           opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0, same_surface=0.05, target_depth=None) -> dict:
+    """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int);
+    target_depth: HxW measured depth (0 = none) for hidden_count, which stays 0 without it.
 
     Returns color HxWx3, alpha HxW, depth HxW (0 = none), normal HxWx3 (world, facing the camera),
-    front_id HxW (-1 = none), contrib_count N, depth_win_count N.
+    front_id HxW (-1 = none), contrib_count N, depth_win_count N, hidden_count N.
     """
     K = np.asarray(K, np.float64)
     T_wc = np.asarray(T_wc, np.float64)
@@ -65,6 +66,8 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     front = np.full((height, width), -1)
     contrib = np.zeros(n_surfels, np.int64)
     wins = np.zeros(n_surfels, np.int64)
+    hidden = np.zeros(n_surfels, np.int64)
+    measured = np.zeros((height, width)) if target_depth is None else np.asarray(target_depth, np.float64)
     for i in order:
         dn = d @ nrm[i]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -82,10 +85,14 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
         weight = np.where(use, a * T, 0.0)
         color += weight[..., None] * colors[i]
         contrib[i] = np.count_nonzero(use & (weight >= count_weight))
-        if not (int(flags[i]) & TRANSPARENT):
-            wins_here = use & (front < 0) & (a >= opaque_threshold)
+        if not (int(flags[i]) & TRANSPARENT) and opacity[i] >= opaque_threshold:
             grazing = np.abs(dn) < grazing_cos * np.linalg.norm(d, axis=-1)
-            depth = np.where(wins_here, np.where(grazing, p[i, 2], t), depth)
+            own_depth = np.where(grazing, p[i, 2], t)
+            true_front = (front >= 0) & (measured > 0) & (np.abs(depth - measured) <= same_surface * measured)
+            behind_it = own_depth > depth * (1 + same_surface)
+            hidden[i] = np.count_nonzero(use & (weight >= count_weight) & true_front & behind_it)
+            wins_here = use & (front < 0) & (a >= opaque_threshold)
+            depth = np.where(wins_here, own_depth, depth)
             front = np.where(wins_here, i, front)
             wins[i] = np.count_nonzero(wins_here)
         T = np.where(use, t_next, T)
@@ -96,7 +103,7 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     facing = np.sum(n_world * (d[hit_any] @ r_cw), axis=-1) > 0  # d in world: r_wc d = d @ r_cw
     normal[hit_any] = np.where(facing[:, None], -n_world, n_world)
     return {"color": color, "alpha": 1.0 - T, "depth": depth, "normal": normal, "front_id": front,
-            "contrib_count": contrib, "depth_win_count": wins}
+            "contrib_count": contrib, "depth_win_count": wins, "hidden_count": hidden}
 
 
 def look_rotation(normals: np.ndarray, rng) -> np.ndarray:

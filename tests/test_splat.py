@@ -46,12 +46,40 @@ def test_forward_matches_reference(device, seed):
     assert (ref["front_id"] >= 0).mean() > 0.1, "scene should cover a good part of the image with depth"
 
 
-@pytest.mark.parametrize("seed", [0, 5])
+@pytest.mark.parametrize("seed", [2, 4])
 def test_counts_match_reference(device, seed):
-    out, ref, _ = render_both(device, seed, count_weight=0.05)
-    np.testing.assert_array_equal(out.contrib_count.numpy()[:40], ref["contrib_count"])
-    np.testing.assert_array_equal(out.depth_win_count.numpy()[:40], ref["depth_win_count"])
+    """Counts against the reference, hidden counts with a measured depth that is the rendered one (true) on the
+    left half of the image and 30 % off on the right half."""
+    params, K, T_wc, bg = random_scene(np.random.default_rng(seed), 40, W, H)
+    options = {"count_weight": 0.01, "same_surface": 0.1}
+    depth = render(params, K, T_wc, W, H, bg)["depth"]
+    measured = np.where(np.arange(W) < W // 2, depth, 1.3 * depth)
+    surfels = upload(params, device)
+    out = Rasterizer(device, W, H, **options).forward(
+        surfels, K, T_wc, bg, target_depth=wp.array(measured.ravel().astype(np.float32), dtype=float, device=device))
+    ref = render(stored(surfels), K, T_wc, W, H, bg, target_depth=measured.astype(np.float32), **options)
+    for name in ("contrib_count", "depth_win_count", "hidden_count"):
+        np.testing.assert_array_equal(getattr(out, name).numpy()[:40], ref[name], err_msg=name)
     assert ref["depth_win_count"].sum() == (ref["front_id"] >= 0).sum()
+
+
+def test_hidden_count_tells_a_surface_hidden_by_the_true_one(device):
+    """Three facing surfels straight ahead at 2 m, 2.002 m and 3 m. Measured depth 2 m: the first gives the true
+    depth, the second is a copy of that surface (not hidden), the third a surface it hides. Measured 3 m: the
+    depth the first gives is wrong, so what it covers is not known to be hidden."""
+    K = np.array([[20.0, 0, (W - 1) / 2], [0, 20.0, (H - 1) / 2], [0, 0, 1]])
+    surfels = Surfels(3, device=device)
+    facing = [[1.0, 0, 0, 0]] * 3  # half turn about x: normal along -z
+    # opacity 0.6 leaves enough transmittance for the ones behind to count
+    surfels.append([[0, 0, 2.0], [0, 0, 2.002], [0, 0, 3.0]], facing, [[0.3, 0.3]] * 3, [0.6] * 3, [[1.0, 1, 1]] * 3)
+    raster = Rasterizer(device, W, H)
+    for measured, expect_hidden in ((2.0, [0, 0, 1]), (3.0, [0, 0, 0])):
+        target = wp.array(np.full(W * H, measured, np.float32), dtype=float, device=device)
+        out = raster.forward(surfels, K, np.eye(4), target_depth=target)
+        wins, hidden, contrib = (a.numpy()[:3] for a in (out.depth_win_count, out.hidden_count, out.contrib_count))
+        assert wins[0] > 0 and wins[1] == 0 and wins[2] == 0 and (contrib > 0).all()
+        assert list(hidden > 0) == [bool(e) for e in expect_hidden]
+    assert raster.forward(surfels, K, np.eye(4)).hidden_count.numpy().sum() == 0, "no measured depth, no hidden count"
 
 
 def test_grazing_rule_and_opaque_threshold(device):

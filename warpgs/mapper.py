@@ -112,7 +112,8 @@ class Mapper:
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.optimizer = SurfelAdam(self.surfels, self.grads)
-        self.raster = Rasterizer(self.device, width, height)
+        # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
+        self.raster = Rasterizer(self.device, width, height, same_surface=self.cfg.add_depth_threshold)
         self.window = _Keyframes(config.resolved_window(), width, height, self.device)
         # Per-surfel state beside the parameters: a stable id (slots move when pruning compacts the
         # arrays, the mesh store needs ids that do not), the oriented point each surfel came from (eq. 5, 6),
@@ -120,8 +121,8 @@ class Mapper:
         self.state = PerSurfelArrays(self.device, {
             "uid": wp.int32, "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
             "loss_sum": float, "loss_hits": wp.int32,
-            "total_contrib": wp.int32, "total_depth_win": wp.int32, "geo_residual": float,
-            "geo_residual_count": wp.int32, "seen": wp.int32})
+            "total_contrib": wp.int32, "total_depth_win": wp.int32, "total_hidden": wp.int32, "geo_residual": float,
+            "geo_residual_count": wp.int32})
         self.state.match(self.surfels.capacity, 0)
         n = width * height
         self._kind = wp.zeros(n, dtype=wp.int32, device=self.device)
@@ -142,7 +143,12 @@ class Mapper:
         self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
         self.frozen_regions: set[tuple[int, int, int]] = set()
-        self.next_uid = 0
+        # Surfel ids: ids of pruned surfels are given out again, so per-id tables (the mesh store's, the
+        # reconstructor's) stay as large as the map is, not as the number of surfels a long scan ever made.
+        # An id pruned in one step is reused from the next one on, after the mesh has seen it leave.
+        self.next_uid = 0  # ids below this have been given out
+        self._free_uids = np.zeros(0, np.int32)
+        self._released_uids = np.zeros(0, np.int32)
         self.offload = _offload_for(config)
 
     # ---- one frame --------------------------------------------------------------------------------------------
@@ -150,6 +156,8 @@ class Mapper:
     def step(self, frame: Frame, points: OrientedPoints) -> FrameStats:
         if self.offload is not None:
             self.offload.before_step(self, frame.T_wc)
+        self._free_uids = np.concatenate([self._free_uids, self._released_uids])
+        self._released_uids = np.zeros(0, np.int32)
         slot = self.window.push(frame)
         rgb, depth = self.window.rgb[slot], self.window.depth[slot]
         rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc)
@@ -214,11 +222,16 @@ class Mapper:
         wp.copy(self.state.anchor_points, new_points, dest_offset=start, count=count)
         wp.copy(self.state.anchor_normals, self._new_normals, dest_offset=start, count=count)
         self.state.observations[start : start + count].fill_(1)  # the frame it is made from is its first observation
-        uids = np.arange(self.next_uid, self.next_uid + count, dtype=np.int32)
-        wp.copy(self.state.uid, wp.array(uids, dtype=wp.int32, device=self.device), dest_offset=start, count=count)
-        self.next_uid += count
+        wp.copy(self.state.uid, wp.array(self._take_uids(count), dtype=wp.int32, device=self.device),
+                dest_offset=start, count=count)
         n_transparent = int(transparent.sum())
         return count - n_transparent, n_transparent
+
+    def _take_uids(self, count: int) -> np.ndarray:
+        reused, self._free_uids = self._free_uids[:count], self._free_uids[count:]
+        fresh = np.arange(self.next_uid, self.next_uid + count - len(reused), dtype=np.int32)
+        self.next_uid += len(fresh)
+        return np.concatenate([reused, fresh])
 
     def _optimise(self) -> dict[str, float]:
         """`iterations` steps, each on one random frame of the window; returns the last step's loss terms.
@@ -233,6 +246,7 @@ class Mapper:
         st = self.state
         st.total_contrib.zero_()
         st.total_depth_win.zero_()
+        st.total_hidden.zero_()
         if n == 0 or self.iterations == 0:
             return {}
         K, T = self.window.cameras[(self.window.next - 1) % len(self.window.cameras)]
@@ -265,7 +279,7 @@ class Mapper:
         n = self.surfels.count
         s, st, cfg = self.surfels, self.state, self.cfg
         self._loss.zero_()
-        out = self.raster.forward(s)
+        out = self.raster.forward(s, target_depth=self._target_depth)
         wp.launch(losses.image_loss_grad, dim=self.width * self.height, device=self.device, inputs=[
             out.color, out.depth, self._target_rgb, self._target_depth, cfg.lambda_color, cfg.lambda_depth,
             1.0 / (self.width * self.height), self._loss, self._grad_color, self._grad_depth])
@@ -276,11 +290,17 @@ class Mapper:
             self.grads.means, self.grads.rotations, self.grads.opacity_logits])
         self.optimizer.step()
         wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
-            n, out.contrib_count, out.depth_win_count, st.total_contrib, st.total_depth_win])
+            n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
+            st.total_hidden])
 
     def _prune(self) -> int:
-        """Drop opaque surfels that were in view but never gave the depth, and transparent ones that barely
-        contributed, among the surfels being optimised (frozen ones stay)."""
+        """Among the surfels being optimised (frozen ones stay), drop opaque surfels that were in view in this
+        frame's iterations but never gave the depth, and transparent ones that barely contributed.
+
+        Except opaque surfels that showed through behind a correct depth (one that agrees with the sensor):
+        they are a surface hidden by a nearer one in these views, the only record of what other views saw,
+        and dropping them erodes the map as the camera moves on. One behind a wrong depth stays prunable, or
+        a view that the map gets wrong would keep adding surfels behind the error."""
         n = self.surfels.count
         if n == 0 or self.iterations == 0:
             return 0
@@ -290,11 +310,13 @@ class Mapper:
         active = (flags & FROZEN) == 0
         transparent = (flags & TRANSPARENT) != 0
         opacity = self.surfels.opacities()
-        useless_opaque = ~transparent & (contrib > 0) & (wins == 0)
+        hidden = self.state.total_hidden.numpy()[:n]
+        useless_opaque = ~transparent & (contrib > 0) & (wins == 0) & (hidden == 0)
         useless_transparent = transparent & ((contrib < self.iterations) | (opacity < 0.005))
         drop = active & (useless_opaque | useless_transparent)
         if not drop.any():
             return 0
+        self._released_uids = np.concatenate([self._released_uids, self.state.uid.numpy()[:n][drop]])
         index = self.surfels.compact(~drop)
         index_wp = wp.array(index.astype(np.int32), dtype=wp.int32, device=self.device)
         self.optimizer.state.compact(index_wp, len(index))
@@ -311,7 +333,7 @@ class Mapper:
         wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
             n, self.surfels.means, self.window.depth2d[slot], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
-            RESIDUAL_WINDOW, self.state.geo_residual, self.state.geo_residual_count, self.state.seen])
+            RESIDUAL_WINDOW, self.cfg.add_depth_threshold, self.state.geo_residual, self.state.geo_residual_count])
 
     def regions(self) -> np.ndarray:
         """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
@@ -355,11 +377,12 @@ class Mapper:
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything a resumed run needs to continue exactly as this one would: parameters, gradients, Adam
         moments and per-surfel state (whole capacity, so slot contents match), the keyframe window, the
-        window-choice RNG, frozen regions and the next surfel id. Flat dict of NumPy arrays (see checkpoint.py)."""
+        window-choice RNG, frozen regions and the surfel ids free to give out. Flat dict of NumPy arrays (see checkpoint.py)."""
         import json
 
         s = self.surfels
         out = {"count": np.array(s.count), "capacity": np.array(s.capacity), "next_uid": np.array(self.next_uid),
+               "free_uids": self._free_uids.copy(), "released_uids": self._released_uids.copy(),
                "size": np.array([self.width, self.height]),
                "rng": np.array(json.dumps(self._rng.bit_generator.state)),
                "frozen_regions": np.array(sorted(self.frozen_regions), np.int64).reshape(-1, 3),
@@ -407,6 +430,8 @@ class Mapper:
             for name in arrays.specs:
                 put(getattr(arrays, name), d[f"{prefix}/{name}"])
         self.next_uid = int(d["next_uid"])
+        self._free_uids = np.asarray(d["free_uids"], np.int32).copy()
+        self._released_uids = np.asarray(d["released_uids"], np.int32).copy()
         self._rng.bit_generator.state = json.loads(str(d["rng"]))
         self.frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
         self.window.next = int(d["window_next"])

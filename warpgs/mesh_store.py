@@ -100,6 +100,7 @@ class MeshStore:
         self._surfel = np.zeros(0, bool)  # slot is a surfel currently in the geometric set
         self._used = np.zeros(0, bool)  # slot holds a vertex (surfel or mesh-only)
         self._locked = np.zeros(0, bool)  # vertex of a frozen face: never moves
+        self._refs = np.zeros(0, np.int64)  # faces using the slot: a slot no face uses and no surfel holds is free
         self._count = 0
         # Chunks.
         self._chunk_id: dict[tuple[int, int, int], int] = {}
@@ -119,9 +120,9 @@ class MeshStore:
             new = np.full((cap, 3), fill, np.float32)
             new[: len(old)] = old
             setattr(self, name, new)
-        for name in ("_surfel", "_used", "_locked"):
+        for name in ("_surfel", "_used", "_locked", "_refs"):
             old = getattr(self, name)
-            new = np.zeros(cap, bool)
+            new = np.zeros(cap, old.dtype)
             new[: len(old)] = old
             setattr(self, name, new)
 
@@ -139,10 +140,21 @@ class MeshStore:
         return slots
 
     def _new_slots(self, count: int) -> np.ndarray:
-        self._grow(self._count + count)
-        slots = np.arange(self._count, self._count + count)
-        self._count += count
+        """`count` unused slots: freed ones first (lowest first, so a resumed run allocates alike), then new."""
+        free = np.flatnonzero(~self._used[: self._count])[:count]
+        extra = count - len(free)
+        self._grow(self._count + extra)
+        slots = np.concatenate([free, np.arange(self._count, self._count + extra)])
+        self._count += extra
         return slots
+
+    def _release(self, slots: np.ndarray) -> None:
+        """Free the given slots that no face uses and no surfel holds, so the vertex table stays as large as
+        the mesh and the geometric set are, however many surfel ids a long scan goes through."""
+        slots = np.unique(slots)
+        slots = slots[(self._refs[slots] == 0) & ~self._surfel[slots]]
+        self._used[slots] = False
+        self._locked[slots] = False
 
     # ----------------------------------------------------------------------------------------- chunks
     def _chunk_keys(self, points: np.ndarray) -> np.ndarray:
@@ -201,10 +213,15 @@ class MeshStore:
             raise DataError(f"mesh update: changed must have shape ({n},), got {changed.shape}")
         removed = np.asarray([] if removed is None else removed, dtype=np.int64).reshape(-1)
 
-        slots = self._slots_for(ids)
         # Where changes happened: old and new positions of changed surfels, positions of removed ones.
-        gone = self._slot_of_id[removed[removed < len(self._slot_of_id)]] if len(removed) else np.zeros(0, np.int64)
+        known = removed[removed < len(self._slot_of_id)]
+        gone = self._slot_of_id[known]
         gone = gone[gone >= 0]
+        # A removed id no longer owns its slot: faces that stay (frozen ones) keep it as a mesh-only vertex,
+        # and a surfel that later comes with the same id gets another slot.
+        self._slot_of_id[known] = -1
+        self._surfel[gone] = False
+        slots = self._slots_for(ids)
         moved = slots[changed]
         was = moved[self._surfel[moved]]
         sites = np.concatenate([positions[changed], self._raw[was], self._raw[gone]])
@@ -215,10 +232,11 @@ class MeshStore:
         self._pos[slots[fresh]] = positions[fresh]
         self._surfel[slots] = True
         self._used[slots] = True
-        self._surfel[gone] = False
         if len(sites) == 0:
             return MeshDelta()
-        return self._retriangulate(sites)
+        delta = self._retriangulate(sites)
+        self._release(gone)
+        return delta
 
     def _near_sites(self, sites: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
         """Used slots within `reach` of any site, and their distance to the nearest site."""
@@ -345,6 +363,7 @@ class MeshStore:
         # a moved vertex also changes chunks outside the re-triangulated ones whose faces share it
         sharing = {cid for cid, faces in self._faces.items()
                    if cid not in before and cid not in after and len(faces) and moved[faces].any()}
+        dropped = []  # slots of replaced faces: freed if nothing uses them any more
         for cid in sorted(set(before) | set(after) | sharing):
             old = before.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             new = after.get(cid, old)
@@ -353,12 +372,17 @@ class MeshStore:
             same = len(old) == len(new) and np.array_equal(np.sort(np.sort(old, 1), 0), np.sort(np.sort(new, 1), 0))
             if same and not moved[new].any():
                 continue
+            np.subtract.at(self._refs, old.ravel(), 1)
+            np.add.at(self._refs, new.ravel(), 1)
+            dropped.append(old.ravel())
             if len(new):
                 self._faces[cid] = new
                 (delta.added if len(old) == 0 else delta.changed).append(cid)
             elif len(old):
                 self._faces.pop(cid, None)
                 delta.removed.append(cid)
+        if dropped:
+            self._release(np.concatenate(dropped))
         self._wp_mesh = None
         return delta
 
@@ -458,6 +482,7 @@ class MeshStore:
         self._raw = np.zeros((0, 3), np.float32)
         self._pos, self._nrm, self._col = (np.zeros((0, 3), np.float32) for _ in range(3))
         self._surfel, self._used, self._locked = (np.zeros(0, bool) for _ in range(3))
+        self._refs = np.zeros(0, np.int64)
         self._grow(n)
         self._count = n
         for name in ("raw", "pos", "nrm", "col", "surfel", "used", "locked"):
@@ -467,5 +492,6 @@ class MeshStore:
         self._chunk_id = {k: i for i, k in enumerate(self._chunk_key)}
         faces, face_chunks = np.asarray(d["faces"], np.int64), np.asarray(d["face_chunks"], np.int64)
         self._faces = {int(c): faces[face_chunks == c] for c in np.unique(face_chunks)}
+        self._refs[:n] = np.bincount(faces.ravel(), minlength=n)[:n]
         self._frozen = {int(c) for c in d["frozen"]}
         self._wp_mesh = None

@@ -13,6 +13,9 @@ Images are flat row-major wp.arrays of length H*W (pixel (x, y) at y * W + x; `.
 Per surfel (length = surfel capacity, first `count` live), filled when `with_counts=True`:
   contrib_count   pixels where the surfel's blending weight alpha * T was >= `count_weight`
   depth_win_count pixels where it gave the depth
+  hidden_count    with a measured depth image (`target_depth`): pixels where it contributed (as above), could give
+                  depth itself and lies more than `same_surface` (relative) behind a depth that agrees with the
+                  measured one to within `same_surface`: a surface hidden by the true one, not a copy of it
 See kernels/splat.py for the exact model (ray-plane hit, cut-offs, opaque threshold, grazing rule).
 
 Host syncs: `forward` reads one int (the number of tile keys) to size the sort. With `max_keys=N` it never
@@ -48,6 +51,7 @@ class RenderOutputs:
     front_id: wp.array
     contrib_count: wp.array
     depth_win_count: wp.array
+    hidden_count: wp.array
     width: int
     height: int
     surfels: Surfels
@@ -65,17 +69,19 @@ class Rasterizer:
     near: metres; surfels whose footprint reaches closer are culled. opaque_threshold: opacity from which a
     (non-transparent) surfel gives depth. grazing_cos: |cos| between ray and normal below which eq. 3 falls
     back to the centre depth. count_weight: blending weight from which a pixel counts as contributed to.
+    same_surface: relative depth difference within which two depths are the same surface (hidden_count).
     max_keys: fixed tile-key capacity with no host sync (see the module docstring); None sizes it per frame.
     """
 
     def __init__(self, device, width: int, height: int, *, near: float = 0.01, opaque_threshold: float = 0.5,
-                 grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, max_keys: int | None = None):
+                 grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, same_surface: float = 0.05,
+                 max_keys: int | None = None):
         if width <= 0 or height <= 0:
             raise DataError(f"render size must be positive, got {width}x{height}")
         self.device = wp.get_device(device)
         self.width, self.height = int(width), int(height)
         self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
-        self.count_weight = float(count_weight)
+        self.count_weight, self.same_surface = float(count_weight), float(same_surface)
         self.tiles_x = -(-self.width // splat.TILE)
         self.tiles_y = -(-self.height // splat.TILE)
         self.num_tiles = self.tiles_x * self.tiles_y
@@ -95,6 +101,7 @@ class Rasterizer:
         self.n_contrib = wp.zeros(n, dtype=wp.int32, device=dev)
         self.zero_alpha_grad = wp.zeros(n, dtype=float, device=dev)
         self.zero_color_grad = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.no_depth = wp.zeros(0, dtype=float, device=dev)
         self.tile_start = wp.zeros(self.num_tiles, dtype=wp.int32, device=dev)
         self.tile_end = wp.zeros(self.num_tiles, dtype=wp.int32, device=dev)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -122,6 +129,7 @@ class Rasterizer:
         self.tile_offset = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.contrib_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.depth_win_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
+        self.hidden_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.grad_p = wp.zeros(capacity, dtype=wp.vec3, device=dev)
         self.grad_a = wp.zeros(capacity, dtype=wp.vec3, device=dev)
         self.grad_b = wp.zeros(capacity, dtype=wp.vec3, device=dev)
@@ -162,8 +170,11 @@ class Rasterizer:
     # ---- passes --------------------------------------------------------------------------------------------
 
     def forward(self, surfels: Surfels, K=None, T_wc=None, background=(0.0, 0.0, 0.0), *,
-                with_counts: bool = True) -> RenderOutputs:
-        """Render `surfels` from camera (K, T_wc); with K and T_wc None, the camera buffer is used as set."""
+                with_counts: bool = True, target_depth: wp.array | None = None) -> RenderOutputs:
+        """Render `surfels` from camera (K, T_wc); with K and T_wc None, the camera buffer is used as set.
+        target_depth: the measured depth (flat H*W, metres, 0 = none) for hidden_count; without it that stays 0."""
+        if target_depth is not None and target_depth.shape[0] != self.width * self.height:
+            raise DataError(f"target depth has {target_depth.shape[0]} pixels, the image {self.width * self.height}")
         if surfels.device != self.device:
             raise DataError(f"surfels live on {surfels.device}, rasterizer on {self.device}")
         if K is not None or T_wc is not None:
@@ -173,6 +184,7 @@ class Rasterizer:
         if with_counts:
             self.contrib_count.zero_()
             self.depth_win_count.zero_()
+            self.hidden_count.zero_()
         self.tile_start.zero_()
         self.tile_end.zero_()
         self.overflow.zero_()
@@ -198,11 +210,12 @@ class Rasterizer:
                           inputs=[self.keys, self.num_keys, self.num_tiles, self.tile_start, self.tile_end])
         wp.launch(splat.rasterize_tiles, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
             self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.tile_end, self.values,
-            self.proj, self.pixel_rect, surfels.rotations, self.grazing_cos, self.opaque_threshold, self.count_weight, int(with_counts),
+            self.proj, self.pixel_rect, surfels.rotations, self.grazing_cos, self.opaque_threshold,
+            self.count_weight, self.same_surface, int(with_counts), target_depth if target_depth is not None else self.no_depth,
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
-            self.contrib_count, self.depth_win_count])
+            self.contrib_count, self.depth_win_count, self.hidden_count])
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
-                             self.depth_win_count, self.width, self.height, surfels)
+                             self.depth_win_count, self.hidden_count, self.width, self.height, surfels)
 
     def backward(self, outputs: RenderOutputs, grads: SurfelGrads, grad_color: wp.array | None = None,
                  grad_depth: wp.array | None = None, grad_alpha: wp.array | None = None):
