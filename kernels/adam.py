@@ -24,8 +24,10 @@ def adam_step(
     beta1: float,
     beta2: float,
     eps: float,
+    lower: float,
+    upper: float,
 ):
-    """params -= lr * m_hat / (sqrt(v_hat) + eps); the gradient is consumed (reset to 0)."""
+    """params -= lr * m_hat / (sqrt(v_hat) + eps), kept within [lower, upper]; the gradient is consumed."""
     j = wp.tid()
     i = j / width
     if i >= count or (flags[i] & frozen_bit) != 0:
@@ -39,7 +41,7 @@ def adam_step(
     t = float(steps[i] + 1)
     m_hat = mj / (1.0 - wp.pow(beta1, t))
     v_hat = vj / (1.0 - wp.pow(beta2, t))
-    params[j] = params[j] - lr * m_hat / (wp.sqrt(v_hat) + eps)
+    params[j] = wp.clamp(params[j] - lr * m_hat / (wp.sqrt(v_hat) + eps), lower, upper)
 
 
 @wp.kernel(enable_backward=False)

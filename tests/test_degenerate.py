@@ -39,8 +39,6 @@ def test_static_camera_surfel_count_stays_within_twice_the_pixels(device):
     assert counts[0] > 0 and max(counts) <= 2 * pixels
 
 
-@pytest.mark.xfail(strict=True, reason="the mapper adds ~90 and prunes ~75 surfels per repeat of the same view "
-                                       "(32x24, 3 iterations): 380 surfels after 1 frame, 878 after 40")
 def test_static_camera_adds_at_most_one_surfel_per_pixel(device):
     counts, pixels = _static_counts(device, 40)
     assert max(counts) <= pixels and counts[-1] <= 1.2 * max(counts[:3])

@@ -109,13 +109,16 @@ def test_image_loss_gradient_is_sign_of_residual(device):
     assert np.allclose(gd.numpy(), np.where(both, np.sign(depth - target_depth) / n, 0.0))
 
 
-def test_adam_step_matches_reference(device):
+@pytest.mark.parametrize("bound", [None, 0.3])
+def test_adam_step_matches_reference(device, bound):
+    """Adam with per-surfel bias correction, frozen surfels skipped, and optional bounds on the parameter."""
     rng = np.random.default_rng(4)
     surfels = Surfels(8, device=device)
     surfels.append(rng.normal(size=(5, 3)), rng.normal(size=(5, 4)), rng.random((5, 2)) + 0.1,
                    rng.random(5) * 0.8 + 0.1, rng.random((5, 3)), flags=np.array([0, 0, FROZEN, 0, 0]))
     grads = SurfelGrads(surfels)
-    opt = SurfelAdam(surfels, grads, learning_rates={"means": 0.01})
+    opt = SurfelAdam(surfels, grads, learning_rates={"means": 0.01},
+                     bounds=None if bound is None else {"means": (-bound, bound)})
     means0 = surfels.means.numpy()[:5].astype(np.float64)
     m = v = np.zeros((5, 3))
     p = means0.copy()
@@ -126,6 +129,8 @@ def test_adam_step_matches_reference(device):
         m = 0.9 * m + 0.1 * g
         v = 0.999 * v + 0.001 * g * g
         p = p - 0.01 * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + 1e-15)
+        if bound is not None:
+            p = np.clip(p, -bound, bound)
     got = surfels.means.numpy()[:5]
     assert np.allclose(got[[0, 1, 3, 4]], p[[0, 1, 3, 4]], atol=1e-5)
     assert np.array_equal(got[2], means0[2].astype(np.float32))  # frozen: untouched

@@ -129,6 +129,45 @@ def test_removed_surfels_leave_the_mesh(device):
     assert S.non_manifold_edge_count(f) == 0
 
 
+def test_edge_clash_filter_keeps_the_first_of_clashing_faces():
+    from warpgs.mesh_store import _without_edge_clashes
+
+    faces = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4], [2, 1, 5], [6, 7, 8]])
+    kept = np.array([[7, 6, 9], [8, 7, 10]])  # only reverse edges of [6, 7, 8]: a shared edge, no clash
+    # [0, 1, 4] repeats the directed edge 0->1; [2, 1, 5] holds 2->1, the reverse of 1->2 (no clash)
+    np.testing.assert_array_equal(_without_edge_clashes(faces, kept), faces[[0, 1, 3, 4]])
+    np.testing.assert_array_equal(_without_edge_clashes(faces, np.array([[9, 2, 0]])), faces[[1, 3, 4]])
+
+
+def test_recycled_ids_get_fresh_slots_and_the_table_stays_bounded(device):
+    """Ids that leave the mesh and come back elsewhere (as a mapper recycling pruned ids does) drag no
+    face along, frozen faces that used them stay as they were, and the vertex table does not grow with
+    every round."""
+    surface = S.plane(size=0.3)
+    n = len(surface.positions)
+    col = colours(n)
+    left = np.nonzero(surface.positions[:, 0] < 0.15)[0]
+    store = store_for(device, chunk_size=0.15)
+    store.update(np.arange(n), surface.positions, surface.normals, col)
+    frozen = [c for c in store.chunk_ids() if store.chunk_bounds(c)[1][0] <= 0.15 + 1e-9]
+    store.freeze(frozen)
+    snapshot = {cid: store.chunk(cid).faces.copy() for cid in frozen}
+    sizes = []
+    for round_ in range(3):
+        # the left half's ids leave, then come back as a copy of the plane 1 m above, shifted each round
+        store.update(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), removed=left)
+        lifted = surface.positions[left] + [0.0, 0.0, 1.0 + 0.1 * round_]
+        store.update(left, lifted, surface.normals[left], col[left])
+        store.update(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), removed=left)
+        sizes.append(store._count)
+    for cid in frozen:
+        np.testing.assert_array_equal(store.chunk(cid).faces, snapshot[cid])
+    v, f, _, _ = store.mesh()
+    assert v[:, 2].max() < 0.5, "no face may be left in the lifted copies, all of whose ids left"
+    assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
+    assert sizes[2] == sizes[1], f"vertex table grew from {sizes[1]} to {sizes[2]} slots in a repeated round"
+
+
 def smooth_unlocked(vertices, faces, *, region, target_length, iterations, attributes, device):
     """Stand-in remesher with the `warpgs.remesh.remesh` contract: one Laplacian step of the free
     vertices, same faces, plus one new vertex splitting the first face."""

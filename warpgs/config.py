@@ -85,6 +85,10 @@ class MappingConfig:
     add_depth_threshold: relative depth disagreement (of the sensor depth) above which an opaque surfel is added;
     add_color_threshold: mean absolute RGB residual above which a transparent one is added (opacity
     transparent_opacity); add_stride: only every n-th pixel in each direction may add a surfel.
+    max_scale: largest surfel scale (metres) at creation and through optimisation; default a quarter of
+    meshing.max_edge. Surfel centres are the mesh's vertices: where a few wide surfels cover a surface, their
+    centres lie further apart than the triangulation connects and the mesh has holes there, so surfels are
+    kept narrow enough that covering a surface takes centres the mesher can join.
     seed: the choice of window frame per iteration."""
 
     window: int | None = field(default=None, metadata=_range(1))
@@ -104,6 +108,7 @@ class MappingConfig:
     add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
     add_stride: int = field(default=1, metadata=_range(1))
     knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
+    max_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))
     seed: int = 0
 
 
@@ -167,6 +172,9 @@ class Config:
         if self.mapping.window is not None:
             return self.mapping.window
         return 3 if self.source.type == "scannetpp" else 6
+
+    def resolved_max_scale(self) -> float:
+        return self.mapping.max_scale if self.mapping.max_scale is not None else self.meshing.max_edge / 4
 
     def resolved_iterations(self) -> int:
         if self.mapping.iterations is not None:

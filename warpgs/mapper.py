@@ -111,7 +111,9 @@ class Mapper:
         self.region_size = config.meshing.chunk_size
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
-        self.optimizer = SurfelAdam(self.surfels, self.grads)
+        self.max_scale = config.resolved_max_scale()
+        self.optimizer = SurfelAdam(self.surfels, self.grads,
+                                    bounds={"log_scales": (-float("inf"), float(np.log(self.max_scale)))})
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
         self.raster = Rasterizer(self.device, width, height, same_surface=self.cfg.add_depth_threshold)
         self.window = _Keyframes(config.resolved_window(), width, height, self.device)
@@ -213,7 +215,8 @@ class Mapper:
         # An isolated point has no neighbours within the radius: give it the footprint of its pixel block.
         focal = 0.5 * (frame.K[0, 0] + frame.K[1, 1])
         pixel_size = np.linalg.norm(pts - frame.T_wc[:3, 3], axis=1) / focal * self.cfg.add_stride
-        scale = np.where(scale > 0, scale, self.cfg.init_scale * pixel_size).astype(np.float32)
+        scale = np.where(scale > 0, scale, self.cfg.init_scale * pixel_size)
+        scale = np.minimum(scale, self.max_scale).astype(np.float32)
         opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
         start = self.surfels.count
         self.surfels.append(pts, _quat_from_normals(normals), np.stack([scale, scale], axis=1), opacity,

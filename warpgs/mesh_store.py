@@ -67,6 +67,20 @@ def _edge_keys(faces: np.ndarray) -> np.ndarray:
     return np.stack([(f[:, 0] << 32) | f[:, 1], (f[:, 1] << 32) | f[:, 2], (f[:, 2] << 32) | f[:, 0]], axis=1)
 
 
+def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """`faces` less those that share a directed half-edge with a `kept` face or with an earlier face of
+    `faces` (an overlap, a flipped orientation or a repeat), so that the union stays edge-manifold and
+    consistently oriented; the first of two clashing faces wins."""
+    if len(faces) == 0:
+        return faces
+    keys = _edge_keys(faces)
+    clash = np.isin(keys, _edge_keys(kept).ravel()).any(1) if len(kept) else np.zeros(len(faces), bool)
+    _, first = np.unique(keys.ravel(), return_index=True)
+    repeated = np.ones(keys.size, bool)
+    repeated[first] = False
+    return faces[~(clash | repeated.reshape(-1, 3).any(1))]
+
+
 def _default_remesh():
     try:
         from .remesh import remesh  # written alongside; optional
@@ -284,10 +298,8 @@ class MeshStore:
         for cid, faces in before.items():
             kept[cid] = faces if cid in self._frozen else faces[~core_mask[faces].any(1)]
         kept_all = np.concatenate(list(kept.values())) if kept else np.zeros((0, 3), np.int64)
-        # New faces: drop seam conflicts with kept faces and faces landing in frozen chunks.
-        if len(new_faces) and len(kept_all):
-            clash = np.isin(_edge_keys(new_faces), _edge_keys(kept_all).ravel()).any(1)
-            new_faces = new_faces[~clash]
+        # New faces: drop seam conflicts with kept faces (and among themselves) and faces landing in frozen chunks.
+        new_faces = _without_edge_clashes(new_faces, kept_all)
         new_cids = self._ids_for_keys(self._chunk_keys(self._pos[new_faces].mean(1)), create=True) \
             if len(new_faces) else np.zeros(0, np.int64)
         frozen = np.isin(new_cids, list(self._frozen)) if self._frozen else np.zeros(len(new_cids), bool)
@@ -318,12 +330,12 @@ class MeshStore:
             after[cid] = f[~in_band]
             rest_parts.append(after[cid])
         rest_parts += [after[cid] for cid in after if cid in self._frozen]
-        band = np.concatenate(list(band_parts.values()))
+        outside = np.concatenate(rest_parts) if rest_parts else np.zeros((0, 3), np.int64)
+        band = _without_edge_clashes(np.concatenate(list(band_parts.values())), outside)
         if len(band) == 0:
             return none
         verts, local = np.unique(band, return_inverse=True)
         local = local.reshape(-1, 3)
-        outside = np.concatenate(rest_parts) if rest_parts else np.zeros((0, 3), np.int64)
         locked = np.isin(verts, outside) | self._locked[verts]
         p = self._pos[verts]
         target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
@@ -347,7 +359,7 @@ class MeshStore:
         self._pos[slot] = out_v
         self._nrm[slot] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         self._col[slot] = result.attributes["colors"]
-        faces = slot[out_f]
+        faces = _without_edge_clashes(slot[out_f], outside)
         cids = self._ids_for_keys(self._chunk_keys(self._pos[faces].mean(1)), create=True)
         for cid in np.unique(cids).tolist():
             if cid in self._frozen:

@@ -37,9 +37,12 @@ class SurfelAdam:
     """Adam for `Surfels` using the gradients in `SurfelGrads`; the gradients are zeroed by each step."""
 
     def __init__(self, surfels: Surfels, grads: SurfelGrads, *, learning_rates: dict | None = None,
-                 beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15):
+                 beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15, bounds: dict | None = None):
+        """bounds: {parameter name: (lower, upper)} that every step keeps each of its floats within."""
         self.surfels, self.grads = surfels, grads
         self.lr = {**DEFAULT_LEARNING_RATES, **(learning_rates or {})}
+        self.bounds = {name: (-float("inf"), float("inf")) for name in _PARAMS}
+        self.bounds.update({name: (float(lo), float(hi)) for name, (lo, hi) in (bounds or {}).items()})
         self.beta1, self.beta2, self.eps = beta1, beta2, eps
         specs = {"steps": wp.int32}
         for name, dtype in _PARAMS.items():
@@ -72,5 +75,5 @@ class SurfelAdam:
         for name, (p, g, m, v, width) in self._views.items():
             wp.launch(adam.adam_step, dim=n * width, device=s.device, inputs=[
                 n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
-                self.beta1, self.beta2, self.eps])
+                self.beta1, self.beta2, self.eps, *self.bounds[name]])
         wp.launch(adam.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])
