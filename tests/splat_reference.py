@@ -26,13 +26,19 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ], 1)
 
 
+def _near(x: np.ndarray, cut: float) -> np.ndarray:
+    return np.abs(x - cut) <= 1e-4 * cut
+
+
 def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0), *, near=0.01,
            opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0, same_surface=0.05, target_depth=None) -> dict:
     """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int);
     target_depth: HxW measured depth (0 = none) for hidden_count, which stays 0 without it.
 
     Returns color HxWx3, alpha HxW, depth HxW (0 = none), normal HxWx3 (world, facing the camera),
-    front_id HxW (-1 = none), contrib_count N, depth_win_count N, hidden_count N.
+    front_id HxW (-1 = none), contrib_count N, depth_win_count N, hidden_count N, and borderline HxW: pixels
+    where a cut-off (alpha against ALPHA_MIN or the opaque threshold, transmittance against T_MIN) is met
+    within float32 rounding, so the kernel may decide either way there.
     """
     K = np.asarray(K, np.float64)
     T_wc = np.asarray(T_wc, np.float64)
@@ -61,6 +67,7 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     d = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs, np.float64)], -1)
     T = np.ones((height, width))
     done = np.zeros((height, width), bool)
+    borderline = np.zeros((height, width), bool)
     color = np.zeros((height, width, 3))
     depth = np.zeros((height, width))
     front = np.full((height, width), -1)
@@ -79,6 +86,7 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
         a = np.minimum(opacity[i] * g, ALPHA_MAX)
         use = (a >= ALPHA_MIN) & ~done
         t_next = T * (1.0 - a)
+        borderline |= ~done & (_near(a, ALPHA_MIN) | _near(a, opaque_threshold) | (use & _near(t_next, T_MIN)))
         stop = use & (t_next < T_MIN)
         done |= stop
         use &= ~stop
@@ -103,7 +111,8 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     facing = np.sum(n_world * (d[hit_any] @ r_cw), axis=-1) > 0  # d in world: r_wc d = d @ r_cw
     normal[hit_any] = np.where(facing[:, None], -n_world, n_world)
     return {"color": color, "alpha": 1.0 - T, "depth": depth, "normal": normal, "front_id": front,
-            "contrib_count": contrib, "depth_win_count": wins, "hidden_count": hidden}
+            "contrib_count": contrib, "depth_win_count": wins, "hidden_count": hidden,
+            "borderline": borderline}
 
 
 def look_rotation(normals: np.ndarray, rng) -> np.ndarray:

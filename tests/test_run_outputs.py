@@ -97,6 +97,7 @@ def test_mesh_ply_matches_the_stage_mesh(run):
 
 
 def test_summary_png_is_written(run):
+    pytest.importorskip("pyvista")  # a required dependency; absent only on machines set up by hand
     out, _, summary = run
     assert str(out / "summary.png") in summary["outputs"]
     with Image.open(out / "summary.png") as image:
@@ -126,6 +127,7 @@ def test_stage_opened_between_updates_is_valid_and_complete(tmp_path, device):
 
 
 def test_pictures_tool_draws_an_output_folder(run, tmp_path):
+    pytest.importorskip("pyvista")
     out, _, _ = run
     spec = importlib.util.spec_from_file_location("pictures_tool", TOOLS / "pictures.py")
     tool = importlib.util.module_from_spec(spec)

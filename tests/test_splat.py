@@ -37,12 +37,15 @@ def render_both(device, seed, n=40, **options):
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_forward_matches_reference(device, seed):
+    """Every pixel, except the few where a cut-off is met within float32 rounding (either outcome is right)."""
     out, ref, _ = render_both(device, seed)
-    np.testing.assert_allclose(out.color_image(), ref["color"], atol=2e-4)
-    np.testing.assert_allclose(out.alpha.numpy().reshape(H, W), ref["alpha"], atol=2e-4)
-    np.testing.assert_array_equal(out.front_id.numpy().reshape(H, W), ref["front_id"])
-    np.testing.assert_allclose(out.depth_image(), ref["depth"], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(out.normal.numpy().reshape(H, W, 3), ref["normal"], atol=1e-4)
+    ok = ~ref["borderline"]
+    assert ok.mean() > 0.99
+    np.testing.assert_allclose(out.color_image()[ok], ref["color"][ok], atol=2e-4)
+    np.testing.assert_allclose(out.alpha.numpy().reshape(H, W)[ok], ref["alpha"][ok], atol=2e-4)
+    np.testing.assert_array_equal(out.front_id.numpy().reshape(H, W)[ok], ref["front_id"][ok])
+    np.testing.assert_allclose(out.depth_image()[ok], ref["depth"][ok], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out.normal.numpy().reshape(H, W, 3)[ok], ref["normal"][ok], atol=1e-4)
     assert (ref["front_id"] >= 0).mean() > 0.1, "scene should cover a good part of the image with depth"
 
 

@@ -5,7 +5,8 @@
 set -uo pipefail
 out=${1:?output folder}; what=${2:-all}
 mkdir -p "$out"
-if ! python3 -c "import warpgs.kernels" 2>/dev/null; then
+# (tested from / : in the checkout `import warpgs` finds the source folder, but the tools run from tools/)
+if ! (cd / && python3 -c "import warpgs.kernels" 2>/dev/null); then
   stage=$(mktemp -d)
   cp -r warpgs "$stage/" && cp -r kernels "$stage/warpgs/kernels" && cp -r scenes "$stage/warpgs/scenes"
   export PYTHONPATH="$stage:${PYTHONPATH:-}"
