@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|all]
+# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|all]
+# rows: tools/bench.py on the built-in scenes at full settings (every frame, 50 iterations, every 8th frame
+# held out), one OUT_DIR/<scene>.json each, for docs/results/.
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 set -uo pipefail
 out=${1:?output folder}; what=${2:-all}
@@ -24,4 +26,13 @@ if [[ $what == bench || $what == all ]]; then
   export MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0
   python3 tools/bench_splat.py --device cuda:0 --gsplat --out "$out/bench_splat.json" 2>&1 | tail -20
   python3 tools/bench_mesh.py --device cuda:0 --surfels 1000000 2>&1 | tail -20 | tee "$out/bench_mesh.txt"
+fi
+if [[ $what == rows || $what == all ]]; then
+  for spec in room "room --noise" studio "studio --noise"; do
+    read -r scene noise <<<"$spec"
+    name=$scene${noise:+_noisy}
+    python3 tools/bench.py --scene "$scene" $noise --device cuda:0 --holdout 8 --out "$out/rows/$name" 2>&1 | tail -2
+    cp "$out/rows/$name/bench.json" "$out/$name.json"
+  done
+  rm -rf "$out/rows"
 fi
