@@ -10,8 +10,7 @@ surfels on the device and, with --device-budget-mb, surfels moved to host memory
 `warpgs.offload.SurfelOffload`, triangles and seconds per frame. It writes `memory.json` (rewritten every
 50 frames, so a long run killed midway still leaves its record) and `memory.png` (drawn with OpenCV).
 
-With a device budget the offload runs around `Reconstructor.step`; the Reconstructor does not yet keep moved
-surfels' ids in the mesh, so faces of non-frozen chunks next to moved regions may be re-triangulated without them.
+With a device budget the offload runs around `Reconstructor.step` (moved surfels keep their place in the mesh).
 """
 
 from __future__ import annotations
@@ -81,6 +80,9 @@ def main(argv=None) -> int:
     p.add_argument("--height", type=int, default=18)
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--scene", default="room")
+    # At 24x18 pixels a pixel spans about 15 cm at 3 m: a finer mesh is not to be had, and surfels capped
+    # well below a pixel's footprint (mapping.max_scale = max_edge / 4) would leave gaps that every view refills.
+    p.add_argument("--max-edge", type=float, default=0.6, help="meshing.max_edge in metres (coarse: low resolution)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--device-budget-mb", type=float, default=None, help="move frozen regions off the device past this")
     p.add_argument("--host-budget-mb", type=float, default=None, help="spill moved regions to disk past this")
@@ -104,7 +106,7 @@ def main(argv=None) -> int:
                                        "intrinsics": {"width": args.width, "height": args.height, "fx": focal,
                                                       "fy": focal, "cx": (args.width - 1) / 2,
                                                       "cy": (args.height - 1) / 2}},
-                            "mapping": {"iterations": args.iterations}, "meshing": {"max_edge": 0.2}})
+                            "mapping": {"iterations": args.iterations}, "meshing": {"max_edge": args.max_edge}})
     device = resolve_device(args.device)
     rec = Reconstructor(cfg, device=device)
     offload = None
