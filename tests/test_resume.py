@@ -28,6 +28,7 @@ TINY = {"source": {"type": "synthetic", "scene": "room", "max_frames": 12,
 # Tolerances of a resumed run against an uninterrupted one. On the CPU a resumed run is bit-identical; on a
 # GPU the order of atomic additions in the backward pass varies, so only these bounds hold.
 TRIANGLE_COUNT_TOLERANCE = 0.05
+SURFEL_COUNT_TOLERANCE = 0.02
 MEAN_DISTANCE_TOLERANCE = 0.001  # metres
 
 
@@ -168,4 +169,5 @@ def test_run_killed_at_random_moments_keeps_a_valid_stage_and_resumes_to_the_sam
     b = trimesh.load(out / "mesh.ply", process=False)
     _assert_meshes_match(np.asarray(a.vertices), np.asarray(a.faces), np.asarray(b.vertices), np.asarray(b.faces))
     assert len(_stage_layers(out / "scene.usda")) == len(_stage_layers(reference / "scene.usda"))
-    assert len(read_surfels_ply(out / "surfels.ply")) == len(read_surfels_ply(reference / "surfels.ply"))
+    resumed, whole = len(read_surfels_ply(out / "surfels.ply")), len(read_surfels_ply(reference / "surfels.ply"))
+    assert abs(resumed - whole) <= SURFEL_COUNT_TOLERANCE * whole

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .cells import unique_cells
 from .config import Config
 from .frame import Frame
 from .kernels import losses, mapping
@@ -351,8 +352,7 @@ class Mapper:
         if n == 0:
             return 0
         cells = self.regions()
-        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1)
+        keys, inverse = unique_cells(cells)
         flags = self.surfels.flags.numpy()[:n]
         opaque = ((flags & TRANSPARENT) == 0).astype(np.float64)
         obs = self.state.observations.numpy()[:n].astype(np.float64)

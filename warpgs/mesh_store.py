@@ -37,6 +37,7 @@ import numpy as np
 import warp as wp
 
 from .arrays import MeshChunk
+from .cells import pack_cells, unique_cells, unpack_cells
 from .config import MeshingConfig
 from .errors import DataError
 from .knn import knn
@@ -73,6 +74,11 @@ def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
     consistently oriented; the first of two clashing faces wins."""
     if len(faces) == 0:
         return faces
+    if len(kept):
+        # only kept faces with two vertices among those of `faces` can share an edge with them (cheap to find)
+        mine = np.zeros(int(max(faces.max(), kept.max())) + 1, bool)
+        mine[faces.ravel()] = True
+        kept = kept[mine[kept].sum(1) >= 2]
     keys = _edge_keys(faces)
     clash = np.isin(keys, _edge_keys(kept).ravel()).any(1) if len(kept) else np.zeros(len(faces), bool)
     _, first = np.unique(keys.ravel(), return_index=True)
@@ -176,7 +182,7 @@ class MeshStore:
 
     def _ids_for_keys(self, keys: np.ndarray, create: bool) -> np.ndarray:
         out = np.empty(len(keys), np.int64)
-        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        uniq, inverse = unique_cells(keys)
         ids = []
         for k in map(tuple, uniq.tolist()):
             cid = self._chunk_id.get(k, -1)
@@ -194,12 +200,10 @@ class MeshStore:
         if len(points) == 0:
             return np.zeros(0, np.int64)
         keys = self._chunk_keys(points)
-        packed = np.unique(((keys[:, 0] + 2**20) << 42) | ((keys[:, 1] + 2**20) << 21) | (keys[:, 2] + 2**20))
-        keys = np.stack([(packed >> 42) - 2**20, ((packed >> 21) & (2**21 - 1)) - 2**20,
-                         (packed & (2**21 - 1)) - 2**20], axis=1)
+        keys = unpack_cells(np.unique(pack_cells(keys)))
         r = int(np.ceil(reach / self.meshing.chunk_size))
         offsets = np.stack(np.meshgrid(*[np.arange(-r, r + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        ids = self._ids_for_keys(np.unique((keys[:, None] + offsets[None]).reshape(-1, 3), axis=0), create=False)
+        ids = self._ids_for_keys((keys[:, None] + offsets[None]).reshape(-1, 3), create=False)
         return np.unique(ids[ids >= 0])
 
     # ----------------------------------------------------------------------------------------- update
@@ -339,10 +343,12 @@ class MeshStore:
         locked = np.isin(verts, outside) | self._locked[verts]
         p = self._pos[verts]
         target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
+        # The band is small (the faces along one seam) and lives on the host, and each remeshing pass reads
+        # back its counts: on a GPU the launches and round trips cost more than the work, so it runs on the CPU.
         result = self.remesh(p.copy(), local.astype(np.int32), region=~locked, target_length=target,
                              iterations=self.meshing.remesh_iterations,
                              attributes={"normals": self._nrm[verts], "colors": self._col[verts]},
-                             device=self.device)
+                             device="cpu")
         out_v = np.asarray(result.vertices, np.float32).reshape(-1, 3)
         out_f = np.asarray(result.faces, np.int64).reshape(-1, 3)
         # Surviving input vertices keep their slots (free ones may have moved); new ones get slots.

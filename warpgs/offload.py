@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from .arrays import SurfelCloud
+from .cells import unique_cells
 from .checkpoint import read_checkpoint, write_checkpoint
 from .surfels import FROZEN, Surfels
 
@@ -135,7 +136,7 @@ class SurfelOffload:
         target = int(LOW_WATER * self.device_budget / per_surfel)
         frozen = (mapper.surfels.flags.numpy()[:n] & FROZEN) != 0
         cells = np.floor(mapper.surfels.means.numpy()[:n] / self.region_size).astype(np.int64)
-        keys, inverse, sizes = np.unique(cells[frozen], axis=0, return_inverse=True, return_counts=True)
+        keys, inverse, sizes = unique_cells(cells[frozen], return_counts=True)
         distance = np.linalg.norm(self._centres(keys) - camera, axis=1)
         chosen = np.zeros(len(keys), bool)
         remaining = n
