@@ -81,7 +81,8 @@ class MappingConfig:
 
     lambda_*: loss weights (eq. 4-7). knn / init_scale: eq. 1 (scale = init_scale x the largest distance to
     the knn nearest new points, searched within knn_radius metres). n_obs / eps_gs: a region freezes once its
-    surfels were observed n_obs times on average and its mean per-pixel loss is below eps_gs.
+    surfels were observed n_obs times on average and its mean per-pixel loss is below eps_gs; a frozen region
+    takes new (opaque) surfels only where the map shows no surface.
     add_depth_threshold: relative depth disagreement (of the sensor depth) above which an opaque surfel is added;
     add_color_threshold: mean absolute RGB residual above which a transparent one is added (opacity
     transparent_opacity); add_stride: only every n-th pixel in each direction may add a surfel.

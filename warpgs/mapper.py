@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .cells import unique_cells
+from .cells import pack_cells, unique_cells
 from .config import Config
 from .frame import Frame
 from .kernels import losses, mapping
@@ -219,17 +219,34 @@ class Mapper:
         scale = np.where(scale > 0, scale, self.cfg.init_scale * pixel_size)
         scale = np.minimum(scale, self.max_scale).astype(np.float32)
         opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
+        colors = self._new_colors[:count].numpy()
+        # A frozen region is final (§3.4): it only takes opaque surfels where the map shows no surface at all.
+        # Adding there where the depth merely disagrees would let each revisit add surfels that freeze in turn,
+        # and a long scan of the same place would grow without bound.
+        hole = rendered.depth.numpy()[self._new_pixel[:count].numpy()] <= 0.0
+        keep = ~self._in_frozen_region(pts) | (hole & ~transparent)
+        pts, normals, transparent, scale, opacity, colors = (
+            a[keep] for a in (pts, normals, transparent, scale, opacity, colors))
+        count = len(pts)
+        if count == 0:
+            return 0, 0
         start = self.surfels.count
-        self.surfels.append(pts, _quat_from_normals(normals), np.stack([scale, scale], axis=1), opacity,
-                            self._new_colors[:count].numpy(), np.where(transparent, TRANSPARENT, 0).astype(np.int32))
+        self.surfels.append(pts, _quat_from_normals(normals), np.stack([scale, scale], axis=1), opacity, colors,
+                            np.where(transparent, TRANSPARENT, 0).astype(np.int32))
         self._sync_capacity()
-        wp.copy(self.state.anchor_points, new_points, dest_offset=start, count=count)
-        wp.copy(self.state.anchor_normals, self._new_normals, dest_offset=start, count=count)
+        wp.copy(self.state.anchor_points, wp.array(pts, dtype=wp.vec3, device=self.device), dest_offset=start)
+        wp.copy(self.state.anchor_normals, wp.array(normals, dtype=wp.vec3, device=self.device), dest_offset=start)
         self.state.observations[start : start + count].fill_(1)  # the frame it is made from is its first observation
         wp.copy(self.state.uid, wp.array(self._take_uids(count), dtype=wp.int32, device=self.device),
                 dest_offset=start, count=count)
         n_transparent = int(transparent.sum())
         return count - n_transparent, n_transparent
+
+    def _in_frozen_region(self, points: np.ndarray) -> np.ndarray:
+        if not self.frozen_regions:
+            return np.zeros(len(points), bool)
+        cells = pack_cells(np.floor(points / self.region_size).astype(np.int64))
+        return np.isin(cells, pack_cells(np.asarray(sorted(self.frozen_regions), np.int64)))
 
     def _take_uids(self, count: int) -> np.ndarray:
         reused, self._free_uids = self._free_uids[:count], self._free_uids[count:]
