@@ -362,9 +362,9 @@ class Mapper:
 
     def _freeze(self) -> int:
         """Freeze every region whose opaque surfels were observed n_obs times (median) and whose mean
-        per-pixel loss is below eps_gs: its surfels observed n_obs times themselves, and its transparent
-        ones, leave the optimisation. The others, and surfels added later, freeze once observed as often. Returns the
-        number of regions frozen for the first time."""
+        per-pixel loss is below eps_gs: its opaque surfels observed n_obs times themselves leave the
+        optimisation. The others, and surfels added later, freeze once observed as often; transparent ones
+        never do. Returns the number of regions frozen for the first time."""
         n = self.surfels.count
         if n == 0:
             return 0
@@ -380,9 +380,10 @@ class Mapper:
         hits = np.bincount(inverse, loss_hits)
         mean_loss = np.bincount(inverse, loss_sum) / np.maximum(hits, 1)
         ready = (median_obs >= self.cfg.n_obs) & (hits > 0) & (mean_loss < self.cfg.eps_gs)
-        # only the region's well-observed surfels (a transparent one is never the front surface, so never
-        # observed: it goes with its region); one just added to fill a hole must stay prunable
-        well_seen = (obs >= self.cfg.n_obs) | ((flags & TRANSPARENT) != 0)
+        # only the region's well-observed opaque surfels: one just added to fill a hole must stay prunable, and
+        # transparent ones (view-dependent colour, never the front surface) stay prunable for good, or each
+        # revisit's would freeze in turn and a long scan of the same place would grow without bound
+        well_seen = (obs >= self.cfg.n_obs) & ((flags & TRANSPARENT) == 0)
         freeze = ready[inverse] & ((flags & FROZEN) == 0) & well_seen
         if not freeze.any():
             return 0
