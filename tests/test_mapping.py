@@ -88,3 +88,32 @@ def test_regions_freeze_after_enough_observations(device):
     n = mapper.surfels.count
     after = dict(zip(mapper.state.uid.numpy()[:n], mapper.surfels.means.numpy()[:n]))
     assert all(u in after and np.array_equal(after[u], m) for u, m in before.items())
+
+
+def test_frozen_regions_stay_closed_on_revisits(device):
+    """Laps over regions that froze: transparent surfels never freeze (they would pile up, one lap's after
+    another's), and the surfels inside the regions frozen after the first lap stay within 10 % of their number
+    then. (At this size pruning alone keeps that bound; the growth that the closed frozen regions stop shows on
+    long low-resolution scans, tools/long_scan.py.)"""
+    from warpgs.surfels import TRANSPARENT
+
+    cfg = _config(12, iterations=10, n_obs=3, eps_gs=10.0)
+    frames = list(open_source(cfg.source, device=device))
+    mapper, _ = _map(cfg, frames, device)
+    assert mapper.frozen_regions
+
+    regions = set(mapper.frozen_regions)  # those of the first lap; more may freeze later
+
+    def inside(regions):
+        n = mapper.surfels.count
+        flags = mapper.surfels.flags.numpy()[:n]
+        assert not np.any((flags & FROZEN != 0) & (flags & TRANSPARENT != 0)), "a transparent surfel froze"
+        cells = np.floor(mapper.surfels.means.numpy()[:n] / mapper.region_size).astype(np.int64)
+        return sum(tuple(c) in regions for c in cells.tolist())
+
+    first_lap = inside(regions)
+    points = PointCloudBuilder(W, H, device=device)
+    for _ in range(2):
+        for frame in frames:
+            mapper.step(frame, points.build(frame))
+    assert inside(regions) <= 1.1 * first_lap
