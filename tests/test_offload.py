@@ -83,7 +83,10 @@ def test_past_the_host_budget_regions_go_to_disk_and_come_back(mapped, tmp_path)
     assert files and len(offload.cloud()) == moved
     offload.keep_radius = 1000.0
     offload.before_step(mapper, far_away)
-    assert not list(tmp_path.glob("region_*.npz")) and offload.counts() == {"host": 0, "disk": 0}
+    assert offload.counts() == {"host": 0, "disk": 0}
+    assert sorted(tmp_path.glob("region_*.npz")) == sorted(files), "read back, kept until a checkpoint is written"
+    offload.drop_stale()
+    assert not list(tmp_path.glob("region_*.npz"))
     after = _all_rows(mapper)
     for key in before:
         np.testing.assert_array_equal(before[key], after[key], err_msg=key)
@@ -108,3 +111,39 @@ def test_a_run_with_a_tiny_device_budget_moves_frozen_regions_and_keeps_them_in_
     from warpgs.usd import read_surfels
 
     assert len(read_surfels(tmp_path / "out" / "scene.usda")) == summary["surfels"]
+
+
+
+@pytest.mark.parametrize("where", ["host", "disk"])
+def test_checkpoint_holds_the_surfels_off_the_device(mapped, tmp_path, where):
+    """Regions held in host memory or spilled to disk survive a state_dict round trip into a fresh offload and
+    come back exactly; a spilled file read back stays until drop_stale, so an earlier checkpoint still resumes."""
+    mapper, _ = mapped
+    before = _all_rows(mapper)
+    far_away = np.eye(4)
+    far_away[:3, 3] = [100.0, 0.0, 0.0]
+
+    def fresh():
+        return SurfelOffload(device_budget_mb=1e-6, host_budget_mb=1e-6 if where == "disk" else None,
+                             spill_folder=tmp_path, keep_radius=1.0)
+
+    offload = fresh()
+    moved = offload.after_step(mapper, far_away)
+    assert moved > 0 and offload.counts()[where] == moved
+    saved = {k: v.copy() for k, v in offload.state_dict().items()}
+    restored = fresh()
+    restored.load_state_dict(saved)
+    assert restored.counts() == offload.counts()
+    np.testing.assert_array_equal(np.sort(restored.uids()), np.sort(offload.uids()))
+    restored.keep_radius = 1000.0
+    restored.before_step(mapper, far_away)
+    after = _all_rows(mapper)
+    for key in before:
+        np.testing.assert_array_equal(before[key], after[key], err_msg=key)
+    if where == "disk":
+        fresh().load_state_dict(saved)  # the files it read back are still there for that checkpoint
+        restored.drop_stale()
+        from warpgs.errors import DataError
+
+        with pytest.raises(DataError, match="spilled surfels"):
+            fresh().load_state_dict(saved)

@@ -72,6 +72,33 @@ def test_saved_and_loaded_reconstructor_continues_like_an_uninterrupted_one(tmp_
         assert whole.quality() == resumed.quality()
 
 
+def test_resumed_reconstructor_keeps_the_surfels_moved_off_the_device(tmp_path):
+    """With a device budget far below the map, frozen regions live in host memory and on disk; a saved and
+    loaded reconstructor has them all and continues like an uninterrupted one."""
+    def config(spill):
+        return config_from_dict({**TINY, "mapping": {"iterations": 5, "n_obs": 2},
+                                 "memory": {"device_budget_mb": 0.01, "host_budget_mb": 0.01, "keep_radius": 0.5,
+                                            "spill_folder": str(tmp_path / spill)}})
+
+    cfg = config("spill")
+    frames = list(open_source(cfg.source, device="cpu"))
+    whole = Reconstructor(config("spill_whole"), device="cpu")
+    for f in frames:
+        whole.step(f)
+    first = Reconstructor(cfg, device="cpu")
+    for f in frames[:8]:
+        first.step(f)
+    counts = first.counts()
+    assert counts["surfels_on_host"] + counts["surfels_on_disk"] > 0
+    resumed = Reconstructor.load(first.save(tmp_path / "rec.npz"), cfg, device="cpu")
+    assert resumed.counts() == counts
+    np.testing.assert_array_equal(resumed.surfels().positions, first.surfels().positions)
+    for f in frames[8:]:
+        resumed.step(f)
+    assert resumed.counts() == whole.counts()
+    np.testing.assert_array_equal(resumed.surfels().positions, whole.surfels().positions)
+
+
 def test_load_refuses_a_config_that_maps_differently(tmp_path):
     cfg = _config()
     rec = Reconstructor(cfg, device="cpu")

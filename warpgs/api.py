@@ -211,7 +211,15 @@ class Reconstructor:
         """Write the reconstruction to `path` (a .npz checkpoint, written atomically); returns the path."""
         from .checkpoint import write_checkpoint
 
-        return write_checkpoint(path, self.state_dict())
+        path = write_checkpoint(path, self.state_dict())
+        self.checkpoint_written()
+        return path
+
+    def checkpoint_written(self) -> None:
+        """Tell the reconstructor that its `state_dict()` is safely on disk: surfels spilled to disk and read
+        back since the last checkpoint no longer need their files (see warpgs.offload)."""
+        if self._mapper is not None and self._mapper.offload is not None:
+            self._mapper.offload.drop_stale()
 
     @classmethod
     def load(cls, path, config: Config, *, device=None) -> Reconstructor:

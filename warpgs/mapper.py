@@ -398,7 +398,8 @@ class Mapper:
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything a resumed run needs to continue exactly as this one would: parameters, gradients, Adam
         moments and per-surfel state (whole capacity, so slot contents match), the keyframe window, the
-        window-choice RNG, frozen regions and the surfel ids free to give out. Flat dict of NumPy arrays (see checkpoint.py)."""
+        window-choice RNG, frozen regions, the surfel ids free to give out and the surfels moved off the device
+        (warpgs.offload). Flat dict of NumPy arrays (see checkpoint.py)."""
         import json
 
         s = self.surfels
@@ -421,6 +422,8 @@ class Mapper:
         for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
             for name in arrays.specs:
                 out[f"{prefix}/{name}"] = getattr(arrays, name).numpy()
+        if self.offload is not None:
+            out.update({f"offload/{k}": v for k, v in self.offload.state_dict().items()})
         return out
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -451,6 +454,9 @@ class Mapper:
             for name in arrays.specs:
                 put(getattr(arrays, name), d[f"{prefix}/{name}"])
         self.next_uid = int(d["next_uid"])
+        offload = {k[len("offload/"):]: v for k, v in d.items() if k.startswith("offload/")}
+        if self.offload is not None and offload:
+            self.offload.load_state_dict(offload)
         self._free_uids = np.asarray(d["free_uids"], np.int32).copy()
         self._released_uids = np.asarray(d["released_uids"], np.int32).copy()
         self._rng.bit_generator.state = json.loads(str(d["rng"]))

@@ -14,6 +14,11 @@ comes within `keep_radius` metres of the camera comes back to the device before 
 revisited areas are rendered (and not filled with duplicate surfels); regions within `keep_radius` are never
 moved out. Every row keeps all its per-surfel state (the stable id included), so a region comes back exactly.
 `cloud()` gives every surfel off the device for export, `uids()` their ids (they stay in the mesh).
+
+Checkpoints: `state_dict()` holds the host store and the names of the spilled files. A spilled file is never
+rewritten, and one read back stays on disk until `drop_stale()` is called once a checkpoint that no longer
+needs it has been written, so the files an earlier checkpoint names are still there if the run dies before the
+next one.
 """
 
 from __future__ import annotations
@@ -73,6 +78,8 @@ class SurfelOffload:
         self._host: dict[tuple[int, int, int], dict[str, np.ndarray]] = {}
         self._disk: dict[tuple[int, int, int], Path] = {}
         self._disk_uids: dict[tuple[int, int, int], np.ndarray] = {}
+        self._spills = 0  # spilled files written so far: each gets a new name
+        self._stale: list[Path] = []  # spilled files read back, deleted by drop_stale()
         self.moved_out = 0  # surfels moved off the device so far (a region moved twice counts twice)
         self.over_budget = False  # the budget could not be met: everything left on the device is active or near
 
@@ -172,7 +179,8 @@ class SurfelOffload:
                 break
             key = keys[r]
             rows = self._host.pop(key)
-            path = self.spill_folder / ("region_" + "_".join(str(v) for v in key) + ".npz")
+            path = self.spill_folder / ("region_" + "_".join(str(v) for v in key) + f"_{self._spills}.npz")
+            self._spills += 1
             write_checkpoint(path, rows)
             self._disk[key], self._disk_uids[key] = path, rows["state/uid"].copy()
 
@@ -180,8 +188,52 @@ class SurfelOffload:
         path = self._disk.pop(key)
         self._disk_uids.pop(key)
         rows = {k: v for k, v in read_checkpoint(path).items() if "/" in k}
-        path.unlink(missing_ok=True)
+        self._stale.append(path)
         return rows
+
+    def drop_stale(self) -> None:
+        """Delete the spilled files read back since the last call: call it once a checkpoint is written."""
+        for path in self._stale:
+            path.unlink(missing_ok=True)
+        self._stale = []
+
+    # ---- checkpoints --------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The host store (its rows, region by region) and the spilled regions' files and ids, flat arrays."""
+        host = list(self._host)
+        disk = list(self._disk)
+        out = {"moved_out": np.array(self.moved_out), "spills": np.array(self._spills),
+               "host_keys": np.asarray(host, np.int64).reshape(-1, 3),
+               "host_sizes": np.array([len(self._host[k]["state/uid"]) for k in host], np.int64),
+               "disk_keys": np.asarray(disk, np.int64).reshape(-1, 3),
+               "disk_paths": np.array([str(self._disk[k]) for k in disk], dtype=str),
+               "disk_sizes": np.array([len(self._disk_uids[k]) for k in disk], np.int64),
+               "disk_uids": np.concatenate([self._disk_uids[k] for k in disk]) if disk else np.zeros(0, np.int32),
+               "stale": np.array([str(p) for p in self._stale], dtype=str)}
+        if host:
+            for name in self._host[host[0]]:
+                out[f"host/{name}"] = np.concatenate([self._host[k][name] for k in host])
+        return out
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        """Restore what `state_dict` returned; DataError if a spilled file it names is gone."""
+        from .errors import DataError
+
+        self.moved_out, self._spills = int(d["moved_out"]), int(d["spills"])
+        starts = np.concatenate([[0], np.cumsum(d["host_sizes"])]).astype(np.int64)
+        fields = [k[len("host/"):] for k in d if k.startswith("host/")]
+        self._host = {tuple(int(v) for v in key): {f: d[f"host/{f}"][starts[i]:starts[i + 1]].copy() for f in fields}
+                      for i, key in enumerate(d["host_keys"])}
+        starts = np.concatenate([[0], np.cumsum(d["disk_sizes"])]).astype(np.int64)
+        self._disk, self._disk_uids = {}, {}
+        for i, (key, path) in enumerate(zip(d["disk_keys"], d["disk_paths"])):
+            path = Path(str(path))
+            if not path.is_file():
+                raise DataError(f"{path}: spilled surfels named by the checkpoint are missing")
+            key = tuple(int(v) for v in key)
+            self._disk[key], self._disk_uids[key] = path, d["disk_uids"][starts[i]:starts[i + 1]].copy()
+        self._stale = [Path(str(p)) for p in d["stale"]]
 
     @staticmethod
     def _append(mapper, rows: dict[str, np.ndarray]):

@@ -184,6 +184,7 @@ def _write_run_checkpoint(path: Path, rec, outputs, frames: int, last_index: int
     write_checkpoint(path, {**nest("reconstructor", rec.state_dict()), **nest("outputs", out),
                             "run/frames": np.array(frames), "run/last_index": np.array(last_index),
                             "run/seconds": np.array(seconds)})
+    rec.checkpoint_written()
 
 
 def _short_memory(device) -> dict:
