@@ -206,6 +206,23 @@ def test_surfel_scope_can_be_switched_off(tmp_path):
     assert not [p for p in stage.Traverse() if p.IsA(UsdVol.ParticleField)]
 
 
+def test_reopened_writer_keeps_the_stage_and_continues_it(tmp_path):
+    """A writer reopened with the layers and cameras of a stage on disk (as a resumed run does) leaves the root as
+    it is until its first update, which then lists every layer, old and new, and the whole camera path."""
+    writer = StageWriter(tmp_path)
+    writer.write_update(0, {1: grid_chunk(1, 0.0)}, cameras=[camera(0), camera(1)])
+    writer.write_update(1, {2: grid_chunk(2, 0.0)}, cameras=[camera(2)])
+    root_before = (tmp_path / "scene.usda").read_bytes()
+    reopened = StageWriter(tmp_path, layers=writer.layers, cameras=writer.cameras)
+    assert (tmp_path / "scene.usda").read_bytes() == root_before
+    reopened.write_update(2, {3: grid_chunk(1, 1.0)}, cameras=[camera(3)])
+    stage = open_stage(tmp_path / "scene.usda")
+    assert list(stage.GetRootLayer().subLayerPaths)[1:] == [
+        "./layers/update_0002.usdc", "./layers/update_0001.usdc", "./layers/update_0000.usdc"]
+    assert {p.GetName() for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)} == {"chunk_1", "chunk_2", "chunk_3"}
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0, 3)
+
+
 def test_camera_path_samples_pose_and_projection(tmp_path):
     writer = StageWriter(tmp_path, frames_per_second=15.0)
     writer.write_update(0, {}, cameras=[camera(f) for f in range(4)])

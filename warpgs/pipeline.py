@@ -150,16 +150,11 @@ def _open_outputs(cfg: Config, out_dir: Path, rec, source, saved):
 
 
 def _reopen_stage_writer(cfg: Config, out_dir: Path, state: dict):
-    import tempfile
-
     from .usd import StageWriter
 
-    with tempfile.TemporaryDirectory() as scratch:  # the constructor writes an empty root: let it write there
-        writer = StageWriter(scratch, surfels_as_points=cfg.output.surfels_as_points)
-    writer.folder = out_dir
-    writer._layers = {int(k): v for k, v in json.loads(str(state["layers"])).items()}
-    writer._cameras = {c[0]: c for c in _cameras_from_arrays(section(state, "stage_cameras"))}
-    return writer
+    return StageWriter(out_dir, surfels_as_points=cfg.output.surfels_as_points,
+                       layers={int(k): v for k, v in json.loads(str(state["layers"])).items()},
+                       cameras=_cameras_from_arrays(section(state, "stage_cameras")))
 
 
 def _camera_arrays(cameras) -> dict[str, np.ndarray]:
@@ -178,9 +173,9 @@ def _cameras_from_arrays(d: dict[str, np.ndarray]) -> list[tuple]:
 def _write_run_checkpoint(path: Path, rec, outputs, frames: int, last_index: int, seconds: float):
     writer = outputs.writer
     out = {**outputs.state_dict(),
-           "layers": np.array(json.dumps(writer._layers if writer is not None else {})),
+           "layers": np.array(json.dumps(writer.layers if writer is not None else {})),
            **nest("pending_cameras", _camera_arrays(outputs.cameras)),
-           **nest("stage_cameras", _camera_arrays(writer._cameras.values() if writer is not None else []))}
+           **nest("stage_cameras", _camera_arrays(writer.cameras if writer is not None else []))}
     write_checkpoint(path, {**nest("reconstructor", rec.state_dict()), **nest("outputs", out),
                             "run/frames": np.array(frames), "run/last_index": np.array(last_index),
                             "run/seconds": np.array(seconds)})

@@ -244,11 +244,13 @@ class StageWriter:
     folder: output folder (created). up_axis: "Z" or "Y", the world's up axis. surfels_as_points:
     write surfels as UsdGeom.Points instead of UsdVol.ParticleField (for viewers without ParticleField;
     one type only, so no viewer draws them twice). frames_per_second: time codes per second; the camera
-    path uses the frame index as time code.
+    path uses the frame index as time code. layers, cameras: what `layers` and `cameras` gave for a stage
+    already in `folder` (a resumed run): the writer takes them over and leaves the root as it is until the
+    next update, instead of writing an empty root that would briefly list no layers.
     """
 
     def __init__(self, folder, *, up_axis: str = "Z", surfels_as_points: bool = False,
-                 frames_per_second: float = 30.0):
+                 frames_per_second: float = 30.0, layers: dict[int, str] | None = None, cameras=()):
         if up_axis not in ("Y", "Z"):
             raise ConfigError(str(folder), "up_axis", f"expected 'Y' or 'Z', got {up_axis!r}")
         if not frames_per_second > 0:
@@ -257,13 +259,24 @@ class StageWriter:
         self.up_axis = up_axis
         self.surfels_as_points = surfels_as_points
         self.frames_per_second = float(frames_per_second)
-        self._layers: dict[int, str] = {}  # update index -> sublayer path relative to the root
-        self._cameras: dict[int, tuple] = {}  # frame index -> checked camera
+        self._layers: dict[int, str] = dict(layers or {})  # update index -> sublayer path relative to the root
+        self._cameras: dict[int, tuple] = {c[0]: c for c in cameras}  # frame index -> checked camera
         try:
             (self.folder / LAYER_FOLDER).mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise WarpgsError(f"{self.folder}: cannot create the output folder: {err.strerror or err}") from err
-        self._write_root()
+        if layers is None:
+            self._write_root()
+
+    @property
+    def layers(self) -> dict[int, str]:
+        """The sublayers on the stage: update index -> path relative to the root."""
+        return dict(self._layers)
+
+    @property
+    def cameras(self) -> list[tuple]:
+        """The cameras on the stage's camera path, (frame index, T_wc, K, width, height), in frame order."""
+        return [self._cameras[i] for i in sorted(self._cameras)]
 
     @property
     def root_path(self) -> Path:
