@@ -401,3 +401,21 @@ def test_tum_real_frame_through_imageio():
     np.testing.assert_allclose(depth, raw / 5000.0, rtol=1e-6)
     valid = depth[depth > 0]
     assert valid.size > 0.5 * depth.size and 0.3 < np.median(valid) < 10.0
+
+
+def test_frames_after_reads_only_the_frames_after_the_given_index():
+    from warpgs.config import config_from_dict
+    from warpgs.sources import open_source
+
+    cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room", "max_frames": 6, "stride": 2,
+                                       "intrinsics": {"width": 16, "height": 12, "fx": 13, "fy": 13, "cx": 7.5,
+                                                      "cy": 5.5}}})
+    source = open_source(cfg.source, device="cpu")
+    loaded = []
+    load = source._load
+    source._load = lambda i: loaded.append(i) or load(i)
+    every = [f.index for f in source]
+    loaded.clear()
+    after = list(source.frames_after(every[2]))
+    assert [f.index for f in after] == every[3:] and loaded == every[3:]
+    np.testing.assert_array_equal(after[0].depth, next(iter(source.frames_after(every[2]))).depth)

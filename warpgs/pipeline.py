@@ -90,10 +90,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     start, error = time.perf_counter(), None
     fresh = 0
     try:
-        # A resumed run reads the frames it already mapped again (sources stream) but does not map them.
-        for frame in source:
-            if frame.index <= done_index:
-                continue
+        for frame in source.frames_after(done_index):
             delta = rec.step(frame)
             frames += 1
             fresh += 1

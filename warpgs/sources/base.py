@@ -59,7 +59,14 @@ class FrameSource(abc.ABC):
         return frame
 
     def __iter__(self) -> Iterator[Frame]:
+        return self.frames_after(-1)
+
+    def frames_after(self, last_index: int) -> Iterator[Frame]:
+        """The frames whose dataset index is above `last_index`, without reading the ones before (a resumed run
+        continues after its last mapped frame)."""
         for i in self._indices():
+            if i <= last_index:
+                continue
             try:
                 yield self._override_intrinsics(self._load(i)).validate(self.config.min_depth, self.config.max_depth)
             except FrameError as err:
