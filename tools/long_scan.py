@@ -8,7 +8,7 @@ so a long scan revisits the same surfaces: a map whose memory keeps growing ther
 Per frame it records host RSS (MiB, current, from /proc), the device memory pool in use (MiB, CUDA only),
 surfels on the device and, with --device-budget-mb, surfels moved to host memory / disk by
 `warpgs.offload.SurfelOffload`, triangles and seconds per frame. It writes `memory.json` (rewritten every
-50 frames, so a long run killed midway still leaves its record) and `memory.png` (drawn with OpenCV).
+500 frames, so a long run killed midway still leaves its record) and `memory.png` (drawn with OpenCV).
 
 With a device budget the offload runs around `Reconstructor.step` (moved surfels keep their place in the mesh).
 """
@@ -23,6 +23,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+
+COLUMNS = ("frame", "seconds", "host_rss_mb", "device_mb", "surfels", "triangles", "offloaded", "on_disk")
+FLOAT_COLUMNS = {"seconds", "host_rss_mb", "device_mb"}
 
 
 def rss_mb() -> float:
@@ -113,21 +117,29 @@ def main(argv=None) -> int:
     if args.device_budget_mb is not None:
         offload = SurfelOffload(device_budget_mb=args.device_budget_mb, host_budget_mb=args.host_budget_mb,
                                 spill_folder=out / "spill", region_size=cfg.meshing.chunk_size)
-    records: list[dict] = []
+    # Per-frame figures go into one preallocated array, so the record itself does not grow the memory it
+    # measures (a dict per frame would add about 1 kB per frame); memory.json is rewritten every 500 frames.
+    table = np.full((args.frames, len(COLUMNS)), np.nan)
+    count = 0
     start = time.perf_counter()
 
+    def records() -> list[dict]:
+        return [{k: (None if np.isnan(v) else (float(v) if k in FLOAT_COLUMNS else int(v)))
+                 for k, v in zip(COLUMNS, row)} for row in table[:count]]
+
     def save():
-        summary = {"frames": len(records), "device": str(device), "width": args.width, "height": args.height,
+        rows = records()
+        summary = {"frames": count, "device": str(device), "width": args.width, "height": args.height,
                    "iterations": args.iterations, "device_budget_mb": args.device_budget_mb,
                    "seconds": time.perf_counter() - start,
-                   "peak_host_rss_mb": max(r["host_rss_mb"] for r in records),
-                   "final_host_rss_mb": records[-1]["host_rss_mb"], "final_surfels": records[-1]["surfels"],
-                   "final_triangles": records[-1]["triangles"]}
-        if records[-1]["device_mb"] is not None:
-            summary["peak_device_mb"] = max(r["device_mb"] for r in records)
-            summary["final_device_mb"] = records[-1]["device_mb"]
+                   "peak_host_rss_mb": max(r["host_rss_mb"] for r in rows),
+                   "final_host_rss_mb": rows[-1]["host_rss_mb"], "final_surfels": rows[-1]["surfels"],
+                   "final_triangles": rows[-1]["triangles"]}
+        if rows[-1]["device_mb"] is not None:
+            summary["peak_device_mb"] = max(r["device_mb"] for r in rows)
+            summary["final_device_mb"] = rows[-1]["device_mb"]
         tmp = out / ".memory.json.tmp"
-        tmp.write_text(json.dumps({"summary": summary, "per_frame": records}, indent=1))
+        tmp.write_text(json.dumps({"summary": summary, "per_frame": rows}, indent=1))
         os.replace(tmp, out / "memory.json")
         return summary
 
@@ -140,16 +152,17 @@ def main(argv=None) -> int:
             offload.after_step(rec._mapper, frame.T_wc)
         counts = rec.counts()
         off = offload.counts() if offload is not None else {"host": 0, "disk": 0}
-        records.append({"frame": frame.index, "seconds": time.perf_counter() - t, "host_rss_mb": rss_mb(),
-                        "device_mb": device_mb(device), "surfels": counts["surfels"], "triangles": counts["triangles"],
-                        "offloaded": off["host"] + off["disk"], "on_disk": off["disk"]})
-        if len(records) % 50 == 0:
+        dev = device_mb(device)
+        table[count] = (frame.index, time.perf_counter() - t, rss_mb(), np.nan if dev is None else dev,
+                        counts["surfels"], counts["triangles"], off["host"] + off["disk"], off["disk"])
+        count += 1
+        if count % 500 == 0:
             save()
-            print(f"frame {frame.index}: {records[-1]}", file=sys.stderr, flush=True)
+            print(f"frame {frame.index}: {records()[-1]}", file=sys.stderr, flush=True)
         if args.max_seconds is not None and time.perf_counter() - start > args.max_seconds:
             break
     summary = save()
-    draw_plot(records, out / "memory.png")
+    draw_plot(records(), out / "memory.png")
     print(json.dumps(summary, indent=1))
     return 0
 
