@@ -2,7 +2,8 @@
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
 # Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|all]
 # rows: tools/bench.py on the built-in scenes at full settings (every frame, 50 iterations, every 8th frame
-# held out), one OUT_DIR/<scene>.json each, for docs/results/.
+# held out), one OUT_DIR/<scene>.json each, for docs/results/; and on livingroom1 at 640x480 when a copy of
+# ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored folder: carry it to the GPU machine).
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 set -uo pipefail
 out=${1:?output folder}; what=${2:-all}
@@ -34,5 +35,9 @@ if [[ $what == rows || $what == all ]]; then
     python3 tools/bench.py --scene "$scene" $noise --device cuda:0 --holdout 8 --out "$out/rows/$name" 2>&1 | tail -2
     cp "$out/rows/$name/bench.json" "$out/$name.json"
   done
+  if [[ -d .data/livingroom1 ]]; then
+    python3 tools/bench.py --scene .data/livingroom1 --device cuda:0 --holdout 8 --out "$out/rows/livingroom1" 2>&1 | tail -2
+    cp "$out/rows/livingroom1/bench.json" "$out/livingroom1.json"
+  fi
   rm -rf "$out/rows"
 fi
