@@ -220,11 +220,7 @@ class Mapper:
         scale = np.minimum(scale, self.max_scale).astype(np.float32)
         opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
         colors = self._new_colors[:count].numpy()
-        # A frozen region is final (§3.4): it only takes opaque surfels where the map shows no surface at all.
-        # Adding there where the depth merely disagrees would let each revisit add surfels that freeze in turn,
-        # and a long scan of the same place would grow without bound.
-        hole = rendered.depth.numpy()[self._new_pixel[:count].numpy()] <= 0.0
-        keep = ~self._in_frozen_region(pts) | (hole & ~transparent)
+        keep = self._allowed_additions(pts, transparent, rendered.depth, count)
         pts, normals, transparent, scale, opacity, colors = (
             a[keep] for a in (pts, normals, transparent, scale, opacity, colors))
         count = len(pts)
@@ -241,6 +237,17 @@ class Mapper:
                 dest_offset=start, count=count)
         n_transparent = int(transparent.sum())
         return count - n_transparent, n_transparent
+
+    def _allowed_additions(self, points: np.ndarray, transparent: np.ndarray, rendered_depth: wp.array,
+                           count: int) -> np.ndarray:
+        """Which new surfels may join the map. A frozen region is final (§3.4): it only takes opaque surfels where
+        the map shows no surface at all. Adding there where the depth merely disagrees would let each revisit add
+        surfels that freeze in turn, and a long scan of the same place would grow without bound."""
+        frozen = self._in_frozen_region(points)
+        if not frozen.any():
+            return np.ones(len(points), bool)
+        hole = rendered_depth.numpy()[self._new_pixel[:count].numpy()] <= 0.0
+        return ~frozen | (hole & ~transparent)
 
     def _in_frozen_region(self, points: np.ndarray) -> np.ndarray:
         if not self.frozen_regions:
