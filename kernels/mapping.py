@@ -153,7 +153,8 @@ def geometric_residual(
     frame sees. `residual` is its running mean over the last `window` such views (signed): sensor noise
     averages out there, a surfel off the surface does not. A surfel more than `occluded` x D behind the
     measured depth is hidden by a nearer surface in this view (the view says nothing about it) and keeps its
-    residual, as do surfels out of view; one in front of the measured surface is a floater and counts."""
+    residual, as do surfels out of view and surfels whose 2x2 pixels straddle a depth edge (their depths more
+    than `occluded` apart, relatively); one in front of the measured surface is a floater and counts."""
     i = wp.tid()
     if i >= count:
         return
@@ -175,6 +176,11 @@ def geometric_residual(
     d01 = depth[v + 1, u]
     d11 = depth[v + 1, u + 1]
     if d00 <= 0.0 or d10 <= 0.0 or d01 <= 0.0 or d11 <= 0.0:
+        return
+    # Across a depth edge the interpolation mixes two surfaces: such a view says nothing precise about the surfel.
+    d_min = wp.min(wp.min(d00, d10), wp.min(d01, d11))
+    d_max = wp.max(wp.max(d00, d10), wp.max(d01, d11))
+    if d_max - d_min > occluded * d_min:
         return
     inv = (1.0 - b) * ((1.0 - a) / d00 + a / d10) + b * ((1.0 - a) / d01 + a / d11)
     d = 1.0 / inv
