@@ -16,6 +16,7 @@ import numpy as np
 import warp as wp
 
 from .cells import pack_cells, unique_cells
+from .checkpoint import nest, section
 from .config import Config
 from .frame import Frame
 from .kernels import losses, mapping
@@ -220,7 +221,7 @@ class Mapper:
         scale = np.minimum(scale, self.max_scale).astype(np.float32)
         opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
         colors = self._new_colors[:count].numpy()
-        keep = self._allowed_additions(pts, transparent, rendered.depth, count)
+        keep = self._allowed_additions(pts, transparent, rendered.depth)
         pts, normals, transparent, scale, opacity, colors = (
             a[keep] for a in (pts, normals, transparent, scale, opacity, colors))
         count = len(pts)
@@ -238,15 +239,14 @@ class Mapper:
         n_transparent = int(transparent.sum())
         return count - n_transparent, n_transparent
 
-    def _allowed_additions(self, points: np.ndarray, transparent: np.ndarray, rendered_depth: wp.array,
-                           count: int) -> np.ndarray:
+    def _allowed_additions(self, points: np.ndarray, transparent: np.ndarray, rendered_depth: wp.array) -> np.ndarray:
         """Which new surfels may join the map. A frozen region is final (§3.4): it only takes opaque surfels where
         the map shows no surface at all. Adding there where the depth merely disagrees would let each revisit add
         surfels that freeze in turn, and a long scan of the same place would grow without bound."""
         frozen = self._in_frozen_region(points)
         if not frozen.any():
             return np.ones(len(points), bool)
-        hole = rendered_depth.numpy()[self._new_pixel[:count].numpy()] <= 0.0
+        hole = rendered_depth.numpy()[self._new_pixel[: len(points)].numpy()] <= 0.0
         return ~frozen | (hole & ~transparent)
 
     def _in_frozen_region(self, points: np.ndarray) -> np.ndarray:
@@ -430,7 +430,7 @@ class Mapper:
             for name in arrays.specs:
                 out[f"{prefix}/{name}"] = getattr(arrays, name).numpy()
         if self.offload is not None:
-            out.update({f"offload/{k}": v for k, v in self.offload.state_dict().items()})
+            out.update(nest("offload", self.offload.state_dict()))
         return out
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -461,7 +461,7 @@ class Mapper:
             for name in arrays.specs:
                 put(getattr(arrays, name), d[f"{prefix}/{name}"])
         self.next_uid = int(d["next_uid"])
-        offload = {k[len("offload/"):]: v for k, v in d.items() if k.startswith("offload/")}
+        offload = section(d, "offload")
         if self.offload is not None and offload:
             self.offload.load_state_dict(offload)
         self._free_uids = np.asarray(d["free_uids"], np.int32).copy()

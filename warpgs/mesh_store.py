@@ -380,7 +380,8 @@ class MeshStore:
         moved[moved_slots] = True
         # a moved vertex also changes chunks outside the re-triangulated ones whose faces share it
         sharing = {cid for cid, faces in self._faces.items()
-                   if cid not in before and cid not in after and len(faces) and moved[faces].any()}
+                   if cid not in before and cid not in after and len(faces) and moved[faces].any()} \
+            if len(moved_slots) else set()
         dropped = []  # slots of replaced faces: freed if nothing uses them any more
         for cid in sorted(set(before) | set(after) | sharing):
             old = before.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))

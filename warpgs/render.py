@@ -211,7 +211,8 @@ class Rasterizer:
         wp.launch(splat.rasterize_tiles, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
             self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.tile_end, self.values,
             self.proj, self.pixel_rect, surfels.rotations, self.grazing_cos, self.opaque_threshold,
-            self.count_weight, self.same_surface, int(with_counts), target_depth if target_depth is not None else self.no_depth,
+            self.count_weight, self.same_surface, int(with_counts),
+            target_depth if target_depth is not None else self.no_depth,
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
             self.contrib_count, self.depth_win_count, self.hidden_count])
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
