@@ -9,7 +9,7 @@ import warp as wp
 import surfaces as S
 from warpgs.config import MeshingConfig
 from warpgs.errors import DataError
-from warpgs.mesh_store import MeshStore
+from warpgs.mesh_store import RETRIANGULATE_SHIFT, MeshStore
 
 MAX_EDGE = 0.03  # metres: about 2.5 spacings of 1 cm surfels
 
@@ -94,6 +94,64 @@ def test_update_is_local_and_ids_are_stable(device):
     # Faces far from the change are untouched, surfels near it moved with it.
     v, f = check_mesh(surface, store)
     assert v[:, 2].max() > 0.0003
+
+
+def test_moves_along_the_normal_only_move_vertices(device):
+    """Optimisation moves surfels mostly along their normals: that changes no fan, so the faces stay and
+    the vertices follow the surfels exactly; re-triangulation is left to moves that can change fans."""
+    surface = S.plane(size=0.3)
+    col = colours(len(surface.positions))
+    ids = np.arange(len(surface.positions))
+    store = store_for(device)
+    store.update(ids, surface.positions, surface.normals, col)
+    faces = face_set(store.surfel_faces())
+    v0, _, _, _ = store.mesh()
+    rebuilt = []
+    retriangulate = store._retriangulate
+    store._retriangulate = lambda sites, shifted: rebuilt.append(len(sites)) or retriangulate(sites, shifted)
+    lifted = surface.positions + [0.0, 0.0, 0.0004]
+    delta = store.update(ids, lifted, surface.normals, col)
+    assert not rebuilt and set(delta.changed) == set(store.chunk_ids())
+    assert face_set(store.surfel_faces()) == faces
+    v1, _, _, _ = store.mesh()
+    np.testing.assert_allclose(v1 - v0, np.tile([0.0, 0.0, 0.0004], (len(v0), 1)), atol=1e-7)
+    # Tangential drift: each step is below the limit, their sum is not, so the second step re-triangulates.
+    step = 0.6 * RETRIANGULATE_SHIFT * MAX_EDGE
+    patch = np.nonzero(np.linalg.norm(surface.positions[:, :2] - 0.15, axis=1) < 0.03)[0]
+    for k in (1, 2):
+        drifted = lifted.copy()
+        drifted[patch, 0] += k * step
+        store.update(patch, drifted[patch], surface.normals[patch], col[patch])
+        assert len(rebuilt) == k - 1
+    check_mesh(surface, store)
+
+
+def test_remesher_runs_only_where_the_seam_does_not_join(device):
+    """Re-triangulating a region whose new faces continue the kept ones edge to edge leaves nothing to
+    stitch: the remesher is not called. Where a half built first meets the second, it gets the faces
+    around the seam's defects, a small part of the mesh."""
+    surface = S.plane(size=0.3, jitter=0.05)
+    col = colours(len(surface.positions))
+    ids = np.arange(len(surface.positions))
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append(len(args[1]))
+        return smooth_unlocked(*args, **kwargs)
+
+    store = store_for(device, remesh=spy)
+    store.update(ids, surface.positions, surface.normals, col)
+    one = np.nonzero(np.linalg.norm(surface.positions[:, :2] - 0.15, axis=1) < 0.006)[0][:1]
+    moved = surface.positions[one] + [2 * RETRIANGULATE_SHIFT * MAX_EDGE, 0.0, 0.0]
+    store.update(one, moved, surface.normals[one], col[one])
+    assert calls == []
+    surface = S.plane(size=0.3)
+    store = store_for(device, remesh=spy)
+    for part in batches(surface, 2)[0]:
+        store.update(part, surface.positions[part], surface.normals[part], col[part])
+    assert len(calls) == 1 and calls[0] < 0.04 * len(store.surfel_faces())
+    _, f, _, _ = store.mesh()
+    assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
 
 
 def test_frozen_chunks_never_change(device):

@@ -19,14 +19,17 @@ Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RS
 surfels.ply are written (their sizes reported), the mesh is scored against the ground truth where the source
 has one (warpgs.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
 the final map and scored with PSNR / SSIM / LPIPS (warpgs.image_metrics) over the pixels with sensor depth;
-the renders are kept in heldout.npz.
+the renders are kept in heldout.npz. --profile adds profile.txt, the Python profile of the frames after
+--warmup (time spent waiting for the GPU shows up in the calls that read results back).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import functools
 import platform
+import pstats
 import sys
 import time
 from pathlib import Path
@@ -101,6 +104,8 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, help="mapping iterations per frame (default: the scene's)")
     p.add_argument("--warmup", type=int, default=3, help="frames left out of the per-frame medians")
     p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, surfels.ply, heldout.npz)")
+    p.add_argument("--profile", action="store_true",
+                   help="also write profile.txt: the Python profile of the mapped frames (cProfile, by own time)")
     args = p.parse_args(argv)
 
     from warpgs.api import Reconstructor
@@ -119,6 +124,7 @@ def main(argv=None) -> int:
     rec = Reconstructor(cfg, device=device)
     timer = StageTimer(device)
     mapped, held_out, step_seconds = [], [], []
+    profiler = cProfile.Profile() if args.profile else None
     for frame, hold in scene_frames(cfg, args, source):
         if hold:
             held_out.append(frame)
@@ -128,7 +134,10 @@ def main(argv=None) -> int:
             instrument(rec, timer)
         wp.synchronize_device(device)
         start = time.perf_counter()
-        rec.step(frame)
+        if profiler is not None and rec.frames >= args.warmup:
+            profiler.runcall(rec.step, frame)
+        else:
+            rec.step(frame)
         wp.synchronize_device(device)
         step_seconds.append(time.perf_counter() - start)
         timer.end_frame()
@@ -137,6 +146,10 @@ def main(argv=None) -> int:
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
 
     warm = step_seconds[args.warmup:] or step_seconds
+    if profiler is not None:
+        with open(out_dir / "profile.txt", "w") as f:
+            pstats.Stats(profiler, stream=f).sort_stats("tottime").print_stats(60)
+            pstats.Stats(profiler, stream=f).sort_stats("cumtime").print_stats("warpgs", 60)
     result = {
         "method": "warpgs",
         "scene": cfg.name,

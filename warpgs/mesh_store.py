@@ -7,6 +7,9 @@
 
 How an update stays local (lengths in metres; R = `max_edge`, the cap on the triangulation's adaptive
 radius and so on every edge):
+  * vertex moves: a surfel that moved by less than `RETRIANGULATE_SHIFT` R in its tangent plane and turned by
+    less than `RETRIANGULATE_TURN_DEG` since its fan was last built only moves its vertex by the same step
+    (most moves during optimisation are along the normal, which changes no fan); the rest are sites.
   * core: stored vertices within 3 R of a changed surfel (new or old position). A surfel's fan depends on
     the data within 2 R (refinement of its neighbours, then the second search) and a face's votes on its
     vertices' fans, so faces with no core vertex would come out the same and are kept as they are.
@@ -41,12 +44,18 @@ from .cells import pack_cells, unique_cells, unpack_cells
 from .config import MeshingConfig
 from .errors import DataError
 from .knn import knn
+from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
+from .remesh import remesh as isotropic_remesh
 from .triangulate import Triangulator, TriangulationOptions
 
 __all__ = ["MeshDelta", "MeshStore"]
 
 CORE_REACH = 3.0  # x max_edge: vertices whose faces may change
 CONTEXT_REACH = 4.0  # x max_edge beyond the core: data the core's faces depend on
+# A surfel re-triangulates when it moved further than this (x max_edge) in the tangent plane its fan was built
+# in, or turned by more than this many degrees; smaller moves leave every fan as it is.
+RETRIANGULATE_SHIFT = 0.05
+RETRIANGULATE_TURN_DEG = 10.0
 
 
 @dataclass
@@ -68,6 +77,18 @@ def _edge_keys(faces: np.ndarray) -> np.ndarray:
     return np.stack([(f[:, 0] << 32) | f[:, 1], (f[:, 1] << 32) | f[:, 2], (f[:, 2] << 32) | f[:, 0]], axis=1)
 
 
+def _edge_ids(edges: np.ndarray) -> np.ndarray:
+    """Keys (u << 32 | v) of (E, 2) vertex pairs."""
+    return (edges[:, 0].astype(np.int64) << 32) | edges[:, 1]
+
+
+def _open_edges(faces: np.ndarray) -> np.ndarray:
+    """Undirected edges (E, 2), smaller vertex first, that only one of the (F, 3) faces has."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, first, count = np.unique(_edge_ids(edges), return_index=True, return_counts=True)
+    return edges[first[count == 1]]
+
+
 def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
     """`faces` less those that share a directed half-edge with a `kept` face or with an earlier face of
     `faces` (an overlap, a flipped orientation or a repeat), so that the union stays edge-manifold and
@@ -87,14 +108,6 @@ def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
     return faces[~(clash | repeated.reshape(-1, 3).any(1))]
 
 
-def _default_remesh():
-    try:
-        from .remesh import remesh  # written alongside; optional
-    except ImportError:
-        return None
-    return remesh
-
-
 class MeshStore:
     """Chunked triangle mesh over stored vertices (surfels and mesh-only vertices made by remeshing)."""
 
@@ -109,11 +122,13 @@ class MeshStore:
         self.options = options or TriangulationOptions.from_config(self.meshing, max_radius=self.max_edge)
         self.options.max_radius = self.max_edge
         # remesh: a callable with the warpgs.remesh.remesh contract, None for that one, False for none.
-        self.remesh = _default_remesh() if remesh is None else (remesh or None)
+        self.remesh = isotropic_remesh if remesh is None else (remesh or None)
         self._triangulator = Triangulator(self.device, self.options)
         # Vertex table (slots). Surfel slots come from surfel ids; mesh-only slots are appended.
         self._slot_of_id = np.full(0, -1, np.int64)
         self._raw = np.zeros((0, 3), np.float32)  # surfel means as given (triangulation input)
+        self._anchor = np.zeros((0, 3), np.float32)  # surfel mean when its fan was last built
+        self._anchor_nrm = np.zeros((0, 3), np.float32)  # and its normal then
         self._pos = np.zeros((0, 3), np.float32)  # vertex positions (refined means)
         self._nrm = np.zeros((0, 3), np.float32)
         self._col = np.zeros((0, 3), np.float32)
@@ -135,7 +150,8 @@ class MeshStore:
         if need <= cap:
             return
         cap = max(need, 2 * cap, 1024)
-        for name, fill in (("_raw", 0.0), ("_pos", 0.0), ("_nrm", 0.0), ("_col", 0.0)):
+        for name, fill in (("_raw", 0.0), ("_anchor", 0.0), ("_anchor_nrm", 0.0), ("_pos", 0.0), ("_nrm", 0.0),
+                           ("_col", 0.0)):
             old = getattr(self, name)
             new = np.full((cap, 3), fill, np.float32)
             new[: len(old)] = old
@@ -240,21 +256,38 @@ class MeshStore:
         self._slot_of_id[known] = -1
         self._surfel[gone] = False
         slots = self._slots_for(ids)
-        moved = slots[changed]
-        was = moved[self._surfel[moved]]
-        sites = np.concatenate([positions[changed], self._raw[was], self._raw[gone]])
+        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        stays = changed & self._keeps_fan(slots, positions, normals)
+        shifted = slots[stays & ~self._locked[slots]]
+        self._pos[shifted] += positions[stays & ~self._locked[slots]] - self._raw[shifted]
+        rebuild = changed & ~stays
+        was = slots[rebuild][self._surfel[slots[rebuild]]]
+        sites = np.concatenate([positions[rebuild], self._raw[was], self._raw[gone]])
         self._raw[slots] = positions
-        self._nrm[slots] = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        self._nrm[slots] = normals
         self._col[slots] = colors
         fresh = ~self._used[slots]
         self._pos[slots[fresh]] = positions[fresh]
         self._surfel[slots] = True
         self._used[slots] = True
-        if len(sites) == 0:
+        if len(sites):
+            delta = self._retriangulate(sites, shifted)
+        elif len(shifted):
+            delta = self._commit({}, {}, shifted)
+        else:
             return MeshDelta()
-        delta = self._retriangulate(sites)
         self._release(gone)
         return delta
+
+    def _keeps_fan(self, slots: np.ndarray, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Which surfels (already in the set) moved so little since their fan was built that it still holds:
+        less than RETRIANGULATE_SHIFT max_edge in that fan's tangent plane, less than RETRIANGULATE_TURN_DEG."""
+        step = positions - self._anchor[slots]
+        n0 = self._anchor_nrm[slots]
+        tangential = step - np.sum(step * n0, axis=1, keepdims=True) * n0
+        return (self._surfel[slots]
+                & (np.linalg.norm(tangential, axis=1) <= RETRIANGULATE_SHIFT * self.max_edge)
+                & (np.sum(normals * n0, axis=1) >= np.cos(np.radians(RETRIANGULATE_TURN_DEG))))
 
     def _near_sites(self, sites: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
         """Used slots within `reach` of any site, and their distance to the nearest site."""
@@ -274,7 +307,9 @@ class MeshStore:
         keep = d <= reach
         return cand[keep], d[keep]
 
-    def _retriangulate(self, sites: np.ndarray) -> MeshDelta:
+    def _retriangulate(self, sites: np.ndarray, shifted: np.ndarray) -> MeshDelta:
+        """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `shifted`: slots
+        whose vertices already moved this update."""
         R = self.max_edge
         region, dist = self._near_sites(sites, (CORE_REACH + CONTEXT_REACH) * R)
         core_mask = np.zeros(self._count, bool)
@@ -288,11 +323,14 @@ class MeshStore:
         new_faces = context[tri.faces.numpy().reshape(-1, 3)]
         new_faces = new_faces[core_mask[new_faces].any(1)]
         # Core surfels take their refined means unless a frozen face pins them.
+        rebuilt = context[core_mask[context]]
+        self._anchor[rebuilt] = self._raw[rebuilt]
+        self._anchor_nrm[rebuilt] = self._nrm[rebuilt]
         movable = core_mask[context] & ~self._locked[context]
         moved_slots = context[movable]
         moved = np.any(self._pos[moved_slots] != refined[movable], axis=1)
         self._pos[moved_slots] = refined[movable]
-        moved_slots = moved_slots[moved]
+        moved_slots = np.concatenate([moved_slots[moved], shifted])
 
         # Chunks whose faces may touch the core, and (wider) those whose faces may conflict at the seam.
         core_pts = self._pos[core_mask[: self._count].nonzero()[0]]
@@ -313,23 +351,53 @@ class MeshStore:
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
         if self.remesh is not None and len(new_faces):
-            moved_slots = np.concatenate([moved_slots, self._remesh_seam(after, core_mask, new_faces)])
+            moved_slots = np.concatenate([moved_slots, self._remesh_seam(before, after, core_mask, new_faces)])
         return self._commit(before, after, moved_slots)
 
-    def _remesh_seam(self, after: dict[int, np.ndarray], core_mask: np.ndarray, new_faces: np.ndarray) -> np.ndarray:
-        """Hand the seam band (faces around the non-core vertices of new faces) to the remesher; returns the
-        slots of the existing vertices it moved."""
+    def _seam_defects(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
+                      ring: np.ndarray) -> np.ndarray:
+        """The ring vertices (non-core vertices of new faces) where new and kept faces do not join cleanly:
+        on an edge that is open now but was not before (a gap the stitch left), or on an edge of a ring face
+        that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] times the mean
+        edge length there). Where the new faces continue the old ones edge to edge there is nothing to stitch."""
+        empty = np.zeros((0, 3), np.int64)
+        ring_mask = np.zeros(self._count, bool)
+        ring_mask[ring] = True
+        # every face holding an edge with a ring end holds that ring vertex: only those faces matter
+        at_ring = np.concatenate(list(after.values()) or [empty])
+        at_ring = at_ring[ring_mask[at_ring].any(1)]
+        then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
+        then = then[ring_mask[then].any(1)]
+        now_open = _open_edges(at_ring)
+        gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then)))]
+        edges = np.sort(np.concatenate([at_ring[:, [0, 1]], at_ring[:, [1, 2]], at_ring[:, [2, 0]]]), axis=1)
+        lengths = np.linalg.norm(self._pos[edges[:, 0]] - self._pos[edges[:, 1]], axis=1)
+        mean = lengths.mean() if len(lengths) else 0.0
+        badly_sized = edges[(lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean)]
+        defect = np.zeros(self._count, bool)
+        defect[np.concatenate([gaps.ravel(), badly_sized.ravel()])] = True
+        return defect & ring_mask
+
+    def _remesh_seam(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray], core_mask: np.ndarray,
+                     new_faces: np.ndarray) -> np.ndarray:
+        """Hand the seam band (faces within two rings of the seam's defects, see `_seam_defects`) to the
+        remesher; returns the slots of the existing vertices it moved."""
         none = np.zeros(0, np.int64)
         ring = np.unique(new_faces[~core_mask[new_faces]])
         if len(ring) == 0:
             return none
-        ring_mask = np.zeros(self._count, bool)
-        ring_mask[ring] = True
+        defect = self._seam_defects(before, after, ring)
+        if not defect.any():
+            return none
         editable = [cid for cid in after if cid not in self._frozen]
+        near = np.zeros(self._count, bool)  # the defects and their one-ring
+        for cid in editable:
+            f = after[cid]
+            near[f[defect[f].any(1)].ravel()] = True
         band_parts, rest_parts = {}, []
         for cid in editable:
             f = after[cid]
-            in_band = ring_mask[f].any(1)
+            in_band = near[f].any(1)
             band_parts[cid] = f[in_band]
             after[cid] = f[~in_band]
             rest_parts.append(after[cid])
@@ -485,7 +553,8 @@ class MeshStore:
         faces = [self._faces[c] for c in cids]
         return {
             "count": np.array(n), "slot_of_id": self._slot_of_id.copy(),
-            "raw": self._raw[:n].copy(), "pos": self._pos[:n].copy(), "nrm": self._nrm[:n].copy(),
+            "raw": self._raw[:n].copy(), "anchor": self._anchor[:n].copy(),
+            "anchor_nrm": self._anchor_nrm[:n].copy(), "pos": self._pos[:n].copy(), "nrm": self._nrm[:n].copy(),
             "col": self._col[:n].copy(), "surfel": self._surfel[:n].copy(), "used": self._used[:n].copy(),
             "locked": self._locked[:n].copy(),
             "chunk_keys": np.asarray(self._chunk_key, np.int64).reshape(-1, 3),
@@ -498,13 +567,13 @@ class MeshStore:
         """Restore what `state_dict` returned."""
         n = int(d["count"])
         self._count = 0
-        self._raw = np.zeros((0, 3), np.float32)
+        self._raw, self._anchor, self._anchor_nrm = (np.zeros((0, 3), np.float32) for _ in range(3))
         self._pos, self._nrm, self._col = (np.zeros((0, 3), np.float32) for _ in range(3))
         self._surfel, self._used, self._locked = (np.zeros(0, bool) for _ in range(3))
         self._refs = np.zeros(0, np.int64)
         self._grow(n)
         self._count = n
-        for name in ("raw", "pos", "nrm", "col", "surfel", "used", "locked"):
+        for name in ("raw", "anchor", "anchor_nrm", "pos", "nrm", "col", "surfel", "used", "locked"):
             getattr(self, f"_{name}")[:n] = d[name]
         self._slot_of_id = np.asarray(d["slot_of_id"], np.int64).copy()
         self._chunk_key = [tuple(int(v) for v in k) for k in d["chunk_keys"]]

@@ -108,7 +108,10 @@ class _Topology:
         key = np.minimum(tail, head) * n + np.maximum(tail, head)
         order = np.argsort(key, kind="stable")
         # Input validation (each directed edge once) guarantees at most two faces per edge.
-        keys, first, counts = np.unique(key[order], return_index=True, return_counts=True)
+        sorted_keys = key[order]
+        first = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+        keys = sorted_keys[first]
+        counts = np.diff(np.r_[first, len(sorted_keys)])
         edges = np.stack([keys // n, keys % n], axis=1).astype(np.int32)
         edge_faces = np.full((len(keys), 2), -1, dtype=np.int32)
         edge_faces[:, 0] = half_edge_face[order[first]]
@@ -331,7 +334,8 @@ class SeamRemesher:
     def _array(self, values: np.ndarray, dtype) -> wp.array:
         if values.dtype == np.bool_:
             values = values.astype(np.int32)  # the kernels take masks as int32
-        return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device)
+        # on the CPU a kernel can read the NumPy buffer itself (the host keeps it alive for the pass)
+        return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device, copy=not self.device.is_cpu)
 
     def _upload(self) -> tuple[_Topology, wp.array]:
         topology = _Topology.build(self.faces, len(self.positions))
