@@ -109,7 +109,7 @@ class _Topology:
         order = np.argsort(key, kind="stable")
         # Input validation (each directed edge once) guarantees at most two faces per edge.
         sorted_keys = key[order]
-        first = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+        first = np.flatnonzero(np.r_[len(sorted_keys) > 0, sorted_keys[1:] != sorted_keys[:-1]])
         keys = sorted_keys[first]
         counts = np.diff(np.r_[first, len(sorted_keys)])
         edges = np.stack([keys // n, keys % n], axis=1).astype(np.int32)
