@@ -10,6 +10,7 @@ import surfaces as S
 from warpgs.config import MeshingConfig
 from warpgs.errors import DataError
 from warpgs.mesh_store import RETRIANGULATE_SHIFT, MeshStore
+from warpgs.remesh import remesh as isotropic_remesh
 
 MAX_EDGE = 0.03  # metres: about 2.5 spacings of 1 cm surfels
 
@@ -126,32 +127,42 @@ def test_moves_along_the_normal_only_move_vertices(device):
     check_mesh(surface, store)
 
 
-def test_remesher_runs_only_where_the_seam_does_not_join(device):
+@pytest.mark.parametrize("remesher", ["stand-in", "warpgs.remesh"])
+def test_remesher_runs_only_where_the_seam_does_not_join(device, monkeypatch, remesher):
     """Re-triangulating a region whose new faces continue the kept ones edge to edge leaves nothing to
-    stitch: the remesher is not called. Where a half built first meets the second, it gets the faces
-    around the seam's defects, a small part of the mesh."""
-    surface = S.plane(size=0.3, jitter=0.05)
-    col = colours(len(surface.positions))
-    ids = np.arange(len(surface.positions))
+    stitch: the remesher is not called. Where the kept faces are stale (their surfels drifted without a
+    rebuild), the new faces cannot join them edge to edge, and the remesher gets the faces around the seam."""
+    import warpgs.mesh_store as mesh_store
+
+    surface = S.plane(size=0.3)
+    n = len(surface.positions)
+    col, ids = colours(n), np.arange(n)
     calls = []
 
     def spy(*args, **kwargs):
         calls.append(len(args[1]))
-        return smooth_unlocked(*args, **kwargs)
+        return (smooth_unlocked if remesher == "stand-in" else isotropic_remesh)(*args, **kwargs)
 
     store = store_for(device, remesh=spy)
     store.update(ids, surface.positions, surface.normals, col)
     one = np.nonzero(np.linalg.norm(surface.positions[:, :2] - 0.15, axis=1) < 0.006)[0][:1]
-    moved = surface.positions[one] + [2 * RETRIANGULATE_SHIFT * MAX_EDGE, 0.0, 0.0]
-    store.update(one, moved, surface.normals[one], col[one])
+    step = [2 * RETRIANGULATE_SHIFT * MAX_EDGE, 0.0, 0.0]
+    store.update(one, surface.positions[one] + step, surface.normals[one], col[one])
     assert calls == []
-    surface = S.plane(size=0.3)
-    store = store_for(device, remesh=spy)
-    for part in batches(surface, 2)[0]:
-        store.update(part, surface.positions[part], surface.normals[part], col[part])
-    assert len(calls) == 1 and calls[0] < 0.04 * len(store.surfel_faces())
-    _, f, _, _ = store.mesh()
+    # every surfel drifts by up to 2.5 mm in the plane while fans are kept for moves below 15 mm
+    drifted = surface.positions.copy()
+    drifted[:, :2] += np.random.default_rng(3).uniform(-0.0025, 0.0025, (n, 2))
+    monkeypatch.setattr(mesh_store, "RETRIANGULATE_SHIFT", 0.5)
+    store.update(ids, drifted, surface.normals, col)
+    monkeypatch.setattr(mesh_store, "RETRIANGULATE_SHIFT", RETRIANGULATE_SHIFT)
+    store.update(one, drifted[one] + step, surface.normals[one], col[one])
+    assert len(calls) == 1 and 0 < calls[0] < len(store.surfel_faces()) / 2
+    if remesher == "stand-in":
+        assert (store.surfel_faces() < 0).any()  # the vertex it adds is a mesh-only vertex
+    v, f, n, _ = store.mesh()
     assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
+    assert np.abs(v[:, 2]).max() < 1e-5
+    assert np.all((S.face_normals(v, f) * n[f].sum(1)).sum(1) > 0)
 
 
 def test_frozen_chunks_never_change(device):
@@ -244,31 +255,6 @@ def smooth_unlocked(vertices, faces, *, region, target_length, iterations, attri
     attrs = {k: np.vstack([x, x[[a, b, c]].mean(0)]) for k, x in attributes.items()}
     return SimpleNamespace(vertices=v, faces=faces, vertex_map=np.arange(len(vertices)), attributes=attrs,
                            calls=(int((~region).sum()), target_length, iterations))
-
-
-@pytest.mark.parametrize("remesher", ["stand-in", "warpgs.remesh"])
-def test_seam_goes_through_the_remesher(device, remesher):
-    calls = []
-    if remesher == "stand-in":
-        def fn(*args, **kwargs):
-            out = smooth_unlocked(*args, **kwargs)
-            calls.append(out.calls)
-            return out
-    else:
-        fn = pytest.importorskip("warpgs.remesh").remesh
-    surface = S.plane(size=0.3)
-    col = colours(len(surface.positions))
-    parts, _ = batches(surface, 2)
-    store = store_for(device, remesh=fn)
-    for part in parts:
-        store.update(part, surface.positions[part], surface.normals[part], col[part])
-    if calls:
-        assert calls[-1][2] == MeshingConfig().remesh_iterations and calls[-1][0] > 0
-        assert (store.surfel_faces() < 0).any()  # the split vertex is a mesh-only vertex
-    v, f, n, _ = store.mesh()
-    assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
-    assert np.abs(v[:, 2]).max() < 1e-5
-    assert np.all((S.face_normals(v, f) * n[f].sum(1)).sum(1) > 0)
 
 
 def test_wp_mesh_and_bad_input(device):

@@ -19,7 +19,9 @@ radius and so on every edge):
   * stitch: old faces touching a core vertex are replaced by the new ones, except in frozen chunks. A new
     face that shares a directed half-edge with a kept face (a seam conflict: overlap or flipped
     orientation) is dropped, so the union stays edge-manifold and consistently oriented.
-  * seam remesh: the faces around the ring vertices where new meets old (the seam band) are handed to
+  * seam remesh: where new faces meet kept ones (the seam: vertices both share) and do not join edge to
+    edge (a gap the stitch left, or an edge it made that the remesher would split or collapse), the faces
+    within two rings of those defects (the band) are handed to
     `remesh(vertices, faces, region=free, target_length=, iterations=, attributes=)` (the contract of
     `warpgs.remesh.remesh`, used by default) with the band vertices that also belong to faces outside
     the band, or to frozen faces, locked; its `vertex_map` maps surviving vertices back to their slots
@@ -82,9 +84,14 @@ def _edge_ids(edges: np.ndarray) -> np.ndarray:
     return (edges[:, 0].astype(np.int64) << 32) | edges[:, 1]
 
 
+def _undirected_edges(faces: np.ndarray) -> np.ndarray:
+    """The three edges of each (F, 3) face as (3F, 2) vertex pairs, smaller vertex first."""
+    return np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+
+
 def _open_edges(faces: np.ndarray) -> np.ndarray:
     """Undirected edges (E, 2), smaller vertex first, that only one of the (F, 3) faces has."""
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    edges = _undirected_edges(faces)
     _, first, count = np.unique(_edge_ids(edges), return_index=True, return_counts=True)
     return edges[first[count == 1]]
 
@@ -351,42 +358,46 @@ class MeshStore:
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
         if self.remesh is not None and len(new_faces):
-            moved_slots = np.concatenate([moved_slots, self._remesh_seam(before, after, core_mask, new_faces)])
+            moved_slots = np.concatenate([moved_slots, self._remesh_seam(before, after, kept_all, new_faces)])
         return self._commit(before, after, moved_slots)
 
     def _seam_defects(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
-                      ring: np.ndarray) -> np.ndarray:
-        """The ring vertices (non-core vertices of new faces) where new and kept faces do not join cleanly:
-        on an edge that is open now but was not before (a gap the stitch left), or on an edge of a ring face
-        that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] times the mean
-        edge length there). Where the new faces continue the old ones edge to edge there is nothing to stitch."""
+                      seam: np.ndarray) -> np.ndarray:
+        """The seam vertices (those new faces share with kept ones) where new and kept faces do not join
+        cleanly: on an edge that is open now but was not before (a gap the stitch left), or on an edge the
+        stitch made (the mesh had no such edge) that the remesher would split or collapse (outside
+        [COLLAPSE_RATIO, SPLIT_RATIO] times the mean edge length at the seam). Where the new faces continue
+        the old ones edge to edge there is nothing to stitch."""
         empty = np.zeros((0, 3), np.int64)
-        ring_mask = np.zeros(self._count, bool)
-        ring_mask[ring] = True
-        # every face holding an edge with a ring end holds that ring vertex: only those faces matter
-        at_ring = np.concatenate(list(after.values()) or [empty])
-        at_ring = at_ring[ring_mask[at_ring].any(1)]
+        # every face holding an edge with a seam end holds that seam vertex: only those faces matter
+        at_seam = np.concatenate(list(after.values()) or [empty])
+        at_seam = at_seam[seam[at_seam].any(1)]
         then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
-        then = then[ring_mask[then].any(1)]
-        now_open = _open_edges(at_ring)
+        then = then[seam[then].any(1)]
+        now_open = _open_edges(at_seam)
         gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then)))]
-        edges = np.sort(np.concatenate([at_ring[:, [0, 1]], at_ring[:, [1, 2]], at_ring[:, [2, 0]]]), axis=1)
+        edges = _undirected_edges(at_seam)
         lengths = np.linalg.norm(self._pos[edges[:, 0]] - self._pos[edges[:, 1]], axis=1)
         mean = lengths.mean() if len(lengths) else 0.0
-        badly_sized = edges[(lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean)]
+        made = ~np.isin(_edge_ids(edges), _edge_ids(_undirected_edges(then)))
+        badly_sized = edges[made & ((lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean))]
         defect = np.zeros(self._count, bool)
         defect[np.concatenate([gaps.ravel(), badly_sized.ravel()])] = True
-        return defect & ring_mask
+        return defect & seam
 
-    def _remesh_seam(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray], core_mask: np.ndarray,
+    def _remesh_seam(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray], kept: np.ndarray,
                      new_faces: np.ndarray) -> np.ndarray:
         """Hand the seam band (faces within two rings of the seam's defects, see `_seam_defects`) to the
         remesher; returns the slots of the existing vertices it moved."""
         none = np.zeros(0, np.int64)
-        ring = np.unique(new_faces[~core_mask[new_faces]])
-        if len(ring) == 0:
+        seam = np.zeros(self._count, bool)
+        seam[kept.ravel()] = True
+        in_new = np.zeros(self._count, bool)
+        in_new[new_faces.ravel()] = True
+        seam &= in_new
+        if not seam.any():
             return none
-        defect = self._seam_defects(before, after, ring)
+        defect = self._seam_defects(before, after, seam)
         if not defect.any():
             return none
         editable = [cid for cid in after if cid not in self._frozen]
