@@ -5,9 +5,10 @@
 
 Surfels are sampled from the six walls of a box room (jittered grid, spacing chosen so the room holds
 `--surfels`). Batch: median wall time of `Triangulator.run` over `--runs` after one warm-up (includes
-its three count read-backs). Incremental: a camera-sized window sweeps along the walls; each frame the
-surfels inside it are updated (moved by up to 0.2 mm along the normal, as the optimizer would) and
-`MeshStore.update` runs; median per-frame time after warm-up frames.
+its three count read-backs). Incremental: the room's surfels are put into a MeshStore, then a camera-sized
+window sweeps along the walls; each frame a tenth (--churn) of the surfels inside it are replaced by new
+ones (as pruning and densification do) and the rest move by up to 0.2 mm along their normals (as the
+optimizer moves them), and `MeshStore.update` runs; median per-frame time after warm-up frames.
 """
 
 from __future__ import annotations
@@ -62,30 +63,39 @@ def bench_batch(device, pos, nrm, col, h, runs):
     return float(np.median(times)), res.stats
 
 
-def bench_incremental(device, pos, nrm, col, h, frames, window, remesh=True, warmup=3):
-    """A window of `window` metres slides along the walls; each frame updates the surfels inside it."""
+def bench_incremental(device, pos, nrm, col, h, frames, window, churn, remesh=True, warmup=3):
+    """The whole room is in the store; a window of `window` metres slides along the walls, and each frame
+    the surfels inside it change as a mapping frame changes them: a `churn` fraction leaves the geometric
+    set and as many new ones (fresh ids, re-sampled positions) join it, the rest move along their normals."""
     store = MeshStore(MeshingConfig(), device=device, max_edge=3.0 * h, remesh=None if remesh else False)
     ids = np.arange(len(pos))
+    store.update(ids, pos, nrm, col)
     rng = np.random.default_rng(1)
     # Sweep the window centre along the room's perimeter at mid height, 5 cm per frame.
     lo, hi = pos.min(0), pos.max(0)
     perimeter = np.concatenate([np.linspace([lo[0], lo[1]], [hi[0], lo[1]], 100),
                                 np.linspace([hi[0], lo[1]], [hi[0], hi[1]], 80)])
     times, touched = [], []
-    current = pos.copy()
+    current, next_id = pos.copy(), len(pos)
     for f in range(frames + warmup):
         cx, cy = perimeter[(5 * f) % len(perimeter)]
         centre = np.array([cx, cy, 0.5 * (lo[2] + hi[2])])
-        inside = np.all(np.abs(pos - centre) < 0.5 * window, axis=1)
-        sel = ids[inside]
-        current[sel] += nrm[sel] * rng.uniform(-2e-4, 2e-4, (len(sel), 1)).astype(np.float32)
+        inside = np.flatnonzero(np.all(np.abs(current - centre) < 0.5 * window, axis=1))
+        replaced = inside[rng.random(len(inside)) < churn]
+        removed = ids[replaced].copy()
+        ids[replaced] = np.arange(next_id, next_id + len(replaced))
+        next_id += len(replaced)
+        tangent = rng.uniform(-0.3 * h, 0.3 * h, (len(replaced), 3)).astype(np.float32)
+        tangent -= np.sum(tangent * nrm[replaced], axis=1, keepdims=True) * nrm[replaced]
+        current[replaced] = pos[replaced] + tangent
+        current[inside] += nrm[inside] * rng.uniform(-2e-4, 2e-4, (len(inside), 1)).astype(np.float32)
         wp.synchronize_device(device)
         t = time.perf_counter()
-        store.update(sel, current[sel], nrm[sel], col[sel])
+        store.update(ids[inside], current[inside], nrm[inside], col[inside], removed=removed)
         wp.synchronize_device(device)
         if f >= warmup:
             times.append(time.perf_counter() - t)
-            touched.append(len(sel))
+            touched.append(len(inside))
     return float(np.median(times)), int(np.median(touched)), len(store.mesh()[1])
 
 
@@ -97,6 +107,9 @@ def main(argv=None):
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--window", type=float, default=None,
                         help="side of the per-frame update window in metres (default: 100 spacings, at most 1 m)")
+    parser.add_argument("--churn", type=float, default=0.1,
+                        help="fraction of the window's surfels replaced per frame (a default-room run at "
+                             "160x120 replaces about a tenth of the surfels in view per frame)")
     parser.add_argument("--no-remesh", action="store_true", help="skip the seam remeshing in the store")
     args = parser.parse_args(argv)
     wp.config.quiet = True
@@ -105,11 +118,12 @@ def main(argv=None):
     pos, nrm, col, h = room_surfels(args.surfels)
     batch_s, stats = bench_batch(device, pos, nrm, col, h, args.runs)
     window = args.window or float(min(100.0 * h, 1.0))
-    inc_s, per_frame, faces = bench_incremental(device, pos, nrm, col, h, args.frames, window,
+    inc_s, per_frame, faces = bench_incremental(device, pos, nrm, col, h, args.frames, window, args.churn,
                                                   remesh=not args.no_remesh)
     report = {"device": str(device), "surfels": len(pos), "spacing_m": h, "batch_s": batch_s,
               "faces": stats["faces"], "candidate_faces": stats.get("candidate_faces"),
-              "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "store_faces": faces,
+              "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "churn": args.churn,
+              "store_faces": faces,
               "seam_remesh": not args.no_remesh}
     print(json.dumps(report, indent=2))
 
