@@ -184,6 +184,35 @@ def test_frozen_chunks_never_change(device):
     assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
 
 
+def test_holes_in_frozen_chunks_fill_through_patch_chunks(device):
+    """Surfels that arrive in a hole of a frozen chunk get faces: in the cube's patch chunk, while the
+    frozen chunks keep their faces and vertices."""
+    surface = S.plane(size=0.3)
+    n = len(surface.positions)
+    col, ids = colours(n), np.arange(n)
+    hole = np.linalg.norm(surface.positions[:, :2] - 0.15, axis=1) < 0.03
+    full = store_for(device)
+    full.update(ids, surface.positions, surface.normals, col)
+    store = store_for(device)
+    store.update(ids[~hole], surface.positions[~hole], surface.normals[~hole], col[~hole])
+    frozen = store.chunk_ids()
+    snapshot = {cid: (store.chunk(cid).faces.copy(), store.chunk(cid).vertices.copy()) for cid in frozen}
+    store.freeze(frozen)
+    delta = store.update(ids[hole], surface.positions[hole], surface.normals[hole], col[hole])
+    assert delta.added and not set(delta.added + delta.changed + delta.removed) & set(frozen)
+    for cid in frozen:
+        np.testing.assert_array_equal(store.chunk(cid).faces, snapshot[cid][0])
+        np.testing.assert_array_equal(store.chunk(cid).vertices, snapshot[cid][1])
+    for cid in delta.added:
+        assert any(np.array_equal(store.chunk_bounds(cid)[0], store.chunk_bounds(f)[0]) for f in frozen)
+    check_mesh(surface, store)  # manifold, oriented, and no hole wider than the spacing
+    assert abs(len(store.surfel_faces()) - len(full.surfel_faces())) < 0.02 * len(full.surfel_faces())
+    restored = store_for(device)
+    restored.load_state_dict(store.state_dict())
+    assert restored.chunk_ids() == store.chunk_ids() and restored.frozen == store.frozen
+    np.testing.assert_array_equal(restored.mesh()[1], store.mesh()[1])
+
+
 def test_removed_surfels_leave_the_mesh(device):
     surface = S.plane(size=0.3)
     col = colours(len(surface.positions))

@@ -28,7 +28,9 @@ radius and so on every edge):
     and new vertices become mesh-only vertices.
 Faces belong to the chunk (a cube of `chunk_size` metres) holding their centroid; chunk ids are assigned
 once per cube, in order of first use, and never reused. Frozen chunks are never edited again, and their
-vertices never move.
+vertices never move. Faces that later fill a hole of a frozen chunk (the mapper adds surfels where a frozen
+region shows no surface) go to that cube's patch chunk, a chunk with an id of its own that is not frozen;
+new faces with a vertex inside the frozen surface (not on its border) are dropped, so nothing overlaps it.
 
 Host work per update is proportional to the touched chunks (NumPy, no Python loop over surfels); the
 triangulation runs on the device.
@@ -149,6 +151,7 @@ class MeshStore:
         self._chunk_key: list[tuple[int, int, int]] = []
         self._faces: dict[int, np.ndarray] = {}  # chunk id -> (F, 3) int64 slots
         self._frozen: set[int] = set()
+        self._patch: dict[int, int] = {}  # frozen chunk id -> the chunk id of its cube's patch (see _editable)
         self._wp_mesh = None
 
     # ----------------------------------------------------------------------------------- vertex table
@@ -341,18 +344,22 @@ class MeshStore:
 
         # Chunks whose faces may touch the core, and (wider) those whose faces may conflict at the seam.
         core_pts = self._pos[core_mask[: self._count].nonzero()[0]]
-        examined = self._chunks_near(np.concatenate([core_pts, sites]), 2.0 * R)
+        examined = self._with_patches(self._chunks_near(np.concatenate([core_pts, sites]), 2.0 * R))
         before = {cid: self._faces.get(cid, np.zeros((0, 3), np.int64)) for cid in examined.tolist()}
         kept = {}
         for cid, faces in before.items():
             kept[cid] = faces if cid in self._frozen else faces[~core_mask[faces].any(1)]
         kept_all = np.concatenate(list(kept.values())) if kept else np.zeros((0, 3), np.int64)
-        # New faces: drop seam conflicts with kept faces (and among themselves) and faces landing in frozen chunks.
+        # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
+        # faces that fill a hole of a frozen chunk go to its patch chunk.
         new_faces = _without_edge_clashes(new_faces, kept_all)
         new_cids = self._ids_for_keys(self._chunk_keys(self._pos[new_faces].mean(1)), create=True) \
             if len(new_faces) else np.zeros(0, np.int64)
-        frozen = np.isin(new_cids, list(self._frozen)) if self._frozen else np.zeros(len(new_cids), bool)
-        new_faces, new_cids = new_faces[~frozen], new_cids[~frozen]
+        if self._frozen:
+            frozen_faces = [faces for cid, faces in kept.items() if cid in self._frozen]
+            over = self._inside(np.concatenate(frozen_faces) if frozen_faces else np.zeros((0, 3), np.int64))
+            drop = np.isin(new_cids, list(self._frozen)) & over[new_faces].any(1)
+            new_faces, new_cids = new_faces[~drop], self._editable(new_cids[~drop])
         after = dict(kept)
         for cid in np.unique(new_cids).tolist():
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
@@ -445,13 +452,40 @@ class MeshStore:
         self._nrm[slot] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         self._col[slot] = result.attributes["colors"]
         faces = _without_edge_clashes(slot[out_f], outside)
-        cids = self._ids_for_keys(self._chunk_keys(self._pos[faces].mean(1)), create=True)
+        cids = self._editable(self._ids_for_keys(self._chunk_keys(self._pos[faces].mean(1)), create=True))
         for cid in np.unique(cids).tolist():
-            if cid in self._frozen:
-                continue
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, faces[cids == cid]])
         return moved
+
+    def _inside(self, faces: np.ndarray) -> np.ndarray:
+        """(slots,) bool: the vertices of `faces` that no open edge of them reaches (interior vertices)."""
+        inside = np.zeros(self._count, bool)
+        inside[faces.ravel()] = True
+        inside[_open_edges(faces).ravel()] = False
+        return inside
+
+    def _editable(self, cids: np.ndarray) -> np.ndarray:
+        """The chunk ids with each frozen one replaced by its patch chunk: a chunk of the same cube, made on
+        first use and never frozen by the mapper, that takes the faces filling the frozen chunk's holes."""
+        out = cids.copy()
+        for cid in np.unique(cids).tolist():
+            patch = cid
+            while patch in self._frozen:
+                if patch not in self._patch:
+                    self._patch[patch] = len(self._chunk_key)
+                    self._chunk_key.append(self._chunk_key[patch])
+                patch = self._patch[patch]
+            out[cids == cid] = patch
+        return out
+
+    def _with_patches(self, cids: np.ndarray) -> np.ndarray:
+        """The chunk ids and the patch chunks of their cubes."""
+        found, todo = [], cids.tolist()
+        while todo:
+            found += todo
+            todo = [self._patch[c] for c in todo if c in self._patch]
+        return np.unique(np.asarray(found, np.int64))
 
     def _commit(self, before, after, moved_slots) -> MeshDelta:
         delta = MeshDelta()
@@ -572,6 +606,7 @@ class MeshStore:
             "faces": np.concatenate(faces).astype(np.int64) if faces else np.zeros((0, 3), np.int64),
             "face_chunks": np.repeat(np.asarray(cids, np.int64), [len(f) for f in faces]),
             "frozen": np.asarray(sorted(self._frozen), np.int64),
+            "patches": np.asarray(sorted(self._patch.items()), np.int64).reshape(-1, 2),
         }
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -588,7 +623,10 @@ class MeshStore:
             getattr(self, f"_{name}")[:n] = d[name]
         self._slot_of_id = np.asarray(d["slot_of_id"], np.int64).copy()
         self._chunk_key = [tuple(int(v) for v in k) for k in d["chunk_keys"]]
-        self._chunk_id = {k: i for i, k in enumerate(self._chunk_key)}
+        self._chunk_id = {}
+        for i, k in enumerate(self._chunk_key):
+            self._chunk_id.setdefault(k, i)  # a patch chunk shares its cube's key with the chunk before it
+        self._patch = {int(c): int(p) for c, p in d.get("patches", np.zeros((0, 2), np.int64))}
         faces, face_chunks = np.asarray(d["faces"], np.int64), np.asarray(d["face_chunks"], np.int64)
         self._faces = {int(c): faces[face_chunks == c] for c in np.unique(face_chunks)}
         self._refs[:n] = np.bincount(faces.ravel(), minlength=n)[:n]
