@@ -4,22 +4,34 @@ with surfels hidden by a nearer surface, and surfels out of view, left as they w
 import numpy as np
 import warp as wp
 
-from warpgs.kernels import mapping
+from warpgs.kernels import mapping, pointcloud
 
 W, H, F = 16, 12, 10.0
 
 
-def _views(device, means, depths, window=10, occluded=0.05):
-    """Apply one residual update per depth image (a value or an HxW array) seen from the identity camera."""
+FACING_CAMERA = (1.0, 0.0, 0.0, 0.0)  # quaternion (x, y, z, w) turning the local normal +Z to -Z
+
+
+def _views(device, means, depths, window=10, occluded=0.05, rotations=None):
+    """Apply one residual update per depth image (a value or an HxW array) seen from the identity camera;
+    surfel normals face the camera unless `rotations` are given."""
     n = len(means)
+    rotations = np.tile(FACING_CAMERA, (n, 1)) if rotations is None else np.asarray(rotations)
     means = wp.array(np.asarray(means, np.float32), dtype=wp.vec3, device=device)
+    rotations = wp.array(rotations.astype(np.float32), dtype=wp.quat, device=device)
     residual = wp.zeros(n, dtype=float, device=device)
     count = wp.zeros(n, dtype=wp.int32, device=device)
+    eye, zero = wp.mat33(np.eye(3, dtype=np.float32)), wp.vec3(0.0)
+    cx, cy = (W - 1) / 2, (H - 1) / 2
     for d in depths:
         image = wp.array(np.broadcast_to(np.asarray(d, np.float32), (H, W)).copy(), dtype=float, device=device)
+        points, normals, colors = (wp.zeros((H, W), dtype=wp.vec3, device=device) for _ in range(3))
+        valid = wp.zeros((H, W), dtype=wp.int32, device=device)
+        wp.launch(pointcloud.oriented_points, dim=(H, W), device=device, inputs=[
+            image, colors, F, F, cx, cy, eye, zero, 0.1, 20.0, 0.05], outputs=[points, normals, colors, valid])
         wp.launch(mapping.geometric_residual, dim=n, device=device, inputs=[
-            n, means, image, F, F, (W - 1) / 2, (H - 1) / 2, wp.mat33(np.eye(3, dtype=np.float32)), wp.vec3(0.0),
-            window, occluded, residual, count])
+            n, means, rotations, image, points, normals, valid, F, F, cx, cy, eye, zero, window, occluded, 0.9,
+            residual, count])
     return residual.numpy(), count.numpy()
 
 
@@ -49,3 +61,22 @@ def test_views_across_a_depth_edge_leave_the_residual_as_it_was(device):
     residual, count = _views(device, [at_edge, inside], [step])
     assert list(count) == [0, 1] and residual[0] == 0.0
     np.testing.assert_allclose(residual[1], 0.001, atol=2e-6)
+
+
+def test_at_a_crease_the_residual_is_to_the_plane_the_surfel_lies_on(device):
+    """Two planes meet in a crease along the optical axis (z = 2 + |x| / 4). A surfel on the right plane just
+    beside the crease has its 2x2 pixels on both planes, so the interpolated depth misses it by far more than
+    tau; the plane of the nearest pixel whose normal agrees with the surfel's gives its true offset."""
+    cx = (W - 1) / 2
+    xn = (np.arange(W) - cx) / F  # x / z of each pixel column's ray
+    crease = np.broadcast_to(2.0 / (1.0 - 0.25 * np.abs(xn)), (H, W))
+    normal = np.array([0.25, 0.0, -1.0]) / np.linalg.norm([0.25, 0.0, -1.0])  # right plane, facing the camera
+    # rotation turning +Z into that normal: half-way vector between them
+    half = np.array([0.0, 0.0, 1.0]) + normal
+    axis = np.cross([0.0, 0.0, 1.0], half / np.linalg.norm(half))
+    quat = np.array([*axis, np.dot([0.0, 0.0, 1.0], half / np.linalg.norm(half))])
+    on_plane = np.array([0.06, 0.0, 2.015])  # z = 2 + 0.06 / 4
+    behind = on_plane - 0.002 * normal  # 2 mm behind the right plane
+    residual, count = _views(device, [on_plane, behind], [crease], rotations=[quat, quat])
+    assert list(count) == [1, 1]
+    np.testing.assert_allclose(residual, [0.0, 0.002], atol=1e-5)

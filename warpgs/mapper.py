@@ -111,6 +111,7 @@ class Mapper:
         self.width, self.height = width, height
         self.iterations = config.resolved_iterations()
         self.region_size = config.meshing.chunk_size
+        self.normal_consistency = config.meshing.normal_consistency
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.max_scale = config.resolved_max_scale()
@@ -169,7 +170,7 @@ class Mapper:
         added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
         loss = self._optimise()
         pruned = self._prune()
-        self._update_residuals(frame, slot)
+        self._update_residuals(frame, points, slot)
         frozen = self._freeze()
         if self.offload is not None:
             self.offload.after_step(self, frame.T_wc)
@@ -351,7 +352,9 @@ class Mapper:
         self.state.compact(index_wp, len(index))
         return int(drop.sum())
 
-    def _update_residuals(self, frame: Frame, slot: int):
+    def _update_residuals(self, frame: Frame, points: OrientedPoints, slot: int):
+        """Eq. 8's depth residual from this frame; a pixel's plane counts for surfels whose normal agrees with
+        its own as the triangulation's neighbours must (meshing.normal_consistency)."""
         n = self.surfels.count
         if n == 0:
             return
@@ -359,9 +362,11 @@ class Mapper:
         R_cw = T[:3, :3].T
         t_cw = -R_cw @ T[:3, 3]
         wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
-            n, self.surfels.means, self.window.depth2d[slot], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+            n, self.surfels.means, self.surfels.rotations, self.window.depth2d[slot], points.pixel_points,
+            points.pixel_normals, points.pixel_valid, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
-            RESIDUAL_WINDOW, self.cfg.add_depth_threshold, self.state.geo_residual, self.state.geo_residual_count])
+            RESIDUAL_WINDOW, self.cfg.add_depth_threshold, float(self.normal_consistency),
+            self.state.geo_residual, self.state.geo_residual_count])
 
     def regions(self) -> np.ndarray:
         """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
