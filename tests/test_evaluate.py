@@ -181,9 +181,9 @@ def test_results_table_rows_and_document_update(tmp_path):
         paths[-1].write_text(json.dumps({**base, **record}))
     text = results.tables(results.load_records(paths))
     mesh_rows = [line for line in text.splitlines() if line.startswith("| room |")]
-    assert mesh_rows[0].startswith("| room | warpgs | 0.02 |")  # warpgs first, then the baseline
-    assert mesh_rows[1].startswith("| room | open3d_tsdf_1cm | 0.63 |")
-    assert "| room | warpgs | 21.30 |" in text and "3565.5" in text and "`python tools/bench.py --scene room`" in text
+    assert mesh_rows[0].startswith("| room | warpgs (cpu) | 0.02 |")  # warpgs first, then the baseline
+    assert mesh_rows[1].startswith("| room | open3d_tsdf_1cm (cpu) | 0.63 |")
+    assert "| room | warpgs (cpu) | 21.30 |" in text and "3565.5" in text and "`python tools/bench.py --scene room`" in text
     doc = tmp_path / "RESULTS.md"
     doc.write_text(f"intro\n\n{results.BEGIN}\nold\n{results.END}\n\noutro\n")
     results.update_document(doc, text)

@@ -70,11 +70,18 @@ def _settings(record: dict) -> str:
     return ", ".join(parts)
 
 
+def _method(record: dict) -> str:
+    """The method and, in brackets, where it ran: the GPU model (H100, H200, ...) or cpu."""
+    device = record.get("device", "")
+    model = re.search(r"\b([A-Z]\d{2,4}[A-Z]?)\b", device) if "cuda" in device else None
+    return f"{record['method']} ({model.group(1) if model else 'gpu' if 'cuda' in device else 'cpu'})"
+
+
 def _table(records, columns, first=("Scene", "Method")) -> list[str]:
     head = [*first, *(label for _, label, _ in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for r in records:
-        lines.append("| " + " | ".join([r["scene"], r["method"], *(_cell(r, k, f) for k, _, f in columns)]) + " |")
+        lines.append("| " + " | ".join([r["scene"], _method(r), *(_cell(r, k, f) for k, _, f in columns)]) + " |")
     return lines
 
 
@@ -94,11 +101,11 @@ def tables(records: list[dict]) -> str:
                 "|" + "|".join("---" for _ in range(len(stages) + 2)) + "|"]
         for r in staged:
             ms = r["stage_ms_median"]
-            out.append(f"| {r['scene']} | {r['method']} | " + " | ".join(_cell(ms, k, "{:.1f}") for k in stages) + " |")
+            out.append(f"| {r['scene']} | {_method(r)} | " + " | ".join(_cell(ms, k, "{:.1f}") for k in stages) + " |")
     out += ["", "**How each row was made**", "", "| Scene | Method | Settings | Device | Commit | Command |",
             "|---|---|---|---|---|---|"]
     for r in records:
-        out.append(f"| {r['scene']} | {r['method']} | {_settings(r)} | {r.get('device', '?')} | "
+        out.append(f"| {r['scene']} | {_method(r)} | {_settings(r)} | {r.get('device', '?')} | "
                    f"{r.get('commit', '?')} | `{r.get('command', '?')}` |")
     return "\n".join(out) + "\n"
 
