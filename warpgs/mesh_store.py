@@ -317,9 +317,11 @@ class MeshStore:
         keep = d <= reach
         return cand[keep], d[keep]
 
-    def _retriangulate(self, sites: np.ndarray, shifted: np.ndarray) -> MeshDelta:
+    def _retriangulate(self, sites: np.ndarray, shifted: np.ndarray, widened: bool = False) -> MeshDelta:
         """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `shifted`: slots
-        whose vertices already moved this update."""
+        whose vertices already moved this update. Where the new faces leave a gap against kept ones (kept faces
+        that no longer match their surfels, which moved a little without a rebuild), the rebuild runs once more
+        with the gap's vertices as sites too, so that those faces are rebuilt as well (`widened`)."""
         R = self.max_edge
         region, dist = self._near_sites(sites, (CORE_REACH + CONTEXT_REACH) * R)
         core_mask = np.zeros(self._count, bool)
@@ -364,46 +366,60 @@ class MeshStore:
         for cid in np.unique(new_cids).tolist():
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
-        if self.remesh is not None and len(new_faces):
-            moved_slots = np.concatenate([moved_slots, self._remesh_seam(before, after, kept_all, new_faces)])
+        seam = self._seam(kept_all, new_faces)
+        if not widened and seam.any():
+            gaps = self._seam_gaps(before, after, seam)
+            if gaps.any():
+                return self._retriangulate(np.concatenate([sites, self._pos[np.flatnonzero(gaps)]]), moved_slots,
+                                           widened=True)
+        if self.remesh is not None and seam.any():
+            moved_slots = np.concatenate([moved_slots, self._remesh_seam(before, after, seam)])
         return self._commit(before, after, moved_slots)
 
-    def _seam_defects(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
-                      seam: np.ndarray) -> np.ndarray:
-        """The seam vertices (those new faces share with kept ones) where new and kept faces do not join
-        cleanly: on an edge that is open now but was not before (a gap the stitch left), or on an edge the
-        stitch made (the mesh had no such edge) that the remesher would split or collapse (outside
-        [COLLAPSE_RATIO, SPLIT_RATIO] times the mean edge length at the seam). Where the new faces continue
-        the old ones edge to edge there is nothing to stitch."""
-        empty = np.zeros((0, 3), np.int64)
-        # every face holding an edge with a seam end holds that seam vertex: only those faces matter
-        at_seam = np.concatenate(list(after.values()) or [empty])
-        at_seam = at_seam[seam[at_seam].any(1)]
-        then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
-        then = then[seam[then].any(1)]
-        now_open = _open_edges(at_seam)
-        gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then)))]
-        edges = _undirected_edges(at_seam)
-        lengths = np.linalg.norm(self._pos[edges[:, 0]] - self._pos[edges[:, 1]], axis=1)
-        mean = lengths.mean() if len(lengths) else 0.0
-        made = ~np.isin(_edge_ids(edges), _edge_ids(_undirected_edges(then)))
-        badly_sized = edges[made & ((lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean))]
-        defect = np.zeros(self._count, bool)
-        defect[np.concatenate([gaps.ravel(), badly_sized.ravel()])] = True
-        return defect & seam
-
-    def _remesh_seam(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray], kept: np.ndarray,
-                     new_faces: np.ndarray) -> np.ndarray:
-        """Hand the seam band (faces within two rings of the seam's defects, see `_seam_defects`) to the
-        remesher; returns the slots of the existing vertices it moved."""
-        none = np.zeros(0, np.int64)
+    def _seam(self, kept: np.ndarray, new_faces: np.ndarray) -> np.ndarray:
+        """(slots,) bool: the vertices new faces share with kept ones."""
         seam = np.zeros(self._count, bool)
         seam[kept.ravel()] = True
         in_new = np.zeros(self._count, bool)
         in_new[new_faces.ravel()] = True
-        seam &= in_new
-        if not seam.any():
-            return none
+        return seam & in_new
+
+    def _seam_gaps(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray], seam: np.ndarray) -> np.ndarray:
+        """The seam vertices on an edge that is open now but was not before: a gap the stitch left."""
+        empty = np.zeros((0, 3), np.int64)
+        # every face holding an edge with a seam end holds that seam vertex: only those faces matter
+        now = np.concatenate(list(after.values()) or [empty])
+        then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
+        now_open = _open_edges(now[seam[now].any(1)])
+        gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then[seam[then].any(1)])))]
+        on_gap = np.zeros(self._count, bool)
+        on_gap[gaps.ravel()] = True
+        return on_gap & seam
+
+    def _seam_defects(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
+                      seam: np.ndarray) -> np.ndarray:
+        """The seam vertices where new and kept faces do not join cleanly: on a gap (`_seam_gaps`), or on an edge
+        the stitch made (the mesh had no such edge) that the remesher would split or collapse (outside
+        [COLLAPSE_RATIO, SPLIT_RATIO] times the mean edge length at the seam). Where the new faces continue
+        the old ones edge to edge there is nothing to stitch."""
+        empty = np.zeros((0, 3), np.int64)
+        at_seam = np.concatenate(list(after.values()) or [empty])
+        at_seam = at_seam[seam[at_seam].any(1)]
+        then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
+        edges = _undirected_edges(at_seam)
+        lengths = np.linalg.norm(self._pos[edges[:, 0]] - self._pos[edges[:, 1]], axis=1)
+        mean = lengths.mean() if len(lengths) else 0.0
+        made = ~np.isin(_edge_ids(edges), _edge_ids(_undirected_edges(then[seam[then].any(1)])))
+        badly_sized = edges[made & ((lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean))]
+        defect = self._seam_gaps(before, after, seam)
+        defect[badly_sized.ravel()] = True
+        return defect & seam
+
+    def _remesh_seam(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
+                     seam: np.ndarray) -> np.ndarray:
+        """Hand the seam band (faces within two rings of the seam's defects, see `_seam_defects`) to the
+        remesher; returns the slots of the existing vertices it moved."""
+        none = np.zeros(0, np.int64)
         defect = self._seam_defects(before, after, seam)
         if not defect.any():
             return none
