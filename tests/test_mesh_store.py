@@ -155,7 +155,10 @@ def test_remesher_runs_only_where_the_seam_does_not_join(device, monkeypatch, re
     monkeypatch.setattr(mesh_store, "RETRIANGULATE_SHIFT", 0.5)
     store.update(ids, drifted, surface.normals, col)
     monkeypatch.setattr(mesh_store, "RETRIANGULATE_SHIFT", RETRIANGULATE_SHIFT)
+    border = len(mesh_store._open_edges(store.mesh()[1]))
     store.update(one, drifted[one] + step, surface.normals[one], col[one])
+    # stale faces beside the rebuilt ones are rebuilt too, so no gap opens between them
+    assert len(mesh_store._open_edges(store.mesh()[1])) <= border
     assert len(calls) == 1 and 0 < calls[0] < len(store.surfel_faces()) / 2
     if remesher == "stand-in":
         assert (store.surfel_faces() < 0).any()  # the vertex it adds is a mesh-only vertex
@@ -163,7 +166,7 @@ def test_remesher_runs_only_where_the_seam_does_not_join(device, monkeypatch, re
     assert S.non_manifold_edge_count(f) == 0 and S.inconsistent_edge_count(f) == 0
     assert np.abs(v[:, 2]).max() < 1e-5
     if remesher != "stand-in":  # the stand-in smooths without checking for folds
-        assert np.all((S.face_normals(v, f) * n[f].sum(1)).sum(1) > 0)
+        check_mesh(surface, store)  # oriented, and the stale faces were rebuilt rather than left beside a gap
 
 
 def test_frozen_chunks_never_change(device):
