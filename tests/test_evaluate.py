@@ -190,3 +190,13 @@ def test_results_table_rows_and_document_update(tmp_path):
     updated = doc.read_text()
     assert updated.startswith("intro") and updated.rstrip().endswith("outro") and "old" not in updated
     assert text in updated
+
+
+def test_records_name_the_commit_given_for_a_copied_tree(monkeypatch):
+    _tools()
+    import scene_args
+
+    monkeypatch.setenv("WARPGS_COMMIT", "0123abc")
+    assert scene_args.git_commit() == "0123abc"
+    monkeypatch.delenv("WARPGS_COMMIT")
+    assert scene_args.git_commit() != "0123abc"

@@ -5,6 +5,7 @@
 # held out), one OUT_DIR/<scene>.json each, for docs/results/; and on livingroom1 at 640x480 when a copy of
 # ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored folder: carry it to the GPU machine).
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
+# Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
 out=${1:?output folder}; what=${2:-all}
 mkdir -p "$out"

@@ -138,9 +138,13 @@ def write_result(path: Path, result: dict) -> Path:
 
 
 def git_commit() -> str:
-    """The repository's HEAD commit (short), with '+dirty' if tracked files differ; 'unknown' outside git."""
+    """The repository's HEAD commit (short), with '+dirty' if tracked files differ; 'unknown' outside git.
+    WARPGS_COMMIT, when set, is taken as it is: for a copy of the tree whose .git is not the checkout's."""
+    import os
     import subprocess
 
+    if os.environ.get("WARPGS_COMMIT"):
+        return os.environ["WARPGS_COMMIT"]
     root = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
