@@ -18,10 +18,12 @@ radius and so on every edge):
     vertex are used, and core surfels take their refined positions from it.
   * stitch: old faces touching a core vertex are replaced by the new ones, except in frozen chunks. A new
     face that shares a directed half-edge with a kept face (a seam conflict: overlap or flipped
-    orientation) is dropped, so the union stays edge-manifold and consistently oriented.
-  * seam remesh: where new faces meet kept ones (the seam: vertices both share) and do not join edge to
-    edge (a gap the stitch left, or an edge it made that the remesher would split or collapse), the faces
-    within two rings of those defects (the band) are handed to
+    orientation) is dropped, so the union stays edge-manifold and consistently oriented. Where new faces
+    meet kept ones (the seam: vertices both share) and leave a gap (an edge open now that was not before:
+    the kept faces there belong to surfels that moved a little without a rebuild), the rebuild runs once
+    more with the gap's vertices as sites, which replaces those kept faces too.
+  * seam remesh: where the stitch made an edge (one the mesh did not have) that the remesher would split or
+    collapse, or a gap is still left, the faces within two rings of those defects (the band) are handed to
     `remesh(vertices, faces, region=free, target_length=, iterations=, attributes=)` (the contract of
     `warpgs.remesh.remesh`, used by default) with the band vertices that also belong to faces outside
     the band, or to frozen faces, locked; its `vertex_map` maps surviving vertices back to their slots
