@@ -178,8 +178,8 @@ def geometric_residual(
     The surface is the plane of one of the frame's oriented points (pixel point and normal) among the 3x3
     pixels around the surfel's projection: the one whose normal agrees best with the surfel's (|dot| above
     min_cos; of equals, the nearest). That is exact on planes, and at a crease (two planes meeting) it is the
-    plane the surfel lies on, where interpolating the depth mixes both. Where no such pixel exists, the depth interpolated at the projection (inverse depth,
-    bilinearly: exact on planes) minus the surfel's depth.
+    plane the surfel lies on, where interpolating the depth mixes both. Where no such pixel exists: the
+    surfel's depth minus the depth interpolated at its projection (inverse depth, bilinearly: exact on planes).
     A surfel more than `occluded` x D behind the measured depth is hidden by a nearer surface in this view (the
     view says nothing about it) and keeps its residual, as do surfels out of view and surfels whose 2x2 pixels
     straddle a depth edge (their depths more than `occluded` apart, relatively); one in front of the measured

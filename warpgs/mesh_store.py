@@ -270,8 +270,9 @@ class MeshStore:
         slots = self._slots_for(ids)
         normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         stays = changed & self._keeps_fan(slots, positions, normals)
-        shifted = slots[stays & ~self._locked[slots]]
-        self._pos[shifted] += positions[stays & ~self._locked[slots]] - self._raw[shifted]
+        follow = stays & ~self._locked[slots]  # vertices of frozen faces never move
+        shifted = slots[follow]
+        self._pos[shifted] += positions[follow] - self._raw[shifted]
         rebuild = changed & ~stays
         was = slots[rebuild][self._surfel[slots[rebuild]]]
         sites = np.concatenate([positions[rebuild], self._raw[was], self._raw[gone]])
@@ -369,13 +370,14 @@ class MeshStore:
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
         seam = self._seam(kept_all, new_faces)
-        if not widened and seam.any():
-            gaps = self._seam_gaps(before, after, seam)
-            if gaps.any():
-                return self._retriangulate(np.concatenate([sites, self._pos[np.flatnonzero(gaps)]]), moved_slots,
-                                           widened=True)
+        now, then = self._faces_at(seam, before, after)
+        gaps = self._seam_gaps(now, then, seam)
+        if not widened and gaps.any():
+            return self._retriangulate(np.concatenate([sites, self._pos[np.flatnonzero(gaps)]]), moved_slots,
+                                       widened=True)
         if self.remesh is not None and seam.any():
-            moved_slots = np.concatenate([moved_slots, self._remesh_seam(before, after, seam)])
+            defects = self._seam_defects(now, then, seam, gaps)
+            moved_slots = np.concatenate([moved_slots, self._remesh_seam(after, defects)])
         return self._commit(before, after, moved_slots)
 
     def _seam(self, kept: np.ndarray, new_faces: np.ndarray) -> np.ndarray:
@@ -386,43 +388,41 @@ class MeshStore:
         in_new[new_faces.ravel()] = True
         return seam & in_new
 
-    def _seam_gaps(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray], seam: np.ndarray) -> np.ndarray:
-        """The seam vertices on an edge that is open now but was not before: a gap the stitch left."""
+    def _faces_at(self, seam: np.ndarray, before: dict[int, np.ndarray],
+                  after: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The faces with a seam vertex after the stitch and before it. Every face holding an edge with a seam
+        end holds that seam vertex, so these are all the seam tests need."""
         empty = np.zeros((0, 3), np.int64)
-        # every face holding an edge with a seam end holds that seam vertex: only those faces matter
         now = np.concatenate(list(after.values()) or [empty])
         then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
-        now_open = _open_edges(now[seam[now].any(1)])
-        gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then[seam[then].any(1)])))]
+        return now[seam[now].any(1)], then[seam[then].any(1)]
+
+    def _seam_gaps(self, now: np.ndarray, then: np.ndarray, seam: np.ndarray) -> np.ndarray:
+        """The seam vertices on an edge that is open now but was not before: a gap the stitch left."""
+        now_open = _open_edges(now)
+        gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then)))]
         on_gap = np.zeros(self._count, bool)
         on_gap[gaps.ravel()] = True
         return on_gap & seam
 
-    def _seam_defects(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
-                      seam: np.ndarray) -> np.ndarray:
-        """The seam vertices where new and kept faces do not join cleanly: on a gap (`_seam_gaps`), or on an edge
-        the stitch made (the mesh had no such edge) that the remesher would split or collapse (outside
-        [COLLAPSE_RATIO, SPLIT_RATIO] times the mean edge length at the seam). Where the new faces continue
-        the old ones edge to edge there is nothing to stitch."""
-        empty = np.zeros((0, 3), np.int64)
-        at_seam = np.concatenate(list(after.values()) or [empty])
-        at_seam = at_seam[seam[at_seam].any(1)]
-        then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
-        edges = _undirected_edges(at_seam)
+    def _seam_defects(self, now: np.ndarray, then: np.ndarray, seam: np.ndarray, gaps: np.ndarray) -> np.ndarray:
+        """The seam vertices where new and kept faces do not join cleanly: on a gap (`gaps`, from `_seam_gaps`),
+        or on an edge the stitch made (the mesh had no such edge) that the remesher would split or collapse
+        (outside [COLLAPSE_RATIO, SPLIT_RATIO] times the mean edge length at the seam). Where the new faces
+        continue the old ones edge to edge there is nothing to stitch."""
+        edges = _undirected_edges(now)
         lengths = np.linalg.norm(self._pos[edges[:, 0]] - self._pos[edges[:, 1]], axis=1)
         mean = lengths.mean() if len(lengths) else 0.0
-        made = ~np.isin(_edge_ids(edges), _edge_ids(_undirected_edges(then[seam[then].any(1)])))
+        made = ~np.isin(_edge_ids(edges), _edge_ids(_undirected_edges(then)))
         badly_sized = edges[made & ((lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean))]
-        defect = self._seam_gaps(before, after, seam)
+        defect = gaps.copy()
         defect[badly_sized.ravel()] = True
         return defect & seam
 
-    def _remesh_seam(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
-                     seam: np.ndarray) -> np.ndarray:
-        """Hand the seam band (faces within two rings of the seam's defects, see `_seam_defects`) to the
-        remesher; returns the slots of the existing vertices it moved."""
+    def _remesh_seam(self, after: dict[int, np.ndarray], defect: np.ndarray) -> np.ndarray:
+        """Hand the seam band (faces within two rings of the seam's `defect` vertices, see `_seam_defects`) to
+        the remesher; returns the slots of the existing vertices it moved."""
         none = np.zeros(0, np.int64)
-        defect = self._seam_defects(before, after, seam)
         if not defect.any():
             return none
         editable = [cid for cid in after if cid not in self._frozen]
