@@ -29,7 +29,6 @@ import argparse
 import cProfile
 import functools
 import platform
-import pstats
 import sys
 import time
 from pathlib import Path
@@ -40,7 +39,7 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, score_held_out, write_result)
+                        scene_frames, score_held_out, write_profile, write_result)
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -147,9 +146,7 @@ def main(argv=None) -> int:
 
     warm = step_seconds[args.warmup:] or step_seconds
     if profiler is not None:
-        with open(out_dir / "profile.txt", "w") as f:
-            pstats.Stats(profiler, stream=f).sort_stats("tottime").print_stats(60)
-            pstats.Stats(profiler, stream=f).sort_stats("cumtime").print_stats("warpgs", 60)
+        write_profile(profiler, out_dir / "profile.txt")
     result = {
         "method": "warpgs",
         "scene": cfg.name,

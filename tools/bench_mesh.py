@@ -14,8 +14,11 @@ optimizer moves them), and `MeshStore.update` runs; median per-frame time after 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -23,6 +26,9 @@ import warp as wp
 from warpgs.config import MeshingConfig
 from warpgs.mesh_store import MeshStore
 from warpgs.triangulate import TriangulationOptions, Triangulator
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from scene_args import write_profile  # noqa: E402
 
 
 def room_surfels(count: int, size=(5.0, 4.0, 2.6), jitter=0.3, seed=0):
@@ -63,7 +69,7 @@ def bench_batch(device, pos, nrm, col, h, runs):
     return float(np.median(times)), res.stats
 
 
-def bench_incremental(device, pos, nrm, col, h, frames, window, churn, remesh=True, warmup=3):
+def bench_incremental(device, pos, nrm, col, h, frames, window, churn, remesh=True, warmup=3, profiler=None):
     """The whole room is in the store; a window of `window` metres slides along the walls, and each frame
     the surfels inside it change as a mapping frame changes them: a `churn` fraction leaves the geometric
     set and as many new ones (fresh ids, re-sampled positions) join it, the rest move along their normals."""
@@ -91,7 +97,11 @@ def bench_incremental(device, pos, nrm, col, h, frames, window, churn, remesh=Tr
         current[inside] += nrm[inside] * rng.uniform(-2e-4, 2e-4, (len(inside), 1)).astype(np.float32)
         wp.synchronize_device(device)
         t = time.perf_counter()
-        store.update(ids[inside], current[inside], nrm[inside], col[inside], removed=removed)
+        args = (ids[inside], current[inside], nrm[inside], col[inside])
+        if profiler is not None and f >= warmup:
+            profiler.runcall(store.update, *args, removed=removed)
+        else:
+            store.update(*args, removed=removed)
         wp.synchronize_device(device)
         if f >= warmup:
             times.append(time.perf_counter() - t)
@@ -111,6 +121,7 @@ def main(argv=None):
                         help="fraction of the window's surfels replaced per frame (a default-room run at "
                              "160x120 replaces about a tenth of the surfels in view per frame)")
     parser.add_argument("--no-remesh", action="store_true", help="skip the seam remeshing in the store")
+    parser.add_argument("--profile", help="write the Python profile of the incremental frames after warm-up here")
     args = parser.parse_args(argv)
     wp.config.quiet = True
     wp.init()
@@ -118,8 +129,11 @@ def main(argv=None):
     pos, nrm, col, h = room_surfels(args.surfels)
     batch_s, stats = bench_batch(device, pos, nrm, col, h, args.runs)
     window = args.window or float(min(100.0 * h, 1.0))
+    profiler = cProfile.Profile() if args.profile else None
     inc_s, per_frame, faces = bench_incremental(device, pos, nrm, col, h, args.frames, window, args.churn,
-                                                  remesh=not args.no_remesh)
+                                                  remesh=not args.no_remesh, profiler=profiler)
+    if profiler is not None:
+        write_profile(profiler, Path(args.profile))
     report = {"device": str(device), "surfels": len(pos), "spacing_m": h, "batch_s": batch_s,
               "faces": stats["faces"], "candidate_faces": stats.get("candidate_faces"),
               "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "churn": args.churn,

@@ -10,6 +10,8 @@ N-1, 2N-1, ..., is held back from mapping and only used to score renderings).
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -162,3 +164,11 @@ def command_line() -> str:
 
     return "python " + " ".join(shlex.quote(a) for a in sys.argv)
 
+
+
+def write_profile(profiler: cProfile.Profile, path: Path) -> None:
+    """The profile by own time, then the package's functions by cumulative time (waiting for the GPU shows up in
+    the calls that read results back)."""
+    with open(path, "w") as f:
+        pstats.Stats(profiler, stream=f).sort_stats("tottime").print_stats(60)
+        pstats.Stats(profiler, stream=f).sort_stats("cumtime").print_stats("warpgs", 60)
