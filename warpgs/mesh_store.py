@@ -100,6 +100,14 @@ def _open_edges(faces: np.ndarray) -> np.ndarray:
     return edges[first[count == 1]]
 
 
+def _same_faces(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two (F, 3) face arrays hold the same faces, in any order and rotation."""
+    if len(a) != len(b):
+        return False
+    a, b = np.sort(a, axis=1), np.sort(b, axis=1)
+    return np.array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])])
+
+
 def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
     """`faces` less those that share a directed half-edge with a `kept` face or with an earlier face of
     `faces` (an overlap, a flipped orientation or a repeat), so that the union stays edge-manifold and
@@ -223,15 +231,21 @@ class MeshStore:
         return out
 
     def _chunks_near(self, points: np.ndarray, reach: float) -> np.ndarray:
-        """Existing chunk ids of the cubes within `reach` (per axis) of any point: the cubes holding the
-        points and their neighbours out to ceil(reach / chunk_size) cubes."""
+        """Existing chunk ids of the cubes that the boxes of half-side `reach` around the points overlap."""
         if len(points) == 0:
             return np.zeros(0, np.int64)
-        keys = self._chunk_keys(points)
-        keys = unpack_cells(np.unique(pack_cells(keys)))
-        r = int(np.ceil(reach / self.meshing.chunk_size))
-        offsets = np.stack(np.meshgrid(*[np.arange(-r, r + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        ids = self._ids_for_keys((keys[:, None] + offsets[None]).reshape(-1, 3), create=False)
+        # The points' bounding box within each cube they lie in, grown by `reach`, and the cubes it overlaps.
+        packed = pack_cells(self._chunk_keys(points))
+        order = np.argsort(packed, kind="stable")
+        packed = packed[order]
+        starts = np.flatnonzero(np.r_[True, packed[1:] != packed[:-1]])
+        lo = self._chunk_keys(np.minimum.reduceat(points[order], starts, axis=0) - reach)
+        hi = self._chunk_keys(np.maximum.reduceat(points[order], starts, axis=0) + reach)
+        span = hi - lo + 1
+        offsets = np.stack(np.meshgrid(*[np.arange(s) for s in span.max(0)], indexing="ij"), -1).reshape(-1, 3)
+        inside = np.all(offsets[None] < span[:, None], axis=2)
+        cells = (lo[:, None] + offsets[None])[inside]
+        ids = self._ids_for_keys(unpack_cells(np.unique(pack_cells(cells))), create=False)
         return np.unique(ids[ids >= 0])
 
     # ----------------------------------------------------------------------------------------- update
@@ -304,11 +318,15 @@ class MeshStore:
 
     def _near_sites(self, sites: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
         """Used slots within `reach` of any site, and their distance to the nearest site."""
-        chunk_keys = self._chunk_keys(self._pos[: self._count])
-        lo = self._chunk_keys(sites.min(0) - reach)
-        hi = self._chunk_keys(sites.max(0) + reach)
-        box = np.all((chunk_keys >= lo) & (chunk_keys <= hi), axis=1) & self._used[: self._count]
-        cand = np.nonzero(box)[0]
+        # (padded by max_edge: a vertex's position and raw mean differ by its refinement)
+        lo, hi = sites.min(0) - reach - self.max_edge, sites.max(0) + reach + self.max_edge
+        pos = self._pos[: self._count]
+        # one axis at a time, each on the survivors of the last (most vertices fail the first test)
+        cand = np.flatnonzero((pos[:, 0] >= lo[0]) & (pos[:, 0] <= hi[0]))
+        for axis in (1, 2):
+            p = pos[cand, axis]
+            cand = cand[(p >= lo[axis]) & (p <= hi[axis])]
+        cand = cand[self._used[cand]]
         if len(cand) == 0:
             return cand, np.zeros(0, np.float32)
         # Distance from both the vertex position and the raw mean, whichever is nearer.
@@ -351,13 +369,20 @@ class MeshStore:
         core_pts = self._pos[core_mask[: self._count].nonzero()[0]]
         examined = self._with_patches(self._chunks_near(np.concatenate([core_pts, sites]), 2.0 * R))
         before = {cid: self._faces.get(cid, np.zeros((0, 3), np.int64)) for cid in examined.tolist()}
-        kept = {}
+        kept, replaced = {}, [np.zeros((0, 3), np.int64)]
         for cid, faces in before.items():
-            kept[cid] = faces if cid in self._frozen else faces[~core_mask[faces].any(1)]
-        kept_all = np.concatenate(list(kept.values())) if kept else np.zeros((0, 3), np.int64)
+            touched = np.zeros(len(faces), bool) if cid in self._frozen else core_mask[faces].any(1)
+            # an untouched chunk keeps its very array, which tells `_commit` that nothing changed there
+            kept[cid] = faces[~touched] if touched.any() else faces
+            replaced.append(faces[touched])
+        # Only kept faces with a vertex among the new faces' can clash with them or share the seam.
+        near_new = np.zeros(self._count, bool)
+        near_new[new_faces.ravel()] = True
+        near_kept = [faces[near_new[faces].any(1)] for faces in kept.values()]
+        near_kept = np.concatenate(near_kept) if near_kept else np.zeros((0, 3), np.int64)
         # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
         # faces that fill a hole of a frozen chunk go to its patch chunk.
-        new_faces = _without_edge_clashes(new_faces, kept_all)
+        new_faces = _without_edge_clashes(new_faces, near_kept)
         new_cids = self._ids_for_keys(self._chunk_keys(self._pos[new_faces].mean(1)), create=True) \
             if len(new_faces) else np.zeros(0, np.int64)
         if self._frozen:
@@ -369,8 +394,8 @@ class MeshStore:
         for cid in np.unique(new_cids).tolist():
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
             after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
-        seam = self._seam(kept_all, new_faces)
-        now, then = self._faces_at(seam, before, after)
+        seam = self._seam(near_kept, new_faces)
+        now, then = self._faces_at(seam, near_kept, new_faces, np.concatenate(replaced))
         gaps = self._seam_gaps(now, then, seam)
         if not widened and gaps.any():
             return self._retriangulate(np.concatenate([sites, self._pos[np.flatnonzero(gaps)]]), moved_slots,
@@ -388,14 +413,14 @@ class MeshStore:
         in_new[new_faces.ravel()] = True
         return seam & in_new
 
-    def _faces_at(self, seam: np.ndarray, before: dict[int, np.ndarray],
-                  after: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """The faces with a seam vertex after the stitch and before it. Every face holding an edge with a seam
-        end holds that seam vertex, so these are all the seam tests need."""
-        empty = np.zeros((0, 3), np.int64)
-        now = np.concatenate(list(after.values()) or [empty])
-        then = np.concatenate([before.get(cid, self._faces.get(cid, empty)) for cid in after] or [empty])
-        return now[seam[now].any(1)], then[seam[then].any(1)]
+    def _faces_at(self, seam: np.ndarray, kept: np.ndarray, new_faces: np.ndarray,
+                  replaced: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The faces with a seam vertex after the stitch (kept and new ones) and before it (kept and replaced
+        ones). Every face holding an edge with a seam end holds that seam vertex, so these are all the seam
+        tests need; `kept` need only hold the kept faces with a vertex among the new faces'."""
+        kept = kept[seam[kept].any(1)]
+        return (np.concatenate([kept, new_faces[seam[new_faces].any(1)]]),
+                np.concatenate([kept, replaced[seam[replaced].any(1)]]))
 
     def _seam_gaps(self, now: np.ndarray, then: np.ndarray, seam: np.ndarray) -> np.ndarray:
         """The seam vertices on an edge that is open now but was not before: a gap the stitch left."""
@@ -509,22 +534,28 @@ class MeshStore:
         delta = MeshDelta()
         moved = np.zeros(self._count, bool)
         moved[moved_slots] = True
-        # a moved vertex also changes chunks outside the re-triangulated ones whose faces share it
-        sharing = {cid for cid, faces in self._faces.items()
-                   if cid not in before and cid not in after and len(faces) and moved[faces].any()} \
-            if len(moved_slots) else set()
+        # A moved vertex also changes chunks outside the re-triangulated ones whose faces share it. A face's
+        # centroid lies within its longest edge (at most about max_edge, 1.5 x that after remeshing) of each of
+        # its vertices, so only the chunks within 2 max_edge of a moved vertex can hold such a face.
+        sharing = set()
+        if len(moved_slots):
+            near = self._with_patches(self._chunks_near(self._pos[moved_slots], 2.0 * self.max_edge))
+            sharing = {cid for cid in near.tolist() if cid not in before and cid not in after
+                       and cid in self._faces and moved[self._faces[cid]].any()}
+        empty = np.zeros((0, 3), np.int64)
         dropped = []  # slots of replaced faces: freed if nothing uses them any more
         for cid in sorted(set(before) | set(after) | sharing):
-            old = before.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
+            old = before.get(cid, self._faces.get(cid, empty))
             new = after.get(cid, old)
             if cid in self._frozen:
                 continue
-            same = len(old) == len(new) and np.array_equal(np.sort(np.sort(old, 1), 0), np.sort(np.sort(new, 1), 0))
-            if same and not moved[new].any():
-                continue
-            np.subtract.at(self._refs, old.ravel(), 1)
-            np.add.at(self._refs, new.ravel(), 1)
-            dropped.append(old.ravel())
+            if new is old or _same_faces(old, new):
+                if not moved[new].any():
+                    continue
+            else:
+                np.subtract.at(self._refs, old.ravel(), 1)
+                np.add.at(self._refs, new.ravel(), 1)
+                dropped.append(old.ravel())
             if len(new):
                 self._faces[cid] = new
                 (delta.added if len(old) == 0 else delta.changed).append(cid)
@@ -532,7 +563,8 @@ class MeshStore:
                 self._faces.pop(cid, None)
                 delta.removed.append(cid)
         if dropped:
-            self._release(np.concatenate(dropped))
+            dropped = np.concatenate(dropped)
+            self._release(dropped[self._refs[dropped] == 0])
         self._wp_mesh = None
         return delta
 
