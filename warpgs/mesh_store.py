@@ -119,12 +119,21 @@ def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
         mine = np.zeros(int(max(faces.max(), kept.max())) + 1, bool)
         mine[faces.ravel()] = True
         kept = kept[mine[kept].sum(1) >= 2]
-    keys = _edge_keys(faces)
-    clash = np.isin(keys, _edge_keys(kept).ravel()).any(1) if len(kept) else np.zeros(len(faces), bool)
-    _, first = np.unique(keys.ravel(), return_index=True)
-    repeated = np.ones(keys.size, bool)
-    repeated[first] = False
-    return faces[~(clash | repeated.reshape(-1, 3).any(1))]
+    # One stable sort of the kept faces' half-edges followed by the new ones': every half-edge that is not the
+    # first of its key repeats a kept or an earlier half-edge.
+    keys = np.concatenate([_edge_keys(kept).ravel(), _edge_keys(faces).ravel()])
+    order = np.argsort(keys, kind="stable")
+    later = order[1:][keys[order[1:]] == keys[order[:-1]]] - 3 * len(kept)
+    clash = np.zeros(len(faces), bool)
+    clash[later[later >= 0] // 3] = True
+    return faces[~clash]
+
+
+def _grouped(cids: np.ndarray, faces: np.ndarray) -> dict[int, np.ndarray]:
+    """The faces of each chunk id, in their given order."""
+    order = np.argsort(cids, kind="stable")
+    uniq, starts = np.unique(cids[order], return_index=True)
+    return dict(zip(uniq.tolist(), np.split(faces[order], starts[1:])))
 
 
 class MeshStore:
@@ -391,9 +400,9 @@ class MeshStore:
             drop = np.isin(new_cids, list(self._frozen)) & over[new_faces].any(1)
             new_faces, new_cids = new_faces[~drop], self._editable(new_cids[~drop])
         after = dict(kept)
-        for cid in np.unique(new_cids).tolist():
+        for cid, faces in _grouped(new_cids, new_faces).items():
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
-            after[cid] = np.concatenate([old, new_faces[new_cids == cid]])
+            after[cid] = np.concatenate([old, faces])
         seam = self._seam(near_kept, new_faces)
         now, then = self._faces_at(seam, near_kept, new_faces, np.concatenate(replaced))
         gaps = self._seam_gaps(now, then, seam)
@@ -496,9 +505,9 @@ class MeshStore:
         self._col[slot] = result.attributes["colors"]
         faces = _without_edge_clashes(slot[out_f], outside)
         cids = self._editable(self._ids_for_keys(self._chunk_keys(self._pos[faces].mean(1)), create=True))
-        for cid in np.unique(cids).tolist():
+        for cid, added in _grouped(cids, faces).items():
             old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
-            after[cid] = np.concatenate([old, faces[cids == cid]])
+            after[cid] = np.concatenate([old, added])
         return moved
 
     def _inside(self, faces: np.ndarray) -> np.ndarray:
