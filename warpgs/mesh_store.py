@@ -478,7 +478,9 @@ class MeshStore:
             return none
         verts, local = np.unique(band, return_inverse=True)
         local = local.reshape(-1, 3)
-        locked = np.isin(verts, outside) | self._locked[verts]
+        in_outside = np.zeros(self._count, bool)
+        in_outside[outside.ravel()] = True
+        locked = in_outside[verts] | self._locked[verts]
         p = self._pos[verts]
         target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
         # The band is small (the faces along one seam) and lives on the host, and each remeshing pass reads
