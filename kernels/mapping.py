@@ -3,8 +3,9 @@ initialise them, what each surfel has seen, and which surfels are geometrically 
 
 import warp as wp
 
-__all__ = ["mark_additions", "init_surfels", "quat_from_normal", "observe_surfels", "count_observations",
-           "accumulate_counts", "geometric_residual", "ADD_NONE", "ADD_OPAQUE", "ADD_TRANSPARENT"]
+__all__ = ["mark_additions", "footprint_subdivisions", "init_surfels", "quat_from_normal", "observe_surfels",
+           "count_observations", "accumulate_counts", "geometric_residual", "ADD_NONE", "ADD_OPAQUE",
+           "ADD_TRANSPARENT"]
 
 ADD_NONE = wp.constant(0)
 ADD_OPAQUE = wp.constant(1)
@@ -24,7 +25,6 @@ def mark_additions(
     depth_rel_threshold: float,
     color_threshold: float,
     kind: wp.array(dtype=wp.int32),
-    is_added: wp.array(dtype=wp.int32),
 ):
     """Opaque where the map gives no depth, a depth far from the sensor's, or an uncovered pixel;
     transparent where the geometry is right but the colour residual (mean over RGB) is large.
@@ -43,7 +43,6 @@ def mark_additions(
             if (wp.abs(r[0]) + wp.abs(r[1]) + wp.abs(r[2])) / 3.0 > color_threshold:
                 k = ADD_TRANSPARENT
     kind[i] = k
-    is_added[i] = wp.where(k != ADD_NONE, 1, 0)
 
 
 @wp.func
@@ -57,10 +56,113 @@ def quat_from_normal(n: wp.vec3):
     return wp.normalize(q)
 
 
+@wp.func
+def continues_surface(depth: wp.array(dtype=float), normals: wp.array(dtype=wp.vec3), valid: wp.array(dtype=wp.int32),
+                      i: int, j: int, rel_depth: float, min_cos: float):
+    """Whether pixel j shows the surface of pixel i: an oriented point whose depth lies within rel_depth
+    (relative) of i's and whose normal agrees with i's (dot above min_cos) as the mesher's neighbours must."""
+    if valid[j] == 0:
+        return False
+    if wp.abs(depth[j] - depth[i]) > rel_depth * depth[i]:
+        return False
+    return wp.dot(normals[i], normals[j]) > min_cos
+
+
+@wp.func
+def footprint_steps(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
+                    valid: wp.array(dtype=wp.int32), width: int, height: int, u: int, v: int, du: int, dv: int,
+                    rel_depth: float, min_cos: float):
+    """The surface steps from pixel (u, v) to its neighbours at +(du, dv) and -(du, dv): the vectors to their
+    points where they show the same surface, else the other side's step mirrored (exact on planes), else zero."""
+    i = v * width + u
+    plus = wp.vec3(0.0)
+    minus = wp.vec3(0.0)
+    has_plus = False
+    has_minus = False
+    if u + du < width and v + dv < height:
+        j = (v + dv) * width + u + du
+        if continues_surface(depth, normals, valid, i, j, rel_depth, min_cos):
+            plus = points[j] - points[i]
+            has_plus = True
+    if u - du >= 0 and v - dv >= 0:
+        j = (v - dv) * width + u - du
+        if continues_surface(depth, normals, valid, i, j, rel_depth, min_cos):
+            minus = points[j] - points[i]
+            has_minus = True
+    if not has_plus:
+        plus = -minus
+    if not has_minus:
+        minus = -plus
+    return plus, minus
+
+
+@wp.func
+def subdivisions(plus: wp.vec3, minus: wp.vec3, spacing: float, max_subdivisions: int):
+    """Samples along one image axis of a pixel's footprint (half the step to either neighbour on each side) so
+    that consecutive samples, this pixel's and its neighbours', lie at most `spacing` apart on the surface."""
+    reach = wp.max(wp.length(plus), wp.length(minus))
+    return wp.clamp(int(wp.ceil(reach / spacing)), 1, max_subdivisions)
+
+
+@wp.kernel(enable_backward=False)
+def footprint_subdivisions(
+    width: int,
+    height: int,
+    stride: int,
+    kind: wp.array(dtype=wp.int32),
+    depth: wp.array(dtype=float),
+    pixel_points: wp.array(dtype=wp.vec3),
+    pixel_normals: wp.array(dtype=wp.vec3),
+    pixel_valid: wp.array(dtype=wp.int32),
+    rel_depth: float,
+    min_cos: float,
+    spacing: float,
+    max_subdivisions: int,
+    steps: wp.array2d(dtype=wp.vec3),
+    grid: wp.array(dtype=wp.vec2i),
+    additions: wp.array(dtype=wp.int32),
+):
+    """How many surfels each marked pixel adds. A pixel's footprint on the surface (stride pixels wide, stretched
+    by 1 / |cos| of the view angle) can be wider than the spacing the mesher joins: an opaque addition then
+    samples its footprint on a grid of sub-pixel positions between its point and its neighbours' on the same
+    surface (`grid`: samples along u and v; `steps`: +u, -u, +v, -v surface steps). Transparent additions fix
+    colour, not geometry, and stay one surfel."""
+    i = wp.tid()
+    k = kind[i]
+    pu = wp.vec3(0.0)
+    mu = wp.vec3(0.0)
+    pv = wp.vec3(0.0)
+    mv = wp.vec3(0.0)
+    m = wp.vec2i(wp.where(k != ADD_NONE, 1, 0), 1)
+    if k == ADD_OPAQUE:
+        u = i % width
+        v = i / width
+        pu, mu = footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, stride, 0,
+                                 rel_depth, min_cos)
+        pv, mv = footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, stride,
+                                 rel_depth, min_cos)
+        m = wp.vec2i(subdivisions(pu, mu, spacing, max_subdivisions), subdivisions(pv, mv, spacing, max_subdivisions))
+    steps[i, 0] = pu
+    steps[i, 1] = mu
+    steps[i, 2] = pv
+    steps[i, 3] = mv
+    grid[i] = m
+    additions[i] = m[0] * m[1]
+
+
+@wp.func
+def footprint_offset(sample: int, count: int, plus: wp.vec3, minus: wp.vec3):
+    """Offset of sample `sample` of `count` evenly spaced across the footprint (-1/2 to +1/2 of the steps)."""
+    t = (float(sample) + 0.5) / float(count) - 0.5
+    return wp.where(t >= 0.0, t * plus, -t * minus)
+
+
 @wp.kernel(enable_backward=False)
 def init_surfels(
     offsets: wp.array(dtype=wp.int32),
-    is_added: wp.array(dtype=wp.int32),
+    additions: wp.array(dtype=wp.int32),
+    grid: wp.array(dtype=wp.vec2i),
+    steps: wp.array2d(dtype=wp.vec3),
     kind: wp.array(dtype=wp.int32),
     pixel_points: wp.array(dtype=wp.vec3),
     pixel_normals: wp.array(dtype=wp.vec3),
@@ -71,16 +173,19 @@ def init_surfels(
     colors: wp.array(dtype=wp.vec3),
     transparent: wp.array(dtype=wp.int32),
 ):
-    """Gather the marked pixels into the new surfels' point, normal, colour and kind (dense, by offsets)."""
+    """Gather the marked pixels into the new surfels' point, normal, colour and kind (dense, by offsets): one per
+    sample of the pixel's footprint grid, each with the pixel's normal and colour (the colour the sensor measured
+    over that footprint)."""
     i = wp.tid()
-    if is_added[i] == 0:
-        return
-    j = offsets[i]
-    point_index[j] = i
-    points[j] = pixel_points[i]
-    normals[j] = pixel_normals[i]
-    colors[j] = rgb[i]
-    transparent[j] = wp.where(kind[i] == ADD_TRANSPARENT, 1, 0)
+    m = grid[i]
+    for s in range(additions[i]):
+        j = offsets[i] + s
+        point_index[j] = i
+        points[j] = (pixel_points[i] + footprint_offset(s % m[0], m[0], steps[i, 0], steps[i, 1])
+                     + footprint_offset(s / m[0], m[1], steps[i, 2], steps[i, 3]))
+        normals[j] = pixel_normals[i]
+        colors[j] = rgb[i]
+        transparent[j] = wp.where(kind[i] == ADD_TRANSPARENT, 1, 0)
 
 
 @wp.kernel(enable_backward=False)

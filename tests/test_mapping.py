@@ -69,7 +69,7 @@ def test_surfel_count_stays_bounded_when_the_camera_stays(device):
         mapper.step(frame, points.build(frame))
         counts.append(mapper.surfels.count)
     assert counts[-1] <= 1.1 * counts[1]
-    assert counts[-1] <= W * H  # never more than one surfel per pixel of the one view
+    assert counts[-1] <= 1.1 * counts[0]  # never much more than the one view made of an empty map
 
 
 def test_regions_freeze_after_enough_observations(device):

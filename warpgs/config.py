@@ -90,6 +90,12 @@ class MappingConfig:
     meshing.max_edge. Surfel centres are the mesh's vertices: where a few wide surfels cover a surface, their
     centres lie further apart than the triangulation connects and the mesh has holes there, so surfels are
     kept narrow enough that covering a surface takes centres the mesher can join.
+    surfel_spacing: largest spacing (metres) of new surfel centres along the surface; default half of
+    meshing.max_edge. A pixel's footprint on the surface grows with depth and, seen at a grazing angle, with
+    1 / |cos| of the view angle: where it is wider, an opaque addition samples the footprint with up to
+    max_subdivisions surfels along each image axis, at sub-pixel positions between its point and its
+    neighbours' on the same surface (within add_depth_threshold in depth, normals agreeing as
+    meshing.normal_consistency asks), so that the mesher joins surfaces seen only at grazing angles.
     seed: the choice of window frame per iteration."""
 
     window: int | None = field(default=None, metadata=_range(1))
@@ -110,6 +116,8 @@ class MappingConfig:
     add_stride: int = field(default=1, metadata=_range(1))
     knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
     max_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))
+    surfel_spacing: float | None = field(default=None, metadata=_range(0, lo_open=True))
+    max_subdivisions: int = field(default=4, metadata=_range(1, 16))
     seed: int = 0
 
 
@@ -176,6 +184,9 @@ class Config:
 
     def resolved_max_scale(self) -> float:
         return self.mapping.max_scale if self.mapping.max_scale is not None else self.meshing.max_edge / 4
+
+    def resolved_surfel_spacing(self) -> float:
+        return self.mapping.surfel_spacing if self.mapping.surfel_spacing is not None else self.meshing.max_edge / 2
 
     def resolved_iterations(self) -> int:
         if self.mapping.iterations is not None:

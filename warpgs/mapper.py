@@ -112,6 +112,7 @@ class Mapper:
         self.iterations = config.resolved_iterations()
         self.region_size = config.meshing.chunk_size
         self.normal_consistency = config.meshing.normal_consistency
+        self.surfel_spacing = config.resolved_surfel_spacing()
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.max_scale = config.resolved_max_scale()
@@ -131,13 +132,14 @@ class Mapper:
         self.state.match(self.surfels.capacity, 0)
         n = width * height
         self._kind = wp.zeros(n, dtype=wp.int32, device=self.device)
-        self._is_added = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._footprint_steps = wp.zeros((n, 4), dtype=wp.vec3, device=self.device)
+        self._footprint_grid = wp.zeros(n, dtype=wp.vec2i, device=self.device)
+        self._additions = wp.zeros(n, dtype=wp.int32, device=self.device)
         self._offsets = wp.zeros(n, dtype=wp.int32, device=self.device)
-        self._new_pixel = wp.zeros(n, dtype=wp.int32, device=self.device)
-        self._new_points = wp.zeros(n, dtype=wp.vec3, device=self.device)
-        self._new_normals = wp.zeros(n, dtype=wp.vec3, device=self.device)
-        self._new_colors = wp.zeros(n, dtype=wp.vec3, device=self.device)
-        self._new_transparent = wp.zeros(n, dtype=wp.int32, device=self.device)
+        # the new surfels of one frame: one per marked pixel, more where footprints are subdivided (grown then)
+        self._new = PerSurfelArrays(self.device, {"pixel": wp.int32, "points": wp.vec3, "normals": wp.vec3,
+                                                  "colors": wp.vec3, "transparent": wp.int32})
+        self._new.match(n, 0)
         self._grad_color = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
         self._loss = wp.zeros(5, dtype=float, device=self.device)
@@ -194,26 +196,34 @@ class Mapper:
         wp.launch(mapping.count_observations, dim=n, device=self.device, inputs=[st.loss_hits, st.observations])
 
     def _add(self, frame: Frame, points: OrientedPoints, rendered, rgb, depth) -> tuple[int, int]:
-        """Surfels where the map misses the frame's geometry (opaque) or colour (transparent), eq. 1 scales."""
+        """Surfels where the map misses the frame's geometry (opaque) or colour (transparent), eq. 1 scales; an
+        opaque one per sub-pixel sample where the pixel's footprint is wider than the surfel spacing."""
         n_pix = self.width * self.height
+        valid = points.pixel_valid.flatten()
         wp.launch(mapping.mark_additions, dim=n_pix, device=self.device, inputs=[
-            self.width, self.cfg.add_stride, points.pixel_valid.flatten(), depth, rgb, rendered.depth,
-            rendered.alpha, rendered.color, self.cfg.add_depth_threshold, self.cfg.add_color_threshold,
-            self._kind, self._is_added])
-        wp.utils.array_scan(self._is_added, self._offsets, inclusive=False)
-        count = int(self._offsets[-1:].numpy()[0] + self._is_added[-1:].numpy()[0])
+            self.width, self.cfg.add_stride, valid, depth, rgb, rendered.depth, rendered.alpha, rendered.color,
+            self.cfg.add_depth_threshold, self.cfg.add_color_threshold, self._kind])
+        pixel_points, pixel_normals = points.pixel_points.flatten(), points.pixel_normals.flatten()
+        wp.launch(mapping.footprint_subdivisions, dim=n_pix, device=self.device, inputs=[
+            self.width, self.height, self.cfg.add_stride, self._kind, depth, pixel_points, pixel_normals, valid,
+            self.cfg.add_depth_threshold, float(self.normal_consistency), self.surfel_spacing,
+            self.cfg.max_subdivisions, self._footprint_steps, self._footprint_grid, self._additions])
+        wp.utils.array_scan(self._additions, self._offsets, inclusive=False)
+        count = int(self._offsets[-1:].numpy()[0] + self._additions[-1:].numpy()[0])
         if count == 0:
             return 0, 0
+        new = self._new
+        if count > new.capacity:
+            new.match(2 * count, 0)
         wp.launch(mapping.init_surfels, dim=n_pix, device=self.device, inputs=[
-            self._offsets, self._is_added, self._kind, points.pixel_points.flatten(),
-            points.pixel_normals.flatten(), rgb, self._new_pixel, self._new_points, self._new_normals,
-            self._new_colors, self._new_transparent])
-        new_points = self._new_points[:count]
-        _, dist = knn(new_points, k=self.cfg.knn, radius=self.cfg.knn_radius)
+            self._offsets, self._additions, self._footprint_grid, self._footprint_steps, self._kind, pixel_points,
+            pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors, new.transparent])
+        # eq. 1 over all new points: where a footprint is subdivided, the scale follows the sub-pixel spacing
+        _, dist = knn(new.points[:count], k=self.cfg.knn, radius=self.cfg.knn_radius)
         _, largest = knn_distance_stats(dist)
-        pts = new_points.numpy()
-        normals = self._new_normals[:count].numpy()
-        transparent = self._new_transparent[:count].numpy().astype(bool)
+        pts = new.points[:count].numpy()
+        normals = new.normals[:count].numpy()
+        transparent = new.transparent[:count].numpy().astype(bool)
         scale = self.cfg.init_scale * largest.numpy()
         # An isolated point has no neighbours within the radius: give it the footprint of its pixel block.
         focal = 0.5 * (frame.K[0, 0] + frame.K[1, 1])
@@ -221,7 +231,7 @@ class Mapper:
         scale = np.where(scale > 0, scale, self.cfg.init_scale * pixel_size)
         scale = np.minimum(scale, self.max_scale).astype(np.float32)
         opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
-        colors = self._new_colors[:count].numpy()
+        colors = new.colors[:count].numpy()
         keep = self._allowed_additions(pts, transparent, rendered.depth)
         pts, normals, transparent, scale, opacity, colors = (
             a[keep] for a in (pts, normals, transparent, scale, opacity, colors))
@@ -247,7 +257,7 @@ class Mapper:
         frozen = self._in_frozen_region(points)
         if not frozen.any():
             return np.ones(len(points), bool)
-        hole = rendered_depth.numpy()[self._new_pixel[: len(points)].numpy()] <= 0.0
+        hole = rendered_depth.numpy()[self._new.pixel[: len(points)].numpy()] <= 0.0
         return ~frozen | (hole & ~transparent)
 
     def _in_frozen_region(self, points: np.ndarray) -> np.ndarray:

@@ -1,0 +1,67 @@
+"""A floor seen from 1 m above it by a camera looking level: its far rows are seen at grazing angles, where
+one pixel spans more of the floor than the mesher joins (the footprint along the floor grows as depth^2 /
+(focal x height)). The map must still sample it densely enough for the triangulation, on the floor."""
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from warpgs.config import config_from_dict
+from warpgs.frame import Frame, intrinsics_matrix
+from warpgs.mapper import Mapper
+from warpgs.pointcloud import PointCloudBuilder
+
+W, H, FOCAL = 160, 120, 130.0  # the built-in scenes' camera
+HEIGHT = 1.0  # metres from the camera down to the floor (camera y points down)
+NEAR, FAR = 3.0, 5.0  # floor depths checked: the footprint along the floor is 7 to 19 cm there
+
+
+def _floor_frame() -> Frame:
+    K = intrinsics_matrix(FOCAL, FOCAL, (W - 1) / 2, (H - 1) / 2)
+    rows = np.arange(H, dtype=np.float64)[:, None] - K[1, 2]
+    depth = np.where(rows > 0, HEIGHT * FOCAL / np.maximum(rows, 1e-9), 0.0) * np.ones((1, W))
+    return Frame(0, 0.0, np.full((H, W, 3), 0.5, np.float32), depth.astype(np.float32), K, np.eye(4))
+
+
+def _config(**mapping):
+    return config_from_dict({"source": {"type": "synthetic"}, "mapping": mapping})
+
+
+def _floor_samples(count=4000, seed=0) -> np.ndarray:
+    """Points of the floor between NEAR and FAR, away from the image's left and right borders."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(NEAR, FAR, count)
+    x = rng.uniform(-1.0, 1.0, count) * z * (W / 2 - 3) / FOCAL
+    return np.stack([x, np.full(count, HEIGHT), z], axis=1)
+
+
+def _map(cfg, device):
+    frame = _floor_frame()
+    mapper = Mapper(cfg, W, H, device=device)
+    points = PointCloudBuilder(W, H, device=device)
+    mapper.step(frame, points.build(frame))
+    return mapper
+
+
+def test_the_case_is_grazing():
+    """At FAR the pixel footprint along the floor is wider than any triangle edge the mesher makes."""
+    assert FAR**2 / (FOCAL * HEIGHT) > _config().meshing.max_edge
+
+
+def test_new_surfels_sample_a_grazing_floor_at_the_surfel_spacing(device):
+    cfg = _config(iterations=0)
+    spacing = cfg.resolved_surfel_spacing()
+    assert spacing <= cfg.meshing.max_edge / 2
+    mapper = _map(cfg, device)
+    means = mapper.surfels.means.numpy()[: mapper.surfels.count]
+    assert np.abs(means[:, 1] - HEIGHT).max() < 1e-3  # on the floor
+    # every floor point has a centre within half the diagonal of a spacing x spacing grid cell
+    gap, _ = cKDTree(means[:, [0, 2]]).query(_floor_samples()[:, [0, 2]])
+    assert gap.max() < spacing / np.sqrt(2)
+    # one surfel per pixel where that is dense enough: the footprint is below the spacing even at the image's
+    # side borders (where the step along the floor also moves sideways), and the sub-pixel samples of the
+    # first subdivided pixels, half a footprint nearer than they are, stay farther
+    near = 2.3
+    assert near**2 / (FOCAL * HEIGHT) * np.hypot(1.0, W / 2 / FOCAL) < spacing
+    pixels = _floor_frame().depth
+    assert np.sum(means[:, 2] < near) == np.sum((pixels > 0) & (pixels < near))
+
