@@ -6,9 +6,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from warpgs.config import config_from_dict
+from warpgs.evaluate import distance_to_mesh
 from warpgs.frame import Frame, intrinsics_matrix
 from warpgs.mapper import Mapper
 from warpgs.pointcloud import PointCloudBuilder
+from warpgs.triangulate import TriangulationOptions, triangulate
 
 W, H, FOCAL = 160, 120, 130.0  # the built-in scenes' camera
 HEIGHT = 1.0  # metres from the camera down to the floor (camera y points down)
@@ -34,11 +36,12 @@ def _floor_samples(count=4000, seed=0) -> np.ndarray:
     return np.stack([x, np.full(count, HEIGHT), z], axis=1)
 
 
-def _map(cfg, device):
+def _map(cfg, device, frames=1):
     frame = _floor_frame()
     mapper = Mapper(cfg, W, H, device=device)
     points = PointCloudBuilder(W, H, device=device)
-    mapper.step(frame, points.build(frame))
+    for _ in range(frames):
+        mapper.step(frame, points.build(frame))
     return mapper
 
 
@@ -65,3 +68,15 @@ def test_new_surfels_sample_a_grazing_floor_at_the_surfel_spacing(device):
     pixels = _floor_frame().depth
     assert np.sum(means[:, 2] < near) == np.sum((pixels > 0) & (pixels < near))
 
+
+def test_the_mesh_of_a_grazing_floor_has_no_holes(device):
+    """After optimisation and pruning (two steps on the same view), the surfels triangulate into a mesh that
+    covers the floor and lies on it."""
+    cfg = _config(iterations=10)
+    cloud = _map(cfg, device, frames=2).surfels.to_cloud()
+    options = TriangulationOptions.from_config(cfg.meshing, max_radius=cfg.meshing.max_edge)
+    vertices, faces, _, _ = triangulate(cloud.positions, cloud.normals(), device=device, options=options).numpy()
+    used = vertices[np.unique(faces)]
+    assert np.abs(used[:, 1] - HEIGHT).max() < 1e-3
+    distance = distance_to_mesh(_floor_samples(), vertices, faces, device=device)
+    assert np.mean(distance < 0.01) > 0.98

@@ -339,7 +339,10 @@ class Mapper:
         Except opaque surfels that showed through behind a correct depth (one that agrees with the sensor):
         they are a surface hidden by a nearer one in these views, the only record of what other views saw,
         and dropping them erodes the map as the camera moves on. One behind a wrong depth stays prunable, or
-        a view that the map gets wrong would keep adding surfels behind the error."""
+        a view that the map gets wrong would keep adding surfels behind the error. And except opaque surfels
+        with no other opaque surfel that stays within half the surfel spacing: views that see a surface at a
+        grazing angle, one pixel spanning several surfels, give its depth to one of them only, yet the mesh
+        needs them all (surfel centres are its vertices), while a copy of a surfel beside it still goes."""
         n = self.surfels.count
         if n == 0 or self.iterations == 0:
             return 0
@@ -350,7 +353,8 @@ class Mapper:
         transparent = (flags & TRANSPARENT) != 0
         opacity = self.surfels.opacities()
         hidden = self.state.total_hidden.numpy()[:n]
-        useless_opaque = ~transparent & (contrib > 0) & (wins == 0) & (hidden == 0)
+        useless_opaque = active & ~transparent & (contrib > 0) & (wins == 0) & (hidden == 0)
+        useless_opaque &= self._near_surfels(useless_opaque, ~transparent & ~useless_opaque)
         useless_transparent = transparent & ((contrib < self.iterations) | (opacity < 0.005))
         drop = active & (useless_opaque | useless_transparent)
         if not drop.any():
@@ -361,6 +365,18 @@ class Mapper:
         self.optimizer.state.compact(index_wp, len(index))
         self.state.compact(index_wp, len(index))
         return int(drop.sum())
+
+    def _near_surfels(self, queries: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """Per surfel: whether it is a query (boolean mask) with one of `others` within half the surfel spacing."""
+        near = np.zeros(len(queries), bool)
+        if not queries.any() or not others.any():
+            return near
+        means = self.surfels.means.numpy()[: len(queries)]
+        radius = 0.5 * self.surfel_spacing
+        # one neighbour is enough: search the whole radius at once (hash-grid cells of the radius)
+        idx, _ = knn(means[others], means[queries], k=1, radius=radius, start_radius=radius)
+        near[queries] = idx.numpy()[:, 0] >= 0
+        return near
 
     def _update_residuals(self, frame: Frame, points: OrientedPoints, slot: int):
         """Eq. 8's depth residual from this frame; a pixel's plane counts for surfels whose normal agrees with
