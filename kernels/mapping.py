@@ -73,26 +73,19 @@ def footprint_steps(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3
                     valid: wp.array(dtype=wp.int32), width: int, height: int, u: int, v: int, du: int, dv: int,
                     rel_depth: float, min_cos: float):
     """The surface steps from pixel (u, v) to its neighbours at +(du, dv) and -(du, dv): the vectors to their
-    points where they show the same surface, else the other side's step mirrored (exact on planes), else zero."""
+    points where they show the same surface, else zero (beyond a depth edge or the image border nothing says
+    where the surface goes: samples stay on this pixel's side of its point there)."""
     i = v * width + u
     plus = wp.vec3(0.0)
     minus = wp.vec3(0.0)
-    has_plus = False
-    has_minus = False
     if u + du < width and v + dv < height:
         j = (v + dv) * width + u + du
         if continues_surface(depth, normals, valid, i, j, rel_depth, min_cos):
             plus = points[j] - points[i]
-            has_plus = True
     if u - du >= 0 and v - dv >= 0:
         j = (v - dv) * width + u - du
         if continues_surface(depth, normals, valid, i, j, rel_depth, min_cos):
             minus = points[j] - points[i]
-            has_minus = True
-    if not has_plus:
-        plus = -minus
-    if not has_minus:
-        minus = -plus
     return plus, minus
 
 
@@ -152,8 +145,13 @@ def footprint_subdivisions(
 
 @wp.func
 def footprint_offset(sample: int, count: int, plus: wp.vec3, minus: wp.vec3):
-    """Offset of sample `sample` of `count` evenly spaced across the footprint (-1/2 to +1/2 of the steps)."""
+    """Offset of sample `sample` of `count` evenly spaced across the footprint (-1/2 to +1/2 of the steps); where
+    one side has no step, across the other half only, from the pixel's point on."""
     t = (float(sample) + 0.5) / float(count) - 0.5
+    if wp.length(minus) == 0.0:
+        t = 0.5 * float(sample) / float(count)
+    elif wp.length(plus) == 0.0:
+        t = -0.5 * float(sample) / float(count)
     return wp.where(t >= 0.0, t * plus, -t * minus)
 
 
@@ -214,10 +212,13 @@ def observe_surfels(
 
 
 @wp.kernel(enable_backward=False)
-def count_observations(pixel_hits: wp.array(dtype=wp.int32), observations: wp.array(dtype=wp.int32)):
-    """One more observation for every surfel that is the front surface of at least one pixel of this frame."""
+def count_observations(pixel_hits: wp.array(dtype=wp.int32), contrib: wp.array(dtype=wp.int32),
+                       hidden: wp.array(dtype=wp.int32), observations: wp.array(dtype=wp.int32)):
+    """One more observation for every surfel this frame sees: the front surface of at least one pixel, or one
+    that contributes to more pixels than it lies hidden behind the measured surface in (seen at a grazing
+    angle, a pixel's footprint holds several surfels side by side, and only one of them gives its depth)."""
     i = wp.tid()
-    if pixel_hits[i] > 0:
+    if pixel_hits[i] > 0 or contrib[i] > hidden[i]:
         observations[i] = observations[i] + 1
 
 

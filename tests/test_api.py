@@ -79,12 +79,15 @@ def test_mesh_ray_from_above_hits_the_floor(mapped):
     mesh = rec.mesh()
     assert isinstance(mesh, wp.Mesh) and mesh.indices.shape[0] == 3 * rec.counts()["triangles"]
     # A 2 cm grid of rays from 1 m over the room's floor (4 x 3 m); keep those whose ground-truth hit is
-    # the floor (nothing of the room between 1 m and the floor there).
+    # the floor, and is for rays 1 cm to either side too (nothing of the room between 1 m and the floor there,
+    # and no wall or box side within the millimetres the mesh may lie off it).
     x, y = np.meshgrid(np.arange(-1.95, 1.95, 0.02), np.arange(-1.45, 1.45, 0.02))
     starts = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], axis=1).astype(np.float32)
     gt = wp.Mesh(points=wp.array(gt_vertices.astype(np.float32), dtype=wp.vec3, device=mesh.device),
                  indices=wp.array(gt_faces.astype(np.int32).ravel(), dtype=wp.int32, device=mesh.device))
-    on_floor = np.abs(heights_below(gt, starts)) < 1e-4
+    on_floor = np.ones(len(starts), bool)
+    for shift in ((0.0, 0.0), (0.01, 0.0), (-0.01, 0.0), (0.0, 0.01), (0.0, -0.01)):
+        on_floor &= np.abs(heights_below(gt, starts + np.float32([*shift, 0.0]))) < 1e-4
     hits = heights_below(mesh, starts)[on_floor]
     hits = hits[np.isfinite(hits)]
     assert len(hits) > 100

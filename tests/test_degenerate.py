@@ -7,7 +7,7 @@ import pytest
 
 from fixtures import intrinsics_config, pinhole, smooth_rgb, write_replica
 from warpgs.api import Reconstructor
-from warpgs.config import config_from_dict
+from warpgs.config import MappingConfig, config_from_dict
 from warpgs.errors import FrameError
 from warpgs.frame import Frame
 from warpgs.pipeline import run_scene
@@ -34,14 +34,16 @@ def _static_counts(device, frames: int) -> tuple[list[int], int]:
     return counts, first.width * first.height
 
 
-def test_static_camera_surfel_count_stays_within_twice_the_pixels(device):
+def test_static_camera_surfel_count_stays_within_twice_the_first_view(device):
     counts, pixels = _static_counts(device, 40)
-    assert counts[0] > 0 and max(counts) <= 2 * pixels
+    # a pixel adds at most max_subdivisions^2 surfels (sub-pixel samples where its footprint is wide)
+    assert 0 < counts[0] <= pixels * MappingConfig().max_subdivisions ** 2
+    assert max(counts) <= 2 * counts[0]
 
 
-def test_static_camera_adds_at_most_one_surfel_per_pixel(device):
-    counts, pixels = _static_counts(device, 40)
-    assert max(counts) <= pixels and counts[-1] <= 1.2 * max(counts[:3])
+def test_static_camera_adds_no_surfels_after_the_first_view(device):
+    counts, _ = _static_counts(device, 40)
+    assert max(counts) <= 1.1 * counts[0] and counts[-1] <= 1.2 * max(counts[:3])
 
 
 def _zero_depth_dataset(tmp_path, on_bad_frame):

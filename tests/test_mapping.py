@@ -73,10 +73,7 @@ def test_surfel_count_stays_bounded_when_the_camera_stays(device):
 
 
 def test_regions_freeze_after_enough_observations(device):
-    # One surfel per pixel: this small camera's footprints are wider than the surfel spacing nearly everywhere,
-    # and of the sub-pixel surfels of a view that does not move only one per pixel is ever its front surface,
-    # the others are never observed and would never freeze.
-    cfg = _config(1, iterations=20, n_obs=4, max_subdivisions=1)
+    cfg = _config(1, iterations=20, n_obs=4)
     mapper, stats = _map(cfg, _static_frames(7, device), device)
     assert sum(s.frozen for s in stats) > 0 and mapper.frozen_regions
     flags = mapper.surfels.flags.numpy()[: mapper.surfels.count]

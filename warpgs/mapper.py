@@ -167,7 +167,7 @@ class Mapper:
         self._released_uids = np.zeros(0, np.int32)
         slot = self.window.push(frame)
         rgb, depth = self.window.rgb[slot], self.window.depth[slot]
-        rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc)
+        rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc, target_depth=depth)
         self._observe(rendered, rgb, depth)
         added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
         loss = self._optimise()
@@ -183,7 +183,8 @@ class Mapper:
         self.state.match(self.surfels.capacity, self.surfels.count)
 
     def _observe(self, rendered, rgb, depth):
-        """Count, per surfel, the frames in which it is the visible surface, and the loss it shows there."""
+        """Count, per surfel, the frames that see it (see `count_observations`), and the loss it shows where it is
+        the visible surface."""
         n = self.surfels.count
         if n == 0:
             return
@@ -193,7 +194,8 @@ class Mapper:
         wp.launch(mapping.observe_surfels, dim=self.width * self.height, device=self.device, inputs=[
             rendered.front_id, rendered.depth, rendered.color, depth, rgb, self.cfg.lambda_color,
             self.cfg.lambda_depth, st.loss_hits, st.loss_sum])
-        wp.launch(mapping.count_observations, dim=n, device=self.device, inputs=[st.loss_hits, st.observations])
+        wp.launch(mapping.count_observations, dim=n, device=self.device, inputs=[
+            st.loss_hits, rendered.contrib_count, rendered.hidden_count, st.observations])
 
     def _add(self, frame: Frame, points: OrientedPoints, rendered, rgb, depth) -> tuple[int, int]:
         """Surfels where the map misses the frame's geometry (opaque) or colour (transparent), eq. 1 scales; an
