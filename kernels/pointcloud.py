@@ -1,9 +1,10 @@
 """Depth image -> oriented point cloud in the world frame.
 
 One thread per pixel: back-project with the pinhole model, estimate the normal from the neighbouring
-pixels, orient it towards the camera and transform both to the world frame. At depth edges the central
-difference would mix two surfaces, so each axis uses the one-sided difference (left or right, up or down)
-whose depth step is smaller, and a pixel whose both one-sided steps exceed the edge threshold gets no normal.
+pixels, orient it towards the camera and transform both to the world frame. At depth edges and creases the
+central difference would mix two surfaces, so each axis uses the one-sided difference (left or right, up or
+down) towards the neighbour on the pixel's own plane (see `smoother_neighbour`), and a pixel whose both
+one-sided steps exceed the edge threshold gets no normal.
 """
 
 import warp as wp
@@ -20,22 +21,36 @@ def backproject(u: int, v: int, z: float, fx: float, fy: float, cx: float, cy: f
 def smoother_neighbour(
     depth: wp.array2d(dtype=float), u: int, v: int, du: int, dv: int, z: float, max_rel_step: float
 ):
-    """Offset (+1 or -1, along (du, dv)) of the neighbour whose depth is closest to z; 0 if both are edges or missing."""
+    """Offset (+1 or -1, along (du, dv)) of the neighbour on the same plane as the pixel; 0 if both are edges or
+    missing. Inverse depth is affine in the pixel coordinates on a plane, so where the next pixel on that side
+    is there too, the side whose inverse depth bends least (second difference) wins: beside a crease both
+    neighbours are near in depth, but the one across it lies on the other plane. Otherwise (image border) the
+    neighbour nearer in depth wins."""
     h = depth.shape[0]
     w = depth.shape[1]
     best = int(0)
-    best_step = max_rel_step * z
+    best_planar = False
+    best_score = float(1.0e30)
     for s in range(2):
         sign = 1 - 2 * s
         uu = u + sign * du
         vv = v + sign * dv
         if uu >= 0 and uu < w and vv >= 0 and vv < h:
             zn = depth[vv, uu]
-            if zn > 0.0:
-                step = wp.abs(zn - z)
-                if step <= best_step:
-                    best_step = step
+            if zn > 0.0 and wp.abs(zn - z) <= max_rel_step * z:
+                planar = False
+                score = wp.abs(zn - z) / z
+                u2 = uu + sign * du
+                v2 = vv + sign * dv
+                if u2 >= 0 and u2 < w and v2 >= 0 and v2 < h:
+                    z2 = depth[v2, u2]
+                    if z2 > 0.0 and wp.abs(z2 - zn) <= max_rel_step * zn:
+                        planar = True
+                        score = wp.abs(1.0 / z2 - 2.0 / zn + 1.0 / z) * z
+                if (planar and not best_planar) or (planar == best_planar and score < best_score):
                     best = sign
+                    best_planar = planar
+                    best_score = score
     return best
 
 

@@ -64,6 +64,20 @@ def test_depth_step_keeps_each_side_normal(device):
     assert set(columns) >= {W // 2 - 1, W // 2}
 
 
+def test_crease_keeps_each_side_normal(device):
+    """Two walls meeting in a concave corner, seen from in front of it: the depth is continuous across the
+    crease, yet every normal is that of its own wall, the pixels beside the crease included."""
+    n_left, n_right = np.array([0.7, 0.0, -0.7]), np.array([-0.7, 0.0, -0.7])
+    n_left, n_right = n_left / np.linalg.norm(n_left), n_right / np.linalg.norm(n_right)
+    left, right = _plane_depth(n_left, -2.0), _plane_depth(n_right, -2.0)
+    depth = np.minimum(left, right)  # the corner is the farther point: the visible wall is the nearer one
+    pts = PointCloudBuilder(W, H, device=device).build(_frame(depth, np.eye(4))).numpy()
+    on_left = left[pts["pixel"] // W, pts["pixel"] % W] <= right[pts["pixel"] // W, pts["pixel"] % W]
+    expected = np.where(on_left[:, None], n_left, n_right)
+    assert np.abs(pts["normals"] - expected).max() < 1e-3
+    assert len(pts["points"]) >= (W - 2) * (H - 2)
+
+
 def test_missing_depth_and_range_are_invalid(device):
     depth = np.full((H, W), 1.5, np.float32)
     depth[5:10, 5:10] = 0.0
