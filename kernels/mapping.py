@@ -57,15 +57,21 @@ def quat_from_normal(n: wp.vec3):
 
 
 @wp.func
-def continues_surface(depth: wp.array(dtype=float), normals: wp.array(dtype=wp.vec3), valid: wp.array(dtype=wp.int32),
-                      i: int, j: int, rel_depth: float, min_cos: float):
+def continues_surface(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
+                      valid: wp.array(dtype=wp.int32), i: int, j: int, rel_depth: float, min_cos: float):
     """Whether pixel j shows the surface of pixel i: an oriented point whose depth lies within rel_depth
-    (relative) of i's and whose normal agrees with i's (dot above min_cos) as the mesher's neighbours must."""
+    (relative) of i's, whose normal agrees with i's (dot above min_cos) as the mesher's neighbours must, and
+    which lies along i's tangent plane (the step from i makes at most the angle of min_cos with it): two
+    parallel planes a small step apart, a shelf's front and the wall behind it, pass the first two tests, and
+    samples between them would hang in the air."""
     if valid[j] == 0:
         return False
     if wp.abs(depth[j] - depth[i]) > rel_depth * depth[i]:
         return False
-    return wp.dot(normals[i], normals[j]) > min_cos
+    if wp.dot(normals[i], normals[j]) <= min_cos:
+        return False
+    step = points[j] - points[i]
+    return wp.abs(wp.dot(normals[i], step)) <= wp.sqrt(1.0 - min_cos * min_cos) * wp.length(step)
 
 
 @wp.func
@@ -80,11 +86,11 @@ def footprint_steps(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3
     minus = wp.vec3(0.0)
     if u + du < width and v + dv < height:
         j = (v + dv) * width + u + du
-        if continues_surface(depth, normals, valid, i, j, rel_depth, min_cos):
+        if continues_surface(depth, points, normals, valid, i, j, rel_depth, min_cos):
             plus = points[j] - points[i]
     if u - du >= 0 and v - dv >= 0:
         j = (v - dv) * width + u - du
-        if continues_surface(depth, normals, valid, i, j, rel_depth, min_cos):
+        if continues_surface(depth, points, normals, valid, i, j, rel_depth, min_cos):
             minus = points[j] - points[i]
     return plus, minus
 

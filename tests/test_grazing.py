@@ -69,6 +69,21 @@ def test_new_surfels_sample_a_grazing_floor_at_the_surfel_spacing(device):
     assert np.sum(means[:, 2] < near) == np.sum((pixels > 0) & (pixels < near))
 
 
+def test_no_sub_pixel_surfels_hang_between_parallel_planes(device):
+    """A floor whose far part is a platform 5 cm higher: the step between the two is under the depth-edge
+    threshold at these depths, and the normals agree, yet every new surfel lies on one of the two planes."""
+    K = intrinsics_matrix(FOCAL, FOCAL, (W - 1) / 2, (H - 1) / 2)
+    rows = np.arange(H, dtype=np.float64)[:, None] - K[1, 2]
+    low = HEIGHT * FOCAL / np.maximum(rows, 1e-9)
+    high = (HEIGHT - 0.05) * FOCAL / np.maximum(rows, 1e-9)
+    depth = np.where(rows > 0, np.where(high > 4.0, high, low), 0.0) * np.ones((1, W))
+    frame = Frame(0, 0.0, np.full((H, W, 3), 0.5, np.float32), depth.astype(np.float32), K, np.eye(4))
+    mapper = Mapper(_config(iterations=0), W, H, device=device)
+    mapper.step(frame, PointCloudBuilder(W, H, device=device).build(frame))
+    y = mapper.surfels.means.numpy()[: mapper.surfels.count, 1]
+    assert np.minimum(np.abs(y - HEIGHT), np.abs(y - (HEIGHT - 0.05))).max() < 1e-3
+
+
 def test_the_mesh_of_a_grazing_floor_has_no_holes(device):
     """After optimisation and pruning (two steps on the same view), the surfels triangulate into a mesh that
     covers the floor and lies on it."""
