@@ -95,7 +95,8 @@ class MappingConfig:
     1 / |cos| of the view angle: where it is wider, an opaque addition samples the footprint with up to
     max_subdivisions surfels along each image axis, at sub-pixel positions between its point and its
     neighbours' on the same surface (within add_depth_threshold in depth, normals agreeing as
-    meshing.normal_consistency asks), so that the mesher joins surfaces seen only at grazing angles.
+    meshing.normal_consistency asks, the step along the tangent plane within that angle), so that the mesher
+    joins surfaces seen only at grazing angles.
     seed: the choice of window frame per iteration."""
 
     window: int | None = field(default=None, metadata=_range(1))
