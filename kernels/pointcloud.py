@@ -18,6 +18,20 @@ def backproject(u: int, v: int, z: float, fx: float, fy: float, cx: float, cy: f
 
 
 @wp.func
+def depth_at(depth: wp.array2d(dtype=float), u: int, v: int):
+    """Depth at pixel (u, v); 0 (none) outside the image."""
+    if u < 0 or v < 0 or u >= depth.shape[1] or v >= depth.shape[0]:
+        return 0.0
+    return depth[v, u]
+
+
+@wp.func
+def joins(z: float, zn: float, max_rel_step: float):
+    """Whether a neighbour's depth zn continues the surface at depth z (no depth edge between them)."""
+    return zn > 0.0 and wp.abs(zn - z) <= max_rel_step * z
+
+
+@wp.func
 def smoother_neighbour(
     depth: wp.array2d(dtype=float), u: int, v: int, du: int, dv: int, z: float, max_rel_step: float
 ):
@@ -26,31 +40,22 @@ def smoother_neighbour(
     is there too, the side whose inverse depth bends least (second difference) wins: beside a crease both
     neighbours are near in depth, but the one across it lies on the other plane. Otherwise (image border) the
     neighbour nearer in depth wins."""
-    h = depth.shape[0]
-    w = depth.shape[1]
     best = int(0)
     best_planar = False
     best_score = float(1.0e30)
     for s in range(2):
         sign = 1 - 2 * s
-        uu = u + sign * du
-        vv = v + sign * dv
-        if uu >= 0 and uu < w and vv >= 0 and vv < h:
-            zn = depth[vv, uu]
-            if zn > 0.0 and wp.abs(zn - z) <= max_rel_step * z:
-                planar = False
-                score = wp.abs(zn - z) / z
-                u2 = uu + sign * du
-                v2 = vv + sign * dv
-                if u2 >= 0 and u2 < w and v2 >= 0 and v2 < h:
-                    z2 = depth[v2, u2]
-                    if z2 > 0.0 and wp.abs(z2 - zn) <= max_rel_step * zn:
-                        planar = True
-                        score = wp.abs(1.0 / z2 - 2.0 / zn + 1.0 / z) * z
-                if (planar and not best_planar) or (planar == best_planar and score < best_score):
-                    best = sign
-                    best_planar = planar
-                    best_score = score
+        zn = depth_at(depth, u + sign * du, v + sign * dv)
+        if joins(z, zn, max_rel_step):
+            z2 = depth_at(depth, u + 2 * sign * du, v + 2 * sign * dv)
+            planar = joins(zn, z2, max_rel_step)
+            score = wp.abs(zn - z) / z
+            if planar:
+                score = wp.abs(1.0 / z2 - 2.0 / zn + 1.0 / z) * z
+            if (planar and not best_planar) or (planar == best_planar and score < best_score):
+                best = sign
+                best_planar = planar
+                best_score = score
     return best
 
 

@@ -165,7 +165,6 @@ def command_line() -> str:
     return "python " + " ".join(shlex.quote(a) for a in sys.argv)
 
 
-
 def write_profile(profiler: cProfile.Profile, path: Path) -> None:
     """The profile by own time, then the package's functions by cumulative time (waiting for the GPU shows up in
     the calls that read results back)."""
