@@ -34,8 +34,11 @@ vertices never move. Faces that later fill a hole of a frozen chunk (the mapper 
 region shows no surface) go to that cube's patch chunk, a chunk with an id of its own that is not frozen;
 new faces with a vertex inside the frozen surface (not on its border) are dropped, so nothing overlaps it.
 
-Host work per update is proportional to the touched chunks (NumPy, no Python loop over surfels); the
-triangulation runs on the device.
+The vertex table and the faces live on the store's device, and an update is a fixed sequence of kernels
+over them (see `warpgs.kernels.mesh_store`): passes over every slot and every face, which on a GPU cost
+less than keeping indices of the changed region would. The host reads back only counts, the few chunk keys
+the new faces fall in, and the per-chunk tallies the `MeshDelta` comes from; only the seam band, when there
+is one, goes to the host remesher.
 """
 
 from __future__ import annotations
@@ -46,13 +49,15 @@ import numpy as np
 import warp as wp
 
 from .arrays import MeshChunk
-from .cells import pack_cells, unique_cells, unpack_cells
+from .cells import pack_cells, unpack_cells
 from .config import MeshingConfig
 from .errors import DataError
-from .knn import knn
+from .kernels import mesh_store as msk
+from .knn import NeighbourGrid
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
-from .triangulate import Triangulator, TriangulationOptions
+from .scratch import ScratchBuffers
+from .triangulate import TriangulationOptions, Triangulator
 
 __all__ = ["MeshDelta", "MeshStore"]
 
@@ -100,20 +105,11 @@ def _open_edges(faces: np.ndarray) -> np.ndarray:
     return edges[first[count == 1]]
 
 
-def _same_faces(a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether two (F, 3) face arrays hold the same faces, in any order and rotation."""
-    if len(a) != len(b):
-        return False
-    a, b = np.sort(a, axis=1), np.sort(b, axis=1)
-    return np.array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])])
-
-
-def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
-    """`faces` less those that share a directed half-edge with a `kept` face or with an earlier face of
-    `faces` (an overlap, a flipped orientation or a repeat), so that the union stays edge-manifold and
-    consistently oriented; the first of two clashing faces wins."""
+def _edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """(F,) bool: the `faces` that share a directed half-edge with a `kept` face or with an earlier face of
+    `faces` (an overlap, a flipped orientation or a repeat); the first of two clashing faces wins."""
     if len(faces) == 0:
-        return faces
+        return np.zeros(0, bool)
     if len(kept):
         # only kept faces with two vertices among those of `faces` can share an edge with them (cheap to find)
         mine = np.zeros(int(max(faces.max(), kept.max())) + 1, bool)
@@ -126,18 +122,33 @@ def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
     later = order[1:][keys[order[1:]] == keys[order[:-1]]] - 3 * len(kept)
     clash = np.zeros(len(faces), bool)
     clash[later[later >= 0] // 3] = True
-    return faces[~clash]
+    return clash
 
 
-def _grouped(cids: np.ndarray, faces: np.ndarray) -> dict[int, np.ndarray]:
-    """The faces of each chunk id, in their given order."""
-    order = np.argsort(cids, kind="stable")
-    uniq, starts = np.unique(cids[order], return_index=True)
-    return dict(zip(uniq.tolist(), np.split(faces[order], starts[1:])))
+def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """`faces` less those `_edge_clashes` finds, so that the union with `kept` stays edge-manifold and
+    consistently oriented."""
+    return faces[~_edge_clashes(faces, kept)]
+
+
+VEC3_TABLES = ("raw", "anchor", "anchor_nrm", "pos", "nrm", "col")
+
+
+@dataclass
+class _FaceSet:
+    """Faces on the device: (n, 3) slots, their chunk ids and FACE_* states (see warpgs.kernels.mesh_store)."""
+
+    faces: wp.array
+    chunk: wp.array
+    state: wp.array
+
+    def __len__(self) -> int:
+        return int(self.faces.shape[0])
 
 
 class MeshStore:
-    """Chunked triangle mesh over stored vertices (surfels and mesh-only vertices made by remeshing)."""
+    """Chunked triangle mesh over stored vertices (surfels and mesh-only vertices made by remeshing), kept on
+    the store's device; the host keeps the surfel-id-to-slot map, the free slots and the chunk bookkeeping."""
 
     def __init__(self, meshing: MeshingConfig | None = None, *, device=None, max_edge: float | None = None,
                  remesh=None, options: TriangulationOptions | None = None):
@@ -152,44 +163,100 @@ class MeshStore:
         # remesh: a callable with the warpgs.remesh.remesh contract, None for that one, False for none.
         self.remesh = isotropic_remesh if remesh is None else (remesh or None)
         self._triangulator = Triangulator(self.device, self.options)
+        self._buf = ScratchBuffers(self.device)
+        self._grid = NeighbourGrid(self.device)
+        #: What the last update did: sites, context surfels, new faces, whether it widened, band faces.
+        self.stats: dict[str, int] = {}
+        self._clear()
+
+    def _clear(self):
         # Vertex table (slots). Surfel slots come from surfel ids; mesh-only slots are appended.
         self._slot_of_id = np.full(0, -1, np.int64)
-        self._raw = np.zeros((0, 3), np.float32)  # surfel means as given (triangulation input)
-        self._anchor = np.zeros((0, 3), np.float32)  # surfel mean when its fan was last built
-        self._anchor_nrm = np.zeros((0, 3), np.float32)  # and its normal then
-        self._pos = np.zeros((0, 3), np.float32)  # vertex positions (refined means)
-        self._nrm = np.zeros((0, 3), np.float32)
-        self._col = np.zeros((0, 3), np.float32)
-        self._surfel = np.zeros(0, bool)  # slot is a surfel currently in the geometric set
-        self._used = np.zeros(0, bool)  # slot holds a vertex (surfel or mesh-only)
-        self._locked = np.zeros(0, bool)  # vertex of a frozen face: never moves
-        self._refs = np.zeros(0, np.int64)  # faces using the slot: a slot no face uses and no surfel holds is free
+        self._free = np.zeros(0, np.int64)  # free slots below _count, ascending
         self._count = 0
-        # Chunks.
+        self._capacity = 0
+        self._table = {name: wp.zeros(0, dtype=wp.vec3, device=self.device) for name in VEC3_TABLES}
+        self._flags = wp.zeros(0, dtype=wp.int32, device=self.device)
+        # Faces, each with its chunk id, and the chunks.
+        self._faces = _FaceSet(*self._face_arrays(0))
         self._chunk_id: dict[tuple[int, int, int], int] = {}
         self._chunk_key: list[tuple[int, int, int]] = []
-        self._faces: dict[int, np.ndarray] = {}  # chunk id -> (F, 3) int64 slots
+        self._chunk_faces = np.zeros(0, np.int64)  # face count per chunk id
         self._frozen: set[int] = set()
+        self._frozen_mask = wp.zeros(0, dtype=wp.int32, device=self.device)  # per chunk id, on the device
+        self._frozen_faces = np.zeros((0, 3), np.int64)  # they never change, so the host keeps a copy
         self._patch: dict[int, int] = {}  # frozen chunk id -> the chunk id of its cube's patch (see _editable)
         self._wp_mesh = None
 
+    def _face_arrays(self, n: int):
+        return (wp.empty((n, 3), dtype=wp.int32, device=self.device), wp.empty(n, dtype=wp.int32, device=self.device),
+                wp.empty(n, dtype=wp.int32, device=self.device))
+
+    # ---------------------------------------------------------------------------------------- helpers
+    def _launch(self, kernel, dim: int, *args):
+        if dim:
+            wp.launch(kernel, dim=dim, device=self.device, inputs=list(args))
+
+    def _upload(self, a: np.ndarray, dtype) -> wp.array:
+        return wp.array(a, dtype=dtype, device=self.device)
+
+    def _zeros(self, name: str, shape, dtype=wp.int32) -> wp.array:
+        a = self._buf.get(name, shape, dtype)
+        a.zero_()
+        return a
+
+    def _flagged(self, flags: wp.array, name: str) -> wp.array:
+        """Indices (int32, ascending) of the nonzero entries of `flags`; one read-back."""
+        n = flags.shape[0]
+        if n == 0:
+            return self._buf.get(name, 0, wp.int32)
+        scan = self._buf.get(name + "_scan", n, wp.int32)
+        wp.utils.array_scan(flags, scan, inclusive=True)
+        count = int(scan[n - 1:n].numpy()[0])
+        out = self._buf.get(name, count, wp.int32)
+        self._launch(msk.flagged_indices, n, flags, scan, out)
+        return out
+
+    def _gather_faces(self, faces: _FaceSet, index: wp.array, name: str, state: int = msk.FACE_KEPT) -> _FaceSet:
+        n = index.shape[0]
+        out = _FaceSet(self._buf.get(name + "_faces", (n, 3), wp.int32), self._buf.get(name + "_chunk", n, wp.int32),
+                       self._buf.get(name + "_state", n, wp.int32))
+        self._launch(msk.gather_faces, n, faces.faces, faces.chunk, index, 0, out.faces, out.chunk)
+        out.state.fill_(state)
+        return out
+
+    def _select(self, faces: _FaceSet, lo: int, hi: int, name: str) -> _FaceSet:
+        """The faces whose state lies in [lo, hi], in order."""
+        flags = self._buf.get(name + "_sel", len(faces), wp.int32)
+        self._launch(msk.state_flags, len(faces), faces.state, lo, hi, flags)
+        return self._gather_faces(faces, self._flagged(flags, name + "_idx"), name)
+
+    def _vertex_data(self, slots: np.ndarray):
+        """(positions, normals, colours) of the given slots, read back."""
+        index = self._upload(slots.astype(np.int32), wp.int32)
+        out = []
+        for name in ("pos", "nrm", "col"):
+            a = wp.empty(len(slots), dtype=wp.vec3, device=self.device)
+            self._launch(msk.gather_vec3, len(slots), self._table[name], index, a)
+            out.append(a.numpy())
+        return out
+
+    def _slot_flags(self) -> np.ndarray:
+        return self._flags.numpy()[: self._count]
+
     # ----------------------------------------------------------------------------------- vertex table
     def _grow(self, need: int):
-        cap = len(self._raw)
-        if need <= cap:
+        if need <= self._capacity:
             return
-        cap = max(need, 2 * cap, 1024)
-        for name, fill in (("_raw", 0.0), ("_anchor", 0.0), ("_anchor_nrm", 0.0), ("_pos", 0.0), ("_nrm", 0.0),
-                           ("_col", 0.0)):
-            old = getattr(self, name)
-            new = np.full((cap, 3), fill, np.float32)
-            new[: len(old)] = old
-            setattr(self, name, new)
-        for name in ("_surfel", "_used", "_locked", "_refs"):
-            old = getattr(self, name)
-            new = np.zeros(cap, old.dtype)
-            new[: len(old)] = old
-            setattr(self, name, new)
+        cap = max(need, 2 * self._capacity, 1024)
+        for name, old in self._table.items():
+            new = wp.zeros(cap, dtype=wp.vec3, device=self.device)
+            wp.copy(new, old, count=self._capacity)
+            self._table[name] = new
+        flags = wp.zeros(cap, dtype=wp.int32, device=self.device)
+        wp.copy(flags, self._flags, count=self._capacity)
+        self._flags = flags
+        self._capacity = cap
 
     def _slots_for(self, ids: np.ndarray) -> np.ndarray:
         """Slots of surfel ids, allocating slots for ids seen for the first time."""
@@ -206,56 +273,70 @@ class MeshStore:
 
     def _new_slots(self, count: int) -> np.ndarray:
         """`count` unused slots: freed ones first (lowest first, so a resumed run allocates alike), then new."""
-        free = np.flatnonzero(~self._used[: self._count])[:count]
+        free, self._free = self._free[:count], self._free[count:]
         extra = count - len(free)
         self._grow(self._count + extra)
         slots = np.concatenate([free, np.arange(self._count, self._count + extra)])
         self._count += extra
         return slots
 
-    def _release(self, slots: np.ndarray) -> None:
-        """Free the given slots that no face uses and no surfel holds, so the vertex table stays as large as
-        the mesh and the geometric set are, however many surfel ids a long scan goes through."""
-        slots = np.unique(slots)
-        slots = slots[(self._refs[slots] == 0) & ~self._surfel[slots]]
-        self._used[slots] = False
-        self._locked[slots] = False
-
     # ----------------------------------------------------------------------------------------- chunks
     def _chunk_keys(self, points: np.ndarray) -> np.ndarray:
         return np.floor(points / self.meshing.chunk_size).astype(np.int64)
 
-    def _ids_for_keys(self, keys: np.ndarray, create: bool) -> np.ndarray:
-        out = np.empty(len(keys), np.int64)
-        uniq, inverse = unique_cells(keys)
+    def _new_chunk(self, key: tuple[int, int, int]) -> int:
+        cid = len(self._chunk_key)
+        self._chunk_key.append(key)
+        self._chunk_faces = np.append(self._chunk_faces, 0)
+        return cid
+
+    def _ids_for_packed(self, packed: np.ndarray, create: bool) -> np.ndarray:
+        """Chunk ids of unique packed cube keys (`warpgs.cells`), -1 for cubes without one unless `create`."""
         ids = []
-        for k in map(tuple, uniq.tolist()):
+        for k in map(tuple, unpack_cells(packed).tolist()):
             cid = self._chunk_id.get(k, -1)
             if cid < 0 and create:
-                cid = len(self._chunk_key)
-                self._chunk_id[k] = cid
-                self._chunk_key.append(k)
+                cid = self._chunk_id[k] = self._new_chunk(k)
             ids.append(cid)
-        out[:] = np.asarray(ids, np.int64)[inverse.ravel()]
+        return np.asarray(ids, np.int64)
+
+    def _ids_for_keys(self, keys: np.ndarray, create: bool) -> np.ndarray:
+        packed, inverse = np.unique(pack_cells(keys), return_inverse=True)
+        return self._ids_for_packed(packed, create)[inverse.reshape(-1)]
+
+    def _editable(self, cids: np.ndarray) -> np.ndarray:
+        """The chunk ids with each frozen one replaced by its patch chunk: a chunk of the same cube, made on
+        first use and never frozen by the mapper, that takes the faces filling the frozen chunk's holes."""
+        out = cids.copy()
+        for cid in np.unique(cids).tolist():
+            patch = cid
+            while patch in self._frozen:
+                if patch not in self._patch:
+                    self._patch[patch] = self._new_chunk(self._chunk_key[patch])
+                patch = self._patch[patch]
+            out[cids == cid] = patch
         return out
 
-    def _chunks_near(self, points: np.ndarray, reach: float) -> np.ndarray:
-        """Existing chunk ids of the cubes that the boxes of half-side `reach` around the points overlap."""
-        if len(points) == 0:
-            return np.zeros(0, np.int64)
-        # The points' bounding box within each cube they lie in, grown by `reach`, and the cubes it overlaps.
-        packed = pack_cells(self._chunk_keys(points))
-        order = np.argsort(packed, kind="stable")
-        packed = packed[order]
-        starts = np.flatnonzero(np.r_[True, packed[1:] != packed[:-1]])
-        lo = self._chunk_keys(np.minimum.reduceat(points[order], starts, axis=0) - reach)
-        hi = self._chunk_keys(np.maximum.reduceat(points[order], starts, axis=0) + reach)
-        span = hi - lo + 1
-        offsets = np.stack(np.meshgrid(*[np.arange(s) for s in span.max(0)], indexing="ij"), -1).reshape(-1, 3)
-        inside = np.all(offsets[None] < span[:, None], axis=2)
-        cells = (lo[:, None] + offsets[None])[inside]
-        ids = self._ids_for_keys(unpack_cells(np.unique(pack_cells(cells))), create=False)
-        return np.unique(ids[ids >= 0])
+    def _sync_frozen_mask(self):
+        mask = np.zeros(max(len(self._chunk_key), 1), np.int32)
+        mask[list(self._frozen)] = 1
+        self._frozen_mask = self._upload(mask, wp.int32)
+
+    def _assign_chunks(self, new: _FaceSet) -> None:
+        """Chunk ids of new faces (the cube holding the centroid, made on first use), the patch chunk where the
+        cube's chunk is frozen; faces there with a vertex inside the frozen surface are dropped."""
+        n = len(new)
+        keys = self._buf.get("cell_keys", n, wp.int64)
+        self._launch(msk.face_cells, n, new.faces, self._table["pos"], 1.0 / self.meshing.chunk_size, keys)
+        packed, inverse = np.unique(keys.numpy(), return_inverse=True)
+        cids = self._ids_for_packed(packed, create=True)
+        editable = self._editable(cids)
+        new.chunk.assign(editable[inverse.reshape(-1)].astype(np.int32))
+        if self._frozen:
+            in_frozen = np.isin(cids, list(self._frozen)).astype(np.int32)[inverse.reshape(-1)]
+            self._launch(msk.drop_over_frozen, n, new.faces, self._upload(in_frozen, wp.int32), self._flags,
+                         new.state)
+        self._sync_frozen_mask()
 
     # ----------------------------------------------------------------------------------------- update
     def update(self, ids, positions, normals, colors, changed=None, removed=None) -> MeshDelta:
@@ -282,212 +363,188 @@ class MeshStore:
             raise DataError(f"mesh update: changed must have shape ({n},), got {changed.shape}")
         removed = np.asarray([] if removed is None else removed, dtype=np.int64).reshape(-1)
 
-        # Where changes happened: old and new positions of changed surfels, positions of removed ones.
+        # A removed id no longer owns its slot: faces that stay (frozen ones) keep it as a mesh-only vertex,
+        # and a surfel that later comes with the same id gets another slot.
         known = removed[removed < len(self._slot_of_id)]
         gone = self._slot_of_id[known]
         gone = gone[gone >= 0]
-        # A removed id no longer owns its slot: faces that stay (frozen ones) keep it as a mesh-only vertex,
-        # and a surfel that later comes with the same id gets another slot.
         self._slot_of_id[known] = -1
-        self._surfel[gone] = False
         slots = self._slots_for(ids)
-        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        stays = changed & self._keeps_fan(slots, positions, normals)
-        follow = stays & ~self._locked[slots]  # vertices of frozen faces never move
-        shifted = slots[follow]
-        self._pos[shifted] += positions[follow] - self._raw[shifted]
-        rebuild = changed & ~stays
-        was = slots[rebuild][self._surfel[slots[rebuild]]]
-        sites = np.concatenate([positions[rebuild], self._raw[was], self._raw[gone]])
-        self._raw[slots] = positions
-        self._nrm[slots] = normals
-        self._col[slots] = colors
-        fresh = ~self._used[slots]
-        self._pos[slots[fresh]] = positions[fresh]
-        self._surfel[slots] = True
-        self._used[slots] = True
-        if len(sites):
-            delta = self._retriangulate(sites, shifted)
-        elif len(shifted):
-            delta = self._commit({}, {}, shifted)
-        else:
+        self.stats = {"sites": 0, "context": 0, "new_faces": 0, "widened": 0, "band_faces": 0}
+        if n == 0 and len(gone) == 0:
             return MeshDelta()
-        self._release(gone)
-        return delta
+        # Write the surfels into their slots; those whose fans may change give sites (old and new positions,
+        # and those of removed surfels): where the mesh is rebuilt.
+        moved = self._zeros("moved", self._count)
+        sites = self._buf.get("sites", 2 * n + len(gone), wp.vec3)
+        site_ok = self._buf.get("site_ok", 2 * n + len(gone), wp.int32)
+        t = self._table
+        self._launch(msk.remove_surfels, len(gone), self._upload(gone.astype(np.int32), wp.int32), 2 * n, self._flags,
+                     t["raw"], sites, site_ok)
+        self._launch(msk.apply_update, n, self._upload(slots.astype(np.int32), wp.int32),
+                     self._upload(positions, wp.vec3), self._upload(normals, wp.vec3), self._upload(colors, wp.vec3),
+                     self._upload(changed.astype(np.int32), wp.int32), RETRIANGULATE_SHIFT * self.max_edge,
+                     float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
+                     t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_ok)
+        index = self._flagged(site_ok, "site_index")
+        new_sets = []
+        if index.shape[0]:
+            site_pos = wp.empty(index.shape[0], dtype=wp.vec3, device=self.device)
+            self._launch(msk.gather_vec3, index.shape[0], sites, index, site_pos)
+            new_sets = self._retriangulate(site_pos, moved)
+        return self._commit(new_sets, moved)
 
-    def _keeps_fan(self, slots: np.ndarray, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """Which surfels (already in the set) moved so little since their fan was built that it still holds:
-        less than RETRIANGULATE_SHIFT max_edge in that fan's tangent plane, less than RETRIANGULATE_TURN_DEG."""
-        step = positions - self._anchor[slots]
-        n0 = self._anchor_nrm[slots]
-        tangential = step - np.sum(step * n0, axis=1, keepdims=True) * n0
-        return (self._surfel[slots]
-                & (np.linalg.norm(tangential, axis=1) <= RETRIANGULATE_SHIFT * self.max_edge)
-                & (np.sum(normals * n0, axis=1) >= np.cos(np.radians(RETRIANGULATE_TURN_DEG))))
-
-    def _near_sites(self, sites: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
-        """Used slots within `reach` of any site, and their distance to the nearest site."""
-        # (padded by max_edge: a vertex's position and raw mean differ by its refinement)
-        lo, hi = sites.min(0) - reach - self.max_edge, sites.max(0) + reach + self.max_edge
-        pos = self._pos[: self._count]
-        # one axis at a time, each on the survivors of the last (most vertices fail the first test)
-        cand = np.flatnonzero((pos[:, 0] >= lo[0]) & (pos[:, 0] <= hi[0]))
-        for axis in (1, 2):
-            p = pos[cand, axis]
-            cand = cand[(p >= lo[axis]) & (p <= hi[axis])]
-        cand = cand[self._used[cand]]
-        if len(cand) == 0:
-            return cand, np.zeros(0, np.float32)
-        # Distance from both the vertex position and the raw mean, whichever is nearer.
-        q = np.concatenate([self._pos[cand], self._raw[cand]])
-        _, d = knn(wp.array(sites, dtype=wp.vec3, device=self.device), wp.array(q, dtype=wp.vec3, device=self.device),
-                   k=1, radius=reach, start_radius=min(reach, 4.0 * self.max_edge))
-        d = d.numpy()[:, 0]
-        d = np.minimum(d[: len(cand)], d[len(cand):])
-        keep = d <= reach
-        return cand[keep], d[keep]
-
-    def _retriangulate(self, sites: np.ndarray, shifted: np.ndarray, widened: bool = False) -> MeshDelta:
-        """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `shifted`: slots
-        whose vertices already moved this update. Where the new faces leave a gap against kept ones (kept faces
-        that no longer match their surfels, which moved a little without a rebuild), the rebuild runs once more
-        with the gap's vertices as sites too, so that those faces are rebuilt as well (`widened`)."""
+    def _retriangulate(self, sites: wp.array, moved: wp.array, widened: bool = False) -> list[_FaceSet]:
+        """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `moved` flags the
+        slots whose vertices moved this update. Marks the stored faces it replaces FACE_GONE and returns the
+        new face sets. Where the new faces leave a gap against kept ones (kept faces that no longer match their
+        surfels, which moved a little without a rebuild), the rebuild runs once more with the gap's vertices
+        as sites too, so that those faces are rebuilt as well (`widened`)."""
         R = self.max_edge
-        region, dist = self._near_sites(sites, (CORE_REACH + CONTEXT_REACH) * R)
-        core_mask = np.zeros(self._count, bool)
-        core_mask[region[dist <= CORE_REACH * R]] = True
-        context = region[self._surfel[region]]
-        # Triangulate the context on the device.
-        dev = self.device
-        tri = self._triangulator.run(wp.array(self._raw[context], dtype=wp.vec3, device=dev),
-                                     wp.array(self._nrm[context], dtype=wp.vec3, device=dev))
-        refined = tri.vertices.numpy()
-        new_faces = context[tri.faces.numpy().reshape(-1, 3)]
-        new_faces = new_faces[core_mask[new_faces].any(1)]
-        # Core surfels take their refined means unless a frozen face pins them.
-        rebuilt = context[core_mask[context]]
-        self._anchor[rebuilt] = self._raw[rebuilt]
-        self._anchor_nrm[rebuilt] = self._nrm[rebuilt]
-        movable = core_mask[context] & ~self._locked[context]
-        moved_slots = context[movable]
-        moved = np.any(self._pos[moved_slots] != refined[movable], axis=1)
-        self._pos[moved_slots] = refined[movable]
-        moved_slots = np.concatenate([moved_slots[moved], shifted])
+        t, dev, count = self._table, self.device, self._count
+        self.stats["sites"] = sites.shape[0]
+        self.stats["widened"] = int(widened)
+        reach = (CORE_REACH + CONTEXT_REACH) * R
+        self._grid.build(sites, CORE_REACH * R)
+        bounds = self._buf.get("site_bounds", 6, wp.float32)
+        bounds.assign(np.array([np.inf] * 3 + [-np.inf] * 3, np.float32))
+        self._launch(msk.site_bounds, sites.shape[0], sites, bounds)
+        zone = self._buf.get("zone", count, wp.int32)
+        self._launch(msk.site_zones, count, self._grid.grid.id, sites, bounds, self._flags, t["pos"], t["raw"],
+                     CORE_REACH * R, reach, zone)
+        in_context = self._buf.get("in_context", count, wp.int32)
+        self._launch(msk.context_flags, count, zone, self._flags, in_context)
+        context = self._flagged(in_context, "context")
+        m = context.shape[0]
+        self.stats["context"] = m
+        ctx = {}
+        for name in ("raw", "nrm"):
+            ctx[name] = self._buf.get("ctx_" + name, m, wp.vec3)
+            self._launch(msk.gather_vec3, m, t[name], context, ctx[name])
+        tri = self._triangulator.run(ctx["raw"], ctx["nrm"])
+        nf = tri.faces.shape[0]
+        all_new = self._buf.get("tri_faces", (nf, 3), wp.int32)
+        keep = self._buf.get("tri_keep", nf, wp.int32)
+        self._launch(msk.core_faces, nf, tri.faces, context, zone, all_new, keep)
+        chunk_none = self._zeros("tri_chunk", nf)
+        new = self._gather_faces(_FaceSet(all_new, chunk_none, chunk_none), self._flagged(keep, "tri_index"), "new")
+        self._launch(msk.take_refined, m, context, tri.vertices, zone, self._flags, t["raw"], t["nrm"], t["anchor"],
+                     t["anchor_nrm"], t["pos"], moved)
 
-        # Chunks whose faces may touch the core, and (wider) those whose faces may conflict at the seam.
-        core_pts = self._pos[core_mask[: self._count].nonzero()[0]]
-        examined = self._with_patches(self._chunks_near(np.concatenate([core_pts, sites]), 2.0 * R))
-        before = {cid: self._faces.get(cid, np.zeros((0, 3), np.int64)) for cid in examined.tolist()}
-        kept, replaced = {}, [np.zeros((0, 3), np.int64)]
-        for cid, faces in before.items():
-            touched = np.zeros(len(faces), bool) if cid in self._frozen else core_mask[faces].any(1)
-            # an untouched chunk keeps its very array, which tells `_commit` that nothing changed there
-            kept[cid] = faces[~touched] if touched.any() else faces
-            replaced.append(faces[touched])
-        # Only kept faces with a vertex among the new faces' can clash with them or share the seam.
-        near_new = np.zeros(self._count, bool)
-        near_new[new_faces.ravel()] = True
-        near_kept = [faces[near_new[faces].any(1)] for faces in kept.values()]
-        near_kept = np.concatenate(near_kept) if near_kept else np.zeros((0, 3), np.int64)
+        # Stored faces touching the core are replaced (outside frozen chunks); kept ones with a vertex among
+        # the new faces' may clash with them or share the seam.
+        stored = self._faces
+        in_new = self._zeros("in_new", count)
+        self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
+        self._launch(msk.classify_stored, len(stored), stored.faces, stored.chunk, self._frozen_mask, zone, in_new,
+                     stored.state)
+        near = self._select(stored, msk.FACE_NEAR, msk.FACE_NEAR, "near")
+        replaced = self._select(stored, msk.FACE_GONE, msk.FACE_GONE, "replaced")
         # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
         # faces that fill a hole of a frozen chunk go to its patch chunk.
-        new_faces = _without_edge_clashes(new_faces, near_kept)
-        new_cids = self._ids_for_keys(self._chunk_keys(self._pos[new_faces].mean(1)), create=True) \
-            if len(new_faces) else np.zeros(0, np.int64)
-        if self._frozen:
-            frozen_faces = [faces for cid, faces in kept.items() if cid in self._frozen]
-            over = self._inside(np.concatenate(frozen_faces) if frozen_faces else np.zeros((0, 3), np.int64))
-            drop = np.isin(new_cids, list(self._frozen)) & over[new_faces].any(1)
-            new_faces, new_cids = new_faces[~drop], self._editable(new_cids[~drop])
-        after = dict(kept)
-        for cid, faces in _grouped(new_cids, new_faces).items():
-            old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
-            after[cid] = np.concatenate([old, faces])
-        seam = self._seam(near_kept, new_faces)
-        now, then = self._faces_at(seam, near_kept, new_faces, np.concatenate(replaced))
-        gaps = self._seam_gaps(now, then, seam)
-        if not widened and gaps.any():
-            return self._retriangulate(np.concatenate([sites, self._pos[np.flatnonzero(gaps)]]), moved_slots,
-                                       widened=True)
-        if self.remesh is not None and seam.any():
-            defects = self._seam_defects(now, then, seam, gaps)
-            moved_slots = np.concatenate([moved_slots, self._remesh_seam(after, defects)])
-        return self._commit(before, after, moved_slots)
+        self._drop_clashes(near, new)
+        if len(new):
+            self._assign_chunks(new)
+        self.stats["new_faces"] = len(new)
+        seam = self._seam(near, new)
+        gaps, defects = self._seam_tests(near, new, replaced, seam)
+        gap_slots = self._flagged(gaps, "gap_slots")
+        if not widened and gap_slots.shape[0]:
+            wider = wp.empty(sites.shape[0] + gap_slots.shape[0], dtype=wp.vec3, device=dev)
+            wp.copy(wider, sites)
+            self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
+            return self._retriangulate(wider, moved, widened=True)
+        # (the new faces live in scratch arrays that the widened pass would reuse, hence the copy)
+        new = _FaceSet(*(wp.clone(a) for a in (new.faces, new.chunk, new.state)))
+        sets = [new]
+        if self.remesh is not None and self._flagged(defects, "defect_slots").shape[0]:
+            sets.append(self._remesh_seam(new, defects, moved))
+        return sets
 
-    def _seam(self, kept: np.ndarray, new_faces: np.ndarray) -> np.ndarray:
-        """(slots,) bool: the vertices new faces share with kept ones."""
-        seam = np.zeros(self._count, bool)
-        seam[kept.ravel()] = True
-        in_new = np.zeros(self._count, bool)
-        in_new[new_faces.ravel()] = True
-        return seam & in_new
+    def _drop_clashes(self, near: _FaceSet, new: _FaceSet) -> None:
+        """Mark FACE_GONE the new faces that share a directed half-edge with a kept face near them or with an
+        earlier new face (an overlap, a flipped orientation or a repeat), so that the union stays edge-manifold
+        and consistently oriented; the first of two clashing faces wins."""
+        total = 3 * (len(near) + len(new))
+        if len(new) == 0:
+            return
+        keys = self._buf.get("clash_keys", 2 * total, wp.int64)
+        values = self._buf.get("clash_values", 2 * total, wp.int32)
+        self._launch(msk.halfedge_keys, len(near), near.faces, 0, keys, values)
+        self._launch(msk.halfedge_keys, len(new), new.faces, len(near), keys, values)
+        wp.utils.radix_sort_pairs(keys, values, total)  # stable: kept faces first, then new ones in order
+        self._launch(msk.mark_clashes, total, keys, values, len(near), new.state)
 
-    def _faces_at(self, seam: np.ndarray, kept: np.ndarray, new_faces: np.ndarray,
-                  replaced: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The faces with a seam vertex after the stitch (kept and new ones) and before it (kept and replaced
-        ones). Every face holding an edge with a seam end holds that seam vertex, so these are all the seam
-        tests need; `kept` need only hold the kept faces with a vertex among the new faces'."""
-        kept = kept[seam[kept].any(1)]
-        return (np.concatenate([kept, new_faces[seam[new_faces].any(1)]]),
-                np.concatenate([kept, replaced[seam[replaced].any(1)]]))
+    def _seam(self, near: _FaceSet, new: _FaceSet) -> wp.array:
+        """(slots,) int32: the vertices the (surviving) new faces share with kept ones."""
+        in_new = self._zeros("in_new", self._count)
+        self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
+        in_near = self._zeros("in_near", self._count)
+        self._launch(msk.mark_vertices, len(near), near.faces, near.state, in_near)
+        seam = self._buf.get("seam", self._count, wp.int32)
+        self._launch(msk.seam_flags, self._count, in_new, in_near, seam)
+        return seam
 
-    def _seam_gaps(self, now: np.ndarray, then: np.ndarray, seam: np.ndarray) -> np.ndarray:
-        """The seam vertices on an edge that is open now but was not before: a gap the stitch left."""
-        now_open = _open_edges(now)
-        gaps = now_open[~np.isin(_edge_ids(now_open), _edge_ids(_open_edges(then)))]
-        on_gap = np.zeros(self._count, bool)
-        on_gap[gaps.ravel()] = True
-        return on_gap & seam
+    def _seam_tests(self, near: _FaceSet, new: _FaceSet, replaced: _FaceSet, seam: wp.array):
+        """(gaps, defects), (slots,) int32 flags of seam vertices. A gap: an edge open after the stitch that
+        was not open before (the new faces do not reach a kept face they should). A defect: a gap, or an edge
+        the stitch made that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] x
+        the mean edge length at the seam). Only faces with a seam vertex can hold such an edge; kept faces
+        count both after and before the stitch, new ones after, replaced ones before."""
+        gaps, defects = self._zeros("gaps", self._count), self._zeros("defects", self._count)
+        total = 3 * (len(near) + len(new) + len(replaced))
+        if len(new) == 0 or total == 0:
+            return gaps, defects
+        keys = self._buf.get("seam_keys", 2 * total, wp.int64)
+        values = self._buf.get("seam_values", 2 * total, wp.int32)
+        offset = 0
+        # tags by face state: bit 1 there after the stitch, bit 2 there before
+        for faces, tags in ((near, wp.vec4i(3, 3, 3, 3)), (new, wp.vec4i(1, 1, 0, 0)),
+                            (replaced, wp.vec4i(2, 2, 2, 2))):
+            self._launch(msk.seam_edge_keys, len(faces), faces.faces, faces.state, tags, seam, offset, keys, values)
+            offset += len(faces)
+        wp.utils.radix_sort_pairs(keys, values, total)
+        lengths = self._zeros("seam_lengths", 2, wp.float32)
+        self._launch(msk.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
+        self._launch(msk.seam_runs, total, keys, values, total, self._table["pos"], lengths, SPLIT_RATIO,
+                     COLLAPSE_RATIO, seam, gaps, defects)
+        return gaps, defects
 
-    def _seam_defects(self, now: np.ndarray, then: np.ndarray, seam: np.ndarray, gaps: np.ndarray) -> np.ndarray:
-        """The seam vertices where new and kept faces do not join cleanly: on a gap (`gaps`, from `_seam_gaps`),
-        or on an edge the stitch made (the mesh had no such edge) that the remesher would split or collapse
-        (outside [COLLAPSE_RATIO, SPLIT_RATIO] times the mean edge length at the seam). Where the new faces
-        continue the old ones edge to edge there is nothing to stitch."""
-        edges = _undirected_edges(now)
-        lengths = np.linalg.norm(self._pos[edges[:, 0]] - self._pos[edges[:, 1]], axis=1)
-        mean = lengths.mean() if len(lengths) else 0.0
-        made = ~np.isin(_edge_ids(edges), _edge_ids(_undirected_edges(then)))
-        badly_sized = edges[made & ((lengths > SPLIT_RATIO * mean) | (lengths < COLLAPSE_RATIO * mean))]
-        defect = gaps.copy()
-        defect[badly_sized.ravel()] = True
-        return defect & seam
-
-    def _remesh_seam(self, after: dict[int, np.ndarray], defect: np.ndarray) -> np.ndarray:
-        """Hand the seam band (faces within two rings of the seam's `defect` vertices, see `_seam_defects`) to
-        the remesher; returns the slots of the existing vertices it moved."""
-        none = np.zeros(0, np.int64)
-        if not defect.any():
-            return none
-        editable = [cid for cid in after if cid not in self._frozen]
-        near = np.zeros(self._count, bool)  # the defects and their one-ring
-        for cid in editable:
-            f = after[cid]
-            near[f[defect[f].any(1)].ravel()] = True
-        band_parts, rest_parts = {}, []
-        for cid in editable:
-            f = after[cid]
-            in_band = near[f].any(1)
-            band_parts[cid] = f[in_band]
-            after[cid] = f[~in_band]
-            rest_parts.append(after[cid])
-        rest_parts += [after[cid] for cid in after if cid in self._frozen]
-        outside = np.concatenate(rest_parts) if rest_parts else np.zeros((0, 3), np.int64)
-        band = _without_edge_clashes(np.concatenate(list(band_parts.values())), outside)
+    def _remesh_seam(self, new: _FaceSet, defects: wp.array, moved: wp.array) -> _FaceSet:
+        """Hand the seam band (faces within two rings of the seam's defect vertices, see `_seam_tests`) to the
+        remesher: those faces become FACE_BAND, and the returned face set replaces them. The band is small
+        (the faces along one seam) and each remeshing pass reads back its counts: on a GPU the launches and
+        round trips cost more than the work, so it is read back and remeshed on the CPU."""
+        stored, count = self._faces, self._count
+        near = self._zeros("band_near", count)  # the defects and their one-ring
+        for faces in (stored, new):
+            self._launch(msk.ring_of, len(faces), faces.faces, faces.chunk, faces.state, self._frozen_mask, defects,
+                         near)
+        in_band = self._zeros("in_band", count)
+        for faces in (stored, new):
+            self._launch(msk.take_band, len(faces), faces.faces, faces.chunk, self._frozen_mask, near, faces.state,
+                         in_band)
+        band = np.concatenate([self._select(f, msk.FACE_BAND, msk.FACE_BAND, "band").faces.numpy() for f in
+                               (stored, new)]).astype(np.int64)
+        outside = []  # live faces with a band vertex: only they can clash with the band or lock its vertices
+        for faces in (stored, new):
+            flags = self._buf.get("outside_flags", len(faces), wp.int32)
+            self._launch(msk.touching_flags, len(faces), faces.faces, faces.state, in_band, flags)
+            outside.append(self._gather_faces(faces, self._flagged(flags, "outside_idx"), "outside").faces.numpy())
+        outside = np.concatenate(outside).astype(np.int64)
+        band = _without_edge_clashes(band, outside)
+        self.stats["band_faces"] = len(band)
         if len(band) == 0:
-            return none
+            return _FaceSet(*self._face_arrays(0))
         verts, local = np.unique(band, return_inverse=True)
         local = local.reshape(-1, 3)
-        in_outside = np.zeros(self._count, bool)
+        in_outside = np.zeros(count, bool)
         in_outside[outside.ravel()] = True
-        locked = in_outside[verts] | self._locked[verts]
-        p = self._pos[verts]
+        locked = in_outside[verts] | (self._slot_flags()[verts] & int(msk.LOCKED) != 0)
+        p, nrm, col = self._vertex_data(verts)
         target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
-        # The band is small (the faces along one seam) and lives on the host, and each remeshing pass reads
-        # back its counts: on a GPU the launches and round trips cost more than the work, so it runs on the CPU.
         result = self.remesh(p.copy(), local.astype(np.int32), region=~locked, target_length=target,
-                             iterations=self.meshing.remesh_iterations,
-                             attributes={"normals": self._nrm[verts], "colors": self._col[verts]},
+                             iterations=self.meshing.remesh_iterations, attributes={"normals": nrm, "colors": col},
                              device="cpu")
         out_v = np.asarray(result.vertices, np.float32).reshape(-1, 3)
         out_f = np.asarray(result.faces, np.int64).reshape(-1, 3)
@@ -498,97 +555,123 @@ class MeshStore:
         fresh = slot < 0
         if fresh.any():
             slot[fresh] = self._new_slots(int(fresh.sum()))
-            self._raw[slot[fresh]] = out_v[fresh]
-            self._used[slot[fresh]] = True
-        nrm = np.asarray(result.attributes["normals"], np.float32)
-        moved = slot[~fresh][np.any(self._pos[slot[~fresh]] != out_v[~fresh], axis=1)]
-        self._pos[slot] = out_v
-        self._nrm[slot] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-        self._col[slot] = result.attributes["colors"]
-        faces = _without_edge_clashes(slot[out_f], outside)
-        cids = self._editable(self._ids_for_keys(self._chunk_keys(self._pos[faces].mean(1)), create=True))
-        for cid, added in _grouped(cids, faces).items():
-            old = after.get(cid, self._faces.get(cid, np.zeros((0, 3), np.int64)))
-            after[cid] = np.concatenate([old, added])
-        return moved
+        t = self._table
+        self._launch(msk.write_remeshed, len(slot), self._upload(slot.astype(np.int32), wp.int32),
+                     self._upload(fresh.astype(np.int32), wp.int32), self._upload(out_v, wp.vec3),
+                     self._upload(np.asarray(result.attributes["normals"], np.float32), wp.vec3),
+                     self._upload(np.asarray(result.attributes["colors"], np.float32), wp.vec3), self._flags,
+                     t["raw"], t["pos"], t["nrm"], t["col"], moved)
+        keep = ~_edge_clashes(slot[out_f], outside)
+        faces = slot[out_f[keep]]
+        cids = self._editable(self._ids_for_keys(self._chunk_keys(out_v[out_f[keep]].mean(1)), create=True))
+        self._sync_frozen_mask()
+        return _FaceSet(self._upload(faces.astype(np.int32), wp.int32), self._upload(cids.astype(np.int32), wp.int32),
+                        wp.zeros(len(faces), dtype=wp.int32, device=self.device))
 
-    def _inside(self, faces: np.ndarray) -> np.ndarray:
-        """(slots,) bool: the vertices of `faces` that no open edge of them reaches (interior vertices)."""
-        inside = np.zeros(self._count, bool)
-        inside[faces.ravel()] = True
-        inside[_open_edges(faces).ravel()] = False
-        return inside
-
-    def _editable(self, cids: np.ndarray) -> np.ndarray:
-        """The chunk ids with each frozen one replaced by its patch chunk: a chunk of the same cube, made on
-        first use and never frozen by the mapper, that takes the faces filling the frozen chunk's holes."""
-        out = cids.copy()
-        for cid in np.unique(cids).tolist():
-            patch = cid
-            while patch in self._frozen:
-                if patch not in self._patch:
-                    self._patch[patch] = len(self._chunk_key)
-                    self._chunk_key.append(self._chunk_key[patch])
-                patch = self._patch[patch]
-            out[cids == cid] = patch
-        return out
-
-    def _with_patches(self, cids: np.ndarray) -> np.ndarray:
-        """The chunk ids and the patch chunks of their cubes."""
-        found, todo = [], cids.tolist()
-        while todo:
-            found += todo
-            todo = [self._patch[c] for c in todo if c in self._patch]
-        return np.unique(np.asarray(found, np.int64))
-
-    def _commit(self, before, after, moved_slots) -> MeshDelta:
+    def _commit(self, new_sets: list[_FaceSet], moved: wp.array) -> MeshDelta:
+        """Replace the stored faces marked FACE_GONE or FACE_BAND by the live faces of `new_sets`, free the slots
+        nothing uses any more, and report the chunks whose faces or vertex positions changed."""
+        stored, dev = self._faces, self.device
+        if moved.shape[0] < self._count:  # the remesher made vertices
+            grown = wp.zeros(self._count, dtype=wp.int32, device=dev)
+            wp.copy(grown, moved)
+            moved = grown
+        # Per chunk: removed count and hash sum, added count and hash sum, a moved vertex; faces the same
+        # before and after (count and order-free hash) do not count as a change.
+        tally = wp.zeros((max(len(self._chunk_key), 1), 5), dtype=wp.int64, device=dev)
+        if new_sets:
+            self._launch(msk.tally_faces, len(stored), stored.faces, stored.chunk, stored.state, -1, 0, tally)
+            for faces in new_sets:
+                self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, 2, -1, tally)
+            parts = []
+            for faces in [stored, *new_sets]:
+                flags = self._buf.get("live", len(faces), wp.int32)
+                self._launch(msk.live_flags, len(faces), faces.state, flags)
+                index = self._flagged(flags, "live_idx")
+                parts.append((faces, wp.clone(index)))
+            total = sum(index.shape[0] for _, index in parts)
+            out = _FaceSet(*self._face_arrays(total))
+            offset = 0
+            for faces, index in parts:
+                self._launch(msk.gather_faces, index.shape[0], faces.faces, faces.chunk, index, offset, out.faces,
+                             out.chunk)
+                offset += index.shape[0]
+            self._faces = stored = out
+        self._launch(msk.flag_moved_chunks, len(stored), stored.faces, stored.chunk, moved, 4, tally)
         delta = MeshDelta()
-        moved = np.zeros(self._count, bool)
-        moved[moved_slots] = True
-        # A moved vertex also changes chunks outside the re-triangulated ones whose faces share it. A face's
-        # centroid lies within its longest edge (at most about max_edge, 1.5 x that after remeshing) of each of
-        # its vertices, so only the chunks within 2 max_edge of a moved vertex can hold such a face.
-        sharing = set()
-        if len(moved_slots):
-            near = self._with_patches(self._chunks_near(self._pos[moved_slots], 2.0 * self.max_edge))
-            sharing = {cid for cid in near.tolist() if cid not in before and cid not in after
-                       and cid in self._faces and moved[self._faces[cid]].any()}
-        empty = np.zeros((0, 3), np.int64)
-        dropped = []  # slots of replaced faces: freed if nothing uses them any more
-        for cid in sorted(set(before) | set(after) | sharing):
-            old = before.get(cid, self._faces.get(cid, empty))
-            new = after.get(cid, old)
-            if cid in self._frozen:
+        rows = tally.numpy()
+        for cid in np.flatnonzero(rows.any(1)).tolist():
+            removed, removed_hash, added, added_hash, was_moved = rows[cid].tolist()
+            if cid in self._frozen or (removed == added and removed_hash == added_hash and not was_moved):
                 continue
-            if new is old or _same_faces(old, new):
-                if not moved[new].any():
-                    continue
-            else:
-                np.subtract.at(self._refs, old.ravel(), 1)
-                np.add.at(self._refs, new.ravel(), 1)
-                dropped.append(old.ravel())
-            if len(new):
-                self._faces[cid] = new
-                (delta.added if len(old) == 0 else delta.changed).append(cid)
-            elif len(old):
-                self._faces.pop(cid, None)
+            old = int(self._chunk_faces[cid])
+            self._chunk_faces[cid] = now = old - removed + added
+            if now:
+                (delta.added if old == 0 else delta.changed).append(cid)
+            elif old:
                 delta.removed.append(cid)
-        if dropped:
-            dropped = np.concatenate(dropped)
-            self._release(dropped[self._refs[dropped] == 0])
+        if new_sets:
+            self._release()
         self._wp_mesh = None
         return delta
+
+    def _release(self) -> None:
+        """Free the slots that no face uses and no surfel holds, so the vertex table stays as large as the mesh
+        and the geometric set are, however many surfel ids a long scan goes through."""
+        refs = self._zeros("refs", self._count)
+        self._launch(msk.count_refs, len(self._faces), self._faces.faces, refs)
+        freed = self._buf.get("freed", self._count, wp.int32)
+        self._launch(msk.release_slots, self._count, refs, self._flags, freed)
+        slots = self._flagged(freed, "freed_slots").numpy().astype(np.int64)
+        if len(slots):
+            self._free = np.union1d(self._free, slots)
 
     # ---------------------------------------------------------------------------------------- queries
     def freeze(self, chunk_ids) -> None:
         """Chunks whose faces and vertex positions never change again."""
+        fresh = []
         for cid in np.asarray(list(chunk_ids), np.int64).tolist():
             if not 0 <= cid < len(self._chunk_key):
                 raise KeyError(f"no mesh chunk with id {cid}")
-            self._frozen.add(cid)
-            faces = self._faces.get(cid)
-            if faces is not None:
-                self._locked[faces.ravel()] = True
+            if cid not in self._frozen:
+                fresh.append(cid)
+        if not fresh:
+            return
+        self._frozen.update(fresh)
+        self._sync_frozen_mask()
+        faces = self._faces_of(fresh)
+        if len(faces) == 0:
+            return
+        # Their vertices are locked; those that no open edge of the frozen faces reaches are inside the frozen
+        # surface (new faces there would overlap it). Only vertices of the newly frozen faces can change.
+        self._frozen_faces = np.concatenate([self._frozen_faces, faces])
+        verts = np.unique(faces)
+        mark = np.zeros(self._count, bool)
+        mark[verts] = True
+        incident = self._frozen_faces[mark[self._frozen_faces].any(1)]
+        mark[_open_edges(incident).ravel()] = False
+        self._set_flags(verts, msk.LOCKED)
+        self._set_flags(np.flatnonzero(mark), msk.INSIDE)
+
+    def _set_flags(self, slots: np.ndarray, bits: int) -> None:
+        self._launch(msk.set_flags, len(slots), self._upload(slots.astype(np.int32), wp.int32), int(bits), self._flags)
+
+    def _faces_of(self, cids) -> np.ndarray:
+        """(F, 3) int64 slots of the faces of the given chunks, in store order."""
+        return self._faces_and_chunks(cids)[0]
+
+    def _faces_and_chunks(self, cids=None) -> tuple[np.ndarray, np.ndarray]:
+        """Faces (slots) and their chunk ids, of the given chunks (default all), ordered by chunk id."""
+        faces = self._faces
+        if cids is not None:
+            selected = np.zeros(max(len(self._chunk_key), 1), np.int32)
+            selected[np.asarray(list(cids), np.int64)] = 1
+            flags = self._buf.get("chunk_sel", len(faces), wp.int32)
+            self._launch(msk.chunk_flags, len(faces), faces.chunk, self._upload(selected, wp.int32), flags)
+            faces = self._gather_faces(faces, self._flagged(flags, "chunk_idx"), "chunk")
+        f, c = faces.faces.numpy().astype(np.int64).reshape(-1, 3), faces.chunk.numpy().astype(np.int64)
+        order = np.argsort(c, kind="stable")
+        return f[order], c[order]
 
     def chunk_ids_at(self, points: np.ndarray, create: bool = True) -> np.ndarray:
         """Chunk id of the cube holding each point (metres), so other per-chunk data (surfels, freezing) uses
@@ -596,7 +679,9 @@ class MeshStore:
         points = np.asarray(points, np.float64).reshape(-1, 3)
         if len(points) == 0:
             return np.zeros(0, np.int64)
-        return self._ids_for_keys(self._chunk_keys(points), create)
+        ids = self._ids_for_keys(self._chunk_keys(points), create)
+        self._sync_frozen_mask()
+        return ids
 
     @property
     def frozen(self) -> frozenset[int]:
@@ -604,10 +689,10 @@ class MeshStore:
 
     def chunk_ids(self) -> list[int]:
         """Ids of the non-empty chunks."""
-        return sorted(self._faces)
+        return np.flatnonzero(self._chunk_faces).tolist()
 
     def triangle_count(self) -> int:
-        return int(sum(len(f) for f in self._faces.values()))
+        return len(self._faces)
 
     def chunk_bounds(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
         """(min corner, max corner) of chunk `cid` in metres."""
@@ -616,25 +701,36 @@ class MeshStore:
 
     def chunk(self, cid: int) -> MeshChunk:
         """The mesh of one chunk with its own compact vertex arrays (vertices on chunk borders repeat)."""
-        if not 0 <= cid < len(self._chunk_key):
-            raise KeyError(f"no mesh chunk with id {cid}")
-        faces = self._faces.get(cid, np.zeros((0, 3), np.int64))
+        return self.chunks([cid])[cid]
+
+    def chunks(self, cids) -> dict[int, MeshChunk]:
+        """`chunk(cid)` for several chunks, read back together."""
+        cids = [int(c) for c in cids]
+        for cid in cids:
+            if not 0 <= cid < len(self._chunk_key):
+                raise KeyError(f"no mesh chunk with id {cid}")
+        faces, chunk = self._faces_and_chunks(cids)
         verts, local = np.unique(faces, return_inverse=True)
-        return MeshChunk(self._pos[verts].copy(), local.reshape(-1, 3).astype(np.int32),
-                         self._nrm[verts].copy(), self._col[verts].copy())
+        pos, nrm, col = self._vertex_data(verts)
+        local = local.reshape(-1, 3)
+        out = {}
+        starts = np.searchsorted(chunk, cids, side="left")
+        ends = np.searchsorted(chunk, cids, side="right")
+        for cid, lo, hi in zip(cids, starts, ends):
+            used, index = np.unique(local[lo:hi], return_inverse=True)
+            out[cid] = MeshChunk(pos[used], index.reshape(-1, 3).astype(np.int32), nrm[used], col[used])
+        return out
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The whole map: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3))."""
-        faces = np.concatenate([self._faces[c] for c in sorted(self._faces)]) if self._faces \
-            else np.zeros((0, 3), np.int64)
+        faces, _ = self._faces_and_chunks()
         verts, local = np.unique(faces, return_inverse=True)
-        return (self._pos[verts].copy(), local.reshape(-1, 3).astype(np.int32), self._nrm[verts].copy(),
-                self._col[verts].copy())
+        pos, nrm, col = self._vertex_data(verts)
+        return pos, local.reshape(-1, 3).astype(np.int32), nrm, col
 
     def surfel_faces(self) -> np.ndarray:
         """All faces as (F, 3) surfel ids (-1 for mesh-only vertices), for tests and diagnostics."""
-        faces = np.concatenate([self._faces[c] for c in sorted(self._faces)]) if self._faces \
-            else np.zeros((0, 3), np.int64)
+        faces, _ = self._faces_and_chunks()
         id_of_slot = np.full(self._count, -1, np.int64)
         valid = self._slot_of_id >= 0
         id_of_slot[self._slot_of_id[valid]] = np.nonzero(valid)[0]
@@ -655,17 +751,15 @@ class MeshStore:
         """The whole store as a flat dict of NumPy arrays: vertex table, chunk keys in id order, faces per chunk
         (concatenated, with their chunk ids) and the frozen chunk ids. `load_state_dict` restores it exactly."""
         n = self._count
-        cids = sorted(self._faces)
-        faces = [self._faces[c] for c in cids]
+        faces, face_chunks = self._faces_and_chunks()
+        flags = self._slot_flags()
         return {
             "count": np.array(n), "slot_of_id": self._slot_of_id.copy(),
-            "raw": self._raw[:n].copy(), "anchor": self._anchor[:n].copy(),
-            "anchor_nrm": self._anchor_nrm[:n].copy(), "pos": self._pos[:n].copy(), "nrm": self._nrm[:n].copy(),
-            "col": self._col[:n].copy(), "surfel": self._surfel[:n].copy(), "used": self._used[:n].copy(),
-            "locked": self._locked[:n].copy(),
+            **{name: self._table[name].numpy()[:n] for name in VEC3_TABLES},
+            "surfel": flags & int(msk.SURFEL) != 0, "used": flags & int(msk.USED) != 0,
+            "locked": flags & int(msk.LOCKED) != 0,
             "chunk_keys": np.asarray(self._chunk_key, np.int64).reshape(-1, 3),
-            "faces": np.concatenate(faces).astype(np.int64) if faces else np.zeros((0, 3), np.int64),
-            "face_chunks": np.repeat(np.asarray(cids, np.int64), [len(f) for f in faces]),
+            "faces": faces, "face_chunks": face_chunks,
             "frozen": np.asarray(sorted(self._frozen), np.int64),
             "patches": np.asarray(sorted(self._patch.items()), np.int64).reshape(-1, 2),
         }
@@ -673,23 +767,27 @@ class MeshStore:
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
         """Restore what `state_dict` returned."""
         n = int(d["count"])
-        self._count = 0
-        self._raw, self._anchor, self._anchor_nrm = (np.zeros((0, 3), np.float32) for _ in range(3))
-        self._pos, self._nrm, self._col = (np.zeros((0, 3), np.float32) for _ in range(3))
-        self._surfel, self._used, self._locked = (np.zeros(0, bool) for _ in range(3))
-        self._refs = np.zeros(0, np.int64)
+        self._clear()
         self._grow(n)
         self._count = n
-        for name in ("raw", "anchor", "anchor_nrm", "pos", "nrm", "col", "surfel", "used", "locked"):
-            getattr(self, f"_{name}")[:n] = d[name]
+        for name in VEC3_TABLES:
+            self._table[name].assign(np.concatenate([np.asarray(d[name], np.float32).reshape(-1, 3),
+                                                     np.zeros((self._capacity - n, 3), np.float32)]))
+        flags = np.zeros(self._capacity, np.int32)
+        for name, bit in (("surfel", msk.SURFEL), ("used", msk.USED), ("locked", msk.LOCKED)):
+            flags[:n] |= np.where(np.asarray(d[name], bool), int(bit), 0).astype(np.int32)
+        self._flags.assign(flags)
+        self._free = np.flatnonzero(flags[:n] & int(msk.USED) == 0).astype(np.int64)
         self._slot_of_id = np.asarray(d["slot_of_id"], np.int64).copy()
         self._chunk_key = [tuple(int(v) for v in k) for k in d["chunk_keys"]]
-        self._chunk_id = {}
         for i, k in enumerate(self._chunk_key):
             self._chunk_id.setdefault(k, i)  # a patch chunk shares its cube's key with the chunk before it
         self._patch = {int(c): int(p) for c, p in d.get("patches", np.zeros((0, 2), np.int64))}
-        faces, face_chunks = np.asarray(d["faces"], np.int64), np.asarray(d["face_chunks"], np.int64)
-        self._faces = {int(c): faces[face_chunks == c] for c in np.unique(face_chunks)}
-        self._refs[:n] = np.bincount(faces.ravel(), minlength=n)[:n]
-        self._frozen = {int(c) for c in d["frozen"]}
-        self._wp_mesh = None
+        faces, face_chunks = np.asarray(d["faces"], np.int64).reshape(-1, 3), np.asarray(d["face_chunks"], np.int64)
+        self._chunk_faces = np.bincount(face_chunks, minlength=len(self._chunk_key)).astype(np.int64)
+        self._faces = _FaceSet(self._upload(faces.astype(np.int32), wp.int32),
+                               self._upload(face_chunks.astype(np.int32), wp.int32),
+                               wp.zeros(len(faces), dtype=wp.int32, device=self.device))
+        frozen = {int(c) for c in d["frozen"]}
+        self._sync_frozen_mask()
+        self.freeze(frozen)

@@ -19,9 +19,10 @@ import numpy as np
 import warp as wp
 
 from .config import MeshingConfig
-from .knn import NeighbourGrid
 from .kernels import knn as knn_kernels
 from .kernels import triangulate as tk
+from .knn import NeighbourGrid
+from .scratch import ScratchBuffers
 
 __all__ = ["Triangulation", "TriangulationOptions", "Triangulator", "geometric_set", "triangulate"]
 
@@ -109,23 +110,6 @@ def geometric_set(opacity: wp.array, depth_residual: wp.array, meshing: MeshingC
     return mask
 
 
-class _Buffers:
-    """Arrays that grow by doubling and are otherwise reused between calls."""
-
-    def __init__(self, device):
-        self.device = device
-        self._arrays: dict[str, wp.array] = {}
-
-    def get(self, name: str, shape, dtype) -> wp.array:
-        shape = (shape,) if isinstance(shape, int) else tuple(shape)
-        a = self._arrays.get(name)
-        if a is None or a.shape[0] < shape[0] or a.shape[1:] != shape[1:]:
-            cap = max(shape[0], 2 * a.shape[0] if a is not None and a.shape[1:] == shape[1:] else 0, 1)
-            a = wp.empty((cap, *shape[1:]), dtype=dtype, device=self.device)
-            self._arrays[name] = a
-        return a[: shape[0]]
-
-
 class Triangulator:
     """Owns the hash grids and scratch buffers of the triangulation on one device."""
 
@@ -133,7 +117,7 @@ class Triangulator:
         self.device = wp.get_device(device)
         self.options = options or TriangulationOptions()
         self.options.check()
-        self._buf = _Buffers(self.device)
+        self._buf = ScratchBuffers(self.device)
         self._grid = NeighbourGrid(self.device)
         self._last = (wp.zeros(0, dtype=wp.int32), wp.zeros(0, dtype=wp.int32))
 

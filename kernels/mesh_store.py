@@ -1,0 +1,520 @@
+"""Kernels of the device-resident incremental mesh store (host side: `warpgs.mesh_store`).
+
+The store keeps its vertex table (one slot per surfel or mesh-only vertex) and its faces (slot triples,
+each with the id of the chunk it belongs to) on the device. An update rescans these tables whole: one
+thread per slot or per face costs microseconds on a GPU, far less than keeping host-side indices up to
+date. Face sets are (faces (F, 3) int32, chunk (F,) int32, state (F,) int32); states:
+
+  FACE_KEPT      a stored face that stays
+  FACE_NEAR      a stored face that stays and has a vertex among the new faces' (it may clash with them
+                 or share the seam)
+  FACE_GONE      a stored face replaced by the new ones, or a new face dropped (clash, frozen surface)
+  FACE_BAND      handed to the seam remesher, whose output replaces it
+
+Live faces are those with state below FACE_GONE. Slot flags are bits: SURFEL (a surfel of the geometric
+set holds the slot), USED (the slot holds a vertex), LOCKED (vertex of a frozen face: never moves),
+INSIDE (inside a frozen surface, on no open edge of the frozen faces: new faces there would overlap it).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+SURFEL = wp.constant(1)
+USED = wp.constant(2)
+LOCKED = wp.constant(4)
+INSIDE = wp.constant(8)
+
+FACE_KEPT = wp.constant(0)
+FACE_NEAR = wp.constant(1)
+FACE_GONE = wp.constant(2)
+FACE_BAND = wp.constant(3)
+
+ZONE_CONTEXT = wp.constant(1)  # within the context reach of a site
+ZONE_CORE = wp.constant(2)  # within the core reach: its faces are rebuilt
+
+NO_EDGE = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))  # sorts after every edge key
+
+# Cells of chunks packed like `warpgs.cells`: 21 bits per axis, offset by 2**20.
+CELL_OFFSET = wp.constant(wp.int64(1 << 20))
+CELL_MASK = wp.constant(wp.int64((1 << 21) - 1))
+
+
+# --------------------------------------------------------------------------------------- vertex table
+@wp.kernel
+def remove_surfels(gone: wp.array(dtype=wp.int32), offset: int, flags: wp.array(dtype=wp.int32),
+                   raw: wp.array(dtype=wp.vec3), sites: wp.array(dtype=wp.vec3), site_ok: wp.array(dtype=wp.int32)):
+    """Slots whose surfel left the geometric set: no longer a surfel; its last mean is a site."""
+    i = wp.tid()
+    s = gone[i]
+    flags[s] = flags[s] & ~SURFEL
+    sites[offset + i] = raw[s]
+    site_ok[offset + i] = 1
+
+
+@wp.kernel
+def apply_update(slots: wp.array(dtype=wp.int32), positions: wp.array(dtype=wp.vec3),
+                 normals: wp.array(dtype=wp.vec3), colors: wp.array(dtype=wp.vec3),
+                 changed: wp.array(dtype=wp.int32), max_shift: float, min_cos_turn: float,
+                 flags: wp.array(dtype=wp.int32), raw: wp.array(dtype=wp.vec3), anchor: wp.array(dtype=wp.vec3),
+                 anchor_nrm: wp.array(dtype=wp.vec3), pos: wp.array(dtype=wp.vec3), nrm: wp.array(dtype=wp.vec3),
+                 col: wp.array(dtype=wp.vec3), moved: wp.array(dtype=wp.int32), sites: wp.array(dtype=wp.vec3),
+                 site_ok: wp.array(dtype=wp.int32)):
+    """Write surfel i's new data into its slot. A changed surfel whose fan still holds (it moved less than
+    max_shift in the tangent plane of its fan and turned less than the limit) only moves its vertex by the
+    same step; the others are sites (new position, and old one if it was a surfel) for re-triangulation."""
+    i = wp.tid()
+    s = slots[i]
+    f = flags[s]
+    p = positions[i]
+    n = wp.normalize(normals[i])
+    was_surfel = (f & SURFEL) != 0
+    stays = False
+    if changed[i] != 0 and was_surfel:
+        step = p - anchor[s]
+        n0 = anchor_nrm[s]
+        tangential = step - wp.dot(step, n0) * n0
+        stays = wp.length(tangential) <= max_shift and wp.dot(n, n0) >= min_cos_turn
+    site_ok[2 * i] = 0
+    site_ok[2 * i + 1] = 0
+    if stays and (f & LOCKED) == 0:
+        pos[s] = pos[s] + (p - raw[s])
+        moved[s] = 1
+    if changed[i] != 0 and not stays:
+        sites[2 * i] = p
+        site_ok[2 * i] = 1
+        if was_surfel:
+            sites[2 * i + 1] = raw[s]
+            site_ok[2 * i + 1] = 1
+    raw[s] = p
+    nrm[s] = n
+    col[s] = colors[i]
+    if (f & USED) == 0:
+        pos[s] = p
+    flags[s] = f | SURFEL | USED
+
+
+@wp.kernel
+def site_bounds(sites: wp.array(dtype=wp.vec3), bounds: wp.array(dtype=wp.float32)):
+    """bounds = (min x, y, z, max x, y, z) of the sites; start from (+inf, -inf)."""
+    p = sites[wp.tid()]
+    for a in range(3):
+        wp.atomic_min(bounds, a, p[a])
+        wp.atomic_max(bounds, 3 + a, p[a])
+
+
+@wp.func
+def site_within(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), q: wp.vec3, r: float):
+    query = wp.hash_grid_query(grid, q, r)
+    j = int(0)
+    found = bool(False)
+    while wp.hash_grid_query_next(query, j):
+        if wp.length(sites[j] - q) <= r:
+            found = True
+            break
+    return found
+
+
+@wp.func
+def near_bounds(q: wp.vec3, bounds: wp.array(dtype=wp.float32), r: float):
+    inside = bool(True)
+    for a in range(3):
+        inside = inside and q[a] >= bounds[a] - r and q[a] <= bounds[3 + a] + r
+    return inside
+
+
+@wp.kernel
+def site_zones(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), bounds: wp.array(dtype=wp.float32),
+               flags: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), raw: wp.array(dtype=wp.vec3),
+               core_reach: float, reach: float, zone: wp.array(dtype=wp.int32)):
+    """Zone of each used slot by its distance to the nearest site (from its vertex position or its raw mean,
+    whichever is nearer): ZONE_CORE within core_reach, ZONE_CONTEXT within reach, else 0. Most slots lie
+    far outside the sites' bounding box and stop at that test."""
+    s = wp.tid()
+    z = int(0)
+    if (flags[s] & USED) != 0:
+        p = pos[s]
+        m = raw[s]
+        if near_bounds(p, bounds, reach) or near_bounds(m, bounds, reach):
+            if site_within(grid, sites, p, core_reach) or site_within(grid, sites, m, core_reach):
+                z = ZONE_CORE
+            elif site_within(grid, sites, p, reach) or site_within(grid, sites, m, reach):
+                z = ZONE_CONTEXT
+    zone[s] = z
+
+
+@wp.kernel
+def context_flags(zone: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    s = wp.tid()
+    out[s] = wp.where(zone[s] != 0 and (flags[s] & SURFEL) != 0, 1, 0)
+
+
+@wp.kernel
+def take_refined(context: wp.array(dtype=wp.int32), refined: wp.array(dtype=wp.vec3), zone: wp.array(dtype=wp.int32),
+                 flags: wp.array(dtype=wp.int32), raw: wp.array(dtype=wp.vec3), nrm: wp.array(dtype=wp.vec3),
+                 anchor: wp.array(dtype=wp.vec3), anchor_nrm: wp.array(dtype=wp.vec3), pos: wp.array(dtype=wp.vec3),
+                 moved: wp.array(dtype=wp.int32)):
+    """Core surfels: their fans are rebuilt now (new anchors), and they take the refined means unless a frozen
+    face pins them."""
+    i = wp.tid()
+    s = context[i]
+    if zone[s] == ZONE_CORE:
+        anchor[s] = raw[s]
+        anchor_nrm[s] = nrm[s]
+        if (flags[s] & LOCKED) == 0:
+            p = refined[i]
+            if p[0] != pos[s][0] or p[1] != pos[s][1] or p[2] != pos[s][2]:
+                moved[s] = 1
+            pos[s] = p
+
+
+@wp.kernel
+def write_remeshed(slots: wp.array(dtype=wp.int32), fresh: wp.array(dtype=wp.int32), p: wp.array(dtype=wp.vec3),
+                   n: wp.array(dtype=wp.vec3), c: wp.array(dtype=wp.vec3), flags: wp.array(dtype=wp.int32),
+                   raw: wp.array(dtype=wp.vec3), pos: wp.array(dtype=wp.vec3), nrm: wp.array(dtype=wp.vec3),
+                   col: wp.array(dtype=wp.vec3), moved: wp.array(dtype=wp.int32)):
+    """The remesher's vertices: new ones become mesh-only vertices, surviving ones take its positions."""
+    i = wp.tid()
+    s = slots[i]
+    if fresh[i] != 0:
+        raw[s] = p[i]
+        flags[s] = USED
+    elif p[i][0] != pos[s][0] or p[i][1] != pos[s][1] or p[i][2] != pos[s][2]:
+        moved[s] = 1
+    pos[s] = p[i]
+    nrm[s] = wp.normalize(n[i])
+    col[s] = c[i]
+
+
+@wp.kernel
+def set_flags(slots: wp.array(dtype=wp.int32), bits: int, flags: wp.array(dtype=wp.int32)):
+    s = slots[wp.tid()]
+    flags[s] = flags[s] | bits
+
+
+@wp.kernel
+def count_refs(faces: wp.array2d(dtype=wp.int32), refs: wp.array(dtype=wp.int32)):
+    f = wp.tid()
+    for e in range(3):
+        wp.atomic_add(refs, faces[f, e], 1)
+
+
+@wp.kernel
+def release_slots(refs: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), freed: wp.array(dtype=wp.int32)):
+    """A used slot that no face uses and no surfel holds becomes free."""
+    s = wp.tid()
+    free = (flags[s] & USED) != 0 and (flags[s] & SURFEL) == 0 and refs[s] == 0
+    if free:
+        flags[s] = 0
+    freed[s] = wp.where(free, 1, 0)
+
+
+# ------------------------------------------------------------------------------------------ compaction
+@wp.kernel
+def flagged_indices(flags: wp.array(dtype=wp.int32), inclusive_scan: wp.array(dtype=wp.int32),
+                    out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if flags[i] != 0:
+        out[inclusive_scan[i] - 1] = i
+
+
+@wp.kernel
+def gather_vec3(src: wp.array(dtype=wp.vec3), index: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    out[i] = src[index[i]]
+
+
+@wp.kernel
+def gather_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), index: wp.array(dtype=wp.int32),
+                 offset: int, out_faces: wp.array2d(dtype=wp.int32), out_chunk: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    f = index[i]
+    for e in range(3):
+        out_faces[offset + i, e] = faces[f, e]
+    out_chunk[offset + i] = chunk[f]
+
+
+@wp.kernel
+def live_flags(state: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    f = wp.tid()
+    out[f] = wp.where(state[f] < FACE_GONE, 1, 0)
+
+
+@wp.kernel
+def state_flags(state: wp.array(dtype=wp.int32), lo: int, hi: int, out: wp.array(dtype=wp.int32)):
+    """1 where lo <= state <= hi."""
+    f = wp.tid()
+    out[f] = wp.where(state[f] >= lo and state[f] <= hi, 1, 0)
+
+
+@wp.kernel
+def chunk_flags(chunk: wp.array(dtype=wp.int32), selected: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    f = wp.tid()
+    out[f] = selected[chunk[f]]
+
+
+# ----------------------------------------------------------------------------------------------- faces
+@wp.kernel
+def core_faces(tri_faces: wp.array2d(dtype=wp.int32), context: wp.array(dtype=wp.int32),
+               zone: wp.array(dtype=wp.int32), out_faces: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    """The context triangulation's faces in slots; kept where a vertex is in the core."""
+    f = wp.tid()
+    k = int(0)
+    for e in range(3):
+        s = context[tri_faces[f, e]]
+        out_faces[f, e] = s
+        if zone[s] == ZONE_CORE:
+            k = 1
+    keep[f] = k
+
+
+@wp.kernel
+def mark_vertices(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32), mark: wp.array(dtype=wp.int32)):
+    """mark[v] = 1 for the vertices of live faces."""
+    f = wp.tid()
+    if state[f] < FACE_GONE:
+        for e in range(3):
+            mark[faces[f, e]] = 1
+
+
+@wp.kernel
+def classify_stored(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32),
+                    frozen: wp.array(dtype=wp.int32), zone: wp.array(dtype=wp.int32), in_new: wp.array(dtype=wp.int32),
+                    state: wp.array(dtype=wp.int32)):
+    """Stored faces touching the core are replaced (except in frozen chunks); kept ones with a vertex among
+    the new faces' are FACE_NEAR."""
+    f = wp.tid()
+    core = bool(False)
+    near = bool(False)
+    for e in range(3):
+        v = faces[f, e]
+        core = core or zone[v] == ZONE_CORE
+        near = near or in_new[v] != 0
+    s = FACE_KEPT
+    if core and frozen[chunk[f]] == 0:
+        s = FACE_GONE
+    elif near:
+        s = FACE_NEAR
+    state[f] = s
+
+
+@wp.kernel
+def halfedge_keys(faces: wp.array2d(dtype=wp.int32), offset: int, keys: wp.array(dtype=wp.int64),
+                  values: wp.array(dtype=wp.int32)):
+    """Directed half-edges (u << 32 | v) of face f, with value offset + f."""
+    f = wp.tid()
+    for e in range(3):
+        u = faces[f, e]
+        v = faces[f, (e + 1) % 3]
+        keys[3 * (offset + f) + e] = (wp.int64(u) << wp.int64(32)) | wp.int64(v)
+        values[3 * (offset + f) + e] = offset + f
+
+
+@wp.kernel
+def mark_clashes(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), first_new: int,
+                 state: wp.array(dtype=wp.int32)):
+    """After a stable sort of (kept faces', then new faces') half-edges: a new face whose half-edge repeats an
+    earlier one (a kept face's or an earlier new face's) is dropped; the first of clashing faces wins."""
+    i = wp.tid()
+    if i > 0:
+        if keys[i] == keys[i - 1] and values[i] >= first_new:
+            state[values[i] - first_new] = FACE_GONE
+
+
+@wp.func
+def cell_key(p: wp.vec3, inv_size: float):
+    x = wp.int64(wp.floor(p[0] * inv_size)) + CELL_OFFSET
+    y = wp.int64(wp.floor(p[1] * inv_size)) + CELL_OFFSET
+    z = wp.int64(wp.floor(p[2] * inv_size)) + CELL_OFFSET
+    return ((x & CELL_MASK) << wp.int64(42)) | ((y & CELL_MASK) << wp.int64(21)) | (z & CELL_MASK)
+
+
+@wp.kernel
+def face_cells(faces: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), inv_size: float,
+               keys: wp.array(dtype=wp.int64)):
+    """Packed key of the chunk cube holding each face's centroid."""
+    f = wp.tid()
+    c = (pos[faces[f, 0]] + pos[faces[f, 1]] + pos[faces[f, 2]]) / 3.0
+    keys[f] = cell_key(c, inv_size)
+
+
+@wp.kernel
+def drop_over_frozen(faces: wp.array2d(dtype=wp.int32), in_frozen_cube: wp.array(dtype=wp.int32),
+                     flags: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32)):
+    """New faces in a frozen chunk's cube with a vertex inside its surface would overlap it."""
+    f = wp.tid()
+    if in_frozen_cube[f] != 0:
+        for e in range(3):
+            if (flags[faces[f, e]] & INSIDE) != 0:
+                state[f] = FACE_GONE
+
+
+# ------------------------------------------------------------------------------------------------ seam
+@wp.kernel
+def seam_flags(in_new: wp.array(dtype=wp.int32), in_near: wp.array(dtype=wp.int32), seam: wp.array(dtype=wp.int32)):
+    s = wp.tid()
+    seam[s] = wp.where(in_new[s] != 0 and in_near[s] != 0, 1, 0)
+
+
+@wp.kernel
+def seam_edge_keys(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32), tags: wp.vec4i,
+                   seam: wp.array(dtype=wp.int32), offset: int, keys: wp.array(dtype=wp.int64),
+                   values: wp.array(dtype=wp.int32)):
+    """Undirected edges (smaller slot first) of the faces with a seam vertex, valued by tags[state]: bit 1 the
+    face is there after the stitch, bit 2 before it. Other faces' slots get NO_EDGE."""
+    f = wp.tid()
+    tag = tags[state[f]]
+    on_seam = seam[faces[f, 0]] != 0 or seam[faces[f, 1]] != 0 or seam[faces[f, 2]] != 0
+    for e in range(3):
+        u = faces[f, e]
+        v = faces[f, (e + 1) % 3]
+        key = NO_EDGE
+        if tag != 0 and on_seam:
+            key = (wp.int64(wp.min(u, v)) << wp.int64(32)) | wp.int64(wp.max(u, v))
+        keys[3 * (offset + f) + e] = key
+        values[3 * (offset + f) + e] = tag
+
+
+@wp.func
+def edge_length(key: wp.int64, pos: wp.array(dtype=wp.vec3)):
+    u = int(key >> wp.int64(32))
+    v = int(key & wp.int64(0xFFFFFFFF))
+    return wp.length(pos[u] - pos[v])
+
+
+@wp.kernel
+def sum_edge_lengths(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3),
+                     total: wp.array(dtype=wp.float32)):
+    """Sum and count of the lengths of the edges of the faces there after the stitch."""
+    i = wp.tid()
+    if keys[i] != NO_EDGE and (values[i] & 1) != 0:
+        wp.atomic_add(total, 0, edge_length(keys[i], pos))
+        wp.atomic_add(total, 1, 1.0)
+
+
+@wp.kernel
+def seam_runs(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), n: int, pos: wp.array(dtype=wp.vec3),
+              total: wp.array(dtype=wp.float32), split_ratio: float, collapse_ratio: float,
+              seam: wp.array(dtype=wp.int32), gap: wp.array(dtype=wp.int32), defect: wp.array(dtype=wp.int32)):
+    """One thread per run of equal edge keys (sorted). A gap: an edge open after the stitch (one face) that was
+    not open before. A defect: a gap, or an edge the stitch made (no face had it before) whose length the
+    remesher would change (outside [collapse_ratio, split_ratio] x the mean edge length there). Both mark
+    the edge's seam ends."""
+    i = wp.tid()
+    key = keys[i]
+    if key == NO_EDGE:
+        return
+    if i > 0:
+        if keys[i - 1] == key:
+            return
+    after = int(0)
+    before = int(0)
+    j = i
+    while j < n:
+        if keys[j] != key:
+            break
+        after += values[j] & 1
+        before += (values[j] >> 1) & 1
+        j += 1
+    is_gap = after == 1 and before != 1
+    bad = is_gap
+    if after > 0 and before == 0:
+        mean = total[0] / wp.max(total[1], 1.0)
+        length = edge_length(key, pos)
+        bad = bad or length > split_ratio * mean or length < collapse_ratio * mean
+    u = int(key >> wp.int64(32))
+    v = int(key & wp.int64(0xFFFFFFFF))
+    if seam[u] != 0:
+        if is_gap:
+            gap[u] = 1
+        if bad:
+            defect[u] = 1
+    if seam[v] != 0:
+        if is_gap:
+            gap[v] = 1
+        if bad:
+            defect[v] = 1
+
+
+# ------------------------------------------------------------------------------------------------ band
+@wp.kernel
+def ring_of(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
+            frozen: wp.array(dtype=wp.int32), marked: wp.array(dtype=wp.int32), ring: wp.array(dtype=wp.int32)):
+    """ring[v] = 1 for the vertices of live faces outside frozen chunks that have a marked vertex."""
+    f = wp.tid()
+    if state[f] < FACE_GONE and frozen[chunk[f]] == 0:
+        if marked[faces[f, 0]] != 0 or marked[faces[f, 1]] != 0 or marked[faces[f, 2]] != 0:
+            for e in range(3):
+                ring[faces[f, e]] = 1
+
+
+@wp.kernel
+def take_band(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), frozen: wp.array(dtype=wp.int32),
+              near: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32), in_band: wp.array(dtype=wp.int32)):
+    """Live faces outside frozen chunks with a vertex near a defect go to the remesher (FACE_BAND)."""
+    f = wp.tid()
+    if state[f] < FACE_GONE and frozen[chunk[f]] == 0:
+        if near[faces[f, 0]] != 0 or near[faces[f, 1]] != 0 or near[faces[f, 2]] != 0:
+            state[f] = FACE_BAND
+            for e in range(3):
+                in_band[faces[f, e]] = 1
+
+
+@wp.kernel
+def touching_flags(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32), marked: wp.array(dtype=wp.int32),
+                   out: wp.array(dtype=wp.int32)):
+    """1 for live faces with a marked vertex."""
+    f = wp.tid()
+    t = 0
+    if state[f] < FACE_GONE:
+        if marked[faces[f, 0]] != 0 or marked[faces[f, 1]] != 0 or marked[faces[f, 2]] != 0:
+            t = 1
+    out[f] = t
+
+
+# ---------------------------------------------------------------------------------------------- commit
+@wp.func
+def face_hash(faces: wp.array2d(dtype=wp.int32), f: int):
+    """A 40-bit hash of the face's vertex set (any order), so that sums of up to 2**23 of them cannot overflow."""
+    a = faces[f, 0]
+    b = faces[f, 1]
+    c = faces[f, 2]
+    lo = wp.min(a, wp.min(b, c))
+    hi = wp.max(a, wp.max(b, c))
+    mid = a + b + c - lo - hi
+    h = wp.uint64(lo) * wp.uint64(0x9E3779B97F4A7C15)
+    h = (h ^ wp.uint64(mid)) * wp.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ wp.uint64(hi)) * wp.uint64(0x94D049BB133111EB)
+    h = h ^ (h >> wp.uint64(31))
+    return wp.int64(h >> wp.uint64(24))
+
+
+@wp.kernel
+def tally_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
+                live_column: int, gone_column: int, table: wp.array2d(dtype=wp.int64)):
+    """Per chunk: count and hash sum of the live faces (columns live_column, +1) and of the gone or band ones
+    (gone_column, +1); a column < 0 is not tallied."""
+    f = wp.tid()
+    column = wp.where(state[f] < FACE_GONE, live_column, gone_column)
+    if column >= 0:
+        c = chunk[f]
+        wp.atomic_add(table, c, column, wp.int64(1))
+        wp.atomic_add(table, c, column + 1, face_hash(faces, f))
+
+
+@wp.kernel
+def flag_moved_chunks(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32),
+                      moved: wp.array(dtype=wp.int32), column: int, table: wp.array2d(dtype=wp.int64)):
+    f = wp.tid()
+    if moved[faces[f, 0]] != 0 or moved[faces[f, 1]] != 0 or moved[faces[f, 2]] != 0:
+        table[chunk[f], column] = wp.int64(1)
+
+
+@wp.kernel
+def fill_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), offset: int,
+               out_faces: wp.array2d(dtype=wp.int32), out_chunk: wp.array(dtype=wp.int32)):
+    """Copy a face set into another at an offset."""
+    f = wp.tid()
+    for e in range(3):
+        out_faces[offset + f, e] = faces[f, e]
+    out_chunk[offset + f] = chunk[f]
