@@ -225,13 +225,15 @@ def gather_vec3(src: wp.array(dtype=wp.vec3), index: wp.array(dtype=wp.int32), o
 
 
 @wp.kernel
-def gather_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), index: wp.array(dtype=wp.int32),
-                 offset: int, out_faces: wp.array2d(dtype=wp.int32), out_chunk: wp.array(dtype=wp.int32)):
+def gather_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
+                 index: wp.array(dtype=wp.int32), offset: int, out_faces: wp.array2d(dtype=wp.int32),
+                 out_chunk: wp.array(dtype=wp.int32), out_state: wp.array(dtype=wp.int32)):
     i = wp.tid()
     f = index[i]
     for e in range(3):
         out_faces[offset + i, e] = faces[f, e]
     out_chunk[offset + i] = chunk[f]
+    out_state[offset + i] = state[f]
 
 
 @wp.kernel
@@ -299,14 +301,17 @@ def classify_stored(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.
 
 
 @wp.kernel
-def halfedge_keys(faces: wp.array2d(dtype=wp.int32), offset: int, keys: wp.array(dtype=wp.int64),
-                  values: wp.array(dtype=wp.int32)):
-    """Directed half-edges (u << 32 | v) of face f, with value offset + f."""
+def halfedge_keys(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32), offset: int,
+                  keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32)):
+    """Directed half-edges (u << 32 | v) of live face f, with value offset + f (NO_EDGE for other faces)."""
     f = wp.tid()
     for e in range(3):
         u = faces[f, e]
         v = faces[f, (e + 1) % 3]
-        keys[3 * (offset + f) + e] = (wp.int64(u) << wp.int64(32)) | wp.int64(v)
+        key = NO_EDGE
+        if state[f] < FACE_GONE:
+            key = (wp.int64(u) << wp.int64(32)) | wp.int64(v)
+        keys[3 * (offset + f) + e] = key
         values[3 * (offset + f) + e] = offset + f
 
 
@@ -317,7 +322,7 @@ def mark_clashes(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32
     earlier one (a kept face's or an earlier new face's) is dropped; the first of clashing faces wins."""
     i = wp.tid()
     if i > 0:
-        if keys[i] == keys[i - 1] and values[i] >= first_new:
+        if keys[i] == keys[i - 1] and keys[i] != NO_EDGE and values[i] >= first_new:
             state[values[i] - first_new] = FACE_GONE
 
 
@@ -509,12 +514,3 @@ def flag_moved_chunks(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=w
     if moved[faces[f, 0]] != 0 or moved[faces[f, 1]] != 0 or moved[faces[f, 2]] != 0:
         table[chunk[f], column] = wp.int64(1)
 
-
-@wp.kernel
-def fill_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), offset: int,
-               out_faces: wp.array2d(dtype=wp.int32), out_chunk: wp.array(dtype=wp.int32)):
-    """Copy a face set into another at an offset."""
-    f = wp.tid()
-    for e in range(3):
-        out_faces[offset + f, e] = faces[f, e]
-    out_chunk[offset + f] = chunk[f]

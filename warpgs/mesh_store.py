@@ -217,12 +217,12 @@ class MeshStore:
         self._launch(msk.flagged_indices, n, flags, scan, out)
         return out
 
-    def _gather_faces(self, faces: _FaceSet, index: wp.array, name: str, state: int = msk.FACE_KEPT) -> _FaceSet:
+    def _gather_faces(self, faces: _FaceSet, index: wp.array, name: str) -> _FaceSet:
         n = index.shape[0]
         out = _FaceSet(self._buf.get(name + "_faces", (n, 3), wp.int32), self._buf.get(name + "_chunk", n, wp.int32),
                        self._buf.get(name + "_state", n, wp.int32))
-        self._launch(msk.gather_faces, n, faces.faces, faces.chunk, index, 0, out.faces, out.chunk)
-        out.state.fill_(state)
+        self._launch(msk.gather_faces, n, faces.faces, faces.chunk, faces.state, index, 0, out.faces, out.chunk,
+                     out.state)
         return out
 
     def _select(self, faces: _FaceSet, lo: int, hi: int, name: str) -> _FaceSet:
@@ -438,69 +438,65 @@ class MeshStore:
         self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
         self._launch(msk.classify_stored, len(stored), stored.faces, stored.chunk, self._frozen_mask, zone, in_new,
                      stored.state)
-        near = self._select(stored, msk.FACE_NEAR, msk.FACE_NEAR, "near")
-        replaced = self._select(stored, msk.FACE_GONE, msk.FACE_GONE, "replaced")
+        local = self._select(stored, msk.FACE_NEAR, msk.FACE_GONE, "local")  # kept near the new faces, replaced
         # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
         # faces that fill a hole of a frozen chunk go to its patch chunk.
-        self._drop_clashes(near, new)
+        self._drop_clashes(local, new)
         if len(new):
             self._assign_chunks(new)
         self.stats["new_faces"] = len(new)
-        seam = self._seam(near, new)
-        gaps, defects = self._seam_tests(near, new, replaced, seam)
+        seam = self._seam(local, new)
+        gaps, defects = self._seam_tests(local, new, seam)
         gap_slots = self._flagged(gaps, "gap_slots")
         if not widened and gap_slots.shape[0]:
             wider = wp.empty(sites.shape[0] + gap_slots.shape[0], dtype=wp.vec3, device=dev)
             wp.copy(wider, sites)
             self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
             return self._retriangulate(wider, moved, widened=True)
-        # (the new faces live in scratch arrays that the widened pass would reuse, hence the copy)
-        new = _FaceSet(*(wp.clone(a) for a in (new.faces, new.chunk, new.state)))
         sets = [new]
         if self.remesh is not None and self._flagged(defects, "defect_slots").shape[0]:
             sets.append(self._remesh_seam(new, defects, moved))
         return sets
 
-    def _drop_clashes(self, near: _FaceSet, new: _FaceSet) -> None:
-        """Mark FACE_GONE the new faces that share a directed half-edge with a kept face near them or with an
-        earlier new face (an overlap, a flipped orientation or a repeat), so that the union stays edge-manifold
-        and consistently oriented; the first of two clashing faces wins."""
-        total = 3 * (len(near) + len(new))
+    def _drop_clashes(self, local: _FaceSet, new: _FaceSet) -> None:
+        """Mark FACE_GONE the new faces that share a directed half-edge with a kept face near them (the live
+        faces of `local`) or with an earlier new face (an overlap, a flipped orientation or a repeat), so that
+        the union stays edge-manifold and consistently oriented; the first of two clashing faces wins."""
+        total = 3 * (len(local) + len(new))
         if len(new) == 0:
             return
         keys = self._buf.get("clash_keys", 2 * total, wp.int64)
         values = self._buf.get("clash_values", 2 * total, wp.int32)
-        self._launch(msk.halfedge_keys, len(near), near.faces, 0, keys, values)
-        self._launch(msk.halfedge_keys, len(new), new.faces, len(near), keys, values)
+        self._launch(msk.halfedge_keys, len(local), local.faces, local.state, 0, keys, values)
+        self._launch(msk.halfedge_keys, len(new), new.faces, new.state, len(local), keys, values)
         wp.utils.radix_sort_pairs(keys, values, total)  # stable: kept faces first, then new ones in order
-        self._launch(msk.mark_clashes, total, keys, values, len(near), new.state)
+        self._launch(msk.mark_clashes, total, keys, values, len(local), new.state)
 
-    def _seam(self, near: _FaceSet, new: _FaceSet) -> wp.array:
+    def _seam(self, local: _FaceSet, new: _FaceSet) -> wp.array:
         """(slots,) int32: the vertices the (surviving) new faces share with kept ones."""
         in_new = self._zeros("in_new", self._count)
         self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
         in_near = self._zeros("in_near", self._count)
-        self._launch(msk.mark_vertices, len(near), near.faces, near.state, in_near)
+        self._launch(msk.mark_vertices, len(local), local.faces, local.state, in_near)
         seam = self._buf.get("seam", self._count, wp.int32)
         self._launch(msk.seam_flags, self._count, in_new, in_near, seam)
         return seam
 
-    def _seam_tests(self, near: _FaceSet, new: _FaceSet, replaced: _FaceSet, seam: wp.array):
+    def _seam_tests(self, local: _FaceSet, new: _FaceSet, seam: wp.array):
         """(gaps, defects), (slots,) int32 flags of seam vertices. A gap: an edge open after the stitch that
         was not open before (the new faces do not reach a kept face they should). A defect: a gap, or an edge
         the stitch made that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] x
         the mean edge length at the seam). Only faces with a seam vertex can hold such an edge; kept faces
         count both after and before the stitch, new ones after, replaced ones before."""
         gaps, defects = self._zeros("gaps", self._count), self._zeros("defects", self._count)
-        total = 3 * (len(near) + len(new) + len(replaced))
-        if len(new) == 0 or total == 0:
+        total = 3 * (len(local) + len(new))
+        if len(new) == 0:
             return gaps, defects
         keys = self._buf.get("seam_keys", 2 * total, wp.int64)
         values = self._buf.get("seam_values", 2 * total, wp.int32)
         offset = 0
         # tags by face state: bit 1 there after the stitch, bit 2 there before
-        for faces, tags in ((near, wp.vec4i(3, 3, 3, 3)), (new, wp.vec4i(1, 1, 0, 0)),
-                            (replaced, wp.vec4i(2, 2, 2, 2))):
+        for faces, tags in ((local, wp.vec4i(0, 3, 2, 0)), (new, wp.vec4i(1, 1, 0, 0))):
             self._launch(msk.seam_edge_keys, len(faces), faces.faces, faces.state, tags, seam, offset, keys, values)
             offset += len(faces)
         wp.utils.radix_sort_pairs(keys, values, total)
@@ -584,17 +580,16 @@ class MeshStore:
             for faces in new_sets:
                 self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, 2, -1, tally)
             parts = []
-            for faces in [stored, *new_sets]:
-                flags = self._buf.get("live", len(faces), wp.int32)
+            for i, faces in enumerate([stored, *new_sets]):
+                flags = self._buf.get(f"live{i}", len(faces), wp.int32)
                 self._launch(msk.live_flags, len(faces), faces.state, flags)
-                index = self._flagged(flags, "live_idx")
-                parts.append((faces, wp.clone(index)))
+                parts.append((faces, self._flagged(flags, f"live{i}_index")))
             total = sum(index.shape[0] for _, index in parts)
             out = _FaceSet(*self._face_arrays(total))
             offset = 0
             for faces, index in parts:
-                self._launch(msk.gather_faces, index.shape[0], faces.faces, faces.chunk, index, offset, out.faces,
-                             out.chunk)
+                self._launch(msk.gather_faces, index.shape[0], faces.faces, faces.chunk, faces.state, index, offset,
+                             out.faces, out.chunk, out.state)
                 offset += index.shape[0]
             self._faces = stored = out
         self._launch(msk.flag_moved_chunks, len(stored), stored.faces, stored.chunk, moved, 4, tally)
