@@ -200,13 +200,14 @@ def count_refs(faces: wp.array2d(dtype=wp.int32), refs: wp.array(dtype=wp.int32)
 
 
 @wp.kernel
-def release_slots(refs: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), freed: wp.array(dtype=wp.int32)):
-    """A used slot that no face uses and no surfel holds becomes free."""
+def release_slots(refs: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), table: wp.array2d(dtype=wp.int64),
+                  row: int, freed: wp.array(dtype=wp.int32)):
+    """A used slot that no face uses and no surfel holds becomes free; freed slots are listed (in any order) in
+    `freed`, their count in table[row, 0]."""
     s = wp.tid()
-    free = (flags[s] & USED) != 0 and (flags[s] & SURFEL) == 0 and refs[s] == 0
-    if free:
+    if (flags[s] & USED) != 0 and (flags[s] & SURFEL) == 0 and refs[s] == 0:
         flags[s] = 0
-    freed[s] = wp.where(free, 1, 0)
+        freed[int(wp.atomic_add(table, row, 0, wp.int64(1)))] = s
 
 
 # ------------------------------------------------------------------------------------------ compaction
@@ -216,6 +217,12 @@ def flagged_indices(flags: wp.array(dtype=wp.int32), inclusive_scan: wp.array(dt
     i = wp.tid()
     if flags[i] != 0:
         out[inclusive_scan[i] - 1] = i
+
+
+@wp.kernel
+def scan_total(inclusive_scan: wp.array(dtype=wp.int32), n: int, out: wp.array(dtype=wp.int32), i: int):
+    """out[i] = the count of flags an inclusive scan of n entries summed (one thread)."""
+    out[i] = wp.where(n > 0, inclusive_scan[n - 1], 0)
 
 
 @wp.kernel
@@ -258,16 +265,16 @@ def chunk_flags(chunk: wp.array(dtype=wp.int32), selected: wp.array(dtype=wp.int
 # ----------------------------------------------------------------------------------------------- faces
 @wp.kernel
 def core_faces(tri_faces: wp.array2d(dtype=wp.int32), context: wp.array(dtype=wp.int32),
-               zone: wp.array(dtype=wp.int32), out_faces: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
-    """The context triangulation's faces in slots; kept where a vertex is in the core."""
+               zone: wp.array(dtype=wp.int32), out_faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32)):
+    """The context triangulation's faces in slots; those without a core vertex are FACE_GONE."""
     f = wp.tid()
-    k = int(0)
+    s = FACE_GONE
     for e in range(3):
-        s = context[tri_faces[f, e]]
-        out_faces[f, e] = s
-        if zone[s] == ZONE_CORE:
-            k = 1
-    keep[f] = k
+        v = context[tri_faces[f, e]]
+        out_faces[f, e] = v
+        if zone[v] == ZONE_CORE:
+            s = FACE_KEPT
+    state[f] = s
 
 
 @wp.kernel
@@ -335,20 +342,38 @@ def cell_key(p: wp.vec3, inv_size: float):
 
 
 @wp.kernel
-def face_cells(faces: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), inv_size: float,
-               keys: wp.array(dtype=wp.int64)):
-    """Packed key of the chunk cube holding each face's centroid."""
+def face_cells(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3),
+               inv_size: float, keys: wp.array(dtype=wp.int64)):
+    """Packed key of the chunk cube holding each live face's centroid (NO_EDGE for other faces)."""
     f = wp.tid()
-    c = (pos[faces[f, 0]] + pos[faces[f, 1]] + pos[faces[f, 2]]) / 3.0
-    keys[f] = cell_key(c, inv_size)
+    key = NO_EDGE
+    if state[f] < FACE_GONE:
+        c = (pos[faces[f, 0]] + pos[faces[f, 1]] + pos[faces[f, 2]]) / 3.0
+        key = cell_key(c, inv_size)
+    keys[f] = key
 
 
 @wp.kernel
-def drop_over_frozen(faces: wp.array2d(dtype=wp.int32), in_frozen_cube: wp.array(dtype=wp.int32),
-                     flags: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32)):
-    """New faces in a frozen chunk's cube with a vertex inside its surface would overlap it."""
+def chunks_from_table(keys: wp.array(dtype=wp.int64), table: wp.array2d(dtype=wp.int64), rows: int,
+                      faces: wp.array2d(dtype=wp.int32), flags: wp.array(dtype=wp.int32),
+                      chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32)):
+    """Chunk of each live face from the table of its cube (rows sorted by key: key, chunk id, 1 if the cube's
+    own chunk is frozen). A face in a frozen chunk's cube with a vertex inside the frozen surface would
+    overlap it and is dropped (the chunk id is then that cube's patch chunk)."""
     f = wp.tid()
-    if in_frozen_cube[f] != 0:
+    key = keys[f]
+    if key == NO_EDGE:
+        return
+    lo = int(0)
+    hi = rows - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if table[mid, 0] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    chunk[f] = int(table[lo, 1])
+    if table[lo, 2] != wp.int64(0):
         for e in range(3):
             if (flags[faces[f, e]] & INSIDE) != 0:
                 state[f] = FACE_GONE
@@ -496,15 +521,19 @@ def face_hash(faces: wp.array2d(dtype=wp.int32), f: int):
 
 @wp.kernel
 def tally_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
-                live_column: int, gone_column: int, table: wp.array2d(dtype=wp.int64)):
-    """Per chunk: count and hash sum of the live faces (columns live_column, +1) and of the gone or band ones
-    (gone_column, +1); a column < 0 is not tallied."""
+                live_column: int, gone_column: int, table: wp.array2d(dtype=wp.int64), refs: wp.array(dtype=wp.int32)):
+    """Per chunk: count and hash sum of the live faces (columns live_column, +1: faces that join the mesh) and
+    of the gone or band ones (gone_column, +1: faces that leave it); a column < 0 is not tallied. The faces'
+    vertices gain or lose a reference."""
     f = wp.tid()
-    column = wp.where(state[f] < FACE_GONE, live_column, gone_column)
+    live = state[f] < FACE_GONE
+    column = wp.where(live, live_column, gone_column)
     if column >= 0:
         c = chunk[f]
         wp.atomic_add(table, c, column, wp.int64(1))
         wp.atomic_add(table, c, column + 1, face_hash(faces, f))
+        for e in range(3):
+            wp.atomic_add(refs, faces[f, e], wp.where(live, 1, -1))
 
 
 @wp.kernel

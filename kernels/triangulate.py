@@ -59,17 +59,21 @@ def select_geometric(opacity: wp.array(dtype=wp.float32), depth_residual: wp.arr
 
 
 @wp.kernel
-def gather_active(mask: wp.array(dtype=wp.int32), inclusive_scan: wp.array(dtype=wp.int32),
+def gather_active(mask: wp.array(dtype=wp.int32), inclusive_scan: wp.array(dtype=wp.int32), all_active: int,
                   positions: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
                   out_positions: wp.array(dtype=wp.vec3), out_normals: wp.array(dtype=wp.vec3),
                   out_index: wp.array(dtype=wp.int32)):
-    """Compact the masked surfels; normals are renormalized (unit length is assumed downstream)."""
+    """Compact the masked surfels (all of them when all_active: mask and scan are not read); normals are
+    renormalized (unit length is assumed downstream)."""
     i = wp.tid()
-    if mask[i] != 0:
+    a = i
+    if all_active == 0:
+        if mask[i] == 0:
+            return
         a = inclusive_scan[i] - 1
-        out_positions[a] = positions[i]
-        out_normals[a] = wp.normalize(normals[i])
-        out_index[a] = i
+    out_positions[a] = positions[i]
+    out_normals[a] = wp.normalize(normals[i])
+    out_index[a] = i
 
 
 @wp.kernel

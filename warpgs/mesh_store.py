@@ -177,6 +177,7 @@ class MeshStore:
         self._capacity = 0
         self._table = {name: wp.zeros(0, dtype=wp.vec3, device=self.device) for name in VEC3_TABLES}
         self._flags = wp.zeros(0, dtype=wp.int32, device=self.device)
+        self._refs = wp.zeros(0, dtype=wp.int32, device=self.device)  # faces using each slot
         # Faces, each with its chunk id, and the chunks.
         self._faces = _FaceSet(*self._face_arrays(0))
         self._chunk_id: dict[tuple[int, int, int], int] = {}
@@ -207,14 +208,23 @@ class MeshStore:
 
     def _flagged(self, flags: wp.array, name: str) -> wp.array:
         """Indices (int32, ascending) of the nonzero entries of `flags`; one read-back."""
-        n = flags.shape[0]
-        if n == 0:
-            return self._buf.get(name, 0, wp.int32)
-        scan = self._buf.get(name + "_scan", n, wp.int32)
-        wp.utils.array_scan(flags, scan, inclusive=True)
-        count = int(scan[n - 1:n].numpy()[0])
-        out = self._buf.get(name, count, wp.int32)
-        self._launch(msk.flagged_indices, n, flags, scan, out)
+        return self._flagged_many([flags], name)[0]
+
+    def _flagged_many(self, flag_arrays: list[wp.array], name: str) -> list[wp.array]:
+        """`_flagged` of several flag arrays with one read-back."""
+        totals = self._buf.get(name + "_totals", len(flag_arrays), wp.int32)
+        scans = []
+        for i, flags in enumerate(flag_arrays):
+            scan = self._buf.get(f"{name}{i}_scan", flags.shape[0], wp.int32)
+            if flags.shape[0]:
+                wp.utils.array_scan(flags, scan, inclusive=True)
+            wp.launch(msk.scan_total, dim=1, device=self.device, inputs=[scan, flags.shape[0], totals, i])
+            scans.append(scan)
+        out = []
+        for i, (flags, scan, count) in enumerate(zip(flag_arrays, scans, totals.numpy().tolist())):
+            index = self._buf.get(f"{name}{i}", count, wp.int32)
+            self._launch(msk.flagged_indices, flags.shape[0], flags, scan, index)
+            out.append(index)
         return out
 
     def _gather_faces(self, faces: _FaceSet, index: wp.array, name: str) -> _FaceSet:
@@ -253,9 +263,10 @@ class MeshStore:
             new = wp.zeros(cap, dtype=wp.vec3, device=self.device)
             wp.copy(new, old, count=self._capacity)
             self._table[name] = new
-        flags = wp.zeros(cap, dtype=wp.int32, device=self.device)
-        wp.copy(flags, self._flags, count=self._capacity)
-        self._flags = flags
+        for name in ("_flags", "_refs"):
+            new = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            wp.copy(new, getattr(self, name), count=self._capacity)
+            setattr(self, name, new)
         self._capacity = cap
 
     def _slots_for(self, ids: np.ndarray) -> np.ndarray:
@@ -323,19 +334,22 @@ class MeshStore:
         self._frozen_mask = self._upload(mask, wp.int32)
 
     def _assign_chunks(self, new: _FaceSet) -> None:
-        """Chunk ids of new faces (the cube holding the centroid, made on first use), the patch chunk where the
-        cube's chunk is frozen; faces there with a vertex inside the frozen surface are dropped."""
+        """Chunk ids of the live new faces (the cube holding the centroid, made on first use), the patch chunk
+        where the cube's chunk is frozen; faces there with a vertex inside the frozen surface are dropped."""
         n = len(new)
         keys = self._buf.get("cell_keys", n, wp.int64)
-        self._launch(msk.face_cells, n, new.faces, self._table["pos"], 1.0 / self.meshing.chunk_size, keys)
-        packed, inverse = np.unique(keys.numpy(), return_inverse=True)
+        self._launch(msk.face_cells, n, new.faces, new.state, self._table["pos"], 1.0 / self.meshing.chunk_size,
+                     keys)
+        packed = np.sort(keys.numpy())
+        packed = packed[np.r_[True, packed[1:] != packed[:-1]]]
+        packed = packed[packed != int(msk.NO_EDGE)]
+        if len(packed) == 0:
+            return
         cids = self._ids_for_packed(packed, create=True)
-        editable = self._editable(cids)
-        new.chunk.assign(editable[inverse.reshape(-1)].astype(np.int32))
-        if self._frozen:
-            in_frozen = np.isin(cids, list(self._frozen)).astype(np.int32)[inverse.reshape(-1)]
-            self._launch(msk.drop_over_frozen, n, new.faces, self._upload(in_frozen, wp.int32), self._flags,
-                         new.state)
+        in_frozen = np.isin(cids, list(self._frozen))
+        table = np.stack([packed, self._editable(cids), in_frozen]).T.astype(np.int64)
+        self._launch(msk.chunks_from_table, n, keys, self._upload(table, wp.int64), len(table), new.faces, self._flags,
+                     new.chunk, new.state)
         self._sync_frozen_mask()
 
     # ----------------------------------------------------------------------------------------- update
@@ -381,11 +395,13 @@ class MeshStore:
         t = self._table
         self._launch(msk.remove_surfels, len(gone), self._upload(gone.astype(np.int32), wp.int32), 2 * n, self._flags,
                      t["raw"], sites, site_ok)
-        self._launch(msk.apply_update, n, self._upload(slots.astype(np.int32), wp.int32),
-                     self._upload(positions, wp.vec3), self._upload(normals, wp.vec3), self._upload(colors, wp.vec3),
-                     self._upload(changed.astype(np.int32), wp.int32), RETRIANGULATE_SHIFT * self.max_edge,
-                     float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
-                     t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_ok)
+        if n:
+            vectors = self._upload(np.stack([positions, normals, colors]), wp.vec3)  # one copy each, not three
+            ints = self._upload(np.stack([slots, changed]).astype(np.int32), wp.int32)
+            self._launch(msk.apply_update, n, ints[0], vectors[0], vectors[1], vectors[2], ints[1],
+                         RETRIANGULATE_SHIFT * self.max_edge,
+                         float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
+                         t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_ok)
         index = self._flagged(site_ok, "site_index")
         new_sets = []
         if index.shape[0]:
@@ -423,11 +439,9 @@ class MeshStore:
             self._launch(msk.gather_vec3, m, t[name], context, ctx[name])
         tri = self._triangulator.run(ctx["raw"], ctx["nrm"])
         nf = tri.faces.shape[0]
-        all_new = self._buf.get("tri_faces", (nf, 3), wp.int32)
-        keep = self._buf.get("tri_keep", nf, wp.int32)
-        self._launch(msk.core_faces, nf, tri.faces, context, zone, all_new, keep)
-        chunk_none = self._zeros("tri_chunk", nf)
-        new = self._gather_faces(_FaceSet(all_new, chunk_none, chunk_none), self._flagged(keep, "tri_index"), "new")
+        new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
+                       self._buf.get("new_state", nf, wp.int32))
+        self._launch(msk.core_faces, nf, tri.faces, context, zone, new.faces, new.state)  # only those at the core
         self._launch(msk.take_refined, m, context, tri.vertices, zone, self._flags, t["raw"], t["nrm"], t["anchor"],
                      t["anchor_nrm"], t["pos"], moved)
 
@@ -444,17 +458,17 @@ class MeshStore:
         self._drop_clashes(local, new)
         if len(new):
             self._assign_chunks(new)
-        self.stats["new_faces"] = len(new)
+        self.stats["faces_built"] = len(new)
         seam = self._seam(local, new)
         gaps, defects = self._seam_tests(local, new, seam)
-        gap_slots = self._flagged(gaps, "gap_slots")
+        gap_slots, defect_slots = self._flagged_many([gaps, defects], "seam_slots")
         if not widened and gap_slots.shape[0]:
             wider = wp.empty(sites.shape[0] + gap_slots.shape[0], dtype=wp.vec3, device=dev)
             wp.copy(wider, sites)
             self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
             return self._retriangulate(wider, moved, widened=True)
         sets = [new]
-        if self.remesh is not None and self._flagged(defects, "defect_slots").shape[0]:
+        if self.remesh is not None and defect_slots.shape[0]:
             sets.append(self._remesh_seam(new, defects, moved))
         return sets
 
@@ -573,28 +587,40 @@ class MeshStore:
             wp.copy(grown, moved)
             moved = grown
         # Per chunk: removed count and hash sum, added count and hash sum, a moved vertex; faces the same
-        # before and after (count and order-free hash) do not count as a change.
-        tally = wp.zeros((max(len(self._chunk_key), 1), 5), dtype=wp.int64, device=dev)
+        # before and after (count and order-free hash) do not count as a change. The last row counts the
+        # freed slots.
+        chunks = len(self._chunk_key)
+        tally = wp.zeros((chunks + 1, 5), dtype=wp.int64, device=dev)
+        freed = None
         if new_sets:
-            self._launch(msk.tally_faces, len(stored), stored.faces, stored.chunk, stored.state, -1, 0, tally)
+            self._launch(msk.tally_faces, len(stored), stored.faces, stored.chunk, stored.state, -1, 0, tally,
+                         self._refs)
             for faces in new_sets:
-                self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, 2, -1, tally)
-            parts = []
-            for i, faces in enumerate([stored, *new_sets]):
-                flags = self._buf.get(f"live{i}", len(faces), wp.int32)
-                self._launch(msk.live_flags, len(faces), faces.state, flags)
-                parts.append((faces, self._flagged(flags, f"live{i}_index")))
-            total = sum(index.shape[0] for _, index in parts)
-            out = _FaceSet(*self._face_arrays(total))
+                self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, 2, -1, tally,
+                             self._refs)
+            parts = [stored, *new_sets]
+            flags = []
+            for i, faces in enumerate(parts):
+                flags.append(self._buf.get(f"live{i}", len(faces), wp.int32))
+                self._launch(msk.live_flags, len(faces), faces.state, flags[-1])
+            indices = self._flagged_many(flags, "live_index")
+            out = _FaceSet(*self._face_arrays(sum(index.shape[0] for index in indices)))
             offset = 0
-            for faces, index in parts:
+            for faces, index in zip(parts, indices):
                 self._launch(msk.gather_faces, index.shape[0], faces.faces, faces.chunk, faces.state, index, offset,
                              out.faces, out.chunk, out.state)
                 offset += index.shape[0]
             self._faces = stored = out
+            # Slots that no face uses and no surfel holds are freed, so the vertex table stays as large as the
+            # mesh and the geometric set are, however many surfel ids a long scan goes through.
+            freed = self._buf.get("freed", self._count, wp.int32)
+            self._launch(msk.release_slots, self._count, self._refs, self._flags, tally, chunks, freed)
         self._launch(msk.flag_moved_chunks, len(stored), stored.faces, stored.chunk, moved, 4, tally)
-        delta = MeshDelta()
         rows = tally.numpy()
+        if freed is not None and rows[chunks, 0]:
+            self._free = np.union1d(self._free, freed.numpy()[: rows[chunks, 0]].astype(np.int64))
+        delta = MeshDelta()
+        rows = rows[:chunks]
         for cid in np.flatnonzero(rows.any(1)).tolist():
             removed, removed_hash, added, added_hash, was_moved = rows[cid].tolist()
             if cid in self._frozen or (removed == added and removed_hash == added_hash and not was_moved):
@@ -605,21 +631,8 @@ class MeshStore:
                 (delta.added if old == 0 else delta.changed).append(cid)
             elif old:
                 delta.removed.append(cid)
-        if new_sets:
-            self._release()
         self._wp_mesh = None
         return delta
-
-    def _release(self) -> None:
-        """Free the slots that no face uses and no surfel holds, so the vertex table stays as large as the mesh
-        and the geometric set are, however many surfel ids a long scan goes through."""
-        refs = self._zeros("refs", self._count)
-        self._launch(msk.count_refs, len(self._faces), self._faces.faces, refs)
-        freed = self._buf.get("freed", self._count, wp.int32)
-        self._launch(msk.release_slots, self._count, refs, self._flags, freed)
-        slots = self._flagged(freed, "freed_slots").numpy().astype(np.int64)
-        if len(slots):
-            self._free = np.union1d(self._free, slots)
 
     # ---------------------------------------------------------------------------------------- queries
     def freeze(self, chunk_ids) -> None:
@@ -783,6 +796,7 @@ class MeshStore:
         self._faces = _FaceSet(self._upload(faces.astype(np.int32), wp.int32),
                                self._upload(face_chunks.astype(np.int32), wp.int32),
                                wp.zeros(len(faces), dtype=wp.int32, device=self.device))
+        self._launch(msk.count_refs, len(faces), self._faces.faces, self._refs)
         frozen = {int(c) for c in d["frozen"]}
         self._sync_frozen_mask()
         self.freeze(frozen)

@@ -149,16 +149,19 @@ class Triangulator:
                 raise ValueError(f"{name} must be a wp.array(vec3) of length {n} on {dev}")
         if colors is None:
             colors = wp.zeros(n, dtype=wp.vec3, device=dev)
-        if mask is None:
-            mask = wp.ones(n, dtype=wp.int32, device=dev)
         vertices = wp.clone(positions)
         stats = {"surfels": n}
         if n == 0:
             return Triangulation(vertices, wp.clone(normals), wp.clone(colors),
                                  wp.empty((0, 3), dtype=wp.int32, device=dev), stats | {"active": 0, "faces": 0})
 
-        # Compact the geometric set.
-        scan, m = self._scan_count(mask, "mask_scan")
+        # Compact the geometric set (no mask: all of it, no count to read back).
+        all_active = mask is None
+        if all_active:
+            mask = scan = self._buf.get("mask_scan", 0, wp.int32)  # not read
+            m = n
+        else:
+            scan, m = self._scan_count(mask, "mask_scan")
         stats["active"] = m
         if m > MAX_SURFELS_PER_CALL:
             raise ValueError(f"{m} surfels in one triangulation call; at most {MAX_SURFELS_PER_CALL} "
@@ -166,7 +169,7 @@ class Triangulator:
         pos = self._buf.get("pos", m, wp.vec3)
         nrm = self._buf.get("nrm", m, wp.vec3)
         active = self._buf.get("active", m, wp.int32)
-        wp.launch(tk.gather_active, dim=n, device=dev, inputs=[mask, scan, positions, normals],
+        wp.launch(tk.gather_active, dim=n, device=dev, inputs=[mask, scan, int(all_active), positions, normals],
                   outputs=[pos, nrm, active])
         out_normals = wp.clone(normals)
         faces = self._faces(pos, nrm, active, m, vertices, stats)
