@@ -42,14 +42,13 @@ CELL_MASK = wp.constant(wp.int64((1 << 21) - 1))
 
 # --------------------------------------------------------------------------------------- vertex table
 @wp.kernel
-def remove_surfels(gone: wp.array(dtype=wp.int32), offset: int, flags: wp.array(dtype=wp.int32),
-                   raw: wp.array(dtype=wp.vec3), sites: wp.array(dtype=wp.vec3), site_ok: wp.array(dtype=wp.int32)):
-    """Slots whose surfel left the geometric set: no longer a surfel; its last mean is a site."""
-    i = wp.tid()
-    s = gone[i]
+def remove_surfels(gone: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), raw: wp.array(dtype=wp.vec3),
+                   sites: wp.array(dtype=wp.vec3), site_count: wp.array(dtype=wp.int32)):
+    """Slots whose surfel left the geometric set: no longer a surfel; its last mean is a site (sites are
+    appended in any order: only their set matters)."""
+    s = gone[wp.tid()]
     flags[s] = flags[s] & ~SURFEL
-    sites[offset + i] = raw[s]
-    site_ok[offset + i] = 1
+    sites[wp.atomic_add(site_count, 0, 1)] = raw[s]
 
 
 @wp.kernel
@@ -59,7 +58,7 @@ def apply_update(slots: wp.array(dtype=wp.int32), positions: wp.array(dtype=wp.v
                  flags: wp.array(dtype=wp.int32), raw: wp.array(dtype=wp.vec3), anchor: wp.array(dtype=wp.vec3),
                  anchor_nrm: wp.array(dtype=wp.vec3), pos: wp.array(dtype=wp.vec3), nrm: wp.array(dtype=wp.vec3),
                  col: wp.array(dtype=wp.vec3), moved: wp.array(dtype=wp.int32), sites: wp.array(dtype=wp.vec3),
-                 site_ok: wp.array(dtype=wp.int32)):
+                 site_count: wp.array(dtype=wp.int32)):
     """Write surfel i's new data into its slot. A changed surfel whose fan still holds (it moved less than
     max_shift in the tangent plane of its fan and turned less than the limit) only moves its vertex by the
     same step; the others are sites (new position, and old one if it was a surfel) for re-triangulation."""
@@ -75,17 +74,13 @@ def apply_update(slots: wp.array(dtype=wp.int32), positions: wp.array(dtype=wp.v
         n0 = anchor_nrm[s]
         tangential = step - wp.dot(step, n0) * n0
         stays = wp.length(tangential) <= max_shift and wp.dot(n, n0) >= min_cos_turn
-    site_ok[2 * i] = 0
-    site_ok[2 * i + 1] = 0
     if stays and (f & LOCKED) == 0:
         pos[s] = pos[s] + (p - raw[s])
         moved[s] = 1
     if changed[i] != 0 and not stays:
-        sites[2 * i] = p
-        site_ok[2 * i] = 1
+        sites[wp.atomic_add(site_count, 0, 1)] = p
         if was_surfel:
-            sites[2 * i + 1] = raw[s]
-            site_ok[2 * i + 1] = 1
+            sites[wp.atomic_add(site_count, 0, 1)] = raw[s]
     raw[s] = p
     nrm[s] = n
     col[s] = colors[i]
@@ -126,10 +121,10 @@ def near_bounds(q: wp.vec3, bounds: wp.array(dtype=wp.float32), r: float):
 @wp.kernel
 def site_zones(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), bounds: wp.array(dtype=wp.float32),
                flags: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), raw: wp.array(dtype=wp.vec3),
-               core_reach: float, reach: float, zone: wp.array(dtype=wp.int32)):
+               core_reach: float, reach: float, zone: wp.array(dtype=wp.int32), in_context: wp.array(dtype=wp.int32)):
     """Zone of each used slot by its distance to the nearest site (from its vertex position or its raw mean,
-    whichever is nearer): ZONE_CORE within core_reach, ZONE_CONTEXT within reach, else 0. Most slots lie
-    far outside the sites' bounding box and stop at that test."""
+    whichever is nearer): ZONE_CORE within core_reach, ZONE_CONTEXT within reach, else 0; in_context: the
+    surfels of either zone. Most slots lie far outside the sites' bounding box and stop at that test."""
     s = wp.tid()
     z = int(0)
     if (flags[s] & USED) != 0:
@@ -141,12 +136,7 @@ def site_zones(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), bounds: wp.array
             elif site_within(grid, sites, p, reach) or site_within(grid, sites, m, reach):
                 z = ZONE_CONTEXT
     zone[s] = z
-
-
-@wp.kernel
-def context_flags(zone: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
-    s = wp.tid()
-    out[s] = wp.where(zone[s] != 0 and (flags[s] & SURFEL) != 0, 1, 0)
+    in_context[s] = wp.where(z != 0 and (flags[s] & SURFEL) != 0, 1, 0)
 
 
 @wp.kernel
@@ -244,19 +234,6 @@ def gather_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int
 
 
 @wp.kernel
-def live_flags(state: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
-    f = wp.tid()
-    out[f] = wp.where(state[f] < FACE_GONE, 1, 0)
-
-
-@wp.kernel
-def state_flags(state: wp.array(dtype=wp.int32), lo: int, hi: int, out: wp.array(dtype=wp.int32)):
-    """1 where lo <= state <= hi."""
-    f = wp.tid()
-    out[f] = wp.where(state[f] >= lo and state[f] <= hi, 1, 0)
-
-
-@wp.kernel
 def chunk_flags(chunk: wp.array(dtype=wp.int32), selected: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
     f = wp.tid()
     out[f] = selected[chunk[f]]
@@ -265,8 +242,10 @@ def chunk_flags(chunk: wp.array(dtype=wp.int32), selected: wp.array(dtype=wp.int
 # ----------------------------------------------------------------------------------------------- faces
 @wp.kernel
 def core_faces(tri_faces: wp.array2d(dtype=wp.int32), context: wp.array(dtype=wp.int32),
-               zone: wp.array(dtype=wp.int32), out_faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32)):
-    """The context triangulation's faces in slots; those without a core vertex are FACE_GONE."""
+               zone: wp.array(dtype=wp.int32), out_faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32),
+               in_new: wp.array(dtype=wp.int32)):
+    """The context triangulation's faces in slots; those without a core vertex are FACE_GONE, the others'
+    vertices are marked in in_new."""
     f = wp.tid()
     s = FACE_GONE
     for e in range(3):
@@ -275,6 +254,9 @@ def core_faces(tri_faces: wp.array2d(dtype=wp.int32), context: wp.array(dtype=wp
         if zone[v] == ZONE_CORE:
             s = FACE_KEPT
     state[f] = s
+    if s == FACE_KEPT:
+        for e in range(3):
+            in_new[out_faces[f, e]] = 1
 
 
 @wp.kernel
@@ -289,9 +271,9 @@ def mark_vertices(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.in
 @wp.kernel
 def classify_stored(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32),
                     frozen: wp.array(dtype=wp.int32), zone: wp.array(dtype=wp.int32), in_new: wp.array(dtype=wp.int32),
-                    state: wp.array(dtype=wp.int32)):
+                    state: wp.array(dtype=wp.int32), local: wp.array(dtype=wp.int32)):
     """Stored faces touching the core are replaced (except in frozen chunks); kept ones with a vertex among
-    the new faces' are FACE_NEAR."""
+    the new faces' are FACE_NEAR; `local` flags both kinds."""
     f = wp.tid()
     core = bool(False)
     near = bool(False)
@@ -305,6 +287,7 @@ def classify_stored(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.
     elif near:
         s = FACE_NEAR
     state[f] = s
+    local[f] = wp.where(s == FACE_KEPT, 0, 1)
 
 
 @wp.kernel
@@ -380,26 +363,27 @@ def chunks_from_table(keys: wp.array(dtype=wp.int64), table: wp.array2d(dtype=wp
 
 
 # ------------------------------------------------------------------------------------------------ seam
-@wp.kernel
-def seam_flags(in_new: wp.array(dtype=wp.int32), in_near: wp.array(dtype=wp.int32), seam: wp.array(dtype=wp.int32)):
-    s = wp.tid()
-    seam[s] = wp.where(in_new[s] != 0 and in_near[s] != 0, 1, 0)
+@wp.func
+def on_seam(v: int, in_new: wp.array(dtype=wp.int32), in_near: wp.array(dtype=wp.int32)):
+    """The seam: vertices that new faces share with kept ones."""
+    return in_new[v] != 0 and in_near[v] != 0
 
 
 @wp.kernel
 def seam_edge_keys(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.int32), tags: wp.vec4i,
-                   seam: wp.array(dtype=wp.int32), offset: int, keys: wp.array(dtype=wp.int64),
-                   values: wp.array(dtype=wp.int32)):
+                   in_new: wp.array(dtype=wp.int32), in_near: wp.array(dtype=wp.int32), offset: int,
+                   keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32)):
     """Undirected edges (smaller slot first) of the faces with a seam vertex, valued by tags[state]: bit 1 the
     face is there after the stitch, bit 2 before it. Other faces' slots get NO_EDGE."""
     f = wp.tid()
     tag = tags[state[f]]
-    on_seam = seam[faces[f, 0]] != 0 or seam[faces[f, 1]] != 0 or seam[faces[f, 2]] != 0
+    seam = (on_seam(faces[f, 0], in_new, in_near) or on_seam(faces[f, 1], in_new, in_near)
+            or on_seam(faces[f, 2], in_new, in_near))
     for e in range(3):
         u = faces[f, e]
         v = faces[f, (e + 1) % 3]
         key = NO_EDGE
-        if tag != 0 and on_seam:
+        if tag != 0 and seam:
             key = (wp.int64(wp.min(u, v)) << wp.int64(32)) | wp.int64(wp.max(u, v))
         keys[3 * (offset + f) + e] = key
         values[3 * (offset + f) + e] = tag
@@ -422,14 +406,24 @@ def sum_edge_lengths(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.i
         wp.atomic_add(total, 1, 1.0)
 
 
+@wp.func
+def mark_once(v: int, flag: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+              which: int):
+    """flag[v] = 1, and v appended to `listed` (count in counts[which]) the first time."""
+    if wp.atomic_max(flag, v, 1) == 0:
+        listed[wp.atomic_add(counts, which, 1)] = v
+
+
 @wp.kernel
 def seam_runs(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), n: int, pos: wp.array(dtype=wp.vec3),
               total: wp.array(dtype=wp.float32), split_ratio: float, collapse_ratio: float,
-              seam: wp.array(dtype=wp.int32), gap: wp.array(dtype=wp.int32), defect: wp.array(dtype=wp.int32)):
+              in_new: wp.array(dtype=wp.int32), in_near: wp.array(dtype=wp.int32), gap: wp.array(dtype=wp.int32),
+              defect: wp.array(dtype=wp.int32), gap_slots: wp.array(dtype=wp.int32),
+              defect_slots: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
     """One thread per run of equal edge keys (sorted). A gap: an edge open after the stitch (one face) that was
     not open before. A defect: a gap, or an edge the stitch made (no face had it before) whose length the
-    remesher would change (outside [collapse_ratio, split_ratio] x the mean edge length there). Both mark
-    the edge's seam ends."""
+    remesher would change (outside [collapse_ratio, split_ratio] x the mean edge length there). Both flag
+    the edge's seam ends, listed in gap_slots and defect_slots (in any order; counts[0], counts[1])."""
     i = wp.tid()
     key = keys[i]
     if key == NO_EDGE:
@@ -452,18 +446,14 @@ def seam_runs(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), 
         mean = total[0] / wp.max(total[1], 1.0)
         length = edge_length(key, pos)
         bad = bad or length > split_ratio * mean or length < collapse_ratio * mean
-    u = int(key >> wp.int64(32))
-    v = int(key & wp.int64(0xFFFFFFFF))
-    if seam[u] != 0:
-        if is_gap:
-            gap[u] = 1
-        if bad:
-            defect[u] = 1
-    if seam[v] != 0:
-        if is_gap:
-            gap[v] = 1
-        if bad:
-            defect[v] = 1
+    ends = wp.vec2i(int(key >> wp.int64(32)), int(key & wp.int64(0xFFFFFFFF)))
+    for e in range(2):
+        v = ends[e]
+        if on_seam(v, in_new, in_near):
+            if is_gap:
+                mark_once(v, gap, gap_slots, counts, 0)
+            if bad:
+                mark_once(v, defect, defect_slots, counts, 1)
 
 
 # ------------------------------------------------------------------------------------------------ band
@@ -521,12 +511,14 @@ def face_hash(faces: wp.array2d(dtype=wp.int32), f: int):
 
 @wp.kernel
 def tally_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
-                live_column: int, gone_column: int, table: wp.array2d(dtype=wp.int64), refs: wp.array(dtype=wp.int32)):
+                live_column: int, gone_column: int, table: wp.array2d(dtype=wp.int64), refs: wp.array(dtype=wp.int32),
+                live_flags: wp.array(dtype=wp.int32)):
     """Per chunk: count and hash sum of the live faces (columns live_column, +1: faces that join the mesh) and
     of the gone or band ones (gone_column, +1: faces that leave it); a column < 0 is not tallied. The faces'
-    vertices gain or lose a reference."""
+    vertices gain or lose a reference. live_flags: 1 for the live faces."""
     f = wp.tid()
     live = state[f] < FACE_GONE
+    live_flags[f] = wp.where(live, 1, 0)
     column = wp.where(live, live_column, gone_column)
     if column >= 0:
         c = chunk[f]

@@ -394,8 +394,10 @@ def competitor_verdict(g: int, f: int, state: wp.array(dtype=wp.int32), priority
 @wp.kernel
 def resolve_round(priority: wp.array(dtype=wp.float32), state_in: wp.array(dtype=wp.int32),
                   sorted_keys: wp.array(dtype=wp.int64), sorted_values: wp.array(dtype=wp.int32),
-                  slot: wp.array(dtype=wp.int32), count: int, state_out: wp.array(dtype=wp.int32)):
-    """One synchronous round of the greedy maximal independent set over half-edge conflicts."""
+                  slot: wp.array(dtype=wp.int32), count: int, round_index: int, state_out: wp.array(dtype=wp.int32),
+                  undecided: wp.array(dtype=wp.int32)):
+    """One synchronous round of the greedy maximal independent set over half-edge conflicts; counts the faces
+    still undecided after it in undecided[round_index]."""
     f = wp.tid()
     st = state_in[f]
     if st != FACE_UNDECIDED:
@@ -423,6 +425,7 @@ def resolve_round(priority: wp.array(dtype=wp.float32), state_in: wp.array(dtype
         state_out[f] = FACE_ACCEPTED
     else:
         state_out[f] = FACE_UNDECIDED
+        wp.atomic_add(undecided, round_index, 1)
 
 
 @wp.kernel

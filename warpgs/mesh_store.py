@@ -53,6 +53,7 @@ from .cells import pack_cells, unpack_cells
 from .config import MeshingConfig
 from .errors import DataError
 from .kernels import mesh_store as msk
+from .kernels import triangulate as tk
 from .knn import NeighbourGrid
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
@@ -235,10 +236,10 @@ class MeshStore:
                      out.state)
         return out
 
-    def _select(self, faces: _FaceSet, lo: int, hi: int, name: str) -> _FaceSet:
-        """The faces whose state lies in [lo, hi], in order."""
+    def _select(self, faces: _FaceSet, state: int, name: str) -> _FaceSet:
+        """The faces in the given state, in order."""
         flags = self._buf.get(name + "_sel", len(faces), wp.int32)
-        self._launch(msk.state_flags, len(faces), faces.state, lo, hi, flags)
+        self._launch(tk.flag_state, len(faces), faces.state, int(state), flags)
         return self._gather_faces(faces, self._flagged(flags, name + "_idx"), name)
 
     def _vertex_data(self, slots: np.ndarray):
@@ -391,23 +392,20 @@ class MeshStore:
         # and those of removed surfels): where the mesh is rebuilt.
         moved = self._zeros("moved", self._count)
         sites = self._buf.get("sites", 2 * n + len(gone), wp.vec3)
-        site_ok = self._buf.get("site_ok", 2 * n + len(gone), wp.int32)
+        site_count = self._zeros("site_count", 1)
         t = self._table
-        self._launch(msk.remove_surfels, len(gone), self._upload(gone.astype(np.int32), wp.int32), 2 * n, self._flags,
-                     t["raw"], sites, site_ok)
+        if len(gone):
+            self._launch(msk.remove_surfels, len(gone), self._upload(gone.astype(np.int32), wp.int32), self._flags,
+                         t["raw"], sites, site_count)
         if n:
             vectors = self._upload(np.stack([positions, normals, colors]), wp.vec3)  # one copy each, not three
             ints = self._upload(np.stack([slots, changed]).astype(np.int32), wp.int32)
             self._launch(msk.apply_update, n, ints[0], vectors[0], vectors[1], vectors[2], ints[1],
                          RETRIANGULATE_SHIFT * self.max_edge,
                          float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
-                         t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_ok)
-        index = self._flagged(site_ok, "site_index")
-        new_sets = []
-        if index.shape[0]:
-            site_pos = wp.empty(index.shape[0], dtype=wp.vec3, device=self.device)
-            self._launch(msk.gather_vec3, index.shape[0], sites, index, site_pos)
-            new_sets = self._retriangulate(site_pos, moved)
+                         t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_count)
+        count = int(site_count.numpy()[0])
+        new_sets = self._retriangulate(sites[:count], moved) if count else []
         return self._commit(new_sets, moved)
 
     def _retriangulate(self, sites: wp.array, moved: wp.array, widened: bool = False) -> list[_FaceSet]:
@@ -426,10 +424,9 @@ class MeshStore:
         bounds.assign(np.array([np.inf] * 3 + [-np.inf] * 3, np.float32))
         self._launch(msk.site_bounds, sites.shape[0], sites, bounds)
         zone = self._buf.get("zone", count, wp.int32)
-        self._launch(msk.site_zones, count, self._grid.grid.id, sites, bounds, self._flags, t["pos"], t["raw"],
-                     CORE_REACH * R, reach, zone)
         in_context = self._buf.get("in_context", count, wp.int32)
-        self._launch(msk.context_flags, count, zone, self._flags, in_context)
+        self._launch(msk.site_zones, count, self._grid.grid.id, sites, bounds, self._flags, t["pos"], t["raw"],
+                     CORE_REACH * R, reach, zone, in_context)
         context = self._flagged(in_context, "context")
         m = context.shape[0]
         self.stats["context"] = m
@@ -441,34 +438,32 @@ class MeshStore:
         nf = tri.faces.shape[0]
         new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
                        self._buf.get("new_state", nf, wp.int32))
-        self._launch(msk.core_faces, nf, tri.faces, context, zone, new.faces, new.state)  # only those at the core
+        in_new = self._zeros("in_new", count)  # (before the clash filter)
+        self._launch(msk.core_faces, nf, tri.faces, context, zone, new.faces, new.state, in_new)
         self._launch(msk.take_refined, m, context, tri.vertices, zone, self._flags, t["raw"], t["nrm"], t["anchor"],
                      t["anchor_nrm"], t["pos"], moved)
 
         # Stored faces touching the core are replaced (outside frozen chunks); kept ones with a vertex among
         # the new faces' may clash with them or share the seam.
         stored = self._faces
-        in_new = self._zeros("in_new", count)
-        self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
+        in_local = self._buf.get("in_local", len(stored), wp.int32)
         self._launch(msk.classify_stored, len(stored), stored.faces, stored.chunk, self._frozen_mask, zone, in_new,
-                     stored.state)
-        local = self._select(stored, msk.FACE_NEAR, msk.FACE_GONE, "local")  # kept near the new faces, replaced
+                     stored.state, in_local)
+        local = self._gather_faces(stored, self._flagged(in_local, "local_index"), "local")  # near new ones, replaced
         # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
         # faces that fill a hole of a frozen chunk go to its patch chunk.
         self._drop_clashes(local, new)
         if len(new):
             self._assign_chunks(new)
         self.stats["faces_built"] = len(new)
-        seam = self._seam(local, new)
-        gaps, defects = self._seam_tests(local, new, seam)
-        gap_slots, defect_slots = self._flagged_many([gaps, defects], "seam_slots")
+        defects, gap_slots, defect_count = self._seam_tests(local, new)
         if not widened and gap_slots.shape[0]:
             wider = wp.empty(sites.shape[0] + gap_slots.shape[0], dtype=wp.vec3, device=dev)
             wp.copy(wider, sites)
             self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
             return self._retriangulate(wider, moved, widened=True)
         sets = [new]
-        if self.remesh is not None and defect_slots.shape[0]:
+        if self.remesh is not None and defect_count:
             sets.append(self._remesh_seam(new, defects, moved))
         return sets
 
@@ -486,39 +481,37 @@ class MeshStore:
         wp.utils.radix_sort_pairs(keys, values, total)  # stable: kept faces first, then new ones in order
         self._launch(msk.mark_clashes, total, keys, values, len(local), new.state)
 
-    def _seam(self, local: _FaceSet, new: _FaceSet) -> wp.array:
-        """(slots,) int32: the vertices the (surviving) new faces share with kept ones."""
-        in_new = self._zeros("in_new", self._count)
+    def _seam_tests(self, local: _FaceSet, new: _FaceSet):
+        """Where the stitch fails at the seam (the vertices the surviving new faces share with kept ones):
+        (defect flags (slots,), gap slots, defect count). A gap: an edge open after the stitch that was not
+        open before (the new faces do not reach a kept face they should). A defect: a gap, or an edge the
+        stitch made that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] x the
+        mean edge length at the seam). Only faces with a seam vertex can hold such an edge; kept faces count
+        both after and before the stitch, new ones after, replaced ones before."""
+        count = self._count
+        marks = self._zeros("seam_marks", (4, count))  # one memset for the four flag rows
+        in_new, in_near, gaps, defects = marks[0], marks[1], marks[2], marks[3]
+        listed = self._buf.get("seam_listed", (2, count), wp.int32)
+        counts = self._zeros("seam_counts", 2)
         self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
-        in_near = self._zeros("in_near", self._count)
         self._launch(msk.mark_vertices, len(local), local.faces, local.state, in_near)
-        seam = self._buf.get("seam", self._count, wp.int32)
-        self._launch(msk.seam_flags, self._count, in_new, in_near, seam)
-        return seam
-
-    def _seam_tests(self, local: _FaceSet, new: _FaceSet, seam: wp.array):
-        """(gaps, defects), (slots,) int32 flags of seam vertices. A gap: an edge open after the stitch that
-        was not open before (the new faces do not reach a kept face they should). A defect: a gap, or an edge
-        the stitch made that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] x
-        the mean edge length at the seam). Only faces with a seam vertex can hold such an edge; kept faces
-        count both after and before the stitch, new ones after, replaced ones before."""
-        gaps, defects = self._zeros("gaps", self._count), self._zeros("defects", self._count)
         total = 3 * (len(local) + len(new))
-        if len(new) == 0:
-            return gaps, defects
-        keys = self._buf.get("seam_keys", 2 * total, wp.int64)
-        values = self._buf.get("seam_values", 2 * total, wp.int32)
-        offset = 0
-        # tags by face state: bit 1 there after the stitch, bit 2 there before
-        for faces, tags in ((local, wp.vec4i(0, 3, 2, 0)), (new, wp.vec4i(1, 1, 0, 0))):
-            self._launch(msk.seam_edge_keys, len(faces), faces.faces, faces.state, tags, seam, offset, keys, values)
-            offset += len(faces)
-        wp.utils.radix_sort_pairs(keys, values, total)
-        lengths = self._zeros("seam_lengths", 2, wp.float32)
-        self._launch(msk.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
-        self._launch(msk.seam_runs, total, keys, values, total, self._table["pos"], lengths, SPLIT_RATIO,
-                     COLLAPSE_RATIO, seam, gaps, defects)
-        return gaps, defects
+        if len(new):
+            keys = self._buf.get("seam_keys", 2 * total, wp.int64)
+            values = self._buf.get("seam_values", 2 * total, wp.int32)
+            offset = 0
+            # tags by face state: bit 1 there after the stitch, bit 2 there before
+            for faces, tags in ((local, wp.vec4i(0, 3, 2, 0)), (new, wp.vec4i(1, 1, 0, 0))):
+                self._launch(msk.seam_edge_keys, len(faces), faces.faces, faces.state, tags, in_new, in_near, offset,
+                             keys, values)
+                offset += len(faces)
+            wp.utils.radix_sort_pairs(keys, values, total)
+            lengths = self._zeros("seam_lengths", 2, wp.float32)
+            self._launch(msk.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
+            self._launch(msk.seam_runs, total, keys, values, total, self._table["pos"], lengths, SPLIT_RATIO,
+                         COLLAPSE_RATIO, in_new, in_near, gaps, defects, listed[0], listed[1], counts)
+        gap_count, defect_count = counts.numpy().tolist()
+        return defects, listed[0][:gap_count], defect_count
 
     def _remesh_seam(self, new: _FaceSet, defects: wp.array, moved: wp.array) -> _FaceSet:
         """Hand the seam band (faces within two rings of the seam's defect vertices, see `_seam_tests`) to the
@@ -534,7 +527,7 @@ class MeshStore:
         for faces in (stored, new):
             self._launch(msk.take_band, len(faces), faces.faces, faces.chunk, self._frozen_mask, near, faces.state,
                          in_band)
-        band = np.concatenate([self._select(f, msk.FACE_BAND, msk.FACE_BAND, "band").faces.numpy() for f in
+        band = np.concatenate([self._select(f, msk.FACE_BAND, "band").faces.numpy() for f in
                                (stored, new)]).astype(np.int64)
         outside = []  # live faces with a band vertex: only they can clash with the band or lock its vertices
         for faces in (stored, new):
@@ -593,16 +586,13 @@ class MeshStore:
         tally = wp.zeros((chunks + 1, 5), dtype=wp.int64, device=dev)
         freed = None
         if new_sets:
-            self._launch(msk.tally_faces, len(stored), stored.faces, stored.chunk, stored.state, -1, 0, tally,
-                         self._refs)
-            for faces in new_sets:
-                self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, 2, -1, tally,
-                             self._refs)
             parts = [stored, *new_sets]
             flags = []
             for i, faces in enumerate(parts):
                 flags.append(self._buf.get(f"live{i}", len(faces), wp.int32))
-                self._launch(msk.live_flags, len(faces), faces.state, flags[-1])
+                columns = (-1, 0) if i == 0 else (2, -1)  # stored faces that go, new faces that come
+                self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, *columns, tally,
+                             self._refs, flags[-1])
             indices = self._flagged_many(flags, "live_index")
             out = _FaceSet(*self._face_arrays(sum(index.shape[0] for index in indices)))
             offset = 0

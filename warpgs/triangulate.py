@@ -26,8 +26,10 @@ from .scratch import ScratchBuffers
 
 __all__ = ["Triangulation", "TriangulationOptions", "Triangulator", "geometric_set", "triangulate"]
 
-#: Synchronous conflict-resolution rounds; faces still undecided afterwards are dropped (counted in stats).
+#: Synchronous conflict-resolution rounds at most; faces still undecided afterwards are dropped (counted in
+#: stats). The rounds stop early once none is left undecided, checked every RESOLVE_CHECK rounds.
 RESOLVE_ROUNDS = 24
+RESOLVE_CHECK = 4
 MAX_SURFELS_PER_CALL = 1 << tk.KEY_BITS
 
 
@@ -126,12 +128,15 @@ class Triangulator:
         wp.utils.array_scan(flags, scan, inclusive=True)
         return scan, int(scan[flags.shape[0] - 1 : flags.shape[0]].numpy()[0]) if flags.shape[0] else 0
 
-    def _neighbours(self, positions: wp.array, radii: wp.array, k: int, start_radius: float, name: str):
+    def _neighbours(self, positions: wp.array, radii: wp.array, k: int, start_radius: float, name: str,
+                    rebuild: bool = True):
+        """k nearest within each point's radius; rebuild=False reuses the grid of the last call (same points)."""
         m = positions.shape[0]
         idx = self._buf.get(name + "_idx", (m, k), wp.int32)
         dist = self._buf.get(name + "_dist", (m, k), wp.float32)
         count = self._buf.get("knn_count", m, wp.int32)
-        self._grid.build(positions, start_radius)
+        if rebuild:
+            self._grid.build(positions, start_radius)
         wp.launch(knn_kernels.knn_query, dim=m, device=self.device,
                   inputs=[self._grid.grid.id, positions, positions, radii, start_radius, k, 1],
                   outputs=[idx, dist, count])
@@ -202,7 +207,7 @@ class Triangulator:
         scratch = [su, sv, sang, sidx, sstack]
         nc = float(o.normal_consistency)
         # (b)-(c) candidates, visibility and normal pruning, weighted fusion of the means.
-        cand, _ = self._neighbours(pos, radius, K, start, "cand")
+        cand, _ = self._neighbours(pos, radius, K, start, "cand", rebuild=False)
         refined = self._buf.get("refined", m, wp.vec3)
         wp.launch(tk.refine_positions, dim=m, device=dev,
                   inputs=[pos, nrm, keep, cand, K, nc, spacing, *scratch], outputs=[refined])
@@ -240,11 +245,15 @@ class Triangulator:
         wp.launch(tk.halfedge_keys, dim=nf, device=dev, inputs=[cf], outputs=[he_keys, he_values])
         wp.utils.radix_sort_pairs(he_keys, he_values, he)
         wp.launch(tk.halfedge_slots, dim=he, device=dev, inputs=[he_values], outputs=[he_slot])
-        for _ in range(RESOLVE_ROUNDS // 2):
+        undecided = self._buf.get("undecided", RESOLVE_ROUNDS, wp.int32)
+        undecided.zero_()
+        for r in range(0, RESOLVE_ROUNDS, 2):
             wp.launch(tk.resolve_round, dim=nf, device=dev,
-                      inputs=[priority, state, he_keys, he_values, he_slot, he], outputs=[state2])
+                      inputs=[priority, state, he_keys, he_values, he_slot, he, r], outputs=[state2, undecided])
             wp.launch(tk.resolve_round, dim=nf, device=dev,
-                      inputs=[priority, state2, he_keys, he_values, he_slot, he], outputs=[state])
+                      inputs=[priority, state2, he_keys, he_values, he_slot, he, r + 1], outputs=[state, undecided])
+            if (r + 2) % RESOLVE_CHECK == 0 and int(undecided[r + 1:r + 2].numpy()[0]) == 0:
+                break
         flags = self._buf.get("accepted", nf, wp.int32)
         wp.launch(tk.flag_state, dim=nf, device=dev, inputs=[state, int(tk.FACE_ACCEPTED)], outputs=[flags])
         acc_scan, count = self._scan_count(flags, "acc_scan")
