@@ -99,12 +99,13 @@ def site_bounds(sites: wp.array(dtype=wp.vec3), bounds: wp.array(dtype=wp.float3
 
 
 @wp.func
-def site_within(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), q: wp.vec3, r: float):
-    query = wp.hash_grid_query(grid, q, r)
+def site_within(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), p: wp.vec3, m: wp.vec3, r: float):
+    """Whether a site lies within r of p or of m (one query around p, widened by their distance)."""
+    query = wp.hash_grid_query(grid, p, r + wp.length(m - p))
     j = int(0)
     found = bool(False)
     while wp.hash_grid_query_next(query, j):
-        if wp.length(sites[j] - q) <= r:
+        if wp.min(wp.length(sites[j] - p), wp.length(sites[j] - m)) <= r:
             found = True
             break
     return found
@@ -131,9 +132,9 @@ def site_zones(grid: wp.uint64, sites: wp.array(dtype=wp.vec3), bounds: wp.array
         p = pos[s]
         m = raw[s]
         if near_bounds(p, bounds, reach) or near_bounds(m, bounds, reach):
-            if site_within(grid, sites, p, core_reach) or site_within(grid, sites, m, core_reach):
+            if site_within(grid, sites, p, m, core_reach):
                 z = ZONE_CORE
-            elif site_within(grid, sites, p, reach) or site_within(grid, sites, m, reach):
+            elif site_within(grid, sites, p, m, reach):
                 z = ZONE_CONTEXT
     zone[s] = z
     in_context[s] = wp.where(z != 0 and (flags[s] & SURFEL) != 0, 1, 0)

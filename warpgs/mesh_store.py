@@ -222,7 +222,7 @@ class MeshStore:
             wp.launch(msk.scan_total, dim=1, device=self.device, inputs=[scan, flags.shape[0], totals, i])
             scans.append(scan)
         out = []
-        for i, (flags, scan, count) in enumerate(zip(flag_arrays, scans, totals.numpy().tolist())):
+        for i, (flags, scan, count) in enumerate(zip(flag_arrays, scans, self._buf.read(totals).tolist())):
             index = self._buf.get(f"{name}{i}", count, wp.int32)
             self._launch(msk.flagged_indices, flags.shape[0], flags, scan, index)
             out.append(index)
@@ -341,7 +341,7 @@ class MeshStore:
         keys = self._buf.get("cell_keys", n, wp.int64)
         self._launch(msk.face_cells, n, new.faces, new.state, self._table["pos"], 1.0 / self.meshing.chunk_size,
                      keys)
-        packed = np.sort(keys.numpy())
+        packed = np.sort(self._buf.read(keys))
         packed = packed[np.r_[True, packed[1:] != packed[:-1]]]
         packed = packed[packed != int(msk.NO_EDGE)]
         if len(packed) == 0:
@@ -404,7 +404,7 @@ class MeshStore:
                          RETRIANGULATE_SHIFT * self.max_edge,
                          float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
                          t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_count)
-        count = int(site_count.numpy()[0])
+        count = int(self._buf.read(site_count)[0])
         new_sets = self._retriangulate(sites[:count], moved) if count else []
         return self._commit(new_sets, moved)
 
@@ -510,7 +510,7 @@ class MeshStore:
             self._launch(msk.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
             self._launch(msk.seam_runs, total, keys, values, total, self._table["pos"], lengths, SPLIT_RATIO,
                          COLLAPSE_RATIO, in_new, in_near, gaps, defects, listed[0], listed[1], counts)
-        gap_count, defect_count = counts.numpy().tolist()
+        gap_count, defect_count = self._buf.read(counts).tolist()
         return defects, listed[0][:gap_count], defect_count
 
     def _remesh_seam(self, new: _FaceSet, defects: wp.array, moved: wp.array) -> _FaceSet:
@@ -606,9 +606,9 @@ class MeshStore:
             freed = self._buf.get("freed", self._count, wp.int32)
             self._launch(msk.release_slots, self._count, self._refs, self._flags, tally, chunks, freed)
         self._launch(msk.flag_moved_chunks, len(stored), stored.faces, stored.chunk, moved, 4, tally)
-        rows = tally.numpy()
+        rows = self._buf.read(tally)
         if freed is not None and rows[chunks, 0]:
-            self._free = np.union1d(self._free, freed.numpy()[: rows[chunks, 0]].astype(np.int64))
+            self._free = np.union1d(self._free, self._buf.read(freed[: rows[chunks, 0]]).astype(np.int64))
         delta = MeshDelta()
         rows = rows[:chunks]
         for cid in np.flatnonzero(rows.any(1)).tolist():

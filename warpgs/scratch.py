@@ -1,7 +1,8 @@
-"""Scratch device arrays reused between calls."""
+"""Scratch device arrays reused between calls, and read-backs through a reused pinned host buffer."""
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 __all__ = ["ScratchBuffers"]
@@ -11,8 +12,9 @@ class ScratchBuffers:
     """Arrays that grow by doubling and are otherwise reused between calls."""
 
     def __init__(self, device):
-        self.device = device
+        self.device = wp.get_device(device)
         self._arrays: dict[str, wp.array] = {}
+        self._staging: dict = {}  # dtype -> pinned host array
 
     def get(self, name: str, shape, dtype) -> wp.array:
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
@@ -22,3 +24,18 @@ class ScratchBuffers:
             a = wp.empty((cap, *shape[1:]), dtype=dtype, device=self.device)
             self._arrays[name] = a
         return a[: shape[0]]
+
+    def read(self, a: wp.array) -> np.ndarray:
+        """A host copy of a contiguous array. From a GPU it goes through a pinned buffer kept for the dtype,
+        which saves allocating a host array per read-back (most read-backs are a few counts)."""
+        if self.device.is_cpu:
+            return a.numpy().copy()
+        stage = self._staging.get(a.dtype)
+        if stage is None or stage.shape[0] < a.size:
+            size = max(a.size, 2 * stage.shape[0] if stage is not None else 0, 64)
+            stage = self._staging[a.dtype] = wp.empty(size, dtype=a.dtype, device="cpu", pinned=True)
+        if a.size:
+            wp.copy(stage, a.flatten(), count=a.size)
+            wp.synchronize_stream(wp.get_stream(self.device))
+        host = stage.numpy()[: a.size]
+        return host.reshape(a.shape + host.shape[1:]).copy()

@@ -126,7 +126,7 @@ class Triangulator:
     def _scan_count(self, flags: wp.array, name: str) -> tuple[wp.array, int]:
         scan = self._buf.get(name, flags.shape[0], wp.int32)
         wp.utils.array_scan(flags, scan, inclusive=True)
-        return scan, int(scan[flags.shape[0] - 1 : flags.shape[0]].numpy()[0]) if flags.shape[0] else 0
+        return scan, int(self._buf.read(scan[flags.shape[0] - 1:])[0]) if flags.shape[0] else 0
 
     def _neighbours(self, positions: wp.array, radii: wp.array, k: int, start_radius: float, name: str,
                     rebuild: bool = True):
@@ -252,7 +252,7 @@ class Triangulator:
                       inputs=[priority, state, he_keys, he_values, he_slot, he, r], outputs=[state2, undecided])
             wp.launch(tk.resolve_round, dim=nf, device=dev,
                       inputs=[priority, state2, he_keys, he_values, he_slot, he, r + 1], outputs=[state, undecided])
-            if (r + 2) % RESOLVE_CHECK == 0 and int(undecided[r + 1:r + 2].numpy()[0]) == 0:
+            if (r + 2) % RESOLVE_CHECK == 0 and int(self._buf.read(undecided[r + 1:r + 2])[0]) == 0:
                 break
         flags = self._buf.get("accepted", nf, wp.int32)
         wp.launch(tk.flag_state, dim=nf, device=dev, inputs=[state, int(tk.FACE_ACCEPTED)], outputs=[flags])
