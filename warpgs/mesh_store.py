@@ -186,6 +186,7 @@ class MeshStore:
         self._chunk_faces = np.zeros(0, np.int64)  # face count per chunk id
         self._frozen: set[int] = set()
         self._frozen_mask = wp.zeros(0, dtype=wp.int32, device=self.device)  # per chunk id, on the device
+        self._frozen_synced = False
         self._frozen_faces = np.zeros((0, 3), np.int64)  # they never change, so the host keeps a copy
         self._patch: dict[int, int] = {}  # frozen chunk id -> the chunk id of its cube's patch (see _editable)
         self._wp_mesh = None
@@ -330,9 +331,13 @@ class MeshStore:
         return out
 
     def _sync_frozen_mask(self):
+        """The device copy of the frozen flags per chunk id, brought up to date when chunks were made or frozen."""
+        if self._frozen_mask.shape[0] == max(len(self._chunk_key), 1) and self._frozen_synced:
+            return
         mask = np.zeros(max(len(self._chunk_key), 1), np.int32)
         mask[list(self._frozen)] = 1
         self._frozen_mask = self._upload(mask, wp.int32)
+        self._frozen_synced = True
 
     def _assign_chunks(self, new: _FaceSet) -> None:
         """Chunk ids of the live new faces (the cube holding the centroid, made on first use), the patch chunk
@@ -349,7 +354,7 @@ class MeshStore:
         cids = self._ids_for_packed(packed, create=True)
         in_frozen = np.isin(cids, list(self._frozen))
         table = np.stack([packed, self._editable(cids), in_frozen]).T.astype(np.int64)
-        self._launch(msk.chunks_from_table, n, keys, self._upload(table, wp.int64), len(table), new.faces, self._flags,
+        self._launch(msk.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64), len(table), new.faces, self._flags,
                      new.chunk, new.state)
         self._sync_frozen_mask()
 
@@ -395,11 +400,11 @@ class MeshStore:
         site_count = self._zeros("site_count", 1)
         t = self._table
         if len(gone):
-            self._launch(msk.remove_surfels, len(gone), self._upload(gone.astype(np.int32), wp.int32), self._flags,
+            self._launch(msk.remove_surfels, len(gone), self._buf.write("gone", gone.astype(np.int32), wp.int32), self._flags,
                          t["raw"], sites, site_count)
         if n:
-            vectors = self._upload(np.stack([positions, normals, colors]), wp.vec3)  # one copy each, not three
-            ints = self._upload(np.stack([slots, changed]).astype(np.int32), wp.int32)
+            vectors = self._buf.write("surfel_vectors", np.stack([positions, normals, colors]), wp.vec3)
+            ints = self._buf.write("surfel_ints", np.stack([slots, changed]).astype(np.int32), wp.int32)
             self._launch(msk.apply_update, n, ints[0], vectors[0], vectors[1], vectors[2], ints[1],
                          RETRIANGULATE_SHIFT * self.max_edge,
                          float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
@@ -636,6 +641,7 @@ class MeshStore:
         if not fresh:
             return
         self._frozen.update(fresh)
+        self._frozen_synced = False
         self._sync_frozen_mask()
         faces = self._faces_of(fresh)
         if len(faces) == 0:

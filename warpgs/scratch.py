@@ -14,7 +14,9 @@ class ScratchBuffers:
     def __init__(self, device):
         self.device = wp.get_device(device)
         self._arrays: dict[str, wp.array] = {}
-        self._staging: dict = {}  # dtype -> pinned host array
+        self._staging: dict = {}  # dtype -> pinned host array for read-backs
+        self._outbound: dict[str, wp.array] = {}  # name -> pinned host array for uploads
+        self._in_flight = False  # an upload from a pinned buffer may still be running
 
     def get(self, name: str, shape, dtype) -> wp.array:
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
@@ -24,6 +26,29 @@ class ScratchBuffers:
             a = wp.empty((cap, *shape[1:]), dtype=dtype, device=self.device)
             self._arrays[name] = a
         return a[: shape[0]]
+
+    def write(self, name: str, a: np.ndarray, dtype) -> wp.array:
+        """The host array `a` copied into the scratch array `name` (valid until that name is used again).
+        To a GPU it goes through a pinned buffer kept for the name: the copy runs asynchronously and saves
+        allocating a device array per upload."""
+        inner = getattr(dtype, "_shape_", ())
+        shape = a.shape[: a.ndim - len(inner)]
+        if self.device.is_cpu:
+            out = self.get(name, shape, dtype)
+            out.assign(a)
+            return out
+        size = int(np.prod(shape))
+        stage = self._outbound.get(name)
+        if stage is None or stage.shape[0] < size or stage.dtype != dtype:
+            stage = self._outbound[name] = wp.empty(max(size, 64), dtype=dtype, device="cpu", pinned=True)
+        elif self._in_flight:
+            wp.synchronize_stream(wp.get_stream(self.device))  # the last copy from it may still be running
+        self._in_flight = True
+        stage.numpy()[:size] = a.reshape(size, *inner)
+        out = self.get(name, shape, dtype)
+        if size:
+            wp.copy(out.flatten(), stage, count=size)
+        return out
 
     def read(self, a: wp.array) -> np.ndarray:
         """A host copy of a contiguous array. From a GPU it goes through a pinned buffer kept for the dtype,
@@ -37,5 +62,6 @@ class ScratchBuffers:
         if a.size:
             wp.copy(stage, a.flatten(), count=a.size)
             wp.synchronize_stream(wp.get_stream(self.device))
+            self._in_flight = False
         host = stage.numpy()[: a.size]
         return host.reshape(a.shape + host.shape[1:]).copy()
