@@ -107,12 +107,9 @@ def test_moves_along_the_normal_only_move_vertices(device):
     store.update(ids, surface.positions, surface.normals, col)
     faces = face_set(store.surfel_faces())
     v0, _, _, _ = store.mesh()
-    rebuilt = []
-    retriangulate = store._retriangulate
-    store._retriangulate = lambda sites, shifted: rebuilt.append(len(sites)) or retriangulate(sites, shifted)
     lifted = surface.positions + [0.0, 0.0, 0.0004]
     delta = store.update(ids, lifted, surface.normals, col)
-    assert not rebuilt and set(delta.changed) == set(store.chunk_ids())
+    assert store.stats["sites"] == 0 and set(delta.changed) == set(store.chunk_ids())
     assert face_set(store.surfel_faces()) == faces
     v1, _, _, _ = store.mesh()
     np.testing.assert_allclose(v1 - v0, np.tile([0.0, 0.0, 0.0004], (len(v0), 1)), atol=1e-7)
@@ -123,7 +120,7 @@ def test_moves_along_the_normal_only_move_vertices(device):
         drifted = lifted.copy()
         drifted[patch, 0] += k * step
         store.update(patch, drifted[patch], surface.normals[patch], col[patch])
-        assert len(rebuilt) == k - 1
+        assert (store.stats["sites"] > 0) == (k == 2)
     check_mesh(surface, store)
 
 

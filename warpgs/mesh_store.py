@@ -166,7 +166,7 @@ class MeshStore:
         self._triangulator = Triangulator(self.device, self.options)
         self._buf = ScratchBuffers(self.device)
         self._grid = NeighbourGrid(self.device)
-        #: What the last update did: sites, context surfels, new faces, whether it widened, band faces.
+        #: What the last update did: sites, context surfels, faces the triangulation built, whether it widened, band faces.
         self.stats: dict[str, int] = {}
         self._clear()
 
@@ -390,7 +390,7 @@ class MeshStore:
         gone = gone[gone >= 0]
         self._slot_of_id[known] = -1
         slots = self._slots_for(ids)
-        self.stats = {"sites": 0, "context": 0, "new_faces": 0, "widened": 0, "band_faces": 0}
+        self.stats = {"sites": 0, "context": 0, "faces_built": 0, "widened": 0, "band_faces": 0}
         if n == 0 and len(gone) == 0:
             return MeshDelta()
         # Write the surfels into their slots; those whose fans may change give sites (old and new positions,
