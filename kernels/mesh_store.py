@@ -408,8 +408,8 @@ def sum_edge_lengths(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.i
 
 
 @wp.func
-def mark_once(v: int, flag: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
-              which: int):
+def mark_once(v: int, flag: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32),
+              counts: wp.array(dtype=wp.int32), which: int):
     """flag[v] = 1, and v appended to `listed` (count in counts[which]) the first time."""
     if wp.atomic_max(flag, v, 1) == 0:
         listed[wp.atomic_add(counts, which, 1)] = v

@@ -166,7 +166,8 @@ class MeshStore:
         self._triangulator = Triangulator(self.device, self.options)
         self._buf = ScratchBuffers(self.device)
         self._grid = NeighbourGrid(self.device)
-        #: What the last update did: sites, context surfels, faces the triangulation built, whether it widened, band faces.
+        #: What the last update did: sites, context surfels, faces the triangulation built, whether it widened,
+        #: faces remeshed at the seam.
         self.stats: dict[str, int] = {}
         self._clear()
 
@@ -354,8 +355,8 @@ class MeshStore:
         cids = self._ids_for_packed(packed, create=True)
         in_frozen = np.isin(cids, list(self._frozen))
         table = np.stack([packed, self._editable(cids), in_frozen]).T.astype(np.int64)
-        self._launch(msk.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64), len(table), new.faces, self._flags,
-                     new.chunk, new.state)
+        self._launch(msk.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64), len(table),
+                     new.faces, self._flags, new.chunk, new.state)
         self._sync_frozen_mask()
 
     # ----------------------------------------------------------------------------------------- update
@@ -400,8 +401,8 @@ class MeshStore:
         site_count = self._zeros("site_count", 1)
         t = self._table
         if len(gone):
-            self._launch(msk.remove_surfels, len(gone), self._buf.write("gone", gone.astype(np.int32), wp.int32), self._flags,
-                         t["raw"], sites, site_count)
+            self._launch(msk.remove_surfels, len(gone), self._buf.write("gone", gone.astype(np.int32), wp.int32),
+                         self._flags, t["raw"], sites, site_count)
         if n:
             vectors = self._buf.write("surfel_vectors", np.stack([positions, normals, colors]), wp.vec3)
             ints = self._buf.write("surfel_ints", np.stack([slots, changed]).astype(np.int32), wp.int32)
