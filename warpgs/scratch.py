@@ -14,18 +14,23 @@ class ScratchBuffers:
     def __init__(self, device):
         self.device = wp.get_device(device)
         self._arrays: dict[str, wp.array] = {}
+        self._views: dict[str, wp.array] = {}  # name -> the last view handed out
         self._staging: dict = {}  # dtype -> pinned host array for read-backs
         self._outbound: dict[str, wp.array] = {}  # name -> pinned host array for uploads
         self._in_flight = False  # an upload from a pinned buffer may still be running
 
     def get(self, name: str, shape, dtype) -> wp.array:
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
+        view = self._views.get(name)
+        if view is not None and view.shape == shape:  # making a view costs more than most kernels it feeds
+            return view
         a = self._arrays.get(name)
         if a is None or a.shape[0] < shape[0] or a.shape[1:] != shape[1:]:
             cap = max(shape[0], 2 * a.shape[0] if a is not None and a.shape[1:] == shape[1:] else 0, 1)
             a = wp.empty((cap, *shape[1:]), dtype=dtype, device=self.device)
             self._arrays[name] = a
-        return a[: shape[0]]
+        view = self._views[name] = a[: shape[0]]
+        return view
 
     def write(self, name: str, a: np.ndarray, dtype) -> wp.array:
         """The host array `a` copied into the scratch array `name` (valid until that name is used again).
