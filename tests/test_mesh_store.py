@@ -76,6 +76,12 @@ def test_update_is_local_and_ids_are_stable(device):
     ids = np.arange(len(surface.positions))
     store.update(ids, surface.positions, surface.normals, col)
     before = {cid: store.chunk(cid) for cid in store.chunk_ids()}
+    # chunks() reads several back at once and gives the same as chunk() one by one
+    together = store.chunks(list(before))
+    assert list(together) == list(before)
+    for cid, chunk in before.items():
+        for name in ("vertices", "faces", "normals", "colors"):
+            np.testing.assert_array_equal(getattr(together[cid], name), getattr(chunk, name))
     bounds = {cid: store.chunk_bounds(cid) for cid in before}
     # Move a few surfels near one corner by 0.5 mm along the normal.
     corner = np.nonzero((surface.positions[:, 0] < 0.05) & (surface.positions[:, 1] < 0.05))[0]

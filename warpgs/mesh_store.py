@@ -2,7 +2,7 @@
 
     store = MeshStore(config.meshing, device="cuda:0")
     delta = store.update(ids, positions, normals, colors, changed=mask)   # MeshDelta
-    for cid in delta.added + delta.changed: write(store.chunk(cid))     # MeshChunk
+    for cid, chunk in store.chunks(delta.added + delta.changed).items(): write(chunk)   # MeshChunk
     store.freeze(converged_chunk_ids)                                    # never change again
 
 How an update stays local (lengths in metres; R = `max_edge`, the cap on the triangulation's adaptive

@@ -108,7 +108,7 @@ class RunOutputs:
 
     def _write_layer(self):
         store = self.rec.store
-        chunks = {i: store.chunk(i) for i in sorted(self.changed)}
+        chunks = store.chunks(sorted(self.changed))  # one read-back for all of them
         self.writer.write_update(self.updates, chunks, sorted(self.removed), self._surfels_by_chunk(), self.cameras)
         self.updates += 1
         self.changed, self.removed = set(), set()
