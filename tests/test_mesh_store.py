@@ -218,6 +218,15 @@ def test_holes_in_frozen_chunks_fill_through_patch_chunks(device):
     restored.load_state_dict(store.state_dict())
     assert restored.chunk_ids() == store.chunk_ids() and restored.frozen == store.frozen
     np.testing.assert_array_equal(restored.mesh()[1], store.mesh()[1])
+    # The restored store goes on exactly as the original: the same next update gives the same delta and mesh
+    # (reference counts, free slots and the frozen surface's inside flags came back too).
+    gone = ids[hole][:5]
+    deltas = [s.update(ids[:0], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), removed=gone)
+              for s in (store, restored)]
+    assert deltas[0] == deltas[1]
+    for a, b in zip(store.mesh(), restored.mesh()):
+        np.testing.assert_array_equal(a, b)
+    assert store._count == restored._count and np.array_equal(store._free, restored._free)
 
 
 def test_removed_surfels_leave_the_mesh(device):
