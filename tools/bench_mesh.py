@@ -2,6 +2,7 @@
 
     python tools/bench_mesh.py --device cuda:0                 # 1M surfels, targets: < 0.5 s, < 10 ms/frame
     python tools/bench_mesh.py --device cpu --surfels 20000    # quick check
+    python tools/bench_mesh.py --device cuda:0 --gpu-activity activity.json   # where the GPU time goes
 
 Surfels are sampled from the six walls of a box room (jittered grid, spacing chosen so the room holds
 `--surfels`). Batch: median wall time of `Triangulator.run` over `--runs` after one warm-up (includes
@@ -109,6 +110,33 @@ def bench_incremental(device, pos, nrm, col, h, frames, window, churn, remesh=Tr
     return float(np.median(times)), int(np.median(touched)), len(store.mesh()[1])
 
 
+class GpuActivity:
+    """Stands in for the profiler of `bench_incremental`: records the CUDA activity (kernels, copies, memsets)
+    of each timed update with Warp's timing API and sums it by name."""
+
+    def __init__(self):
+        self.elapsed_ms: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self.updates = 0
+
+    def runcall(self, function, *args, **kwargs):
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        try:
+            return function(*args, **kwargs)
+        finally:
+            for r in wp.timing_end():
+                self.elapsed_ms[r.name] = self.elapsed_ms.get(r.name, 0.0) + r.elapsed
+                self.calls[r.name] = self.calls.get(r.name, 0) + 1
+            self.updates += 1
+
+    def report(self) -> dict:
+        """Per update: busy milliseconds in all, and each activity's milliseconds and count, largest first."""
+        n = max(self.updates, 1)
+        names = sorted(self.elapsed_ms, key=self.elapsed_ms.get, reverse=True)
+        return {"busy_ms_per_update": sum(self.elapsed_ms.values()) / n,
+                "per_update": {k: {"ms": self.elapsed_ms[k] / n, "count": self.calls[k] / n} for k in names}}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda:0")
@@ -122,10 +150,15 @@ def main(argv=None):
                              "160x120 replaces about a tenth of the surfels in view per frame)")
     parser.add_argument("--no-remesh", action="store_true", help="skip the seam remeshing in the store")
     parser.add_argument("--profile", help="write the Python profile of the incremental frames after warm-up here")
+    parser.add_argument("--gpu-activity",
+                        help="write the GPU's busy time per update by kernel, copy and memset (JSON) here; these "
+                             "frames run a second time, after the timed ones (CUDA devices only)")
     args = parser.parse_args(argv)
     wp.config.quiet = True
     wp.init()
     device = wp.get_device(args.device)
+    if args.gpu_activity and not device.is_cuda:
+        parser.error(f"--gpu-activity needs a CUDA device, not {device}")
     pos, nrm, col, h = room_surfels(args.surfels)
     batch_s, stats = bench_batch(device, pos, nrm, col, h, args.runs)
     window = args.window or float(min(100.0 * h, 1.0))
@@ -134,6 +167,11 @@ def main(argv=None):
                                                   remesh=not args.no_remesh, profiler=profiler)
     if profiler is not None:
         write_profile(profiler, Path(args.profile))
+    if args.gpu_activity:
+        activity = GpuActivity()
+        bench_incremental(device, pos, nrm, col, h, args.frames, window, args.churn, remesh=not args.no_remesh,
+                          profiler=activity)
+        Path(args.gpu_activity).write_text(json.dumps(activity.report(), indent=2))
     report = {"device": str(device), "surfels": len(pos), "spacing_m": h, "batch_s": batch_s,
               "faces": stats["faces"], "candidate_faces": stats.get("candidate_faces"),
               "incremental_ms_per_frame": 1e3 * inc_s, "surfels_per_frame": per_frame, "churn": args.churn,
