@@ -152,6 +152,7 @@ class SeamRemesher:
         self.free = region.copy()
         self.attributes = {name: a.astype(np.float64) for name, a in attributes.items()}
         self._input_count = len(vertices)
+        self._topology_of = None  # the faces array that self._topology was built from
         self._alive = np.ones(len(vertices), dtype=bool)
         self.counts = {"splits": 0, "collapses": 0, "flips": 0}
 
@@ -338,8 +339,12 @@ class SeamRemesher:
         return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device, copy=not self.device.is_cpu)
 
     def _upload(self) -> tuple[_Topology, wp.array]:
-        topology = _Topology.build(self.faces, len(self.positions))
-        return topology, self._array(self.positions.astype(np.float32), wp.vec3)
+        # An operation's last pass changes nothing, so the next one's first pass would rebuild the same tables:
+        # they are rebuilt only when the faces array was replaced (every edit replaces it) or vertices added.
+        if self._topology_of is not self.faces or len(self._topology.boundary) != len(self.positions):
+            self._topology = _Topology.build(self.faces, len(self.positions))
+            self._topology_of = self.faces
+        return self._topology, self._array(self.positions.astype(np.float32), wp.vec3)
 
     def _lengths(self, positions: wp.array, edges: wp.array) -> wp.array:
         lengths = wp.empty(edges.shape[0], dtype=float, device=self.device)
