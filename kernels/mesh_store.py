@@ -223,6 +223,19 @@ def gather_vec3(src: wp.array(dtype=wp.vec3), index: wp.array(dtype=wp.int32), o
 
 
 @wp.kernel
+def gather_vertices(index: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), nrm: wp.array(dtype=wp.vec3),
+                    col: wp.array(dtype=wp.vec3), flags: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.vec3),
+                    out_flags: wp.array(dtype=wp.int32)):
+    """Rows 0, 1, 2 of `out`: position, normal and colour of each indexed slot; its flags in out_flags."""
+    i = wp.tid()
+    s = index[i]
+    out[0, i] = pos[s]
+    out[1, i] = nrm[s]
+    out[2, i] = col[s]
+    out_flags[i] = flags[s]
+
+
+@wp.kernel
 def gather_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
                  index: wp.array(dtype=wp.int32), offset: int, out_faces: wp.array2d(dtype=wp.int32),
                  out_chunk: wp.array(dtype=wp.int32), out_state: wp.array(dtype=wp.int32)):
@@ -458,27 +471,23 @@ def seam_runs(keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), 
 
 
 # ------------------------------------------------------------------------------------------------ band
-@wp.kernel
-def ring_of(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32),
-            frozen: wp.array(dtype=wp.int32), marked: wp.array(dtype=wp.int32), ring: wp.array(dtype=wp.int32)):
-    """ring[v] = 1 for the vertices of live faces outside frozen chunks that have a marked vertex."""
-    f = wp.tid()
-    if state[f] < FACE_GONE and frozen[chunk[f]] == 0:
-        if marked[faces[f, 0]] != 0 or marked[faces[f, 1]] != 0 or marked[faces[f, 2]] != 0:
-            for e in range(3):
-                ring[faces[f, e]] = 1
+@wp.func
+def has_marked_vertex(faces: wp.array2d(dtype=wp.int32), f: int, marked: wp.array(dtype=wp.int32)):
+    return marked[faces[f, 0]] != 0 or marked[faces[f, 1]] != 0 or marked[faces[f, 2]] != 0
 
 
 @wp.kernel
-def take_band(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), frozen: wp.array(dtype=wp.int32),
-              near: wp.array(dtype=wp.int32), state: wp.array(dtype=wp.int32), in_band: wp.array(dtype=wp.int32)):
-    """Live faces outside frozen chunks with a vertex near a defect go to the remesher (FACE_BAND)."""
+def mark_around(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32), frozen: wp.array(dtype=wp.int32),
+                marked: wp.array(dtype=wp.int32), take: int, state: wp.array(dtype=wp.int32),
+                ring: wp.array(dtype=wp.int32)):
+    """ring[v] = 1 for the vertices of the live faces outside frozen chunks that have a marked vertex; with
+    `take`, those faces also go to the remesher (FACE_BAND)."""
     f = wp.tid()
-    if state[f] < FACE_GONE and frozen[chunk[f]] == 0:
-        if near[faces[f, 0]] != 0 or near[faces[f, 1]] != 0 or near[faces[f, 2]] != 0:
+    if state[f] < FACE_GONE and frozen[chunk[f]] == 0 and has_marked_vertex(faces, f, marked):
+        if take != 0:
             state[f] = FACE_BAND
-            for e in range(3):
-                in_band[faces[f, e]] = 1
+        for e in range(3):
+            ring[faces[f, e]] = 1
 
 
 @wp.kernel
@@ -486,11 +495,7 @@ def touching_flags(faces: wp.array2d(dtype=wp.int32), state: wp.array(dtype=wp.i
                    out: wp.array(dtype=wp.int32)):
     """1 for live faces with a marked vertex."""
     f = wp.tid()
-    t = 0
-    if state[f] < FACE_GONE:
-        if marked[faces[f, 0]] != 0 or marked[faces[f, 1]] != 0 or marked[faces[f, 2]] != 0:
-            t = 1
-    out[f] = t
+    out[f] = wp.where(state[f] < FACE_GONE and has_marked_vertex(faces, f, marked), 1, 0)
 
 
 # ---------------------------------------------------------------------------------------------- commit
@@ -533,6 +538,6 @@ def tally_faces(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int3
 def flag_moved_chunks(faces: wp.array2d(dtype=wp.int32), chunk: wp.array(dtype=wp.int32),
                       moved: wp.array(dtype=wp.int32), column: int, table: wp.array2d(dtype=wp.int64)):
     f = wp.tid()
-    if moved[faces[f, 0]] != 0 or moved[faces[f, 1]] != 0 or moved[faces[f, 2]] != 0:
+    if has_marked_vertex(faces, f, moved):
         table[chunk[f], column] = wp.int64(1)
 

@@ -182,6 +182,7 @@ class MeshStore:
         self._refs = wp.zeros(0, dtype=wp.int32, device=self.device)  # faces using each slot
         # Faces, each with its chunk id, and the chunks.
         self._faces = _FaceSet(*self._face_arrays(0))
+        self._stored_buffer = 0  # which of the two scratch face buffers the next commit does not write
         self._chunk_id: dict[tuple[int, int, int], int] = {}
         self._chunk_key: list[tuple[int, int, int]] = []
         self._chunk_faces = np.zeros(0, np.int64)  # face count per chunk id
@@ -245,17 +246,18 @@ class MeshStore:
         return self._gather_faces(faces, self._flagged(flags, name + "_idx"), name)
 
     def _vertex_data(self, slots: np.ndarray):
-        """(positions, normals, colours) of the given slots, read back."""
-        index = self._upload(slots.astype(np.int32), wp.int32)
-        out = []
-        for name in ("pos", "nrm", "col"):
-            a = wp.empty(len(slots), dtype=wp.vec3, device=self.device)
-            self._launch(msk.gather_vec3, len(slots), self._table[name], index, a)
-            out.append(a.numpy())
-        return out
-
-    def _slot_flags(self) -> np.ndarray:
-        return self._flags.numpy()[: self._count]
+        """(positions, normals, colours, flags) of the given slots, read back."""
+        n = len(slots)
+        if n == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), \
+                np.zeros(0, np.int32)
+        index = self._buf.write("vertex_index", slots.astype(np.int32), wp.int32)
+        vectors = self._buf.get("vertex_vectors", (3, n), wp.vec3)
+        flags = self._buf.get("vertex_flags", n, wp.int32)
+        t = self._table
+        self._launch(msk.gather_vertices, n, index, t["pos"], t["nrm"], t["col"], self._flags, vectors, flags)
+        pos, nrm, col = self._buf.read(vectors)
+        return pos, nrm, col, self._buf.read(flags)
 
     # ----------------------------------------------------------------------------------- vertex table
     def _grow(self, need: int):
@@ -427,7 +429,8 @@ class MeshStore:
         reach = (CORE_REACH + CONTEXT_REACH) * R
         self._grid.build(sites, CORE_REACH * R)
         bounds = self._buf.get("site_bounds", 6, wp.float32)
-        bounds.assign(np.array([np.inf] * 3 + [-np.inf] * 3, np.float32))
+        bounds[:3].fill_(np.inf)
+        bounds[3:].fill_(-np.inf)
         self._launch(msk.site_bounds, sites.shape[0], sites, bounds)
         zone = self._buf.get("zone", count, wp.int32)
         in_context = self._buf.get("in_context", count, wp.int32)
@@ -464,7 +467,7 @@ class MeshStore:
         self.stats["faces_built"] = len(new)
         defects, gap_slots, defect_count = self._seam_tests(local, new)
         if not widened and gap_slots.shape[0]:
-            wider = wp.empty(sites.shape[0] + gap_slots.shape[0], dtype=wp.vec3, device=dev)
+            wider = self._buf.get("wider_sites", sites.shape[0] + gap_slots.shape[0], wp.vec3)
             wp.copy(wider, sites)
             self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
             return self._retriangulate(wider, moved, widened=True)
@@ -526,13 +529,11 @@ class MeshStore:
         round trips cost more than the work, so it is read back and remeshed on the CPU."""
         stored, count = self._faces, self._count
         near = self._zeros("band_near", count)  # the defects and their one-ring
-        for faces in (stored, new):
-            self._launch(msk.ring_of, len(faces), faces.faces, faces.chunk, faces.state, self._frozen_mask, defects,
-                         near)
         in_band = self._zeros("in_band", count)
-        for faces in (stored, new):
-            self._launch(msk.take_band, len(faces), faces.faces, faces.chunk, self._frozen_mask, near, faces.state,
-                         in_band)
+        for marked, take, ring in ((defects, 0, near), (near, 1, in_band)):
+            for faces in (stored, new):
+                self._launch(msk.mark_around, len(faces), faces.faces, faces.chunk, self._frozen_mask, marked, take,
+                             faces.state, ring)
         band = np.concatenate([self._select(f, msk.FACE_BAND, "band").faces.numpy() for f in
                                (stored, new)]).astype(np.int64)
         outside = []  # live faces with a band vertex: only they can clash with the band or lock its vertices
@@ -549,8 +550,8 @@ class MeshStore:
         local = local.reshape(-1, 3)
         in_outside = np.zeros(count, bool)
         in_outside[outside.ravel()] = True
-        locked = in_outside[verts] | (self._slot_flags()[verts] & int(msk.LOCKED) != 0)
-        p, nrm, col = self._vertex_data(verts)
+        p, nrm, col, flags = self._vertex_data(verts)
+        locked = in_outside[verts] | (flags & int(msk.LOCKED) != 0)
         target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
         result = self.remesh(p.copy(), local.astype(np.int32), region=~locked, target_length=target,
                              iterations=self.meshing.remesh_iterations, attributes={"normals": nrm, "colors": col},
@@ -565,17 +566,19 @@ class MeshStore:
         if fresh.any():
             slot[fresh] = self._new_slots(int(fresh.sum()))
         t = self._table
-        self._launch(msk.write_remeshed, len(slot), self._upload(slot.astype(np.int32), wp.int32),
-                     self._upload(fresh.astype(np.int32), wp.int32), self._upload(out_v, wp.vec3),
-                     self._upload(np.asarray(result.attributes["normals"], np.float32), wp.vec3),
-                     self._upload(np.asarray(result.attributes["colors"], np.float32), wp.vec3), self._flags,
+        ints = self._buf.write("remeshed_ints", np.stack([slot, fresh]).astype(np.int32), wp.int32)
+        vectors = self._buf.write("remeshed_vectors", np.stack([out_v, result.attributes["normals"],
+                                                                 result.attributes["colors"]]).astype(np.float32),
+                                  wp.vec3)
+        self._launch(msk.write_remeshed, len(slot), ints[0], ints[1], vectors[0], vectors[1], vectors[2], self._flags,
                      t["raw"], t["pos"], t["nrm"], t["col"], moved)
         keep = ~_edge_clashes(slot[out_f], outside)
         faces = slot[out_f[keep]]
         cids = self._editable(self._ids_for_keys(self._chunk_keys(out_v[out_f[keep]].mean(1)), create=True))
         self._sync_frozen_mask()
-        return _FaceSet(self._upload(faces.astype(np.int32), wp.int32), self._upload(cids.astype(np.int32), wp.int32),
-                        wp.zeros(len(faces), dtype=wp.int32, device=self.device))
+        return _FaceSet(self._buf.write("remeshed_faces", faces.astype(np.int32), wp.int32),
+                        self._buf.write("remeshed_chunks", cids.astype(np.int32), wp.int32),
+                        self._zeros("remeshed_state", len(faces)))
 
     def _commit(self, new_sets: list[_FaceSet], moved: wp.array) -> MeshDelta:
         """Replace the stored faces marked FACE_GONE or FACE_BAND by the live faces of `new_sets`, free the slots
@@ -589,7 +592,7 @@ class MeshStore:
         # before and after (count and order-free hash) do not count as a change. The last row counts the
         # freed slots.
         chunks = len(self._chunk_key)
-        tally = wp.zeros((chunks + 1, 5), dtype=wp.int64, device=dev)
+        tally = self._zeros("tally", (chunks + 1, 5), wp.int64)
         freed = None
         if new_sets:
             parts = [stored, *new_sets]
@@ -600,7 +603,12 @@ class MeshStore:
                 self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, *columns, tally,
                              self._refs, flags[-1])
             indices = self._flagged_many(flags, "live_index")
-            out = _FaceSet(*self._face_arrays(sum(index.shape[0] for index in indices)))
+            # two buffers in turn: the new faces are gathered from the ones in the other
+            self._stored_buffer ^= 1
+            total, name = sum(index.shape[0] for index in indices), f"stored{self._stored_buffer}"
+            out = _FaceSet(self._buf.get(name + "_faces", (total, 3), wp.int32),
+                           self._buf.get(name + "_chunk", total, wp.int32),
+                           self._buf.get(name + "_state", total, wp.int32))
             offset = 0
             for faces, index in zip(parts, indices):
                 self._launch(msk.gather_faces, index.shape[0], faces.faces, faces.chunk, faces.state, index, offset,
@@ -716,7 +724,7 @@ class MeshStore:
                 raise KeyError(f"no mesh chunk with id {cid}")
         faces, chunk = self._faces_and_chunks(cids)
         verts, local = np.unique(faces, return_inverse=True)
-        pos, nrm, col = self._vertex_data(verts)
+        pos, nrm, col, _ = self._vertex_data(verts)
         local = local.reshape(-1, 3)
         out = {}
         starts = np.searchsorted(chunk, cids, side="left")
@@ -730,7 +738,7 @@ class MeshStore:
         """The whole map: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3))."""
         faces, _ = self._faces_and_chunks()
         verts, local = np.unique(faces, return_inverse=True)
-        pos, nrm, col = self._vertex_data(verts)
+        pos, nrm, col, _ = self._vertex_data(verts)
         return pos, local.reshape(-1, 3).astype(np.int32), nrm, col
 
     def surfel_faces(self) -> np.ndarray:
@@ -757,7 +765,7 @@ class MeshStore:
         (concatenated, with their chunk ids) and the frozen chunk ids. `load_state_dict` restores it exactly."""
         n = self._count
         faces, face_chunks = self._faces_and_chunks()
-        flags = self._slot_flags()
+        flags = self._flags.numpy()[:n]
         return {
             "count": np.array(n), "slot_of_id": self._slot_of_id.copy(),
             **{name: self._table[name].numpy()[:n] for name in VEC3_TABLES},
