@@ -152,12 +152,13 @@ def _stage_layers(root: Path) -> list[str]:
 
 
 def _run_and_kill(command, out: Path, delay: float) -> bool:
-    """Start a run, wait until it has written its first layer, wait `delay` s more and SIGKILL it.
-    Returns whether the kill came before the run ended by itself."""
+    """Start a run, wait until the output folder holds a checkpoint, wait `delay` s more and SIGKILL it.
+    Returns whether the kill came before the run ended by itself. (Waiting for the checkpoint rather than a
+    fixed time makes sure that, however slow the machine, the last `--resume` has something to resume from.)"""
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
-    first_layer = out / "layers" / "update_0000.usdc"
-    while proc.poll() is None and not first_layer.exists() and time.monotonic() < deadline:
+    checkpoint = out / CHECKPOINT_NAME
+    while proc.poll() is None and not checkpoint.exists() and time.monotonic() < deadline:
         time.sleep(0.02)
     time.sleep(delay)
     killed = proc.poll() is None
