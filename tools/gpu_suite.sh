@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
 # Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|all]
-# rows: tools/bench.py on the built-in scenes at full settings (every frame, 50 iterations, every 8th frame
-# held out), one OUT_DIR/<scene>.json each, for docs/results/; and on livingroom1 at 640x480 when a copy of
-# ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored folder: carry it to the GPU machine).
+# rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
+# frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
+# livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
+# folder: carry it to the GPU machine). ROWS_WIDTH=640 renders the built-in scenes at 640x480 instead of
+# their default 160x120 (records named <scene>_640.json).
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
@@ -30,10 +32,11 @@ if [[ $what == bench || $what == all ]]; then
   python3 tools/bench_mesh.py --device cuda:0 --surfels 1000000 2>&1 | tail -20 | tee "$out/bench_mesh.txt"
 fi
 if [[ $what == rows || $what == all ]]; then
-  for spec in room "room --noise" studio "studio --noise"; do
-    read -r scene noise <<<"$spec"
-    name=$scene${noise:+_noisy}
-    python3 tools/bench.py --scene "$scene" $noise --device cuda:0 --holdout 8 --out "$out/rows/$name" 2>&1 | tail -2
+  width=${ROWS_WIDTH:-}
+  for scene in room room_kinect studio studio_kinect; do
+    name=$scene${width:+_$width}
+    python3 tools/bench.py --scene "$scene" ${width:+--width $width} --device cuda:0 --holdout 8 \
+      --out "$out/rows/$name" 2>&1 | tail -2
     cp "$out/rows/$name/bench.json" "$out/$name.json"
   done
   if [[ -d .data/livingroom1 ]]; then
