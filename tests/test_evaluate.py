@@ -176,14 +176,20 @@ def test_results_table_rows_and_document_update(tmp_path):
     paths = []
     for name, record in (("a", {"scene": "room", "method": "open3d_tsdf_1cm", "accuracy_cm": 0.63, "fps": 9.5}),
                          ("b", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0181, "heldout_psnr": 21.3,
-                                "stage_ms_median": {"optimise": 3565.5}})):
+                                "stage_ms_median": {"optimise": 3565.5}}),
+                         ("c", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0123,
+                                "settings": {**base["settings"], "width": 640, "height": 480}})):
         paths.append(tmp_path / f"{name}.json")
         paths[-1].write_text(json.dumps({**base, **record}))
     text = results.tables(results.load_records(paths))
-    mesh_rows = [line for line in text.splitlines() if line.startswith("| room |")]
-    assert mesh_rows[0].startswith("| room | warpgs (cpu) | 0.02 |")  # warpgs first, then the baseline
-    assert mesh_rows[1].startswith("| room | open3d_tsdf_1cm (cpu) | 0.63 |")
-    assert "| room | warpgs (cpu) | 21.30 |" in text and "3565.5" in text and "`python tools/bench.py --scene room`" in text
+    mesh_table = text.split("**Held-out")[0]
+    mesh_rows = [line for line in mesh_table.splitlines() if line.startswith("| room ")]
+    # by image size, then warpgs before the baseline; the Scene column names the image size
+    assert mesh_rows[0].startswith("| room 160x120 | warpgs (cpu) | 0.02 |")
+    assert mesh_rows[1].startswith("| room 160x120 | open3d_tsdf_1cm (cpu) | 0.63 |")
+    assert mesh_rows[2].startswith("| room 640x480 | warpgs (cpu) | 0.01 |")
+    assert "| room 160x120 | warpgs (cpu) | 21.30 |" in text and "3565.5" in text
+    assert "`python tools/bench.py --scene room`" in text
     doc = tmp_path / "RESULTS.md"
     doc.write_text(f"intro\n\n{results.BEGIN}\nold\n{results.END}\n\noutro\n")
     results.update_document(doc, text)
