@@ -280,6 +280,7 @@ def geometric_residual(
     window: int,
     occluded: float,
     min_cos: float,
+    min_facing: float,
     residual: wp.array(dtype=float),
     residual_count: wp.array(dtype=wp.int32),
 ):
@@ -295,12 +296,16 @@ def geometric_residual(
     A surfel more than `occluded` x D behind the measured depth is hidden by a nearer surface in this view (the
     view says nothing about it) and keeps its residual, as do surfels out of view and surfels whose 2x2 pixels
     straddle a depth edge (their depths more than `occluded` apart, relatively); one in front of the measured
-    surface is a floater and counts."""
+    surface is a floater and counts. So do views that see the surfel's front (its normal faces the camera at
+    least at cosine `min_facing`): a view of its back, or along its plane, measures another surface."""
     i = wp.tid()
     if i >= count:
         return
     pc = R_cw * means[i] + t_cw
     if pc[2] <= 0.0:
+        return
+    n_mu = wp.quat_rotate(wp.normalize(rotations[i]), wp.vec3(0.0, 0.0, 1.0))
+    if -wp.dot(R_cw * n_mu, pc) < min_facing * wp.length(pc):
         return
     x = fx * pc[0] / pc[2] + cx
     y = fy * pc[1] / pc[2] + cy
@@ -326,7 +331,6 @@ def geometric_residual(
     if pc[2] - d > occluded * d:
         return
     r = pc[2] - d
-    n_mu = wp.quat_rotate(wp.normalize(rotations[i]), wp.vec3(0.0, 0.0, 1.0))
     best = 0.0
     uc = int(wp.round(x))
     vc = int(wp.round(y))

@@ -12,7 +12,7 @@ W, H, F = 16, 12, 10.0
 FACING_CAMERA = (1.0, 0.0, 0.0, 0.0)  # quaternion (x, y, z, w) turning the local normal +Z to -Z
 
 
-def _views(device, means, depths, window=10, occluded=0.05, rotations=None):
+def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_facing=0.2):
     """Apply one residual update per depth image (a value or an HxW array) seen from the identity camera;
     surfel normals face the camera unless `rotations` are given."""
     n = len(means)
@@ -31,7 +31,7 @@ def _views(device, means, depths, window=10, occluded=0.05, rotations=None):
             image, colors, F, F, cx, cy, eye, zero, 0.1, 20.0, 0.05], outputs=[points, normals, colors, valid])
         wp.launch(mapping.geometric_residual, dim=n, device=device, inputs=[
             n, means, rotations, image, points, normals, valid, F, F, cx, cy, eye, zero, window, occluded, 0.9,
-            residual, count])
+            min_facing, residual, count])
     return residual.numpy(), count.numpy()
 
 
@@ -41,6 +41,20 @@ def test_residual_counts_visible_surfels_and_floaters_but_not_hidden_ones(device
     np.testing.assert_allclose(residual[:2], [0.0005, -0.5], atol=2e-6)
     assert list(count) == [1, 1, 0, 0]
     assert residual[2] == 0.0 and residual[3] == 0.0
+
+
+def test_views_of_a_surfels_back_or_along_its_plane_leave_the_residual_as_it_was(device):
+    """The back of a thin object's far side lies a few centimetres behind its near side (within the occlusion
+    test), and a view along a surfel's plane sees past it: neither measures the surfel. A view 60 deg off its
+    normal does."""
+    def turned(deg_off_camera):  # the normal turned about x, this far from the direction towards the camera (-Z)
+        a = np.radians(180.0 - deg_off_camera)
+        return (np.sin(a / 2), 0.0, 0.0, np.cos(a / 2))
+
+    means = [[0, 0, 2.03]] * 3
+    residual, count = _views(device, means, [2.0], rotations=[turned(180.0), turned(85.0), turned(60.0)])
+    assert list(count) == [0, 0, 1] and residual[0] == 0.0 and residual[1] == 0.0
+    np.testing.assert_allclose(residual[2], 0.03, atol=1e-5)
 
 
 def test_residual_is_the_mean_over_the_window_of_views(device):

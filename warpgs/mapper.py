@@ -32,6 +32,11 @@ __all__ = ["Mapper", "FrameStats", "RESIDUAL_WINDOW"]
 RESIDUAL_WINDOW = 10
 """Views over which the depth residual of eq. 8 is averaged (running mean, then exponential)."""
 
+RESIDUAL_MIN_FACING = 0.2
+"""Views that see a surfel's front at a cosine below this (about 78 deg from its normal), or its back, say
+nothing about its depth: at a silhouette its projection lands on pixels of the background, and behind a thin
+object's near side a pixel shows that near side, a few centimetres in front (within the occlusion test)."""
+
 
 @dataclass
 class FrameStats:
@@ -393,7 +398,7 @@ class Mapper:
             n, self.surfels.means, self.surfels.rotations, self.window.depth2d[slot], points.pixel_points,
             points.pixel_normals, points.pixel_valid, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
-            RESIDUAL_WINDOW, self.cfg.add_depth_threshold, float(self.normal_consistency),
+            RESIDUAL_WINDOW, self.cfg.add_depth_threshold, float(self.normal_consistency), RESIDUAL_MIN_FACING,
             self.state.geo_residual, self.state.geo_residual_count])
 
     def regions(self) -> np.ndarray:
