@@ -281,6 +281,7 @@ def geometric_residual(
     occluded: float,
     min_cos: float,
     min_facing: float,
+    clamp: float,
     residual: wp.array(dtype=float),
     residual_count: wp.array(dtype=wp.int32),
 ):
@@ -297,7 +298,8 @@ def geometric_residual(
     view says nothing about it) and keeps its residual, as do surfels out of view and surfels whose 2x2 pixels
     straddle a depth edge (their depths more than `occluded` apart, relatively); one in front of the measured
     surface is a floater and counts. So do views that see the surfel's front (its normal faces the camera at
-    least at cosine `min_facing`): a view of its back, or along its plane, measures another surface."""
+    least at cosine `min_facing`): a view of its back, or along its plane, measures another surface. Each view's
+    offset enters the mean clamped to +-`clamp`."""
     i = wp.tid()
     if i >= count:
         return
@@ -345,5 +347,6 @@ def geometric_residual(
                 best = score
                 r = plane[0]
     k = wp.min(residual_count[i] + 1, window)
+    r = wp.clamp(r, -clamp, clamp)
     residual[i] = residual[i] + (r - residual[i]) / float(k)
     residual_count[i] = residual_count[i] + 1

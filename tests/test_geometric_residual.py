@@ -12,7 +12,7 @@ W, H, F = 16, 12, 10.0
 FACING_CAMERA = (1.0, 0.0, 0.0, 0.0)  # quaternion (x, y, z, w) turning the local normal +Z to -Z
 
 
-def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_facing=0.2):
+def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_facing=0.2, clamp=10.0):
     """Apply one residual update per depth image (a value or an HxW array) seen from the identity camera;
     surfel normals face the camera unless `rotations` are given."""
     n = len(means)
@@ -31,7 +31,7 @@ def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_
             image, colors, F, F, cx, cy, eye, zero, 0.1, 20.0, 0.05], outputs=[points, normals, colors, valid])
         wp.launch(mapping.geometric_residual, dim=n, device=device, inputs=[
             n, means, rotations, image, points, normals, valid, F, F, cx, cy, eye, zero, window, occluded, 0.9,
-            min_facing, residual, count])
+            min_facing, clamp, residual, count])
     return residual.numpy(), count.numpy()
 
 
@@ -55,6 +55,14 @@ def test_views_of_a_surfels_back_or_along_its_plane_leave_the_residual_as_it_was
     residual, count = _views(device, means, [2.0], rotations=[turned(180.0), turned(85.0), turned(60.0)])
     assert list(count) == [0, 0, 1] and residual[0] == 0.0 and residual[1] == 0.0
     np.testing.assert_allclose(residual[2], 0.03, atol=1e-5)
+
+
+def test_each_view_enters_the_mean_clamped(device):
+    """Two views put a surfel 0.5 mm behind the surface and one measures a surface 20 mm nearer: clamped to
+    1.5 mm that view cannot lift the mean over a 1 mm tau. A surfel 5 mm off in every view stays 1.5 mm off."""
+    residual, count = _views(device, [[0, 0, 2.0005], [0, 0, 2.005]], [2.0, 2.0, 1.9805], clamp=0.0015)
+    np.testing.assert_allclose(residual, [(0.0005 + 0.0005 + 0.0015) / 3, 0.0015], atol=2e-6)
+    assert list(count) == [3, 3]
 
 
 def test_residual_is_the_mean_over_the_window_of_views(device):

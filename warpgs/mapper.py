@@ -37,6 +37,11 @@ RESIDUAL_MIN_FACING = 0.2
 nothing about its depth: at a silhouette its projection lands on pixels of the background, and behind a thin
 object's near side a pixel shows that near side, a few centimetres in front (within the occlusion test)."""
 
+RESIDUAL_CLAMP = 1.5
+"""One view's contribution to the residual's mean is clamped to this many meshing.tau: a view that measures
+another surface (a near-parallel one within the occlusion test, a pixel plane beside a curved silhouette) cannot
+outvote the views that measured the surfel, while a surfel consistently more than tau off still fails."""
+
 
 @dataclass
 class FrameStats:
@@ -117,6 +122,7 @@ class Mapper:
         self.iterations = config.resolved_iterations()
         self.region_size = config.meshing.chunk_size
         self.normal_consistency = config.meshing.normal_consistency
+        self.residual_clamp = RESIDUAL_CLAMP * config.meshing.tau
         self.surfel_spacing = config.resolved_surfel_spacing()
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
@@ -399,6 +405,7 @@ class Mapper:
             points.pixel_normals, points.pixel_valid, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
             RESIDUAL_WINDOW, self.cfg.add_depth_threshold, float(self.normal_consistency), RESIDUAL_MIN_FACING,
+            float(self.residual_clamp),
             self.state.geo_residual, self.state.geo_residual_count])
 
     def regions(self) -> np.ndarray:
