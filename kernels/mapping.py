@@ -282,6 +282,7 @@ def geometric_residual(
     min_cos: float,
     min_facing: float,
     clamp: float,
+    depth_exponent: float,
     residual: wp.array(dtype=float),
     residual_count: wp.array(dtype=wp.int32),
 ):
@@ -299,7 +300,8 @@ def geometric_residual(
     straddle a depth edge (their depths more than `occluded` apart, relatively); one in front of the measured
     surface is a floater and counts. So do views that see the surfel's front (its normal faces the camera at
     least at cosine `min_facing`): a view of its back, or along its plane, measures another surface. Each view's
-    offset enters the mean clamped to +-`clamp`."""
+    offset enters the mean in units of the depth noise, divided by (D / 1 m)^depth_exponent (0: metres, the
+    paper), and clamped to +-`clamp`."""
     i = wp.tid()
     if i >= count:
         return
@@ -347,6 +349,6 @@ def geometric_residual(
                 best = score
                 r = plane[0]
     k = wp.min(residual_count[i] + 1, window)
-    r = wp.clamp(r, -clamp, clamp)
+    r = wp.clamp(r / wp.pow(d, depth_exponent), -clamp, clamp)
     residual[i] = residual[i] + (r - residual[i]) / float(k)
     residual_count[i] = residual_count[i] + 1

@@ -12,7 +12,8 @@ W, H, F = 16, 12, 10.0
 FACING_CAMERA = (1.0, 0.0, 0.0, 0.0)  # quaternion (x, y, z, w) turning the local normal +Z to -Z
 
 
-def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_facing=0.2, clamp=10.0):
+def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_facing=0.2, clamp=10.0,
+           depth_exponent=0.0):
     """Apply one residual update per depth image (a value or an HxW array) seen from the identity camera;
     surfel normals face the camera unless `rotations` are given."""
     n = len(means)
@@ -31,7 +32,7 @@ def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_
             image, colors, F, F, cx, cy, eye, zero, 0.1, 20.0, 0.05], outputs=[points, normals, colors, valid])
         wp.launch(mapping.geometric_residual, dim=n, device=device, inputs=[
             n, means, rotations, image, points, normals, valid, F, F, cx, cy, eye, zero, window, occluded, 0.9,
-            min_facing, clamp, residual, count])
+            min_facing, clamp, depth_exponent, residual, count])
     return residual.numpy(), count.numpy()
 
 
@@ -63,6 +64,16 @@ def test_each_view_enters_the_mean_clamped(device):
     residual, count = _views(device, [[0, 0, 2.0005], [0, 0, 2.005]], [2.0, 2.0, 1.9805], clamp=0.0015)
     np.testing.assert_allclose(residual, [(0.0005 + 0.0005 + 0.0015) / 3, 0.0015], atol=2e-6)
     assert list(count) == [3, 3]
+
+
+def test_with_a_depth_exponent_offsets_count_in_units_of_the_noise_at_their_depth(device):
+    """Exponent 2: 4 mm at 2 m counts as 1 mm (at 1 m), as much as 1 mm at 1 m; exponent 0 leaves metres."""
+    residual, _ = _views(device, [[0, 0, 2.004]], [2.0], depth_exponent=2.0)
+    np.testing.assert_allclose(residual, [0.001], atol=2e-6)
+    residual, _ = _views(device, [[0, 0, 1.001]], [1.0], depth_exponent=2.0)
+    np.testing.assert_allclose(residual, [0.001], atol=2e-6)
+    residual, _ = _views(device, [[0, 0, 2.004]], [2.0], depth_exponent=0.0)
+    np.testing.assert_allclose(residual, [0.004], atol=2e-6)
 
 
 def test_residual_is_the_mean_over_the_window_of_views(device):

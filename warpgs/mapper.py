@@ -123,6 +123,7 @@ class Mapper:
         self.region_size = config.meshing.chunk_size
         self.normal_consistency = config.meshing.normal_consistency
         self.residual_clamp = RESIDUAL_CLAMP * config.meshing.tau
+        self.tau_depth_exponent = config.meshing.tau_depth_exponent
         self.surfel_spacing = config.resolved_surfel_spacing()
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
@@ -405,7 +406,7 @@ class Mapper:
             points.pixel_normals, points.pixel_valid, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
             RESIDUAL_WINDOW, self.cfg.add_depth_threshold, float(self.normal_consistency), RESIDUAL_MIN_FACING,
-            float(self.residual_clamp),
+            float(self.residual_clamp), float(self.tau_depth_exponent),
             self.state.geo_residual, self.state.geo_residual_count])
 
     def regions(self) -> np.ndarray:
