@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     from warpgs.export import write_mesh
     from warpgs.sources import open_source
 
+    commit = git_commit()  # of the code this run loads, before anything can change the tree
     cfg = load_scene(args)
     device = resolve_device("cpu")  # renders the synthetic frames and runs the metric kernels
     out_dir = Path(args.out)
@@ -135,7 +136,7 @@ def main(argv=None) -> int:
         "method": f"open3d_tsdf_{100 * args.voxel:g}cm",
         "scene": cfg.name,
         "device": f"cpu ({platform.processor() or platform.machine()}), Open3D {fusion.o3d.__version__}",
-        "commit": git_commit(),
+        "commit": commit,
         "command": command_line(),
         "settings": {"frames": len(mapped), "held_out": len(held_out), "stride": cfg.source.stride,
                      "width": mapped[0].width if mapped else None, "height": mapped[0].height if mapped else None,

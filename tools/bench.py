@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     from warpgs.export import write_mesh, write_surfels_ply
     from warpgs.sources import open_source
 
+    commit = git_commit()  # of the code this run loads, before anything can change the tree
     cfg = load_scene(args)
     if args.iterations is not None:
         cfg.mapping.iterations = args.iterations
@@ -151,7 +152,7 @@ def main(argv=None) -> int:
         "method": "warpgs",
         "scene": cfg.name,
         "device": f"{device} ({_device_name(device)})",
-        "commit": git_commit(),
+        "commit": commit,
         "command": command_line(),
         "settings": {"frames": len(mapped), "held_out": len(held_out), "stride": cfg.source.stride,
                      "width": mapped[0].depth.shape[1] if mapped else None,
