@@ -28,11 +28,14 @@ def mark_visible(
     cy: float,
     R_cw: wp.mat33,
     t_cw: wp.vec3,
+    occluders: wp.uint64,
     tolerance: float,
     seen: wp.array(dtype=wp.int32),
 ):
-    """A point is seen by a frame when it projects inside the image, in front of the camera, and its depth
-    agrees with the frame's depth at that pixel to within `tolerance` metres (not hidden behind a surface)."""
+    """A point is seen by a frame when it projects inside the image, in front of the camera, where the sensor
+    measured depth, and nothing hides it: without `occluders` (0) its depth agrees with the frame's depth at its
+    pixel to within `tolerance` metres; with them (a wp.Mesh id: the ground truth) no surface crosses the line
+    of sight from the camera to it short of `tolerance` metres before it."""
     i = wp.tid()
     pc = R_cw * points[i] + t_cw
     if pc[2] <= 0.0:
@@ -42,5 +45,17 @@ def mark_visible(
     if u < 0 or v < 0 or u >= depth.shape[1] or v >= depth.shape[0]:
         return
     d = depth[v, u]
-    if d > 0.0 and wp.abs(d - pc[2]) < tolerance:
+    if d <= 0.0:
+        return
+    if occluders == wp.uint64(0):
+        if wp.abs(d - pc[2]) < tolerance:
+            seen[i] = 1
+        return
+    camera = -(wp.transpose(R_cw) * t_cw)
+    ray = points[i] - camera
+    reach = wp.length(ray)
+    if reach <= tolerance:
+        seen[i] = 1
+        return
+    if not wp.mesh_query_ray(occluders, camera, ray / reach, reach - tolerance).result:
         seen[i] = 1

@@ -101,6 +101,30 @@ def test_occlusion_tolerance_and_missing_depth(device):
     np.testing.assert_array_equal(tracker.visible_points(), points[:2])
 
 
+def test_line_of_sight_culling_hides_the_far_side_of_a_thin_plate(device):
+    """A 2 cm plate (front face at z = 2.0, back face at z = 2.02) and a wall at z = 3: the depth test with its
+    5 cm tolerance counts the plate's back face as seen, a ray cast against the ground truth does not; both
+    see the front face and the wall around the plate."""
+    front, back, wall = grid_plane(2.0, half=0.3), grid_plane(2.02, half=0.3), grid_plane(3.0, half=3.0)
+    gt_v, gt_f = merge(front, back, wall)
+    view = _front_camera(2.0)
+    x = (np.arange(32) - 15.5) / 20.0  # x / z and y / z of each pixel's ray
+    y = (np.arange(24) - 11.5) / 20.0
+    on_plate = (np.abs(y)[:, None] * 2.0 < 0.3) & (np.abs(x)[None, :] * 2.0 < 0.3)
+    view.depth = np.where(on_plate, 2.0, 3.0).astype(np.float32)
+    by_depth, _ = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device)
+    by_ray, _ = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device, culling="line_of_sight")
+    back_face = lambda p: np.abs(p[:, 2] - 2.02) < 1e-5  # noqa: E731
+    front_face = lambda p: np.abs(p[:, 2] - 2.0) < 1e-5  # noqa: E731
+    assert back_face(by_depth).sum() > 100 and back_face(by_ray).sum() == 0
+    assert front_face(by_ray).sum() == pytest.approx(front_face(by_depth).sum(), rel=0.02)
+    wall_seen = np.abs(by_ray[:, 2] - 3.0) < 1e-5
+    assert wall_seen.sum() > 100 and np.all(np.maximum(np.abs(by_ray[wall_seen, 0]), np.abs(by_ray[wall_seen, 1]))
+                                            > 0.3 * 1.5 - 0.05)  # none behind the plate's shadow
+    with pytest.raises(ValueError, match="culling"):
+        seen_ground_truth(gt_v, gt_f, [view], samples=10, device=device, culling="frustum")
+
+
 def test_baseline_tsdf_fuses_a_wall_at_the_right_place():
     pytest.importorskip("open3d", reason="Open3D not installed (optional baseline: pip install open3d-cpu==0.19.0)")
     import sys

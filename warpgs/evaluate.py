@@ -11,7 +11,10 @@ Ground truth that no camera saw would count as incomplete for every method; it i
 ground-truth sample is kept when at least one frame saw it: it lies in front of that camera, projects inside
 its image (frustum test), and its depth along the optical axis agrees with the frame's depth at its pixel
 to within `tolerance` (5 cm; occlusion test: a point behind the visible surface, or where the sensor gave
-no depth, is not seen). See `VisibilityTracker` and `seen_ground_truth`. The reconstruction is not
+no depth, is not seen). `culling="line_of_sight"` instead casts a ray from the camera to the point against
+the ground-truth mesh (hidden where a surface crosses it more than 5 mm before the point): exact, where the
+depth test counts the far side of objects thinner than its tolerance as seen. See `VisibilityTracker` and
+`seen_ground_truth`. The reconstruction is not
 culled: surface it adds where the ground truth has none lowers its accuracy.
 """
 
@@ -23,7 +26,7 @@ import warp as wp
 from .kernels import evaluate as kernels
 
 __all__ = ["sample_surface", "distance_to_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
-           "THRESHOLDS_CM", "GT_SAMPLES"]
+           "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
 
 THRESHOLDS_CM = (1.0, 3.0, 5.0)
 GT_SAMPLES = 200_000
@@ -64,37 +67,51 @@ def distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     return out.numpy()
 
 
+CULLING = ("depth", "line_of_sight")
+TOLERANCE = {"depth": 0.05, "line_of_sight": 0.005}  # metres
+
+
 class VisibilityTracker:
     """Marks the ground-truth samples that some frame saw; call `observe` once per frame (cheap: one kernel).
 
-    tolerance: metres of depth disagreement still taken as 'this surface point is what the pixel shows'."""
+    occluders: None for the depth test (a sample is hidden where the frame's depth at its pixel disagrees by
+    more than `tolerance`, default 5 cm), or the ground-truth mesh (vertices, faces) for the line-of-sight
+    test (hidden where it crosses the ray to the sample more than `tolerance`, default 5 mm, before it)."""
 
-    def __init__(self, points: np.ndarray, *, device=None, tolerance: float = 0.05):
+    def __init__(self, points: np.ndarray, *, device=None, occluders=None, tolerance: float | None = None):
         self.device = wp.get_device(device)
         self.points = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=self.device)
         self.seen = wp.zeros(len(points), dtype=wp.int32, device=self.device)
-        self.tolerance = tolerance
+        self._occluders = None if occluders is None else _wp_mesh(*occluders, self.device)
+        default = TOLERANCE["depth" if occluders is None else "line_of_sight"]
+        self.tolerance = default if tolerance is None else tolerance
 
     def observe(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
         R_cw = T_wc[:3, :3].T
         t_cw = -R_cw @ T_wc[:3, 3]
+        occluders = wp.uint64(0) if self._occluders is None else self._occluders.id
         wp.launch(kernels.mark_visible, dim=self.points.shape[0], device=self.device, inputs=[
             self.points, wp.array(np.asarray(depth, np.float32), dtype=float, device=self.device),
             float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)),
-            wp.vec3(t_cw.astype(np.float32)), self.tolerance, self.seen])
+            wp.vec3(t_cw.astype(np.float32)), occluders, self.tolerance, self.seen])
 
     def visible_points(self) -> np.ndarray:
         return self.points.numpy()[self.seen.numpy().astype(bool)]
 
 
 def seen_ground_truth(gt_vertices: np.ndarray, gt_faces: np.ndarray, frames, *, samples: int = GT_SAMPLES,
-                      seed: int = 0, device=None, tolerance: float = 0.05) -> tuple[np.ndarray, int]:
+                      seed: int = 0, device=None, culling: str = "depth",
+                      tolerance: float | None = None) -> tuple[np.ndarray, int]:
     """The ground-truth samples some frame saw, and how many were drawn.
 
     frames: an iterable of objects with `depth` (HxW metres, 0 = none), `K` (3x3) and `T_wc` (4x4
-    camera-to-world), e.g. warpgs Frames: the frames the method mapped."""
+    camera-to-world), e.g. warpgs Frames: the frames the method mapped. culling: "depth" or "line_of_sight"
+    (see the module's text)."""
+    if culling not in CULLING:
+        raise ValueError(f"culling must be one of {CULLING}, not {culling!r}")
+    occluders = (gt_vertices, gt_faces) if culling == "line_of_sight" else None
     tracker = VisibilityTracker(sample_surface(gt_vertices, gt_faces, samples, seed), device=device,
-                                tolerance=tolerance)
+                                occluders=occluders, tolerance=tolerance)
     for frame in frames:
         tracker.observe(frame.depth, frame.K, frame.T_wc)
     return tracker.visible_points(), samples
