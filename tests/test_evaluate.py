@@ -201,7 +201,7 @@ def test_results_table_rows_and_document_update(tmp_path):
     for name, record in (("a", {"scene": "room", "method": "open3d_tsdf_1cm", "accuracy_cm": 0.63, "fps": 9.5}),
                          ("b", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0181, "heldout_psnr": 21.3,
                                 "stage_ms_median": {"optimise": 3565.5}}),
-                         ("c", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0123,
+                         ("c", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0123, "culling": "line_of_sight",
                                 "settings": {**base["settings"], "width": 640, "height": 480}})):
         paths.append(tmp_path / f"{name}.json")
         paths[-1].write_text(json.dumps({**base, **record}))
@@ -214,6 +214,7 @@ def test_results_table_rows_and_document_update(tmp_path):
     assert mesh_rows[2].startswith("| room 640x480 | warpgs (cpu) | 0.01 |")
     assert "| room 160x120 | warpgs (cpu) | 21.30 |" in text and "3565.5" in text
     assert "`python tools/bench.py --scene room`" in text
+    assert text.count("culling: line of sight") == 1  # only the record that says so; older ones used the depth test
     doc = tmp_path / "RESULTS.md"
     doc.write_text(f"intro\n\n{results.BEGIN}\nold\n{results.END}\n\noutro\n")
     results.update_document(doc, text)

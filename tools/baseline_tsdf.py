@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, score_held_out, write_result)
+                        scene_frames, score_held_out, score_mesh_against, write_result)
 
 from warpgs.errors import ConfigError  # noqa: E402
 
@@ -109,7 +109,6 @@ def main(argv=None) -> int:
         raise ConfigError("command line", "--voxel", f"got {args.voxel}, expected a positive size in metres")
 
     from warpgs.device import peak_memory_mb, resolve_device
-    from warpgs.evaluate import mesh_metrics, seen_ground_truth
     from warpgs.export import write_mesh
     from warpgs.sources import open_source
 
@@ -153,9 +152,7 @@ def main(argv=None) -> int:
         result["mesh_mb"] = write_mesh(out_dir / "mesh.ply", vertices, faces, None, colors).stat().st_size / 2**20
     gt = source.ground_truth_mesh()
     if gt is not None:
-        seen, drawn = seen_ground_truth(*gt, mapped, device=device)
-        result.update(mesh_metrics(vertices, faces, *gt, gt_points=seen, device=device))
-        result["ground_truth_seen_fraction"] = len(seen) / drawn
+        result.update(score_mesh_against(gt, vertices, faces, mapped, args, device))
     if held_out and len(faces):
         renders = [render_mesh(vertices, faces, colors, f.K, f.T_wc, f.width, f.height, device) for f in held_out]
         result.update(score_held_out(out_dir, held_out, renders))

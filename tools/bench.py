@@ -39,7 +39,7 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, score_held_out, write_profile, write_result)
+                        scene_frames, score_held_out, score_mesh_against, write_profile, write_result)
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -109,7 +109,6 @@ def main(argv=None) -> int:
 
     from warpgs.api import Reconstructor
     from warpgs.device import peak_memory_mb, resolve_device
-    from warpgs.evaluate import mesh_metrics, seen_ground_truth
     from warpgs.export import write_mesh, write_surfels_ply
     from warpgs.sources import open_source
 
@@ -173,9 +172,7 @@ def main(argv=None) -> int:
     result["surfels_mb"] = surfel_path.stat().st_size / 2**20
     gt = source.ground_truth_mesh()
     if gt is not None:
-        seen, drawn = seen_ground_truth(*gt, mapped, device=device)
-        result.update(mesh_metrics(vertices, faces, *gt, gt_points=seen, device=device))
-        result["ground_truth_seen_fraction"] = len(seen) / drawn
+        result.update(score_mesh_against(gt, vertices, faces, mapped, args, device))
     renders = [rec.render(f.T_wc, f.K, f.width, f.height)[0] for f in held_out]
     result.update(score_held_out(out_dir, held_out, renders))
     print(write_result(out_dir / "bench.json", result))

@@ -23,10 +23,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import add_scene_arguments, load_scene, run_tool, scene_frames, write_result  # noqa: E402
+from scene_args import (add_scene_arguments, load_scene, run_tool, scene_frames, score_mesh_against,  # noqa: E402
+                        write_result)
 
 from warpgs.errors import ConfigError, DataError  # noqa: E402
-from warpgs.evaluate import CULLING  # noqa: E402
 
 
 def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +44,6 @@ def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
 
 def score_mesh(args) -> dict:
     from warpgs.device import resolve_device
-    from warpgs.evaluate import mesh_metrics, seen_ground_truth
     from warpgs.sources import open_source
 
     cfg = load_scene(args)
@@ -55,10 +54,8 @@ def score_mesh(args) -> dict:
         raise ConfigError("command line", "--gt", f"the {cfg.source.type} source has no ground-truth mesh: pass --gt")
     vertices, faces = read_mesh(args.mesh)
     seen_frames = [frame for frame, held in scene_frames(cfg, args, source) if not held]
-    seen, drawn = seen_ground_truth(*gt, seen_frames, samples=args.samples, device=device, culling=args.culling)
-    result = {"mesh": args.mesh, "scene": cfg.name, "frames": len(seen_frames), "culling": args.culling,
-              **mesh_metrics(vertices, faces, *gt, gt_points=seen, samples=args.samples, device=device),
-              "ground_truth_seen_fraction": len(seen) / drawn}
+    result = {"mesh": args.mesh, "scene": cfg.name, "frames": len(seen_frames),
+              **score_mesh_against(gt, vertices, faces, seen_frames, args, device)}
     return result
 
 
@@ -79,9 +76,6 @@ def main(argv=None) -> int:
     p.add_argument("--gt", help="ground-truth mesh (default: the synthetic source's own)")
     p.add_argument("--samples", type=int, default=200_000, help="points sampled per mesh (default 200000)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    p.add_argument("--culling", choices=CULLING, default="depth",
-                   help="how ground truth no camera saw is found: 'depth' (its depth against the frame's, 5 cm; "
-                        "the tables' method) or 'line_of_sight' (a ray cast against the ground truth, 5 mm)")
     p.add_argument("--renders", help="a heldout.npz to score instead of a mesh")
     p.add_argument("--json", help="also write the figures to this file")
     add_scene_arguments(p)

@@ -74,6 +74,8 @@ def _settings(record: dict) -> str:
         parts.append(f"{s['iterations']} it.")
     if "voxel_m" in s:
         parts.append(f"voxel {100 * s['voxel_m']:g} cm")
+    if record.get("culling", "depth") != "depth":  # records before the option was added used the depth test
+        parts.append(f"culling: {record['culling'].replace('_', ' ')}")
     return ", ".join(parts)
 
 

@@ -20,8 +20,8 @@ from warpgs.config import Config, builtin_scene_path, config_from_dict
 from warpgs.errors import ConfigError, WarpgsError
 from warpgs.frame import Frame
 
-__all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "score_held_out", "run_tool",
-           "write_result", "git_commit", "command_line"]
+__all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "score_held_out", "score_mesh_against",
+           "run_tool", "write_result", "git_commit", "command_line"]
 
 
 def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +34,22 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--holdout", type=int, default=0,
                         help="hold back every N-th frame (positions N-1, 2N-1, ...) from mapping, "
                              "for rendering metrics")
+    parser.add_argument("--culling", choices=("depth", "line_of_sight"), default="depth",
+                        help="how ground truth no mapped camera saw is found: 'depth' (its depth against the "
+                             "frame's, 5 cm; the results tables' method) or 'line_of_sight' (a ray cast against "
+                             "the ground truth, 5 mm)")
+
+
+def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> dict:
+    """Mesh metrics of (vertices, faces) against the ground truth (vertices, faces) culled to what the mapped
+    frames saw (args.culling), with the culling and the fraction of ground-truth samples seen."""
+    from warpgs.evaluate import GT_SAMPLES, mesh_metrics, seen_ground_truth
+
+    samples = getattr(args, "samples", GT_SAMPLES)
+    seen, drawn = seen_ground_truth(*ground_truth, mapped, samples=samples, device=device, culling=args.culling)
+    return {"culling": args.culling,
+            **mesh_metrics(vertices, faces, *ground_truth, gt_points=seen, samples=samples, device=device),
+            "ground_truth_seen_fraction": len(seen) / drawn}
 
 
 def load_scene(args: argparse.Namespace) -> Config:
