@@ -128,8 +128,9 @@ class MeshingConfig:
 
     tau / opacity_min: the geometric set (eq. 8). tau_depth_exponent: tau holds at 1 m of depth and grows as
     depth to this power in each view (0: the same everywhere, the paper; 2: as the noise of structured-light and
-    stereo depth sensors grows, so one setting suits near and far surfaces). k: neighbours setting the adaptive radius. chunk_size: the
-    mesh chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps wider than this stay open."""
+    stereo depth sensors grows, so one setting suits near and far surfaces). k: neighbours setting the adaptive
+    radius. chunk_size: the mesh chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps
+    wider than this stay open."""
 
     tau: float = field(default=0.001, metadata=_range(0, lo_open=True))
     tau_depth_exponent: float = field(default=0.0, metadata=_range(0, 4))
