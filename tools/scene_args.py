@@ -18,6 +18,7 @@ from pathlib import Path
 
 from warpgs.config import Config, builtin_scene_path, config_from_dict
 from warpgs.errors import ConfigError, WarpgsError
+from warpgs.evaluate import CULLING
 from warpgs.frame import Frame
 
 __all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "score_held_out", "score_mesh_against",
@@ -34,7 +35,7 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--holdout", type=int, default=0,
                         help="hold back every N-th frame (positions N-1, 2N-1, ...) from mapping, "
                              "for rendering metrics")
-    parser.add_argument("--culling", choices=("depth", "line_of_sight"), default="depth",
+    parser.add_argument("--culling", choices=CULLING, default="depth",
                         help="how ground truth no mapped camera saw is found: 'depth' (its depth against the "
                              "frame's, 5 cm; the results tables' method) or 'line_of_sight' (a ray cast against "
                              "the ground truth, 5 mm)")

@@ -14,8 +14,8 @@ to within `tolerance` (5 cm; occlusion test: a point behind the visible surface,
 no depth, is not seen). `culling="line_of_sight"` instead casts a ray from the camera to the point against
 the ground-truth mesh (hidden where a surface crosses it more than 5 mm before the point): exact, where the
 depth test counts the far side of objects thinner than its tolerance as seen. See `VisibilityTracker` and
-`seen_ground_truth`. The reconstruction is not
-culled: surface it adds where the ground truth has none lowers its accuracy.
+`seen_ground_truth`. The reconstruction is not culled: surface it adds where the ground truth has none lowers
+its accuracy.
 """
 
 from __future__ import annotations
