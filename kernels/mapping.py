@@ -56,51 +56,104 @@ def quat_from_normal(n: wp.vec3):
     return wp.normalize(q)
 
 
+# A curved surface (a pipe, a lamp stem) seen at a coarse pixel spacing turns between neighbouring pixels by more
+# than the mesher's normal consistency allows: up to this turn (cosine) the footprint is still sampled, along
+# the arc through both pixels' oriented points, when the chord meets both tangent planes as an arc does (each
+# at half the turn, to within ARC_TOLERANCE in sine). Sharper turns are creases, left to each side's plane.
+MAX_ARC_TURN_COS = wp.constant(0.5)
+ARC_TOLERANCE = wp.constant(0.1)
+
+
+@wp.func
+def along_tangent_plane(n: wp.vec3, step: wp.vec3, min_cos: float):
+    """Whether `step` makes at most the angle of min_cos with the plane of normal n."""
+    return wp.abs(wp.dot(n, step)) <= wp.sqrt(1.0 - min_cos * min_cos) * wp.length(step)
+
+
+@wp.func
+def arc_sine(n: wp.vec3, n_next: wp.vec3, step: wp.vec3):
+    """Sine of the angle between the chord `step` and the tangent planes at its ends (mean of both; positive
+    where the surface bends away from its normals, a convex arc)."""
+    s = wp.normalize(step)
+    return 0.5 * (wp.dot(n_next, s) - wp.dot(n, s))
+
+
 @wp.func
 def continues_surface(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
                       valid: wp.array(dtype=wp.int32), i: int, j: int, rel_depth: float, min_cos: float):
-    """Whether pixel j shows the surface of pixel i: an oriented point whose depth lies within rel_depth
-    (relative) of i's, whose normal agrees with i's (dot above min_cos) as the mesher's neighbours must, and
-    which lies along i's tangent plane (the step from i makes at most the angle of min_cos with it): two
-    parallel planes a small step apart, a shelf's front and the wall behind it, pass the first two tests, and
-    samples between them would hang in the air."""
+    """How pixel j continues the surface of pixel i: 0 not at all, 1 on its plane, 2 along an arc.
+    j must be an oriented point whose depth lies within rel_depth (relative) of i's. On i's plane: its normal
+    agrees with i's (dot above min_cos) as the mesher's neighbours must, and the step from i lies along i's
+    tangent plane (within the angle of min_cos): two parallel planes a small step apart, a shelf's front and
+    the wall behind it, pass the first two tests, and samples between them would hang in the air. Along an arc:
+    the normals turn by up to MAX_ARC_TURN_COS, in the direction of the step, with the chord at half the turn
+    from both tangent planes."""
     if valid[j] == 0:
-        return False
+        return 0
     if wp.abs(depth[j] - depth[i]) > rel_depth * depth[i]:
-        return False
-    if wp.dot(normals[i], normals[j]) <= min_cos:
-        return False
+        return 0
     step = points[j] - points[i]
-    return wp.abs(wp.dot(normals[i], step)) <= wp.sqrt(1.0 - min_cos * min_cos) * wp.length(step)
+    turn_cos = wp.dot(normals[i], normals[j])
+    if turn_cos > min_cos:
+        return wp.where(along_tangent_plane(normals[i], step, min_cos), 1, 0)
+    if turn_cos <= MAX_ARC_TURN_COS:
+        return 0
+    half_turn_sine = wp.sqrt(0.5 * (1.0 - turn_cos))
+    s = wp.normalize(step)
+    from_i = -wp.dot(normals[i], s)
+    from_j = wp.dot(normals[j], s)
+    if wp.abs(from_i - from_j) > ARC_TOLERANCE or wp.abs(wp.abs(arc_sine(normals[i], normals[j], step))
+                                                           - half_turn_sine) > ARC_TOLERANCE:
+        return 0
+    return 2
+
+
+@wp.func
+def footprint_step(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
+                   valid: wp.array(dtype=wp.int32), i: int, j: int, rel_depth: float, min_cos: float):
+    """The surface step from pixel i to pixel j and the normal at its end: the vector to j's point and, along
+    an arc, j's normal (on i's plane, i's own: the samples keep i's normal); zero and i's normal where j does
+    not continue the surface."""
+    kind = continues_surface(depth, points, normals, valid, i, j, rel_depth, min_cos)
+    if kind == 0:
+        return wp.vec3(0.0), normals[i]
+    return points[j] - points[i], wp.where(kind == 2, normals[j], normals[i])
 
 
 @wp.func
 def footprint_steps(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
                     valid: wp.array(dtype=wp.int32), width: int, height: int, u: int, v: int, du: int, dv: int,
-                    rel_depth: float, min_cos: float):
-    """The surface steps from pixel (u, v) to its neighbours at +(du, dv) and -(du, dv): the vectors to their
-    points where they show the same surface, else zero (beyond a depth edge or the image border nothing says
-    where the surface goes: samples stay on this pixel's side of its point there)."""
+                    rel_depth: float, min_cos: float, steps: wp.array2d(dtype=wp.vec3),
+                    step_normals: wp.array2d(dtype=wp.vec3), slot: int):
+    """The surface steps from pixel (u, v) to its neighbours at +(du, dv) and -(du, dv) into steps[i, slot] and
+    steps[i, slot + 1] (see `footprint_step`; beyond a depth edge or the image border nothing says where the
+    surface goes: samples stay on this pixel's side of its point there)."""
     i = v * width + u
     plus = wp.vec3(0.0)
     minus = wp.vec3(0.0)
+    n_plus = normals[i]
+    n_minus = normals[i]
     if u + du < width and v + dv < height:
-        j = (v + dv) * width + u + du
-        if continues_surface(depth, points, normals, valid, i, j, rel_depth, min_cos):
-            plus = points[j] - points[i]
+        plus, n_plus = footprint_step(depth, points, normals, valid, i, (v + dv) * width + u + du, rel_depth, min_cos)
     if u - du >= 0 and v - dv >= 0:
-        j = (v - dv) * width + u - du
-        if continues_surface(depth, points, normals, valid, i, j, rel_depth, min_cos):
-            minus = points[j] - points[i]
-    return plus, minus
+        minus, n_minus = footprint_step(depth, points, normals, valid, i, (v - dv) * width + u - du, rel_depth,
+                                        min_cos)
+    steps[i, slot] = plus
+    steps[i, slot + 1] = minus
+    step_normals[i, slot] = n_plus
+    step_normals[i, slot + 1] = n_minus
 
 
 @wp.func
-def subdivisions(plus: wp.vec3, minus: wp.vec3, spacing: float, max_subdivisions: int):
+def subdivisions(n: wp.vec3, plus: wp.vec3, n_plus: wp.vec3, minus: wp.vec3, n_minus: wp.vec3, spacing: float,
+                 max_turn_cos: float, max_subdivisions: int):
     """Samples along one image axis of a pixel's footprint (half the step to either neighbour on each side) so
-    that consecutive samples, this pixel's and its neighbours', lie at most `spacing` apart on the surface."""
+    that consecutive samples, this pixel's and its neighbours', lie at most `spacing` apart on the surface and
+    their normals turn by at most the angle of max_turn_cos."""
     reach = wp.max(wp.length(plus), wp.length(minus))
-    return wp.clamp(int(wp.ceil(reach / spacing)), 1, max_subdivisions)
+    turn = wp.acos(wp.clamp(wp.min(wp.dot(n, n_plus), wp.dot(n, n_minus)), -1.0, 1.0))
+    by_turn = int(wp.ceil(turn / wp.acos(max_turn_cos)))
+    return wp.clamp(wp.max(int(wp.ceil(reach / spacing)), by_turn), 1, max_subdivisions)
 
 
 @wp.kernel(enable_backward=False)
@@ -118,47 +171,68 @@ def footprint_subdivisions(
     spacing: float,
     max_subdivisions: int,
     steps: wp.array2d(dtype=wp.vec3),
+    step_normals: wp.array2d(dtype=wp.vec3),
     grid: wp.array(dtype=wp.vec2i),
     additions: wp.array(dtype=wp.int32),
 ):
     """How many surfels each marked pixel adds. A pixel's footprint on the surface (stride pixels wide, stretched
-    by 1 / |cos| of the view angle) can be wider than the spacing the mesher joins: an opaque addition then
+    by 1 / |cos| of the view angle) can be wider than the spacing the mesher joins, and on a tightly curved
+    surface its normal can turn across it by more than the mesher's normal consistency: an opaque addition then
     samples its footprint on a grid of sub-pixel positions between its point and its neighbours' on the same
-    surface (`grid`: samples along u and v; `steps`: +u, -u, +v, -v surface steps). Transparent additions fix
-    colour, not geometry, and stay one surfel."""
+    surface (`grid`: samples along u and v; `steps`: +u, -u, +v, -v surface steps, `step_normals` the normals at
+    their ends), spaced within `spacing` and turning by at most half the angle of min_cos per sample. Transparent
+    additions fix colour, not geometry, and stay one surfel."""
     i = wp.tid()
     k = kind[i]
-    pu = wp.vec3(0.0)
-    mu = wp.vec3(0.0)
-    pv = wp.vec3(0.0)
-    mv = wp.vec3(0.0)
+    n = pixel_normals[i]
+    for slot in range(4):
+        steps[i, slot] = wp.vec3(0.0)
+        step_normals[i, slot] = n
     m = wp.vec2i(wp.where(k != ADD_NONE, 1, 0), 1)
     if k == ADD_OPAQUE:
         u = i % width
         v = i / width
-        pu, mu = footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, stride, 0,
-                                 rel_depth, min_cos)
-        pv, mv = footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, stride,
-                                 rel_depth, min_cos)
-        m = wp.vec2i(subdivisions(pu, mu, spacing, max_subdivisions), subdivisions(pv, mv, spacing, max_subdivisions))
-    steps[i, 0] = pu
-    steps[i, 1] = mu
-    steps[i, 2] = pv
-    steps[i, 3] = mv
+        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, stride, 0,
+                        rel_depth, min_cos, steps, step_normals, 0)
+        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, stride,
+                        rel_depth, min_cos, steps, step_normals, 2)
+        sample_turn_cos = wp.cos(0.5 * wp.acos(min_cos))
+        m = wp.vec2i(
+            subdivisions(n, steps[i, 0], step_normals[i, 0], steps[i, 1], step_normals[i, 1], spacing,
+                         sample_turn_cos, max_subdivisions),
+            subdivisions(n, steps[i, 2], step_normals[i, 2], steps[i, 3], step_normals[i, 3], spacing,
+                         sample_turn_cos, max_subdivisions))
     grid[i] = m
     additions[i] = m[0] * m[1]
 
 
 @wp.func
-def footprint_offset(sample: int, count: int, plus: wp.vec3, minus: wp.vec3):
-    """Offset of sample `sample` of `count` evenly spaced across the footprint (-1/2 to +1/2 of the steps); where
-    one side has no step, across the other half only, from the pixel's point on."""
+def along_step(n: wp.vec3, step: wp.vec3, n_end: wp.vec3, f: float):
+    """Offset and normal at fraction f of a footprint step: on the chord where the normal does not turn (n_end
+    equal to n), else on the arc (a parabola through both ends, bulging by the sagitta the turn gives) with the
+    normal turned by the same fraction."""
+    if f == 0.0 or wp.length(step) == 0.0:
+        return wp.vec3(0.0), n
+    a = arc_sine(n, n_end, step)
+    sagitta = 0.5 * wp.length(step) * a / (1.0 + wp.sqrt(wp.max(1.0 - a * a, 0.0)))
+    bulge = wp.normalize(n + n_end) * (4.0 * sagitta * f * (1.0 - f))
+    return f * step + bulge, wp.normalize((1.0 - f) * n + f * n_end)
+
+
+@wp.func
+def footprint_offset(sample: int, count: int, n: wp.vec3, plus: wp.vec3, n_plus: wp.vec3, minus: wp.vec3,
+                     n_minus: wp.vec3):
+    """Offset from the pixel's point and normal of sample `sample` of `count` evenly spaced across the footprint
+    (-1/2 to +1/2 of the steps); where one side has no step, across the other half only, from the pixel's
+    point on."""
     t = (float(sample) + 0.5) / float(count) - 0.5
     if wp.length(minus) == 0.0:
         t = 0.5 * float(sample) / float(count)
     elif wp.length(plus) == 0.0:
         t = -0.5 * float(sample) / float(count)
-    return wp.where(t >= 0.0, t * plus, -t * minus)
+    if t >= 0.0:
+        return along_step(n, plus, n_plus, t)
+    return along_step(n, minus, n_minus, -t)
 
 
 @wp.kernel(enable_backward=False)
@@ -167,6 +241,7 @@ def init_surfels(
     additions: wp.array(dtype=wp.int32),
     grid: wp.array(dtype=wp.vec2i),
     steps: wp.array2d(dtype=wp.vec3),
+    step_normals: wp.array2d(dtype=wp.vec3),
     kind: wp.array(dtype=wp.int32),
     pixel_points: wp.array(dtype=wp.vec3),
     pixel_normals: wp.array(dtype=wp.vec3),
@@ -178,16 +253,20 @@ def init_surfels(
     transparent: wp.array(dtype=wp.int32),
 ):
     """Gather the marked pixels into the new surfels' point, normal, colour and kind (dense, by offsets): one per
-    sample of the pixel's footprint grid, each with the pixel's normal and colour (the colour the sensor measured
-    over that footprint)."""
+    sample of the pixel's footprint grid, at its offsets along u and v (their normals' turns combined), each with
+    the colour the sensor measured over that footprint."""
     i = wp.tid()
     m = grid[i]
+    n = pixel_normals[i]
     for s in range(additions[i]):
         j = offsets[i] + s
+        du, nu = footprint_offset(s % m[0], m[0], n, steps[i, 0], step_normals[i, 0], steps[i, 1],
+                                  step_normals[i, 1])
+        dv, nv = footprint_offset(s / m[0], m[1], n, steps[i, 2], step_normals[i, 2], steps[i, 3],
+                                  step_normals[i, 3])
         point_index[j] = i
-        points[j] = (pixel_points[i] + footprint_offset(s % m[0], m[0], steps[i, 0], steps[i, 1])
-                     + footprint_offset(s / m[0], m[1], steps[i, 2], steps[i, 3]))
-        normals[j] = pixel_normals[i]
+        points[j] = pixel_points[i] + du + dv
+        normals[j] = wp.normalize(nu + nv - n)
         colors[j] = rgb[i]
         transparent[j] = wp.where(kind[i] == ADD_TRANSPARENT, 1, 0)
 

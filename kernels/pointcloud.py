@@ -3,13 +3,17 @@
 One thread per pixel: back-project with the pinhole model, estimate the normal from the neighbouring
 pixels, orient it towards the camera and transform both to the world frame. At depth edges and creases the
 central difference would mix two surfaces, so each axis uses the one-sided difference (left or right, up or
-down) towards the neighbour on the pixel's own plane (see `smoother_neighbour`), and a pixel whose both
-one-sided steps exceed the edge threshold gets no normal.
+down) towards the neighbour on the pixel's own plane, the central one where the surface bends there (see
+`tangent_span`), and a pixel whose both one-sided steps exceed the edge threshold gets no normal.
 """
 
 import warp as wp
 
 __all__ = ["oriented_points", "compact_points"]
+
+# Bend (relative second difference of inverse depth) below which a side counts as flat: float32 round-off on a
+# plane stays under 1e-6, a 5 cm-radius pipe 2.5 m away seen at 2 cm pixel spacing bends by about 3e-3.
+MIN_BEND = wp.constant(1.0e-5)
 
 
 @wp.func
@@ -32,31 +36,46 @@ def joins(z: float, zn: float, max_rel_step: float):
 
 
 @wp.func
-def smoother_neighbour(
+def tangent_span(
     depth: wp.array2d(dtype=float), u: int, v: int, du: int, dv: int, z: float, max_rel_step: float
 ):
-    """Offset (+1 or -1, along (du, dv)) of the neighbour on the same plane as the pixel; 0 if both are edges or
-    missing. Inverse depth is affine in the pixel coordinates on a plane, so where the next pixel on that side
-    is there too, the side whose inverse depth bends least (second difference) wins: beside a crease both
-    neighbours are near in depth, but the one across it lies on the other plane. Otherwise (image border) the
-    neighbour nearer in depth wins."""
+    """Pixel offsets (lo, hi) along (du, dv) whose points span the surface tangent at the pixel: (-1, +1), the
+    central difference, where both neighbours continue the surface and it bends there (a curved surface, where
+    each one-sided chord tilts by half the turn between neighbours); (0, +1) or (-1, 0) towards the neighbour
+    on the pixel's own plane beside a crease; (0, 0) if both neighbours are edges or missing.
+    Inverse depth is affine in the pixel coordinates on a plane, so where the next pixel on a side is there too,
+    that side's bend is the second difference of inverse depth. Beside a crease both neighbours are near in
+    depth, but the one across it lies on the other plane: one side bends and the other does not, and the side
+    that bends least wins. Where both sides bend alike (within a factor 4), or the only side whose bend is
+    known bends, or no side's is known (an object two pixels wide), the surface is curved. Where one
+    neighbour is missing the other side is all there is."""
     best = int(0)
     best_planar = False
     best_score = float(1.0e30)
+    joined = int(0)
+    known = int(0)
+    bend_lo = float(1.0e30)
+    bend_hi = float(0.0)
     for s in range(2):
         sign = 1 - 2 * s
         zn = depth_at(depth, u + sign * du, v + sign * dv)
         if joins(z, zn, max_rel_step):
+            joined += 1
             z2 = depth_at(depth, u + 2 * sign * du, v + 2 * sign * dv)
             planar = joins(zn, z2, max_rel_step)
             score = wp.abs(zn - z) / z
             if planar:
                 score = wp.abs(1.0 / z2 - 2.0 / zn + 1.0 / z) * z
+                known += 1
+                bend_lo = wp.min(bend_lo, score)
+                bend_hi = wp.max(bend_hi, score)
             if (planar and not best_planar) or (planar == best_planar and score < best_score):
                 best = sign
                 best_planar = planar
                 best_score = score
-    return best
+    if joined == 2 and (known == 0 or (bend_lo > MIN_BEND and bend_lo >= 0.25 * bend_hi)):
+        return wp.vec2i(-1, 1)
+    return wp.vec2i(wp.min(best, 0), wp.max(best, 0))
 
 
 @wp.kernel(enable_backward=False)
@@ -86,14 +105,16 @@ def oriented_points(
     valid[v, u] = 0
     if z < min_depth or z > max_depth:
         return
-    ou = smoother_neighbour(depth, u, v, 1, 0, z, max_rel_step)
-    ov = smoother_neighbour(depth, u, v, 0, 1, z, max_rel_step)
-    if ou == 0 or ov == 0:
+    su = tangent_span(depth, u, v, 1, 0, z, max_rel_step)
+    sv = tangent_span(depth, u, v, 0, 1, z, max_rel_step)
+    if su[0] == su[1] or sv[0] == sv[1]:
         return
     p = backproject(u, v, z, fx, fy, cx, cy)
-    pu = backproject(u + ou, v, depth[v, u + ou], fx, fy, cx, cy)
-    pv = backproject(u, v + ov, depth[v + ov, u], fx, fy, cx, cy)
-    n = wp.cross((pu - p) * float(ou), (pv - p) * float(ov))
+    tu = (backproject(u + su[1], v, depth[v, u + su[1]], fx, fy, cx, cy)
+          - backproject(u + su[0], v, depth[v, u + su[0]], fx, fy, cx, cy))
+    tv = (backproject(u, v + sv[1], depth[v + sv[1], u], fx, fy, cx, cy)
+          - backproject(u, v + sv[0], depth[v + sv[0], u], fx, fy, cx, cy))
+    n = wp.cross(tu, tv)
     length = wp.length(n)
     if length == 0.0:
         return

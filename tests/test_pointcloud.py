@@ -95,3 +95,36 @@ def test_size_mismatch_is_rejected(device):
     builder = PointCloudBuilder(W, H, device=device)
     with pytest.raises(ValueError, match="expects 40x30"):
         builder.build(_frame(np.ones((H, W + 1), np.float32), np.eye(4)))
+
+
+def _cylinder_depth(radius, distance):
+    """Depth of a vertical cylinder (axis along camera y through (0, 0, distance)) for every pixel ray, 0 where
+    the ray misses it, and the true normal at each hit (towards the camera)."""
+    rays = _rays()
+    x = rays[..., 0]
+    a = x * x + 1.0
+    disc = distance ** 2 - a * (distance ** 2 - radius ** 2)
+    t = np.where(disc > 0, (distance - np.sqrt(np.maximum(disc, 0))) / a, 0.0)
+    hit = rays * t[..., None]
+    normal = np.stack([hit[..., 0], np.zeros_like(t), hit[..., 2] - distance], axis=-1) / radius
+    return t.astype(np.float32), normal
+
+
+def test_curved_surface_normals_are_not_tilted_by_the_pixel_spacing(device):
+    """On a cylinder each one-sided difference is a chord, tilted by half the turn between neighbouring pixels
+    (3-4 deg here); where the surface bends alike on both sides the normal is the surface's."""
+    depth, truth = _cylinder_depth(0.2, 1.0)
+    pts = PointCloudBuilder(W, H, device=device).build(_frame(depth, np.eye(4))).numpy()
+    v, u = pts["pixel"] // W, pts["pixel"] % W
+    rays = _rays()[v, u]
+    n_true = truth[v, u]
+    facing = -np.einsum("ij,ij->i", n_true, rays / np.linalg.norm(rays, axis=1, keepdims=True))
+    # two pixels on either side on the cylinder too, and away from its silhouette (where the depth steps exceed
+    # the edge threshold and one side is all there is)
+    on = depth > 0
+    both_sides = np.zeros_like(on)
+    both_sides[:, 2:-2] = on[:, :-4] & on[:, 4:]
+    front = (facing > 0.5) & both_sides[v, u]
+    assert front.sum() > 5 * H
+    angle = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", pts["normals"][front], n_true[front]), -1, 1)))
+    assert angle.max() < 1.0  # one-sided differences: 3.3 to 4.1 deg

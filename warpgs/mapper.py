@@ -145,6 +145,7 @@ class Mapper:
         n = width * height
         self._kind = wp.zeros(n, dtype=wp.int32, device=self.device)
         self._footprint_steps = wp.zeros((n, 4), dtype=wp.vec3, device=self.device)
+        self._footprint_step_normals = wp.zeros((n, 4), dtype=wp.vec3, device=self.device)
         self._footprint_grid = wp.zeros(n, dtype=wp.vec2i, device=self.device)
         self._additions = wp.zeros(n, dtype=wp.int32, device=self.device)
         self._offsets = wp.zeros(n, dtype=wp.int32, device=self.device)
@@ -221,7 +222,8 @@ class Mapper:
         wp.launch(mapping.footprint_subdivisions, dim=n_pix, device=self.device, inputs=[
             self.width, self.height, self.cfg.add_stride, self._kind, depth, pixel_points, pixel_normals, valid,
             self.cfg.add_depth_threshold, float(self.normal_consistency), self.surfel_spacing,
-            self.cfg.max_subdivisions, self._footprint_steps, self._footprint_grid, self._additions])
+            self.cfg.max_subdivisions, self._footprint_steps, self._footprint_step_normals, self._footprint_grid,
+            self._additions])
         wp.utils.array_scan(self._additions, self._offsets, inclusive=False)
         count = int(self._offsets[-1:].numpy()[0] + self._additions[-1:].numpy()[0])
         if count == 0:
@@ -230,8 +232,9 @@ class Mapper:
         if count > new.capacity:
             new.match(2 * count, 0)
         wp.launch(mapping.init_surfels, dim=n_pix, device=self.device, inputs=[
-            self._offsets, self._additions, self._footprint_grid, self._footprint_steps, self._kind, pixel_points,
-            pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors, new.transparent])
+            self._offsets, self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals,
+            self._kind, pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors,
+            new.transparent])
         # eq. 1 over all new points: where a footprint is subdivided, the scale follows the sub-pixel spacing
         _, dist = knn(new.points[:count], k=self.cfg.knn, radius=self.cfg.knn_radius)
         _, largest = knn_distance_stats(dist)
