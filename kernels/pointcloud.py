@@ -39,23 +39,26 @@ def joins(z: float, zn: float, max_rel_step: float):
 def tangent_span(
     depth: wp.array2d(dtype=float), u: int, v: int, du: int, dv: int, z: float, max_rel_step: float
 ):
-    """Pixel offsets (lo, hi) along (du, dv) whose points span the surface tangent at the pixel: (-1, +1), the
-    central difference, where both neighbours continue the surface and it bends there (a curved surface, where
-    each one-sided chord tilts by half the turn between neighbours); (0, +1) or (-1, 0) towards the neighbour
-    on the pixel's own plane beside a crease; (0, 0) if both neighbours are edges or missing.
+    """Pixel offsets (lo, hi) along (du, dv) whose points span the surface tangent at the pixel.
+
     Inverse depth is affine in the pixel coordinates on a plane, so where the next pixel on a side is there too,
     that side's bend is the second difference of inverse depth. Beside a crease both neighbours are near in
-    depth, but the one across it lies on the other plane: one side bends and the other does not, and the side
-    that bends least wins. Where both sides bend alike (within a factor 4), or the only side whose bend is
-    known bends, or no side's is known (an object two pixels wide), the surface is curved. Where one
-    neighbour is missing the other side is all there is."""
+    depth, but the one across it lies on the other plane: one side bends and the other does not, and the
+    one-sided difference, (0, +1) or (-1, 0), goes to the side that bends least. Where both sides bend alike
+    (within a factor 4) the surface is curved or the depth noisy: a curved surface bends the same way on both
+    sides and takes the central difference (-1, +1) (each one-sided chord tilts by half the turn between
+    neighbouring pixels; a longer one, or a one-sided one over two pixels, tilts more: on clean depth that
+    cost completion on the studio's cylinders); noise bends the two sides as often opposite ways, and takes
+    (-2, +2), whose longer chord divides the noise by four. Where both neighbours continue the surface but the bend of one side at most is known
+    (an object a few pixels wide) and that side bends, or no side's is known, the central difference (-1, +1)
+    is taken; where one neighbour is missing the other side is all there is. (0, 0): both neighbours are
+    edges or missing."""
     best = int(0)
     best_planar = False
     best_score = float(1.0e30)
     joined = int(0)
     known = int(0)
-    bend_lo = float(1.0e30)
-    bend_hi = float(0.0)
+    bends = wp.vec2(0.0)
     for s in range(2):
         sign = 1 - 2 * s
         zn = depth_at(depth, u + sign * du, v + sign * dv)
@@ -65,16 +68,20 @@ def tangent_span(
             planar = joins(zn, z2, max_rel_step)
             score = wp.abs(zn - z) / z
             if planar:
-                score = wp.abs(1.0 / z2 - 2.0 / zn + 1.0 / z) * z
+                bends[s] = (1.0 / z2 - 2.0 / zn + 1.0 / z) * z
+                score = wp.abs(bends[s])
                 known += 1
-                bend_lo = wp.min(bend_lo, score)
-                bend_hi = wp.max(bend_hi, score)
             if (planar and not best_planar) or (planar == best_planar and score < best_score):
                 best = sign
                 best_planar = planar
                 best_score = score
-    if joined == 2 and (known == 0 or (bend_lo > MIN_BEND and bend_lo >= 0.25 * bend_hi)):
+    if joined == 2 and (known == 0 or (known == 1 and wp.abs(bends[0] + bends[1]) > MIN_BEND)):
         return wp.vec2i(-1, 1)
+    if known == 2:
+        small = wp.min(wp.abs(bends[0]), wp.abs(bends[1]))
+        if small > MIN_BEND and small >= 0.25 * wp.max(wp.abs(bends[0]), wp.abs(bends[1])):
+            reach = wp.where(bends[0] * bends[1] > 0.0, 1, 2)
+            return wp.vec2i(-reach, reach)
     return wp.vec2i(wp.min(best, 0), wp.max(best, 0))
 
 

@@ -128,3 +128,15 @@ def test_curved_surface_normals_are_not_tilted_by_the_pixel_spacing(device):
     assert front.sum() > 5 * H
     angle = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", pts["normals"][front], n_true[front]), -1, 1)))
     assert angle.max() < 1.0  # one-sided differences: 3.3 to 4.1 deg
+
+
+def test_noisy_plane_normals_use_the_longer_chords(device):
+    """Depth noise bends the two sides of a pixel as often opposite ways: there the normal spans four pixels
+    or two, and its error shrinks with the chord (a fronto-parallel plane 2 m away, 3 mm of noise at 5.7 cm
+    pixel spacing: 1.9 deg median error; one-sided differences everywhere give 3.7 deg, the central difference
+    over one pixel on each side where both sides bend alike 2.6 deg)."""
+    rng = np.random.default_rng(3)
+    depth = (2.0 + rng.normal(0.0, 0.003, (H, W))).astype(np.float32)
+    pts = PointCloudBuilder(W, H, device=device).build(_frame(depth, np.eye(4))).numpy()
+    angle = np.degrees(np.arccos(np.clip(-pts["normals"][:, 2], -1, 1)))
+    assert np.median(angle) < 2.2
