@@ -48,12 +48,16 @@ class Reconstructor:
         self._store_pos = np.zeros((0, 3), np.float32)
         self._frozen_regions: set = set()
 
+    def _start_mapping(self, width: int, height: int):
+        """The per-frame point-cloud builder and the mapper, for frames of this size."""
+        src = self.config.source
+        self._points = PointCloudBuilder(width, height, device=self.device, min_depth=src.min_depth,
+                                         max_depth=src.max_depth)
+        self._mapper = Mapper(self.config, width, height, device=self.device)
+
     def _ensure_size(self, frame: Frame):
         if self._mapper is None:
-            src = self.config.source
-            self._points = PointCloudBuilder(frame.width, frame.height, device=self.device,
-                                             min_depth=src.min_depth, max_depth=src.max_depth)
-            self._mapper = Mapper(self.config, frame.width, frame.height, device=self.device)
+            self._start_mapping(frame.width, frame.height)
         elif (frame.width, frame.height) != (self._mapper.width, self._mapper.height):
             from .errors import FrameError
 
@@ -194,11 +198,7 @@ class Reconstructor:
                 f"{k}: checkpoint {saved.get(k)!r}, now {mine.get(k)!r}" for k in differ[:3]) + ")")
         mapper = section(d, "mapper")
         if mapper:
-            width, height = (int(v) for v in mapper["size"])
-            src = self.config.source
-            self._points = PointCloudBuilder(width, height, device=self.device, min_depth=src.min_depth,
-                                             max_depth=src.max_depth)
-            self._mapper = Mapper(self.config, width, height, device=self.device)
+            self._start_mapping(*(int(v) for v in mapper["size"]))
             self._mapper.load_state_dict(mapper)
         self.store.load_state_dict(section(d, "store"))
         self.frames = int(d["frames"])
