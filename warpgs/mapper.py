@@ -32,10 +32,14 @@ __all__ = ["Mapper", "FrameStats", "RESIDUAL_WINDOW"]
 RESIDUAL_WINDOW = 10
 """Views over which the depth residual of eq. 8 is averaged (running mean, then exponential)."""
 
-RESIDUAL_MIN_FACING = 0.2
-"""Views that see a surfel's front at a cosine below this (about 78 deg from its normal), or its back, say
-nothing about its depth: at a silhouette its projection lands on pixels of the background, and behind a thin
-object's near side a pixel shows that near side, a few centimetres in front (within the occlusion test)."""
+RESIDUAL_MIN_FACING = 0.35
+"""Views that see a surfel's front at a cosine below this (about 70 deg from its normal), or its back, say
+nothing about its depth: at a silhouette its projection lands on pixels of the background, behind a thin
+object's near side a pixel shows that near side, a few centimetres in front (within the occlusion test), and
+on a surface seen that obliquely a pixel spans three times its frontal footprint, so the plane or depth it
+gives is another surface's beyond a crease (the studio's shelf top, seen from across the room: surfels on it
+to 0.1 mm failed eq. 8 from one such view; 0.2, 78 deg, gave 30-frame studio 99.40 % within 5 cm, this 99.45 %,
+room and studio_kinect unchanged)."""
 
 RESIDUAL_CLAMP = 1.5
 """One view's contribution to the residual's mean is clamped to this many meshing.tau: a view that measures
