@@ -96,7 +96,9 @@ class MappingConfig:
     max_subdivisions surfels along each image axis, at sub-pixel positions between its point and its
     neighbours' on the same surface (within add_depth_threshold in depth, normals agreeing as
     meshing.normal_consistency asks, the step along the tangent plane within that angle), so that the mesher
-    joins surfaces seen only at grazing angles.
+    joins surfaces seen only at grazing angles. Where the surface turns between neighbouring pixels by more
+    than half that angle (up to 60 deg, along an arc through both oriented points: a thin pipe), the samples
+    follow the arc with their normals turned in step, finely enough for the mesher's normal test.
     seed: the choice of window frame per iteration."""
 
     window: int | None = field(default=None, metadata=_range(1))
