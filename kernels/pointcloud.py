@@ -49,10 +49,10 @@ def tangent_span(
     sides and takes the central difference (-1, +1) (each one-sided chord tilts by half the turn between
     neighbouring pixels; a longer one, or a one-sided one over two pixels, tilts more: on clean depth that
     cost completion on the studio's cylinders); noise bends the two sides as often opposite ways, and takes
-    (-2, +2), whose longer chord divides the noise by four. Where both neighbours continue the surface but the bend of one side at most is known
-    (an object a few pixels wide) and that side bends, or no side's is known, the central difference (-1, +1)
-    is taken; where one neighbour is missing the other side is all there is. (0, 0): both neighbours are
-    edges or missing."""
+    (-2, +2), whose longer chord divides the noise by four. Where both neighbours continue the surface but the
+    bend of one side at most is known (an object a few pixels wide) and that side bends, or no side's is
+    known, the central difference (-1, +1) is taken; where one neighbour is missing the other side is all
+    there is. (0, 0): both neighbours are edges or missing."""
     best = int(0)
     best_planar = False
     best_score = float(1.0e30)
