@@ -1,6 +1,6 @@
 """A thin pipe seen by the built-in scenes' camera: at this pixel spacing its surface turns by more between
 neighbouring pixels than the mesher's normal consistency joins. The map must sample it along its arc, finely
-enough in angle for the triangulation, and on it."""
+enough in angle for the triangulation, and on it, yet not round off a corner."""
 
 import numpy as np
 
@@ -81,3 +81,20 @@ def test_the_mesh_of_a_thin_pipe_covers_its_front(device):
     vertices, faces, _, _ = triangulate(cloud.positions, cloud.normals(), device=device, options=options).numpy()
     distance = distance_to_mesh(_front_samples(), vertices, faces, device=device)
     assert np.mean(distance < 0.005) > 0.95
+
+
+def test_no_arc_samples_round_a_corner(device):
+    """Two walls meeting in a right-angled corner 3 m away: their normals turn by more than an arc may, and every
+    new surfel lies on one of the walls (none cut across the corner)."""
+    n_left, n_right = np.array([1.0, 0.0, -1.0]) / np.sqrt(2), np.array([-1.0, 0.0, -1.0]) / np.sqrt(2)
+    u = (np.arange(W, dtype=np.float64)[None, :] - K[0, 2]) / FOCAL * np.ones((H, 1))
+    v = (np.arange(H, dtype=np.float64)[:, None] - K[1, 2]) / FOCAL * np.ones((1, W))
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1)
+    offset = -DISTANCE / np.sqrt(2)  # both walls pass through (0, 0, DISTANCE)
+    depth = np.minimum(offset / (rays @ n_left), offset / (rays @ n_right))
+    frame = Frame(0, 0.0, np.full((H, W, 3), 0.5, np.float32), depth.astype(np.float32), K, np.eye(4))
+    mapper = Mapper(_config(iterations=0), W, H, device=device)
+    mapper.step(frame, PointCloudBuilder(W, H, device=device).build(frame))
+    means = mapper.surfels.to_cloud().positions
+    off_wall = np.minimum(np.abs(means @ n_left - offset), np.abs(means @ n_right - offset))
+    assert len(means) > W * H / 2 and off_wall.max() < 1e-3
