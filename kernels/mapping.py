@@ -102,7 +102,7 @@ def continues_surface(depth: wp.array(dtype=float), points: wp.array(dtype=wp.ve
     s = wp.normalize(step)
     from_i = -wp.dot(normals[i], s)
     from_j = wp.dot(normals[j], s)
-    if wp.abs(from_i - from_j) > ARC_TOLERANCE or wp.abs(wp.abs(arc_sine(normals[i], normals[j], step))
+    if wp.abs(from_i - from_j) > ARC_TOLERANCE or wp.abs(wp.abs(0.5 * (from_i + from_j))
                                                            - half_turn_sine) > ARC_TOLERANCE:
         return 0
     return 2
@@ -146,13 +146,13 @@ def footprint_steps(depth: wp.array(dtype=float), points: wp.array(dtype=wp.vec3
 
 @wp.func
 def subdivisions(n: wp.vec3, plus: wp.vec3, n_plus: wp.vec3, minus: wp.vec3, n_minus: wp.vec3, spacing: float,
-                 max_turn_cos: float, max_subdivisions: int):
+                 max_turn: float, max_subdivisions: int):
     """Samples along one image axis of a pixel's footprint (half the step to either neighbour on each side) so
     that consecutive samples, this pixel's and its neighbours', lie at most `spacing` apart on the surface and
-    their normals turn by at most the angle of max_turn_cos."""
+    their normals turn by at most `max_turn` radians."""
     reach = wp.max(wp.length(plus), wp.length(minus))
     turn = wp.acos(wp.clamp(wp.min(wp.dot(n, n_plus), wp.dot(n, n_minus)), -1.0, 1.0))
-    by_turn = int(wp.ceil(turn / wp.acos(max_turn_cos)))
+    by_turn = int(wp.ceil(turn / max_turn))
     return wp.clamp(wp.max(int(wp.ceil(reach / spacing)), by_turn), 1, max_subdivisions)
 
 
@@ -196,12 +196,12 @@ def footprint_subdivisions(
                         rel_depth, min_cos, steps, step_normals, 0)
         footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, stride,
                         rel_depth, min_cos, steps, step_normals, 2)
-        sample_turn_cos = wp.cos(0.5 * wp.acos(min_cos))
+        sample_turn = 0.5 * wp.acos(min_cos)
         m = wp.vec2i(
             subdivisions(n, steps[i, 0], step_normals[i, 0], steps[i, 1], step_normals[i, 1], spacing,
-                         sample_turn_cos, max_subdivisions),
+                         sample_turn, max_subdivisions),
             subdivisions(n, steps[i, 2], step_normals[i, 2], steps[i, 3], step_normals[i, 3], spacing,
-                         sample_turn_cos, max_subdivisions))
+                         sample_turn, max_subdivisions))
     grid[i] = m
     additions[i] = m[0] * m[1]
 
