@@ -221,6 +221,33 @@ def visible_neighbours(i: int, positions: wp.array(dtype=wp.vec3), normals: wp.a
 
 
 @wp.kernel
+def filter_normals(positions: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
+                   keep: wp.array(dtype=wp.int32), cand_idx: wp.array2d(dtype=wp.int32), k: int,
+                   spacing: wp.array(dtype=wp.float32), min_cos: float, out_normals: wp.array(dtype=wp.vec3)):
+    """Bilateral normal filter: n_i' = normalize(n_i + sum of w_j n_j over the candidates with n_i . n_j > min_cos),
+    w_j = exp(-|mu_j - mu_i|^2 / (2 s^2)) with s the local spacing. Depth noise tilts each surfel's normal on its
+    own (Kinect-like noise: 15 deg median on the studio's far walls, where the fans' consistency test allows 26
+    deg between neighbours); the weighted mean over the nearest ring is steadier, neighbours across a crease,
+    beyond min_cos, stay out of it, and on a curved surface the near weights keep the mean's tilt small."""
+    i = wp.tid()
+    n = wp.normalize(normals[i])
+    out_normals[i] = n
+    s = spacing[i]
+    if keep[i] == 0 or s <= 0.0:
+        return
+    total = n
+    for c in range(k):
+        j = cand_idx[i, c]
+        if j < 0:
+            break
+        nj = wp.normalize(normals[j])
+        if keep[j] != 0 and wp.dot(n, nj) > min_cos:
+            d = positions[j] - positions[i]
+            total += wp.exp(-wp.dot(d, d) / (2.0 * s * s)) * nj
+    out_normals[i] = wp.normalize(total)
+
+
+@wp.kernel
 def refine_positions(positions: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3),
                      keep: wp.array(dtype=wp.int32), cand_idx: wp.array2d(dtype=wp.int32), k: int,
                      normal_consistency: float, spacing: wp.array(dtype=wp.float32),

@@ -91,6 +91,29 @@ def test_refinement_reduces_noise(device):
     np.testing.assert_allclose(v[:, :2], surface.positions[:, :2], atol=1e-6)
 
 
+@pytest.mark.parametrize("name", ["plane", "box_corner"])
+def test_noisy_normals_are_filtered_before_the_fans(device, name):
+    """Normals tilted at random by 17 deg (median; depth noise does this to surfels on far walls) fail the
+    fans' consistency test between many neighbours: the bilateral filter averages them first, and keeps the
+    corner's three faces apart."""
+    surface = SURFACES[name]()
+    rng = np.random.default_rng(7)
+    tilted = surface.normals + 0.3 * rng.standard_normal(surface.normals.shape)
+    tilted -= 0.3 * (tilted * surface.normals).sum(1, keepdims=True) * surface.normals  # no length bias along n
+    tilted = (tilted / np.linalg.norm(tilted, axis=1, keepdims=True)).astype(np.float32)
+    noisy = S.Surface(surface.positions, tilted, surface.spacing, surface.distance, surface.border_distance,
+                      surface.samples)
+    _, res = run(noisy, device)
+    v, f, _, _ = res.numpy()
+    _, unfiltered = run(noisy, device, normal_filter_cos=1.0)
+    assert len(unfiltered.faces.numpy()) < 0.8 * len(f)
+    assert S.non_manifold_edge_count(f) == 0
+    assert surface.distance(v[f].mean(1)).max() < 0.3 * surface.spacing  # refinement follows the tilts a little
+    h = surface.spacing
+    samples = surface.samples(300, 2 * h, np.random.default_rng(2))
+    assert S.distance_to_mesh(samples, v, f, 3 * h).max() < h
+
+
 def test_mask_duplicates_and_normal_consistency(device):
     surface = S.plane(size=0.2)
     pos = np.concatenate([surface.positions, surface.positions[:50]])

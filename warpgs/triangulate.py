@@ -47,6 +47,8 @@ class TriangulationOptions:
     min_votes: fans that must produce a face before it is a candidate (1..3); 2 drops faces only one
       vertex sees, e.g. bridges across a boundary notch.
     duplicate_distance: a surfel closer than this to a lower-indexed one is a duplicate and skipped.
+    normal_filter_cos: before the fans, each normal is averaged with its candidates' normals that agree
+      with it above this cosine (a bilateral filter; 1 turns it off).
     """
 
     k: int = 4
@@ -57,6 +59,7 @@ class TriangulationOptions:
     max_angle_deg: float = 120.0
     min_votes: int = 2
     duplicate_distance: float = 1.0e-6
+    normal_filter_cos: float = 0.5
 
     @staticmethod
     def from_config(meshing: MeshingConfig, **overrides) -> TriangulationOptions:
@@ -208,6 +211,11 @@ class Triangulator:
         nc = float(o.normal_consistency)
         # (b)-(c) candidates, visibility and normal pruning, weighted fusion of the means.
         cand, _ = self._neighbours(pos, radius, K, start, "cand", rebuild=False)
+        if o.normal_filter_cos < 1.0:
+            filtered = self._buf.get("filtered_normals", m, wp.vec3)
+            wp.launch(tk.filter_normals, dim=m, device=dev,
+                      inputs=[pos, nrm, keep, cand, K, spacing, float(o.normal_filter_cos)], outputs=[filtered])
+            nrm = filtered
         refined = self._buf.get("refined", m, wp.vec3)
         wp.launch(tk.refine_positions, dim=m, device=dev,
                   inputs=[pos, nrm, keep, cand, K, nc, spacing, *scratch], outputs=[refined])
