@@ -105,7 +105,7 @@ def test_noisy_normals_are_filtered_before_the_fans(device, name):
                       surface.samples)
     _, res = run(noisy, device)
     v, f, _, _ = res.numpy()
-    _, unfiltered = run(noisy, device, normal_filter_cos=1.0)
+    _, unfiltered = run(noisy, device, normal_filter_passes=0)
     assert len(unfiltered.faces.numpy()) < 0.8 * len(f)
     assert S.non_manifold_edge_count(f) == 0
     assert surface.distance(v[f].mean(1)).max() < 0.3 * surface.spacing  # refinement follows the tilts a little
@@ -141,3 +141,5 @@ def test_bad_options_raise():
         TriangulationOptions(min_votes=4).check()
     with pytest.raises(ValueError, match="max_angle"):
         TriangulationOptions(min_angle_deg=50, max_angle_deg=40).check()
+    with pytest.raises(ValueError, match="normal_filter_passes"):
+        TriangulationOptions(normal_filter_passes=-1).check()

@@ -47,8 +47,8 @@ class TriangulationOptions:
     min_votes: fans that must produce a face before it is a candidate (1..3); 2 drops faces only one
       vertex sees, e.g. bridges across a boundary notch.
     duplicate_distance: a surfel closer than this to a lower-indexed one is a duplicate and skipped.
-    normal_filter_cos: before the fans, each normal is averaged with its candidates' normals that agree
-      with it above this cosine (a bilateral filter; 1 turns it off).
+    normal_filter_cos / normal_filter_passes: before the fans, each normal is averaged with its nearest
+      candidates' normals that agree with it above this cosine (a bilateral filter), this many times (0: off).
     """
 
     k: int = 4
@@ -60,6 +60,7 @@ class TriangulationOptions:
     min_votes: int = 2
     duplicate_distance: float = 1.0e-6
     normal_filter_cos: float = 0.5
+    normal_filter_passes: int = 2
 
     @staticmethod
     def from_config(meshing: MeshingConfig, **overrides) -> TriangulationOptions:
@@ -74,6 +75,8 @@ class TriangulationOptions:
         if not 0 <= self.min_angle_deg < self.max_angle_deg <= 180:
             raise ValueError(f"need 0 <= min_angle_deg < max_angle_deg <= 180, got "
                              f"{self.min_angle_deg}, {self.max_angle_deg}")
+        if self.normal_filter_passes < 0:
+            raise ValueError(f"normal_filter_passes must be >= 0, got {self.normal_filter_passes}")
         if self.min_votes not in (1, 2, 3):
             raise ValueError(f"min_votes must be 1, 2 or 3, got {self.min_votes}")
 
@@ -211,8 +214,8 @@ class Triangulator:
         nc = float(o.normal_consistency)
         # (b)-(c) candidates, visibility and normal pruning, weighted fusion of the means.
         cand, _ = self._neighbours(pos, radius, K, start, "cand", rebuild=False)
-        if o.normal_filter_cos < 1.0:
-            filtered = self._buf.get("filtered_normals", m, wp.vec3)
+        for step in range(o.normal_filter_passes):
+            filtered = self._buf.get(f"filtered_normals{step % 2}", m, wp.vec3)
             wp.launch(tk.filter_normals, dim=m, device=dev,
                       inputs=[pos, nrm, keep, cand, K, spacing, float(o.normal_filter_cos)], outputs=[filtered])
             nrm = filtered
