@@ -101,6 +101,27 @@ def test_occlusion_tolerance_and_missing_depth(device):
     np.testing.assert_array_equal(tracker.visible_points(), points[:2])
 
 
+def test_an_incidence_limit_leaves_out_views_along_the_surface(device):
+    """Two samples on the wall 2 m ahead, one facing the camera, one on a surface the ray meets at 85 deg: both
+    are seen, but only the first by views within 80 deg of its normal."""
+    points = np.array([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0]], np.float32)
+    grazing = np.radians(85.0)
+    normals = np.array([[0.0, 0.0, -1.0], [np.sin(grazing), 0.0, -np.cos(grazing)]], np.float32)
+    normals[1] = _rotate_y(normals[1], np.arctan2(0.1, 2.0))  # measured from the ray to that sample
+    view = _front_camera(2.0)
+    for limit, expected in ((None, points), (80.0, points[:1]), (86.0, points)):
+        tracker = VisibilityTracker(points, device=device, normals=normals, max_incidence_deg=limit)
+        tracker.observe(view.depth, view.K, view.T_wc)
+        np.testing.assert_array_equal(tracker.visible_points(), expected)
+    with pytest.raises(ValueError, match="normals"):
+        VisibilityTracker(points, device=device, max_incidence_deg=80.0)
+
+
+def _rotate_y(v, angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([c * v[0] + s * v[2], v[1], -s * v[0] + c * v[2]], np.float32)
+
+
 def test_line_of_sight_culling_hides_the_far_side_of_a_thin_plate(device):
     """A 2 cm plate (front face at z = 2.0, back face at z = 2.02) and a wall at z = 3: the depth test with its
     5 cm tolerance counts the plate's back face as seen, a ray cast against the ground truth does not; both

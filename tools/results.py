@@ -76,6 +76,8 @@ def _settings(record: dict) -> str:
         parts.append(f"voxel {100 * s['voxel_m']:g} cm")
     if record.get("culling", "depth") != "depth":  # records before the option was added used the depth test
         parts.append(f"culling: {record['culling'].replace('_', ' ')}")
+    if "max_incidence_deg" in record:
+        parts.append(f"views within {record['max_incidence_deg']:g} deg of the normal")
     return ", ".join(parts)
 
 

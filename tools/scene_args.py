@@ -25,6 +25,16 @@ __all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out", "
            "run_tool", "write_result", "git_commit", "command_line"]
 
 
+def _incidence_degrees(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 < value <= 90.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is no angle in (0, 90] degrees")
+    return value
+
+
 def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", required=True,
                         help="scene file (YAML), built-in scene name (room, studio) or a Redwood/ICL-NUIM folder")
@@ -39,6 +49,9 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how ground truth no mapped camera saw is found: 'depth' (its depth against the "
                              "frame's, 5 cm; the results tables' method) or 'line_of_sight' (a ray cast against "
                              "the ground truth, 5 mm)")
+    parser.add_argument("--max-incidence", type=_incidence_degrees, metavar="DEG",
+                        help="with either culling, count only views that see the surface at most this obliquely "
+                             "(degrees between its normal and the ray; default: any)")
 
 
 def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> dict:
@@ -47,8 +60,10 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
     from warpgs.evaluate import GT_SAMPLES, mesh_metrics, seen_ground_truth
 
     samples = getattr(args, "samples", GT_SAMPLES)
-    seen, drawn = seen_ground_truth(*ground_truth, mapped, samples=samples, device=device, culling=args.culling)
-    return {"culling": args.culling,
+    max_incidence = getattr(args, "max_incidence", None)
+    seen, drawn = seen_ground_truth(*ground_truth, mapped, samples=samples, device=device, culling=args.culling,
+                                    max_incidence_deg=max_incidence)
+    return {"culling": args.culling, **({"max_incidence_deg": max_incidence} if max_incidence is not None else {}),
             **mesh_metrics(vertices, faces, *ground_truth, gt_points=seen, samples=samples, device=device),
             "ground_truth_seen_fraction": len(seen) / drawn}
 

@@ -14,7 +14,9 @@ to within `tolerance` (5 cm; occlusion test: a point behind the visible surface,
 no depth, is not seen). `culling="line_of_sight"` instead casts a ray from the camera to the point against
 the ground-truth mesh (hidden where a surface crosses it more than 5 mm before the point): exact, where the
 depth test counts the far side of objects thinner than its tolerance as seen. See `VisibilityTracker` and
-`seen_ground_truth`. The reconstruction is not culled: surface it adds where the ground truth has none lowers
+`seen_ground_truth`. `max_incidence_deg` (either test) also requires the seeing frame to view the surface
+at most that obliquely: at 160x120 px a surface seen edge-on (88 deg) spans less than a pixel, and what a method
+makes of it there measures its interpolation, not what the sensor saw. The reconstruction is not culled: surface it adds where the ground truth has none lowers
 its accuracy.
 """
 
@@ -32,20 +34,27 @@ THRESHOLDS_CM = (1.0, 3.0, 5.0)
 GT_SAMPLES = 200_000
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
-    """`count` points uniformly distributed over the mesh surface (area-weighted), Nx3 float32."""
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0, *,
+                   with_normals: bool = False):
+    """`count` points uniformly distributed over the mesh surface (area-weighted), Nx3 float32; with_normals:
+    (points, the unit normals of the faces they lie on)."""
     v = np.asarray(vertices, np.float64)
-    tri = v[np.asarray(faces, np.int64)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    tri = v[np.asarray(faces, np.int64)].reshape(-1, 3, 3)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
     if len(tri) == 0 or area.sum() <= 0:
-        return np.zeros((0, 3), np.float32)
+        empty = np.zeros((0, 3), np.float32)
+        return (empty, empty) if with_normals else empty
     rng = np.random.default_rng(seed)
     face = rng.choice(len(tri), size=count, p=area / area.sum())
     r1, r2 = rng.random(count), rng.random(count)
     s = np.sqrt(r1)
     a, b, c = 1 - s, s * (1 - r2), s * r2
     t = tri[face]
-    return (a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]).astype(np.float32)
+    points = (a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]).astype(np.float32)
+    if not with_normals:
+        return points
+    return points, (cross[face] / (2.0 * area[face])[:, None]).astype(np.float32)
 
 
 def _wp_mesh(vertices, faces, device) -> wp.Mesh:
@@ -76,15 +85,24 @@ class VisibilityTracker:
 
     occluders: None for the depth test (a sample is hidden where the frame's depth at its pixel disagrees by
     more than `tolerance`, default 5 cm), or the ground-truth mesh (vertices, faces) for the line-of-sight
-    test (hidden where it crosses the ray to the sample more than `tolerance`, default 5 mm, before it)."""
+    test (hidden where it crosses the ray to the sample more than `tolerance`, default 5 mm, before it).
+    max_incidence_deg with normals (the samples' surface normals): a frame that sees a sample's surface more
+    obliquely than this (angle between its normal and the ray) does not count."""
 
-    def __init__(self, points: np.ndarray, *, device=None, occluders=None, tolerance: float | None = None):
+    def __init__(self, points: np.ndarray, *, device=None, occluders=None, tolerance: float | None = None,
+                 normals: np.ndarray | None = None, max_incidence_deg: float | None = None):
         self.device = wp.get_device(device)
         self.points = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=self.device)
         self.seen = wp.zeros(len(points), dtype=wp.int32, device=self.device)
         self._occluders = None if occluders is None else _wp_mesh(*occluders, self.device)
         default = TOLERANCE["depth" if occluders is None else "line_of_sight"]
         self.tolerance = default if tolerance is None else tolerance
+        if max_incidence_deg is not None and normals is None:
+            raise ValueError("max_incidence_deg needs the samples' normals")
+        # |cos| of the incidence a view needs; -1: any (a zero-length normals array is never read then)
+        self._min_cos = -1.0 if max_incidence_deg is None else float(np.cos(np.radians(max_incidence_deg)))
+        normals = np.zeros((0, 3), np.float32) if max_incidence_deg is None else np.asarray(normals, np.float32)
+        self._normals = wp.array(normals, dtype=wp.vec3, device=self.device)
 
     def observe(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
         R_cw = T_wc[:3, :3].T
@@ -93,25 +111,26 @@ class VisibilityTracker:
         wp.launch(kernels.mark_visible, dim=self.points.shape[0], device=self.device, inputs=[
             self.points, wp.array(np.asarray(depth, np.float32), dtype=float, device=self.device),
             float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)),
-            wp.vec3(t_cw.astype(np.float32)), occluders, self.tolerance, self.seen])
+            wp.vec3(t_cw.astype(np.float32)), occluders, self.tolerance, self._normals, self._min_cos, self.seen])
 
     def visible_points(self) -> np.ndarray:
         return self.points.numpy()[self.seen.numpy().astype(bool)]
 
 
 def seen_ground_truth(gt_vertices: np.ndarray, gt_faces: np.ndarray, frames, *, samples: int = GT_SAMPLES,
-                      seed: int = 0, device=None, culling: str = "depth",
-                      tolerance: float | None = None) -> tuple[np.ndarray, int]:
+                      seed: int = 0, device=None, culling: str = "depth", tolerance: float | None = None,
+                      max_incidence_deg: float | None = None) -> tuple[np.ndarray, int]:
     """The ground-truth samples some frame saw, and how many were drawn.
 
     frames: an iterable of objects with `depth` (HxW metres, 0 = none), `K` (3x3) and `T_wc` (4x4
     camera-to-world), e.g. warpgs Frames: the frames the method mapped. culling: "depth" or "line_of_sight"
-    (see the module's text)."""
+    (see the module's text). max_incidence_deg: only views at most this oblique to the surface count."""
     if culling not in CULLING:
         raise ValueError(f"culling must be one of {CULLING}, not {culling!r}")
     occluders = (gt_vertices, gt_faces) if culling == "line_of_sight" else None
-    tracker = VisibilityTracker(sample_surface(gt_vertices, gt_faces, samples, seed), device=device,
-                                occluders=occluders, tolerance=tolerance)
+    points, normals = sample_surface(gt_vertices, gt_faces, samples, seed, with_normals=True)
+    tracker = VisibilityTracker(points, device=device, occluders=occluders, tolerance=tolerance, normals=normals,
+                                max_incidence_deg=max_incidence_deg)
     for frame in frames:
         tracker.observe(frame.depth, frame.K, frame.T_wc)
     return tracker.visible_points(), samples
