@@ -15,9 +15,9 @@ no depth, is not seen). `culling="line_of_sight"` instead casts a ray from the c
 the ground-truth mesh (hidden where a surface crosses it more than 5 mm before the point): exact, where the
 depth test counts the far side of objects thinner than its tolerance as seen. See `VisibilityTracker` and
 `seen_ground_truth`. `max_incidence_deg` (either test) also requires the seeing frame to view the surface
-at most that obliquely: at 160x120 px a surface seen edge-on (88 deg) spans less than a pixel, and what a method
-makes of it there measures its interpolation, not what the sensor saw. The reconstruction is not culled: surface it adds where the ground truth has none lowers
-its accuracy.
+at most that obliquely: at 160x120 px a surface seen edge-on (88 deg) spans less than a pixel, and what a
+method makes of it there measures its interpolation, not what the sensor saw. The reconstruction is not
+culled: surface it adds where the ground truth has none lowers its accuracy.
 """
 
 from __future__ import annotations
