@@ -143,3 +143,4 @@ def test_bad_options_raise():
         TriangulationOptions(min_angle_deg=50, max_angle_deg=40).check()
     with pytest.raises(ValueError, match="normal_filter_passes"):
         TriangulationOptions(normal_filter_passes=-1).check()
+    assert TriangulationOptions.from_config(MeshingConfig(normal_filter_passes=0)).normal_filter_passes == 0

@@ -131,14 +131,16 @@ class MeshingConfig:
     tau / opacity_min: the geometric set (eq. 8). tau_depth_exponent: tau holds at 1 m of depth and grows as
     depth to this power in each view (0: the same everywhere, the paper; 2: as the noise of structured-light and
     stereo depth sensors grows, so one setting suits near and far surfaces). k: neighbours setting the adaptive
-    radius. chunk_size: the mesh chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps
-    wider than this stay open."""
+    radius. normal_filter_passes: times each surfel normal is averaged with its neighbours' before the
+    triangulation (a bilateral filter that steadies noisy normals; 0: off, the paper). chunk_size: the mesh
+    chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps wider than this stay open."""
 
     tau: float = field(default=0.001, metadata=_range(0, lo_open=True))
     tau_depth_exponent: float = field(default=0.0, metadata=_range(0, 4))
     opacity_min: float = field(default=0.9, metadata=_range(0, 1))
     k: int = field(default=4, metadata=_range(1, 16))
     normal_consistency: float = field(default=0.9, metadata=_range(-1, 1))
+    normal_filter_passes: int = field(default=2, metadata=_range(0, 8))
     min_angle_deg: float = field(default=10.0, metadata=_range(0, 60))
     remesh_iterations: int = field(default=3, metadata=_range(0))
     chunk_size: float = field(default=1.0, metadata=_range(0, lo_open=True))

@@ -65,7 +65,8 @@ class TriangulationOptions:
     @staticmethod
     def from_config(meshing: MeshingConfig, **overrides) -> TriangulationOptions:
         return TriangulationOptions(k=meshing.k, normal_consistency=meshing.normal_consistency,
-                                    min_angle_deg=meshing.min_angle_deg, **overrides)
+                                    min_angle_deg=meshing.min_angle_deg,
+                                    normal_filter_passes=meshing.normal_filter_passes, **overrides)
 
     def check(self):
         if not 1 <= self.k <= tk.MAX_CANDIDATES:
