@@ -20,7 +20,9 @@ surfels.ply are written (their sizes reported), the mesh is scored against the g
 has one (warpgs.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
 the final map and scored with PSNR / SSIM / LPIPS (warpgs.image_metrics) over the pixels with sensor depth;
 the renders are kept in heldout.npz. --profile adds profile.txt, the Python profile of the frames after
---warmup (time spent waiting for the GPU shows up in the calls that read results back).
+--warmup (time spent waiting for the GPU shows up in the calls that read results back). --gpu-activity FILE
+records the CUDA activity (kernels, copies, memsets) of those frames instead and writes the busy milliseconds
+per frame by name to FILE (JSON); the timing itself slows the frames, so such a run's FPS is not a figure.
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, score_held_out, score_mesh_against, write_profile, write_result)
+from scene_args import (GpuActivity, add_scene_arguments, command_line, git_commit, load_scene,  # noqa: E402
+                        run_tool, scene_frames, score_held_out, score_mesh_against, write_profile, write_result)
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -103,8 +105,12 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, help="mapping iterations per frame (default: the scene's)")
     p.add_argument("--warmup", type=int, default=3, help="frames left out of the per-frame medians")
     p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, surfels.ply, heldout.npz)")
-    p.add_argument("--profile", action="store_true",
-                   help="also write profile.txt: the Python profile of the mapped frames (cProfile, by own time)")
+    recorders = p.add_mutually_exclusive_group()
+    recorders.add_argument("--profile", action="store_true",
+                           help="also write profile.txt: the Python profile of the mapped frames (cProfile, "
+                                "by own time)")
+    recorders.add_argument("--gpu-activity", metavar="FILE",
+                           help="write the GPU's busy time per frame by kernel, copy and memset here (JSON; CUDA only)")
     args = p.parse_args(argv)
 
     from warpgs.api import Reconstructor
@@ -117,6 +123,8 @@ def main(argv=None) -> int:
     if args.iterations is not None:
         cfg.mapping.iterations = args.iterations
     device = resolve_device(args.device)
+    if args.gpu_activity and not device.is_cuda:
+        p.error(f"--gpu-activity needs a CUDA device, not {device}")
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     source = open_source(cfg.source, device=device)
@@ -124,6 +132,7 @@ def main(argv=None) -> int:
     timer = StageTimer(device)
     mapped, held_out, step_seconds = [], [], []
     profiler = cProfile.Profile() if args.profile else None
+    recorder = GpuActivity() if args.gpu_activity else profiler
     for frame, hold in scene_frames(cfg, args, source):
         if hold:
             held_out.append(frame)
@@ -133,8 +142,8 @@ def main(argv=None) -> int:
             instrument(rec, timer)
         wp.synchronize_device(device)
         start = time.perf_counter()
-        if profiler is not None and rec.frames >= args.warmup:
-            profiler.runcall(rec.step, frame)
+        if recorder is not None and rec.frames >= args.warmup:
+            recorder.runcall(rec.step, frame)
         else:
             rec.step(frame)
         wp.synchronize_device(device)
@@ -147,6 +156,8 @@ def main(argv=None) -> int:
     warm = step_seconds[args.warmup:] or step_seconds
     if profiler is not None:
         write_profile(profiler, out_dir / "profile.txt")
+    if args.gpu_activity:
+        write_result(Path(args.gpu_activity), recorder.report())
     result = {
         "method": "warpgs",
         "scene": cfg.name,

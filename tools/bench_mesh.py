@@ -29,7 +29,7 @@ from warpgs.mesh_store import MeshStore
 from warpgs.triangulate import TriangulationOptions, Triangulator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from scene_args import write_profile  # noqa: E402
+from scene_args import GpuActivity, write_profile  # noqa: E402
 
 
 def room_surfels(count: int, size=(5.0, 4.0, 2.6), jitter=0.3, seed=0):
@@ -108,33 +108,6 @@ def bench_incremental(device, pos, nrm, col, h, frames, window, churn, remesh=Tr
             times.append(time.perf_counter() - t)
             touched.append(len(inside))
     return float(np.median(times)), int(np.median(touched)), len(store.mesh()[1])
-
-
-class GpuActivity:
-    """Stands in for the profiler of `bench_incremental`: records the CUDA activity (kernels, copies, memsets)
-    of each timed update with Warp's timing API and sums it by name."""
-
-    def __init__(self):
-        self.elapsed_ms: dict[str, float] = {}
-        self.calls: dict[str, int] = {}
-        self.updates = 0
-
-    def runcall(self, function, *args, **kwargs):
-        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-        try:
-            return function(*args, **kwargs)
-        finally:
-            for r in wp.timing_end():
-                self.elapsed_ms[r.name] = self.elapsed_ms.get(r.name, 0.0) + r.elapsed
-                self.calls[r.name] = self.calls.get(r.name, 0) + 1
-            self.updates += 1
-
-    def report(self) -> dict:
-        """Per update: busy milliseconds in all, and each activity's milliseconds and count, largest first."""
-        n = max(self.updates, 1)
-        names = sorted(self.elapsed_ms, key=self.elapsed_ms.get, reverse=True)
-        return {"busy_ms_per_update": sum(self.elapsed_ms.values()) / n,
-                "per_update": {k: {"ms": self.elapsed_ms[k] / n, "count": self.calls[k] / n} for k in names}}
 
 
 def main(argv=None):

@@ -38,7 +38,8 @@ def ground_truth(args) -> tuple[np.ndarray, np.ndarray] | None:
         from warpgs.scenes import get_scene, scene_names
 
         if args.scene not in scene_names():
-            raise ConfigError("command line", "--scene", f"got {args.scene!r}, expected one of {', '.join(scene_names())}")
+            raise ConfigError("command line", "--scene",
+                              f"got {args.scene!r}, expected one of {', '.join(scene_names())}")
         scene = get_scene(args.scene)
         return scene.vertices, scene.faces
     if args.ground_truth:
