@@ -75,9 +75,14 @@ def test_step_returns_mesh_deltas_that_cover_the_mesh(mapped):
 
 
 def test_mesh_ray_from_above_hits_the_floor(mapped):
+    """The triangulation itself, without the boundary margin: that one carries open edges out by about half a
+    spacing (several centimetres at this resolution), past the tops' rims, by design (tests/test_margin.py)."""
     rec, _, _, (gt_vertices, gt_faces) = mapped
-    mesh = rec.mesh()
-    assert isinstance(mesh, wp.Mesh) and mesh.indices.shape[0] == 3 * rec.counts()["triangles"]
+    assert isinstance(rec.mesh(), wp.Mesh)
+    assert rec.mesh().indices.shape[0] == 3 * len(rec.store.mesh(with_margin=True)[1]) > 3 * rec.counts()["triangles"]
+    vertices, faces, _, _ = rec.store.mesh()
+    mesh = wp.Mesh(points=wp.array(vertices, dtype=wp.vec3, device=rec.device),
+                   indices=wp.array(faces.ravel(), dtype=wp.int32, device=rec.device))
     # A 2 cm grid of rays from 1 m over the room's floor (4 x 3 m); keep those whose ground-truth hit is
     # the floor, and is for rays 1 cm to either side too (nothing of the room between 1 m and the floor there,
     # and no wall or box side within the millimetres the mesh may lie off it).

@@ -139,6 +139,7 @@ def test_infinite_number_in_file_is_rejected(tmp_path):
     ({"source": SYNTHETIC, "meshing": {"min_angle_deg": 61}}, "meshing.min_angle_deg", "expected a value in [0, 60]"),
     ({"source": SYNTHETIC, "meshing": {"normal_consistency": -1.5}}, "meshing.normal_consistency", "[-1, 1]"),
     ({"source": SYNTHETIC, "meshing": {"normal_filter_passes": -1}}, "meshing.normal_filter_passes", "[0, 8]"),
+    ({"source": SYNTHETIC, "meshing": {"boundary_margin": 2.5}}, "meshing.boundary_margin", "[0, 2]"),
     ({"source": SYNTHETIC, "output": {"layer_every": 0}}, "output.layer_every", "expected a value >= 1"),
 ])
 def test_out_of_range_names_key_and_range(data, key, expected):

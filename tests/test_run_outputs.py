@@ -17,7 +17,7 @@ from test_usd import open_stage, validation_errors
 import warpgs
 from warpgs.outputs import RunOutputs
 from warpgs.run import main
-from warpgs.usd import CAMERA_PATH, read_surfels
+from warpgs.usd import CAMERA_PATH, MARGIN_PATH, read_surfels
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 FRAMES = 4
@@ -49,7 +49,7 @@ def test_run_succeeds_and_summarises(run):
     assert summary["surfels"] > 0 and summary["triangles"] > 0
     for key in ("accuracy_cm", "completion_cm", "accuracy_ratio", "completion_ratio", "fscore", "psnr"):
         assert np.isfinite(summary[key]), key
-    assert summary["usd_layers"] == FRAMES // LAYER_EVERY
+    assert summary["usd_layers"] == FRAMES // LAYER_EVERY + 1  # and the last, with the boundary margin
 
 
 def test_stage_metrics_mesh_particle_fields_and_camera(run):
@@ -59,7 +59,8 @@ def test_stage_metrics_mesh_particle_fields_and_camera(run):
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
     assert str(stage.GetDefaultPrim().GetPath()) == "/World"
     meshes = stage_prims(stage, UsdGeom.Mesh)
-    assert meshes and all(str(p.GetPath()).startswith("/World/Mesh/chunk_") for p in meshes)
+    paths = [str(p.GetPath()) for p in meshes]
+    assert MARGIN_PATH in paths and all(p.startswith("/World/Mesh/chunk_") for p in paths if p != MARGIN_PATH)
     fields = stage_prims(stage, UsdVol.ParticleField)
     assert fields and all(p.HasAPI(UsdVol.ParticleFieldKernelGaussianSurfletAPI) for p in fields)
     transform = UsdGeom.Xformable(stage.GetPrimAtPath(CAMERA_PATH)).GetOrderedXformOps()[0]
@@ -83,16 +84,18 @@ def triangle_set(vertices: np.ndarray, faces: np.ndarray) -> set:
 
 
 def test_mesh_ply_matches_the_stage_mesh(run):
+    """mesh.ply is the stage's chunks and boundary margin together; the summary counts the chunks' triangles."""
     out, _, summary = run
     ply = trimesh.load(out / "mesh.ply", process=False)
-    assert len(ply.faces) == summary["triangles"]
     stage = open_stage(out / "scene.usda")
-    usd_triangles = set()
+    usd_triangles, margin_triangles = set(), 0
     for prim in stage_prims(stage, UsdGeom.Mesh):
         mesh = UsdGeom.Mesh(prim)
         faces = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
         usd_triangles |= triangle_set(np.array(mesh.GetPointsAttr().Get()), faces)
-    assert len(usd_triangles) == summary["triangles"]
+        margin_triangles += len(faces) if str(prim.GetPath()) == MARGIN_PATH else 0
+    assert margin_triangles > 0
+    assert len(ply.faces) == len(usd_triangles) == summary["triangles"] + margin_triangles
     assert triangle_set(ply.vertices, ply.faces) == usd_triangles
 
 

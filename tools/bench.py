@@ -176,9 +176,10 @@ def main(argv=None) -> int:
         **rec.counts(),
         **{f"train_{k}": v for k, v in rec.quality().items()},
     }
-    vertices, faces, normals, colors = rec.store.mesh()
+    vertices, faces, normals, colors = rec.store.mesh(with_margin=True)  # what a run writes as mesh.ply
     mesh_path = write_mesh(out_dir / "mesh.ply", vertices, faces, normals, colors)
     surfel_path = write_surfels_ply(out_dir / "surfels.ply", rec.surfels())
+    result["margin_triangles"] = len(faces) - result["triangles"]  # the boundary margin's, in mesh.ply too
     result["mesh_mb"] = mesh_path.stat().st_size / 2**20
     result["surfels_mb"] = surfel_path.stat().st_size / 2**20
     gt = source.ground_truth_mesh()

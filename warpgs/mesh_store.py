@@ -55,6 +55,7 @@ from .errors import DataError
 from .kernels import mesh_store as msk
 from .kernels import triangulate as tk
 from .knn import NeighbourGrid
+from .margin import with_boundary_margin
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
 from .scratch import ScratchBuffers
@@ -734,12 +735,16 @@ class MeshStore:
             out[cid] = MeshChunk(pos[used], index.reshape(-1, 3).astype(np.int32), nrm[used], col[used])
         return out
 
-    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The whole map: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3))."""
+    def mesh(self, *, with_margin: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The whole map: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3)); with_margin
+        appends the boundary margin (meshing.boundary_margin, warpgs.margin) after the stored faces."""
         faces, _ = self._faces_and_chunks()
         verts, local = np.unique(faces, return_inverse=True)
         pos, nrm, col, _ = self._vertex_data(verts)
-        return pos, local.reshape(-1, 3).astype(np.int32), nrm, col
+        mesh = pos, local.reshape(-1, 3).astype(np.int32), nrm, col
+        if not with_margin:
+            return mesh
+        return with_boundary_margin(*mesh, self.meshing.boundary_margin, device=self.device)
 
     def surfel_faces(self) -> np.ndarray:
         """All faces as (F, 3) surfel ids (-1 for mesh-only vertices), for tests and diagnostics."""
@@ -750,10 +755,11 @@ class MeshStore:
         return id_of_slot[faces]
 
     def wp_mesh(self, device=None) -> wp.Mesh:
-        """The whole map as a `wp.Mesh` (for ray casts and collision queries); rebuilt after updates."""
+        """The whole map with its boundary margin as a `wp.Mesh` (for ray casts and collision queries); rebuilt
+        after updates."""
         device = wp.get_device(device or self.device)
         if self._wp_mesh is None or self._wp_mesh[0] != device:
-            v, f, _, _ = self.mesh()
+            v, f, _, _ = self.mesh(with_margin=True)
             points = wp.array(v, dtype=wp.vec3, device=device)
             indices = wp.array(f.ravel(), dtype=wp.int32, device=device)
             self._wp_mesh = (device, wp.Mesh(points=points, indices=indices), points, indices)

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .arrays import SurfelCloud
+from .arrays import MeshChunk, SurfelCloud
 from .config import Config
 from .evaluate import GT_SAMPLES, VisibilityTracker, mesh_metrics, sample_surface
 from .frame import Frame
+from .margin import with_boundary_margin
 from .mesh_store import MeshDelta
 
 __all__ = ["RunOutputs"]
@@ -24,7 +25,8 @@ class RunOutputs:
 
     Every `layer_every` frames the mesh chunks that changed since the last layer and the surfels of the
     regions still being optimised (plus those that froze since) go into a new USD sublayer; frozen regions
-    are never written again. `finish` writes the last layer, mesh.ply and surfels.ply, scores the mesh
+    are never written again. `finish` writes the last layer (with the mesh's boundary margin), mesh.ply (the
+    mesh and its margin) and surfels.ply, scores the mesh
     against the ground truth when the source has one (ground truth no frame saw is culled) and draws
     summary.png (the mesh, its error, the last input frame beside the surfel render of its pose).
     """
@@ -106,10 +108,11 @@ class RunOutputs:
         if self.visibility is not None and len(d["visibility_seen"]):
             self.visibility.seen.assign(d["visibility_seen"].astype(np.int32))
 
-    def _write_layer(self):
+    def _write_layer(self, margin: MeshChunk | None = None):
         store = self.rec.store
         chunks = store.chunks(sorted(self.changed))  # one read-back for all of them
-        self.writer.write_update(self.updates, chunks, sorted(self.removed), self._surfels_by_chunk(), self.cameras)
+        self.writer.write_update(self.updates, chunks, sorted(self.removed), self._surfels_by_chunk(), self.cameras,
+                                 margin=margin)
         self.updates += 1
         self.changed, self.removed = set(), set()
         self.cameras = []
@@ -119,11 +122,13 @@ class RunOutputs:
         from .export import write_mesh, write_surfels_ply
 
         written = []
+        store = self.rec.store
+        mesh = store.mesh()
+        margin = store.meshing.boundary_margin
+        vertices, faces, normals, colors = with_boundary_margin(*mesh, margin, device=store.device)
         if self.writer is not None:
-            if self.changed or self.removed or self.cameras or self.updates == 0:
-                self._write_layer()
+            self._write_layer(margin=_faces_from(vertices, faces, normals, colors, len(mesh[1])))
             written.append(str(self.writer.finish(flatten=self.cfg.output.flatten)))
-        vertices, faces, normals, colors = self.rec.store.mesh()
         if self.cfg.output.ply:
             written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
             written.append(str(write_surfels_ply(self.folder / "surfels.ply", self.rec.surfels())))
@@ -156,3 +161,9 @@ class RunOutputs:
         except Exception as err:  # noqa: BLE001 - any rendering failure (VTK, OpenGL, fonts) only costs the picture
             print(f"warpgs: warning: could not draw {SUMMARY_PNG}: {type(err).__name__}: {err}", file=sys.stderr)
             return None
+
+
+def _faces_from(vertices, faces, normals, colors, first: int) -> MeshChunk:
+    """faces[first:] with only the vertices they use."""
+    used, local = np.unique(faces[first:], return_inverse=True)
+    return MeshChunk(vertices[used], local.reshape(-1, 3).astype(np.int32), normals[used], colors[used])

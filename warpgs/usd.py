@@ -7,6 +7,8 @@ Layout of the output folder:
 
 Prims:
     /World/Mesh/chunk_<id>      UsdGeom.Mesh, world coordinates, per-vertex normals and displayColor
+    /World/Mesh/boundary_margin UsdGeom.Mesh, the strip along the mesh's open boundary (warpgs.margin), written
+                                with the run's last layer
     /World/Surfels/chunk_<id>   UsdVol.ParticleField with the Gaussian surflet kernel (or UsdGeom.Points)
     /World/CameraPath           UsdGeom.Camera with a time-sampled transform, one time code per frame index
 
@@ -31,12 +33,13 @@ from warpgs.errors import ConfigError, DataError, WarpgsError
 from warpgs.export import checked_mesh, checked_surfels, rgb_from_sh_dc, sh_dc_from_rgb
 
 __all__ = ["StageWriter", "read_surfels", "usd_quaternions", "quaternions_from_usd",
-           "ROOT_NAME", "MESH_SCOPE", "SURFEL_SCOPE", "CAMERA_PATH"]
+           "ROOT_NAME", "MESH_SCOPE", "MARGIN_PATH", "SURFEL_SCOPE", "CAMERA_PATH"]
 
 ROOT_NAME = "scene.usda"
 LAYER_FOLDER = "layers"
 CAMERA_LAYER_NAME = "camera_path.usdc"
 MESH_SCOPE = "/World/Mesh"
+MARGIN_PATH = f"{MESH_SCOPE}/boundary_margin"
 SURFEL_SCOPE = "/World/Surfels"
 CAMERA_PATH = "/World/CameraPath"
 
@@ -283,15 +286,17 @@ class StageWriter:
         return self.folder / ROOT_NAME
 
     def write_update(self, update_index: int, chunks: dict[int, MeshChunk], removed=(),
-                     surfels: dict[int, SurfelCloud] | None = None, cameras=()) -> Path:
+                     surfels: dict[int, SurfelCloud] | None = None, cameras=(),
+                     margin: MeshChunk | None = None) -> Path:
         """Write one update as `layers/update_<index>.usdc` and put it on top of the root's sublayers.
 
         chunks: new or changed mesh chunks by id (only these are written; an empty chunk is made
         inactive). removed: ids of mesh chunks to make inactive. surfels: the surfels of changed
         chunks by chunk id (an empty cloud makes that chunk's surfel prim inactive). cameras:
         (frame index, T_wc 4x4 camera-to-world in OpenCV axes, K 3x3 pixels, width, height) tuples
-        appended to the camera path. Writing an update index again replaces that layer.
-        Returns the path of the layer written.
+        appended to the camera path. margin: the boundary margin of the whole mesh (an empty one makes its
+        prim inactive; None leaves it as the layers below have it). Writing an update index again replaces
+        that layer. Returns the path of the layer written.
         """
         if int(update_index) < 0:
             raise DataError(f"update index must be non-negative, got {update_index}")
@@ -305,6 +310,10 @@ class StageWriter:
             self._set_active(stage, path, len(chunk.faces) > 0)
         for chunk_id in sorted(int(i) for i in removed):
             self._set_active(stage, f"{MESH_SCOPE}/chunk_{chunk_id}", False)
+        if margin is not None:
+            if len(margin.faces):
+                _author_mesh(stage, MARGIN_PATH, margin)
+            self._set_active(stage, MARGIN_PATH, len(margin.faces) > 0)
         author_surfels = _author_points if self.surfels_as_points else _author_particle_field
         for chunk_id, cloud in sorted((surfels or {}).items()):
             path = f"{SURFEL_SCOPE}/chunk_{int(chunk_id)}"

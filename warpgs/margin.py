@@ -1,0 +1,112 @@
+"""The boundary margin: the mesh's open boundary carried outward by what its surfels cover.
+
+The triangles join surfel centres, so the mesh ends at the outermost centres, while the surface those surfels
+stand for (each one's share of it, its cell among its neighbours) reaches about half a spacing further. Where
+the mesh is open, a strip of two triangles per open edge extends it in the tangent plane by `margin` times
+the local edge length (0.5: half a spacing, the cells' reach). Surfaces seen only obliquely, one or two
+surfels wide, gain the most: their cover is mostly that outer half.
+
+Each boundary vertex with one open edge in and one out (a simple boundary) gets one outward copy, shared
+by the strips of both edges, so the strip is manifold and keeps the faces' orientation. At a vertex where
+boundaries touch (more open edges), each open edge gets copies of its own: a small notch, never a
+non-manifold edge. The direction at a vertex is the mean of its open edges' outward directions (in the
+plane of each edge's face, away from it), projected onto the vertex normal's tangent plane.
+
+Where another part of the mesh lies ahead, the gap is already closed (a wall just beyond a floor's edge, the
+other face of a crease): a strip there would cut into that surface or stick out past it. A copy is dropped,
+with the strips that use it, where its way out crosses a face or ends nearer to the mesh than half its
+reach (its own boundary stays the reach away, or sin 45 deg of it at a right-angled inner corner).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels import margin as kernels
+
+__all__ = ["with_boundary_margin"]
+
+#: A copy whose end lies nearer to the mesh than this fraction of its reach is dropped (module docstring).
+CLOSED_GAP = 0.5
+#: The ray along a copy's way out leaves from this fraction of its reach out, clear of the vertex's own faces.
+RAY_START = 1e-3
+
+
+def _open_halfedges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The directed edges (a, b) of faces whose undirected edge no other face has, and each one's third
+    vertex (the face's corner opposite it)."""
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    third = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]]).astype(np.int64)
+    lo, hi = edges.min(axis=1), edges.max(axis=1)
+    _, inverse, count = np.unique((lo << 32) | hi, return_inverse=True, return_counts=True)
+    single = count[inverse.ravel()] == 1
+    return edges[single], third[single]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.divide(v, length, out=np.zeros_like(v), where=length > 0)
+
+
+def _clear_ways(vertices, faces, sources, directions, reach, device) -> np.ndarray:
+    """(C,) bool: copy c's way out (sources[c] + t directions[c], t up to reach[c]) crosses no face and ends
+    at least CLOSED_GAP x reach from the mesh."""
+    device = wp.get_device(device)
+    mesh = wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device),
+                   indices=wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=device))
+    clear = wp.empty(len(sources), dtype=wp.int32, device=device)
+    wp.launch(kernels.way_out_is_clear, dim=len(sources), device=device, inputs=[
+        mesh.id, wp.array(sources.astype(np.float32), dtype=wp.vec3, device=device),
+        wp.array(directions.astype(np.float32), dtype=wp.vec3, device=device),
+        wp.array(reach.astype(np.float32), dtype=float, device=device), RAY_START, CLOSED_GAP, clear])
+    return clear.numpy().astype(bool)
+
+
+def with_boundary_margin(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray,
+                         margin: float, *, device=None):
+    """(vertices, faces, normals, colors) with the boundary strip appended (module docstring); the input's
+    vertices and faces come first, unchanged. margin <= 0 or a closed mesh returns the input. device: where
+    the copies' ways out are tested."""
+    edges, third = _open_halfedges(faces)
+    if margin <= 0 or len(edges) == 0:
+        return vertices, faces, normals, colors
+    p = vertices.astype(np.float64)
+    a, b = edges[:, 0], edges[:, 1]
+    along = p[b] - p[a]
+    length = np.linalg.norm(along, axis=1)
+    outward = _unit(np.cross(along, np.cross(along, p[third] - p[a])))  # in the face's plane, away from it
+
+    # Copies: one per vertex on a simple boundary (one open edge starts there, one ends), else one per
+    # open-edge end. copy_of[e, j] is the copy for end j (0: a, 1: b) of open edge e.
+    starts = np.bincount(a, minlength=len(p))
+    ends = np.bincount(b, minlength=len(p))
+    simple = (starts == 1) & (ends == 1)
+    ends_at = np.stack([a, b], axis=1)
+    owner = np.where(simple[ends_at], ends_at, -1 - np.arange(2 * len(edges)).reshape(-1, 2))
+    keys, copy_of = np.unique(owner, return_inverse=True)
+    copy_of = copy_of.reshape(-1, 2)
+    direction = np.zeros((len(keys), 3))
+    reach = np.zeros(len(keys))
+    count = np.zeros(len(keys))
+    for j in range(2):
+        np.add.at(direction, copy_of[:, j], outward)
+        np.add.at(reach, copy_of[:, j], length)
+        np.add.at(count, copy_of[:, j], 1)
+    source = np.empty(len(keys), np.int64)
+    source[copy_of.ravel()] = ends_at.ravel()
+    n = _unit(normals[source].astype(np.float64))
+    direction = _unit(direction - np.sum(direction * n, axis=1, keepdims=True) * n)
+    reach = margin * reach / count
+    copies = p[source] + reach[:, None] * direction
+    valid = _clear_ways(vertices, faces, p[source], direction, reach, device)
+
+    base = len(vertices)
+    a2, b2 = base + copy_of[:, 0], base + copy_of[:, 1]
+    strip = np.concatenate([np.stack([b, a, a2], axis=1), np.stack([b, a2, b2], axis=1)])
+    # where the outward direction vanishes (a vertex between opposite open edges) the strip would be flat
+    strip = strip[np.tile(valid[copy_of].all(axis=1), 2)]
+    return (np.concatenate([vertices, copies.astype(vertices.dtype)]),
+            np.concatenate([faces, strip.astype(faces.dtype)]),
+            np.concatenate([normals, normals[source]]),
+            np.concatenate([colors, colors[source]]))
