@@ -132,7 +132,7 @@ class RunOutputs:
         if self.cfg.output.ply:
             written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
             written.append(str(write_surfels_ply(self.folder / "surfels.ply", self.rec.surfels())))
-        summary = {"outputs": written, "usd_layers": self.updates}
+        summary = {"outputs": written, "usd_layers": self.updates, "margin_triangles": len(faces) - len(mesh[1])}
         if self.ground_truth is not None and len(faces):
             seen = self.visibility.visible_points()
             summary.update(mesh_metrics(vertices, faces, *self.ground_truth, gt_points=seen,
