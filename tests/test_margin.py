@@ -79,6 +79,7 @@ def test_where_two_boundaries_touch_each_open_edge_gets_its_own_copies(device):
     assert len(np.unique(directed_edges(out_f), axis=0)) == 3 * len(out_f)
     # the four open edges at the shared corner would reach into the other square there; the other twelve grow
     assert len(out_f) - len(faces) == 2 * 12
+    assert np.array_equal(np.unique(out_f), np.arange(len(out_v)))  # no copy that no face uses
     assert np.all(trimesh.Trimesh(out_v, out_f, process=False).face_normals[:, 2] > 0.99)
 
 

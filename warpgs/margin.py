@@ -101,12 +101,13 @@ def with_boundary_margin(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     copies = p[source] + reach[:, None] * direction
     valid = _clear_ways(vertices, faces, p[source], direction, reach, device)
 
-    base = len(vertices)
-    a2, b2 = base + copy_of[:, 0], base + copy_of[:, 1]
+    # an edge gets its strip where both its copies are clear; copies no strip uses are left out
+    kept = valid[copy_of].all(axis=1)
+    used, local = np.unique(copy_of[kept], return_inverse=True)
+    a, b = a[kept], b[kept]
+    a2, b2 = (len(vertices) + local.reshape(-1, 2)).T
     strip = np.concatenate([np.stack([b, a, a2], axis=1), np.stack([b, a2, b2], axis=1)])
-    # where the outward direction vanishes (a vertex between opposite open edges) the strip would be flat
-    strip = strip[np.tile(valid[copy_of].all(axis=1), 2)]
-    return (np.concatenate([vertices, copies.astype(vertices.dtype)]),
+    return (np.concatenate([vertices, copies[used].astype(vertices.dtype)]),
             np.concatenate([faces, strip.astype(faces.dtype)]),
-            np.concatenate([normals, normals[source]]),
-            np.concatenate([colors, colors[source]]))
+            np.concatenate([normals, normals[source[used]]]),
+            np.concatenate([colors, colors[source[used]]]))
