@@ -3,6 +3,7 @@ and the TSDF baseline's fusion where Open3D is installed."""
 
 import numpy as np
 import pytest
+import trimesh
 
 from warpgs.evaluate import VisibilityTracker, mesh_metrics, sample_surface, seen_ground_truth
 from warpgs.frame import intrinsics_matrix
@@ -197,6 +198,8 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert {"optimise", "mesh", "store_update", "points"} <= set(record["stage_ms_median"])
     assert record["fps"] > 0 and record["mesh_mb"] == pytest.approx((out / "mesh.ply").stat().st_size / 2**20)
     assert 0.0 <= record["completion_ratio"] <= 1.0 and np.isfinite(record["heldout_psnr"])
+    mesh = trimesh.load(out / "mesh.ply", process=False)  # the mesh a run writes: the chunks and their margin
+    assert len(mesh.faces) == record["triangles"] + record["margin_triangles"] and record["margin_triangles"] > 0
     saved = np.load(out / "heldout.npz")
     assert saved["render"].shape == (1, 36, 48, 3) and saved["index"].tolist() == [3]
     # the mesh file scored again, the culling recomputed from the same frames, gives the same figures
@@ -208,6 +211,15 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     rescored = json.loads(again.read_text())
     for key in ("completion_cm", "completion_ratio", "ground_truth_seen_fraction"):
         assert rescored[key] == pytest.approx(record[key], rel=1e-6)
+
+
+def test_bench_gpu_activity_needs_a_cuda_device(tmp_path, capsys):
+    _tools()
+    import bench
+
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main(["--scene", "room", "--device", "cpu", "--out", str(tmp_path), "--gpu-activity", "a.json"])
+    assert exit_info.value.code == 2 and "needs a CUDA device" in capsys.readouterr().err
 
 
 def test_results_table_rows_and_document_update(tmp_path):
