@@ -187,7 +187,7 @@ def write_stage(path: Path, rec: warpgs.Reconstructor, trajectory: np.ndarray, r
     """bodies.usda: the reconstructed mesh and the spheres' time-sampled translations (time code = frame)."""
     from pxr import Gf, Usd, UsdGeom, Vt
 
-    vertices, faces, _, colors = rec.store.mesh()
+    vertices, faces, _, colors = rec.store.mesh(with_margin=True)  # the surface the bodies collided with
     stage = Usd.Stage.CreateInMemory(path.name)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)

@@ -22,8 +22,6 @@ def way_out_is_clear(mesh: wp.uint64, sources: wp.array(dtype=wp.vec3), directio
     if hit.result:
         return
     end = sources[i] + r * d
-    near = wp.mesh_query_point_no_sign(mesh, end, closed_gap * r)
-    if near.result:
-        if wp.length(wp.mesh_eval_position(mesh, near.face, near.u, near.v) - end) < closed_gap * r:
-            return
+    if wp.mesh_query_point_no_sign(mesh, end, closed_gap * r).result:  # some face within closed_gap x reach
+        return
     clear[i] = 1

@@ -199,7 +199,8 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert record["fps"] > 0 and record["mesh_mb"] == pytest.approx((out / "mesh.ply").stat().st_size / 2**20)
     assert 0.0 <= record["completion_ratio"] <= 1.0 and np.isfinite(record["heldout_psnr"])
     mesh = trimesh.load(out / "mesh.ply", process=False)  # the mesh a run writes: the chunks and their margin
-    assert len(mesh.faces) == record["triangles"] + record["margin_triangles"] and record["margin_triangles"] > 0
+    assert record["margin_triangles"] > 0 and record["margin_triangles"] % 2 == 0  # two per open edge
+    assert len(mesh.faces) == record["triangles"] + record["margin_triangles"]
     saved = np.load(out / "heldout.npz")
     assert saved["render"].shape == (1, 36, 48, 3) and saved["index"].tolist() == [3]
     # the mesh file scored again, the culling recomputed from the same frames, gives the same figures

@@ -85,17 +85,20 @@ def test_where_two_boundaries_touch_each_open_edge_gets_its_own_copies(device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_no_strip_into_a_surface_just_ahead(device):
-    """A wall a little beyond a floor's edge (closer, and farther, than the strip would reach): the floor's
-    strip there would cut into it, so that edge does not grow, while the far edge does."""
+    """A wall beyond a floor's edge. Where the strip (reach h/2) would cut into it or end within h/4 of it,
+    that edge does not grow; a wall farther away leaves it to grow; the far edge grows always."""
     n, h = 5, 0.04
     floor = grid(n, h)
-    for gap in (0.05 * h, 0.25 * h, 0.45 * h):
-        x_wall = (n - 1) * h + gap
+    for gap, grows in ((0.05, False), (0.25, False), (0.45, False), (0.7, False), (0.8, True), (1.5, True)):
+        x_wall = (n - 1) * h + gap * h
         wall = grid(n + 2, h, lambda u, v: np.stack([np.full_like(u, x_wall), u - h, v - h], axis=1))
-        check_floor_beside_wall(floor, wall, h, device)
+        edge = check_floor_beside_wall(floor, wall, h, device)
+        assert edge == pytest.approx((n - 1) * h + (0.5 * h if grows else 0.0), abs=1e-6), gap
 
 
-def check_floor_beside_wall(floor, wall, h, device):
+def check_floor_beside_wall(floor, wall, h, device) -> float:
+    """The floor's extent towards the wall after the margin, beside the edge (the corners' copies point
+    diagonally); checks that its far edge grew."""
     vertices = np.concatenate([floor[0], wall[0]])
     faces = np.concatenate([floor[1], wall[1] + len(floor[0])]).astype(np.int32)
     normals = np.concatenate([floor[2], wall[2]])
@@ -105,4 +108,36 @@ def check_floor_beside_wall(floor, wall, h, device):
     on_floor = out_v[np.unique(strip[np.any(strip < len(floor[0]), axis=1)])]  # the floor's strips
     assert np.all(np.abs(on_floor[:, 2]) < 1e-6)
     assert on_floor[:, 0].min() == pytest.approx(-0.5 * h, abs=1e-6)  # the far edge grew
-    assert on_floor[:, 0].max() <= floor[0][:, 0].max() + 1e-6  # the edge at the wall did not
+    beside = on_floor[(on_floor[:, 1] >= 0) & (on_floor[:, 1] <= floor[0][:, 1].max())]  # not the corners' copies
+    return max(beside[:, 0].max(), floor[0][:, 0].max())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_on_a_curved_unevenly_spaced_patch_copies_stay_tangent_at_local_reach(device):
+    """A patch of a cylinder (radius 0.5 m, axis y) with columns 1 and 3 cm apart in turn: each copy lies in its
+    vertex's tangent plane, half the mean length of that vertex's open edges away, with its normal and colour."""
+    n = 8
+    angles = np.cumsum(np.r_[0.0, np.tile([0.02, 0.06], n)[: n - 1]])  # radians: 1 and 3 cm of arc
+    cylinder = grid(n, 0.02, lambda u, v: np.stack([0.5 * np.sin(angles[np.rint(u / 0.02).astype(int)]), v,
+                                                    0.5 * np.cos(angles[np.rint(u / 0.02).astype(int)])], axis=1))
+    vertices, faces, _, colors = cylinder
+    normals = (vertices * np.float32([2, 0, 2])).astype(np.float32)  # the cylinder's own, not its facets'
+    out_v, out_f, out_n, out_c = with_boundary_margin(vertices, faces, normals, colors, 0.5, device=device)
+    strip = out_f[len(faces):]
+    # in each strip triangle (b, a, a') or (b, a', b') the copy a' of a follows a, b' of b follows a'
+    first, second = strip[: len(strip) // 2], strip[len(strip) // 2:]
+    pairs = np.concatenate([first[:, [1, 2]], second[:, [0, 2]]])  # (vertex, its copy)
+    pairs = np.unique(pairs, axis=0)
+    assert len(np.unique(pairs[:, 1])) == len(pairs) == len(out_v) - len(vertices)  # one copy per boundary vertex
+    source, copy = pairs[:, 0], pairs[:, 1]
+    offset = out_v[copy] - vertices[source]
+    np.testing.assert_allclose(np.einsum("ij,ij->i", offset, normals[source]), 0, atol=1e-6)  # tangent
+    edges = directed_edges(faces)
+    lo, hi = edges.min(axis=1), edges.max(axis=1)
+    _, inverse, count = np.unique(lo * len(vertices) + hi, return_inverse=True, return_counts=True)
+    open_edges = edges[count[inverse] == 1]
+    lengths = np.linalg.norm(vertices[open_edges[:, 0]] - vertices[open_edges[:, 1]], axis=1)
+    mean_length = np.array([lengths[np.any(open_edges == v, axis=1)].mean() for v in source])
+    np.testing.assert_allclose(np.linalg.norm(offset, axis=1), 0.5 * mean_length, rtol=1e-5)
+    np.testing.assert_array_equal(out_n[copy], normals[source])
+    np.testing.assert_array_equal(out_c[copy], colors[source])

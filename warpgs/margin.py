@@ -16,6 +16,8 @@ Where another part of the mesh lies ahead, the gap is already closed (a wall jus
 other face of a crease): a strip there would cut into that surface or stick out past it. A copy is dropped,
 with the strips that use it, where its way out crosses a face or ends nearer to the mesh than half its
 reach (its own boundary stays the reach away, or sin 45 deg of it at a right-angled inner corner).
+Copies are tested against the mesh, not against each other's strips: across a gap of 1.5 to 2 reaches two
+facing strips overlap (by at most half a reach), and in a notch narrower than the strips they may cross.
 """
 
 from __future__ import annotations
@@ -68,8 +70,10 @@ def with_boundary_margin(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     """(vertices, faces, normals, colors) with the boundary strip appended (module docstring); the input's
     vertices and faces come first, unchanged. margin <= 0 or a closed mesh returns the input. device: where
     the copies' ways out are tested."""
+    if margin <= 0:
+        return vertices, faces, normals, colors
     edges, third = _open_halfedges(faces)
-    if margin <= 0 or len(edges) == 0:
+    if len(edges) == 0:
         return vertices, faces, normals, colors
     p = vertices.astype(np.float64)
     a, b = edges[:, 0], edges[:, 1]
