@@ -27,7 +27,7 @@ import warp as wp
 
 from .kernels import evaluate as kernels
 
-__all__ = ["sample_surface", "distance_to_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
+__all__ = ["sample_surface", "distance_to_mesh", "warp_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
            "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
 
 THRESHOLDS_CM = (1.0, 3.0, 5.0)
@@ -57,7 +57,8 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: in
     return points, (cross[face] / (2.0 * area[face])[:, None]).astype(np.float32)
 
 
-def _wp_mesh(vertices, faces, device) -> wp.Mesh:
+def warp_mesh(vertices, faces, device) -> wp.Mesh:
+    """(V, 3) vertices and (F, 3) faces as a wp.Mesh on `device` (for point and ray queries)."""
     return wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device),
                    indices=wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=device))
 
@@ -68,7 +69,7 @@ def distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     points = np.asarray(points, np.float32).reshape(-1, 3)
     if len(faces) == 0:
         return np.full(len(points), max_distance, np.float32)
-    mesh = _wp_mesh(vertices, faces, device)
+    mesh = warp_mesh(vertices, faces, device)
     out = wp.zeros(len(points), dtype=float, device=mesh.device)
     if len(points):
         wp.launch(kernels.distance_to_mesh, dim=len(points), device=mesh.device,
@@ -94,7 +95,7 @@ class VisibilityTracker:
         self.device = wp.get_device(device)
         self.points = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=self.device)
         self.seen = wp.zeros(len(points), dtype=wp.int32, device=self.device)
-        self._occluders = None if occluders is None else _wp_mesh(*occluders, self.device)
+        self._occluders = None if occluders is None else warp_mesh(*occluders, self.device)
         default = TOLERANCE["depth" if occluders is None else "line_of_sight"]
         self.tolerance = default if tolerance is None else tolerance
         if max_incidence_deg is not None and normals is None:

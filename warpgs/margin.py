@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .evaluate import warp_mesh
 from .kernels import margin as kernels
 
 __all__ = ["with_boundary_margin"]
@@ -54,9 +55,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def _clear_ways(vertices, faces, sources, directions, reach, device) -> np.ndarray:
     """(C,) bool: copy c's way out (sources[c] + t directions[c], t up to reach[c]) crosses no face and ends
     at least CLOSED_GAP x reach from the mesh."""
-    device = wp.get_device(device)
-    mesh = wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device),
-                   indices=wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=device))
+    mesh = warp_mesh(vertices, faces, device)
+    device = mesh.device
     clear = wp.empty(len(sources), dtype=wp.int32, device=device)
     wp.launch(kernels.way_out_is_clear, dim=len(sources), device=device, inputs=[
         mesh.id, wp.array(sources.astype(np.float32), dtype=wp.vec3, device=device),

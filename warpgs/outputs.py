@@ -11,7 +11,6 @@ from .arrays import MeshChunk, SurfelCloud
 from .config import Config
 from .evaluate import GT_SAMPLES, VisibilityTracker, mesh_metrics, sample_surface
 from .frame import Frame
-from .margin import with_boundary_margin
 from .mesh_store import MeshDelta
 
 __all__ = ["RunOutputs"]
@@ -123,16 +122,15 @@ class RunOutputs:
 
         written = []
         store = self.rec.store
-        mesh = store.mesh()
-        margin = store.meshing.boundary_margin
-        vertices, faces, normals, colors = with_boundary_margin(*mesh, margin, device=store.device)
+        vertices, faces, normals, colors = store.mesh(with_margin=True)
+        stored = store.triangle_count()  # the chunks' faces come first, then the margin's
         if self.writer is not None:
-            self._write_layer(margin=_faces_from(vertices, faces, normals, colors, len(mesh[1])))
+            self._write_layer(margin=_faces_from(vertices, faces, normals, colors, stored))
             written.append(str(self.writer.finish(flatten=self.cfg.output.flatten)))
         if self.cfg.output.ply:
             written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
             written.append(str(write_surfels_ply(self.folder / "surfels.ply", self.rec.surfels())))
-        summary = {"outputs": written, "usd_layers": self.updates, "margin_triangles": len(faces) - len(mesh[1])}
+        summary = {"outputs": written, "usd_layers": self.updates, "margin_triangles": len(faces) - stored}
         if self.ground_truth is not None and len(faces):
             seen = self.visibility.visible_points()
             summary.update(mesh_metrics(vertices, faces, *self.ground_truth, gt_points=seen,
