@@ -21,11 +21,8 @@ MAX_RADIUS_DOUBLINGS = 16
 def knn_insert(row: int, j: int, d: float, count: int, k: int,
                out_idx: wp.array2d(dtype=wp.int32), out_dist: wp.array2d(dtype=wp.float32)):
     """Insert candidate j at distance d into the sorted row (length `count` <= k); return the new length.
-    Keys are (distance, index); a candidate already in the row (a cell visited twice) is ignored."""
-    # Already present? Only equal distances can hold it.
-    for c in range(count):
-        if out_idx[row, c] == j:
-            return count
+    Keys are (distance, index). Each candidate comes once: a hash-grid query visits each grid cell at most
+    once (Warp clamps a query box to the grid's cells per axis, so aliased cells are not visited twice)."""
     pos = count
     if count == k:
         last_d = out_dist[row, k - 1]

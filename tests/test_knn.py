@@ -74,3 +74,19 @@ def test_bad_arguments_raise_clear_errors(device):
         knn(pts, k=2, radius=-1.0)
     with pytest.raises(ValueError, match="shape"):
         knn(np.zeros((4, 2)), k=2, radius=1.0)
+
+
+
+def test_widest_query_matches_brute_force(device):
+    """Sparse points, so that searches grow to the full radius: at half the grid's extent a query box spans
+    17 cells of a 16-cell grid, where two of them alias one grid cell. Rows still hold each neighbour once,
+    as brute force finds them (the kernel relies on the query visiting each grid cell once)."""
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(0.0, 1.6, (300, 3)).astype(np.float32)  # 300 points: a 16^3 grid
+    cell = 0.05
+    radius = 0.5 * cell * 16
+    idx, dist = knn(wp.array(pts, dtype=wp.vec3, device=device), k=16, radius=radius, start_radius=cell)
+    ref_idx, ref_dist = brute_knn(pts, pts, 16, radius, exclude_self=True)
+    assert (ref_idx >= 0).sum(1).mean() < 16  # most rows are not full: their search reached the radius
+    np.testing.assert_array_equal(idx.numpy(), ref_idx)
+    np.testing.assert_allclose(dist.numpy(), ref_dist, rtol=1e-5)
