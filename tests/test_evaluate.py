@@ -196,6 +196,8 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert record["settings"]["frames"] == 3 and record["settings"]["held_out"] == 1
     assert record["settings"]["width"] == 48 and record["settings"]["height"] == 36
     assert {"optimise", "mesh", "store_update", "points"} <= set(record["stage_ms_median"])
+    store = record["store_update_median"]
+    assert {"sites", "context", "faces_built", "band_faces"} <= set(store) and store["context"] > 0
     assert record["fps"] > 0 and record["mesh_mb"] == pytest.approx((out / "mesh.ply").stat().st_size / 2**20)
     assert 0.0 <= record["completion_ratio"] <= 1.0 and np.isfinite(record["heldout_psnr"])
     mesh = trimesh.load(out / "mesh.ply", process=False)  # the mesh a run writes: the chunks and their margin

@@ -14,6 +14,8 @@ asynchronous work of the one before); per-frame figures are medians over the fra
   quality      the training-view render behind the run's PSNR figure
   mesh         the geometric set handed to the mesh store (includes store_update)
   store_update MeshStore.update: local re-triangulation and remeshing
+store_update_median: per-frame medians of the store's counts (sites, context: surfels re-triangulated around
+them, faces_built, band_faces), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
 Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RSS. Afterwards mesh.ply and
 surfels.ply are written (their sizes reported), the mesh is scored against the ground truth where the source
@@ -130,7 +132,7 @@ def main(argv=None) -> int:
     source = open_source(cfg.source, device=device)
     rec = Reconstructor(cfg, device=device)
     timer = StageTimer(device)
-    mapped, held_out, step_seconds = [], [], []
+    mapped, held_out, step_seconds, store_stats = [], [], [], []
     profiler = cProfile.Profile() if args.profile else None
     recorder = GpuActivity() if args.gpu_activity else profiler
     for frame, hold in scene_frames(cfg, args, source):
@@ -149,6 +151,7 @@ def main(argv=None) -> int:
         wp.synchronize_device(device)
         step_seconds.append(time.perf_counter() - start)
         timer.end_frame()
+        store_stats.append(dict(rec.store.stats))
         # what culling needs of a mapped frame; colour is not kept
         mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
@@ -172,6 +175,7 @@ def main(argv=None) -> int:
         "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
         "stage_ms_median": timer.medians(args.warmup),
+        "store_update_median": _store_medians(store_stats[args.warmup:] or store_stats),
         **peak_memory_mb(device),
         **rec.counts(),
         **{f"train_{k}": v for k, v in rec.quality().items()},
@@ -189,6 +193,13 @@ def main(argv=None) -> int:
     result.update(score_held_out(out_dir, held_out, renders))
     print(write_result(out_dir / "bench.json", result))
     return 0
+
+
+def _store_medians(frames: list[dict]) -> dict[str, float]:
+    """Per-frame medians of MeshStore.update's counts: sites (positions where surfels appeared, moved or left),
+    context (surfels triangulated around them), faces_built, band_faces (handed to the seam remesher)."""
+    keys = sorted({k for f in frames for k in f})
+    return {k: float(np.median([f.get(k, 0) for f in frames])) for k in keys}
 
 
 class _DepthView:
