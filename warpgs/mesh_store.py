@@ -535,13 +535,15 @@ class MeshStore:
             for faces in (stored, new):
                 self._launch(msk.mark_around, len(faces), faces.faces, faces.chunk, self._frozen_mask, marked, take,
                              faces.state, ring)
-        band = np.concatenate([self._select(f, msk.FACE_BAND, "band").faces.numpy() for f in
+        # read() copies: on a CPU numpy() is a view of the scratch array, which the next part would overwrite
+        band = np.concatenate([self._buf.read(self._select(f, msk.FACE_BAND, "band").faces) for f in
                                (stored, new)]).astype(np.int64)
         outside = []  # live faces with a band vertex: only they can clash with the band or lock its vertices
         for faces in (stored, new):
             flags = self._buf.get("outside_flags", len(faces), wp.int32)
             self._launch(msk.touching_flags, len(faces), faces.faces, faces.state, in_band, flags)
-            outside.append(self._gather_faces(faces, self._flagged(flags, "outside_idx"), "outside").faces.numpy())
+            touching = self._gather_faces(faces, self._flagged(flags, "outside_idx"), "outside")
+            outside.append(self._buf.read(touching.faces))
         outside = np.concatenate(outside).astype(np.int64)
         band = _without_edge_clashes(band, outside)
         self.stats["band_faces"] = len(band)
