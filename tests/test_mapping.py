@@ -3,6 +3,7 @@ bounded surfel count when the camera stays, freezing of regions observed often e
 
 import numpy as np
 import pytest
+import warp as wp
 
 from warpgs.config import config_from_dict
 from warpgs.frame import Frame
@@ -52,6 +53,21 @@ def test_training_views_are_reproduced(device):
     assert np.median(errors) < 0.01  # metres
     assert np.mean(psnrs) > 30.0
     assert min(coverage) > 0.95  # the render has depth wherever the sensor has
+
+
+def test_colours_stay_reflectances(device):
+    """However hard the gradient pushes, an optimisation step keeps every colour channel within [0, 1]."""
+    cfg = _config(2, iterations=2)
+    mapper, _ = _map(cfg, list(open_source(cfg.source, device=device)), device)
+    n = mapper.surfels.count
+    for push in (-1e3, 1e3):  # the gradient: descent raises colours, then lowers them
+        mapper.grads.colors.fill_(wp.vec3(push, push, push))
+        for _ in range(80):  # steps of about the learning rate, 0.02
+            mapper.optimizer.step()
+            mapper.grads.colors.fill_(wp.vec3(push, push, push))
+        colours = mapper.surfels.colors.numpy()[:n]
+        assert colours.min() >= 0.0 and colours.max() <= 1.0
+        assert np.allclose(colours, 1.0 if push < 0 else 0.0)
 
 
 def _static_frames(count, device):

@@ -132,8 +132,11 @@ class Mapper:
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.max_scale = config.resolved_max_scale()
+        # Colours stay reflectances in [0, 1]: unbounded, overlapping surfels fit the window's views with colours
+        # far outside it that cancel in the blend there and show as speckle from any other view.
         self.optimizer = SurfelAdam(self.surfels, self.grads,
-                                    bounds={"log_scales": (-float("inf"), float(np.log(self.max_scale)))})
+                                    bounds={"log_scales": (-float("inf"), float(np.log(self.max_scale))),
+                                            "colors": (0.0, 1.0)})
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
         self.raster = Rasterizer(self.device, width, height, same_surface=self.cfg.add_depth_threshold)
         self.window = _Keyframes(config.resolved_window(), width, height, self.device)
