@@ -12,6 +12,8 @@ from typing import Callable
 
 import numpy as np
 
+from warpgs.evaluate import edge_face_counts, edge_topology
+
 
 @dataclass
 class Surface:
@@ -127,29 +129,13 @@ def box_corner(size=0.25, h=0.01, jitter=0.3, seed=0) -> Surface:
 # Mesh checks
 
 
-def directed_edges(faces):
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-
-
-def edge_face_counts(faces):
-    """(undirected edges (E, 2), faces per edge, directed uses per edge in the sorted direction)."""
-    d = directed_edges(faces)
-    und = np.sort(d, axis=1)
-    edges, inverse, counts = np.unique(und, axis=0, return_inverse=True, return_counts=True)
-    forward = np.bincount(inverse.ravel(), weights=(d[:, 0] < d[:, 1]), minlength=len(edges))
-    return edges, counts, forward
-
-
 def non_manifold_edge_count(faces) -> int:
-    _, counts, _ = edge_face_counts(faces)
-    return int((counts > 2).sum())
+    return edge_topology(faces)["non_manifold_edges"]
 
 
 def inconsistent_edge_count(faces) -> int:
     """Interior edges (two faces) not used once in each direction."""
-    _, counts, forward = edge_face_counts(faces)
-    return int(((counts == 2) & (forward != 1)).sum())
+    return edge_topology(faces)["inconsistent_edges"]
 
 
 def boundary_edges(faces):

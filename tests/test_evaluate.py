@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpgs.evaluate import VisibilityTracker, mesh_metrics, sample_surface, seen_ground_truth
+from warpgs.evaluate import VisibilityTracker, edge_topology, mesh_metrics, sample_surface, seen_ground_truth
 from warpgs.frame import intrinsics_matrix
 
 SAMPLES = 20_000
@@ -68,6 +68,18 @@ def _front_camera(z_wall: float, width=32, height=24, focal=20.0):
     """A camera at the origin looking along +z at a wall at z_wall that fills its view (exact depth image)."""
     K = intrinsics_matrix(focal, focal, (width - 1) / 2, (height - 1) / 2)
     return _View(np.full((height, width), z_wall, np.float32), K, np.eye(4))
+
+
+def test_edge_topology_counts_open_non_manifold_and_flipped_edges():
+    tetra = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])  # closed, faces outward
+    assert edge_topology(tetra) == {"open_edges": 0, "non_manifold_edges": 0, "inconsistent_edges": 0}
+    flipped = tetra.copy()
+    flipped[0] = flipped[0, ::-1]  # each of its three edges now runs the same way as its neighbour's
+    assert edge_topology(flipped) == {"open_edges": 0, "non_manifold_edges": 0, "inconsistent_edges": 3}
+    square = np.array([[0, 1, 2], [0, 2, 3]])
+    assert edge_topology(square) == {"open_edges": 4, "non_manifold_edges": 0, "inconsistent_edges": 0}
+    book = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])  # three pages on the spine 0-1
+    assert edge_topology(book) == {"open_edges": 6, "non_manifold_edges": 1, "inconsistent_edges": 0}
 
 
 def test_culling_keeps_only_what_a_camera_saw(device):
@@ -203,6 +215,9 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     mesh = trimesh.load(out / "mesh.ply", process=False)  # the mesh a run writes: the chunks and their margin
     assert record["margin_triangles"] > 0 and record["margin_triangles"] % 2 == 0  # two per open edge
     assert len(mesh.faces) == record["triangles"] + record["margin_triangles"]
+    open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+    assert record["mesh_open_edges"] == open_edges > 0
+    assert record["mesh_non_manifold_edges"] == 0 and record["mesh_inconsistent_edges"] == 0
     saved = np.load(out / "heldout.npz")
     assert saved["render"].shape == (1, 36, 48, 3) and saved["index"].tolist() == [3]
     # the mesh file scored again, the culling recomputed from the same frames, gives the same figures

@@ -29,8 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, run_tool,  # noqa: E402
-                        scene_frames, score_held_out, score_mesh_against, write_result)
+from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, mesh_edges,  # noqa: E402
+                        run_tool, scene_frames, score_held_out, score_mesh_against, write_result)
 
 from warpgs.errors import ConfigError  # noqa: E402
 
@@ -146,6 +146,7 @@ def main(argv=None) -> int:
         "frame_ms_median": 1e3 * float(np.median(seconds)) if seconds else 0.0,
         "extract_ms": 1e3 * extract_seconds,
         "triangles": len(faces),
+        **mesh_edges(faces),
         **peak_memory_mb(device),
     }
     if len(faces):

@@ -18,7 +18,8 @@ store_update_median: per-frame medians of the store's counts (sites, context: su
 them, faces_built, band_faces), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
 Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RSS. Afterwards mesh.ply and
-surfels.ply are written (their sizes reported), the mesh is scored against the ground truth where the source
+surfels.ply are written (their sizes reported, and the mesh's open, non-manifold and flipped edges:
+warpgs.evaluate.edge_topology), the mesh is scored against the ground truth where the source
 has one (warpgs.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
 the final map and scored with PSNR / SSIM / LPIPS (warpgs.image_metrics) over the pixels with sensor depth;
 the renders are kept in heldout.npz. --profile adds profile.txt, the Python profile of the frames after
@@ -43,7 +44,8 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import (GpuActivity, add_scene_arguments, command_line, git_commit, load_scene,  # noqa: E402
-                        run_tool, scene_frames, score_held_out, score_mesh_against, write_profile, write_result)
+                        mesh_edges, run_tool, scene_frames, score_held_out, score_mesh_against, write_profile,
+                        write_result)
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -184,6 +186,7 @@ def main(argv=None) -> int:
     mesh_path = write_mesh(out_dir / "mesh.ply", vertices, faces, normals, colors)
     surfel_path = write_surfels_ply(out_dir / "surfels.ply", rec.surfels())
     result["margin_triangles"] = len(faces) - result["triangles"]  # the boundary margin's, in mesh.ply too
+    result.update(mesh_edges(faces))
     result["mesh_mb"] = mesh_path.stat().st_size / 2**20
     result["surfels_mb"] = surfel_path.stat().st_size / 2**20
     gt = source.ground_truth_mesh()

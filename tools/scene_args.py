@@ -56,6 +56,13 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
                              "(degrees between its normal and the ray; default: any)")
 
 
+def mesh_edges(faces) -> dict:
+    """The mesh's open, non-manifold and flipped edge counts as record fields (mesh_open_edges, ...)."""
+    from warpgs.evaluate import edge_topology
+
+    return {f"mesh_{k}": v for k, v in edge_topology(faces).items()}
+
+
 def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> dict:
     """Mesh metrics of (vertices, faces) against the ground truth (vertices, faces) culled to what the mapped
     frames saw (args.culling), with the culling and the fraction of ground-truth samples seen."""

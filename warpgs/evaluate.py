@@ -18,6 +18,9 @@ depth test counts the far side of objects thinner than its tolerance as seen. Se
 at most that obliquely: at 160x120 px a surface seen edge-on (88 deg) spans less than a pixel, and what a
 method makes of it there measures its interpolation, not what the sensor saw. The reconstruction is not
 culled: surface it adds where the ground truth has none lowers its accuracy.
+
+`edge_topology` says how clean a mesh is, whatever the truth: its open edges (one face), edges with three or
+more faces (non-manifold), and edges whose two faces use them in the same direction (flipped orientation).
 """
 
 from __future__ import annotations
@@ -28,10 +31,28 @@ import warp as wp
 from .kernels import evaluate as kernels
 
 __all__ = ["sample_surface", "distance_to_mesh", "warp_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
-           "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
+           "edge_face_counts", "edge_topology", "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
 
 THRESHOLDS_CM = (1.0, 3.0, 5.0)
 GT_SAMPLES = 200_000
+
+
+def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(undirected edges (E, 2), smaller vertex first; faces per edge; how many of them run it from the smaller
+    vertex to the larger) of (F, 3) faces."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    edges, inverse, counts = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+    forward = np.bincount(inverse.ravel(), weights=directed[:, 0] < directed[:, 1], minlength=len(edges))
+    return edges, counts, forward.astype(np.int64)
+
+
+def edge_topology(faces: np.ndarray) -> dict[str, int]:
+    """open_edges (one face), non_manifold_edges (three or more), inconsistent_edges (two faces that run the edge
+    the same way: one of them is flipped) of (F, 3) faces."""
+    _, counts, forward = edge_face_counts(faces)
+    return {"open_edges": int((counts == 1).sum()), "non_manifold_edges": int((counts > 2).sum()),
+            "inconsistent_edges": int(((counts == 2) & (forward != 1)).sum())}
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0, *,
