@@ -11,6 +11,7 @@ import warp as wp
 from conftest import DEVICES
 
 import warpgs
+from warpgs.evaluate import warp_mesh
 
 FLOOR_FRAMES = range(12, 16)  # frames of the room's trajectory that look down at the floor
 
@@ -81,8 +82,7 @@ def test_mesh_ray_from_above_hits_the_floor(mapped):
     assert isinstance(rec.mesh(), wp.Mesh)
     assert rec.mesh().indices.shape[0] == 3 * len(rec.store.mesh(with_margin=True)[1]) > 3 * rec.counts()["triangles"]
     vertices, faces, _, _ = rec.store.mesh()
-    mesh = wp.Mesh(points=wp.array(vertices, dtype=wp.vec3, device=rec.device),
-                   indices=wp.array(faces.ravel(), dtype=wp.int32, device=rec.device))
+    mesh = warp_mesh(vertices, faces, rec.device)
     # A 2 cm grid of rays from 1 m over the room's floor (4 x 3 m); keep those whose ground-truth hit is
     # the floor, and is for rays 1 cm to either side too (nothing of the room between 1 m and the floor there,
     # and no wall or box side within the millimetres the mesh may lie off it).

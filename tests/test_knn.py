@@ -76,7 +76,6 @@ def test_bad_arguments_raise_clear_errors(device):
         knn(np.zeros((4, 2)), k=2, radius=1.0)
 
 
-
 def test_widest_query_matches_brute_force(device):
     """Sparse points, so that searches grow to the full radius: at half the grid's extent a query box spans
     17 cells of a 16-cell grid, where two of them alias one grid cell. Rows still hold each neighbour once,
