@@ -50,7 +50,8 @@ def _assert_meshes_match(vertices_a, faces_a, vertices_b, faces_b):
 
 
 def test_saved_and_loaded_reconstructor_continues_like_an_uninterrupted_one(tmp_path, device):
-    cfg = _config()
+    # a window of 2, so that frames have left it by the save and the past frames travel in the checkpoint
+    cfg = config_from_dict({**TINY, "mapping": {**TINY["mapping"], "window": 2}})
     frames = list(open_source(cfg.source, device=device))
     whole = Reconstructor(cfg, device=device)
     for f in frames:
@@ -58,6 +59,7 @@ def test_saved_and_loaded_reconstructor_continues_like_an_uninterrupted_one(tmp_
     first = Reconstructor(cfg, device=device)
     for f in frames[:5]:
         first.step(f)
+    assert len(first._mapper.keyframes.past.filled()) >= 2
     path = first.save(tmp_path / "rec.npz")
     resumed = Reconstructor.load(path, cfg, device=device)
     assert resumed.counts() == first.counts()

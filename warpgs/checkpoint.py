@@ -21,7 +21,7 @@ from .errors import DataError
 __all__ = ["CHECKPOINT_NAME", "CHECKPOINT_VERSION", "write_checkpoint", "read_checkpoint", "nest", "section"]
 
 CHECKPOINT_NAME = "checkpoint.npz"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 _FORMAT = "warpgs-checkpoint"
 
 

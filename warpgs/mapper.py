@@ -1,8 +1,9 @@
 """Online mapping, one frame at a time (paper §3.2-3.3 and the freezing of §3.4).
 
     render the map from the new pose -> count observations -> add opaque / transparent surfels where it
-    disagrees with the frame -> optimise over the keyframe window (one random window frame per iteration:
-    render, losses, backward, Adam) -> prune -> freeze converged regions -> residuals for eq. 8.
+    disagrees with the frame -> optimise over the keyframes (one random frame per iteration, of the window
+    or now and then of the past frames: render, losses, backward, Adam) -> prune -> freeze converged regions
+    -> residuals for eq. 8.
 
 All per-pixel and per-surfel work runs in Warp kernels on the map's device. The host reads a few numbers
 per frame (how many surfels to add, what to prune, which regions froze), never inside the iteration loop.
@@ -20,6 +21,7 @@ from .checkpoint import nest, section
 from .config import Config
 from .frame import Frame
 from .kernels import losses, mapping
+from .keyframes import Keyframes
 from .knn import knn, knn_distance_stats
 from .optimizer import SurfelAdam
 from .per_surfel import PerSurfelArrays
@@ -56,29 +58,6 @@ class FrameStats:
     pruned: int
     frozen: int
     loss: dict[str, float]
-
-
-class _Keyframes:
-    """The active window: device copies of the last `size` frames, in preallocated slots."""
-
-    def __init__(self, size: int, width: int, height: int, device):
-        n = width * height
-        self.rgb = [wp.zeros(n, dtype=wp.vec3, device=device) for _ in range(size)]
-        self.depth = [wp.zeros(n, dtype=float, device=device) for _ in range(size)]
-        self.depth2d = [d.reshape((height, width)) for d in self.depth]
-        self.cameras: list[tuple[np.ndarray, np.ndarray] | None] = [None] * size
-        self.next = 0
-
-    def push(self, frame: Frame) -> int:
-        slot = self.next
-        self.rgb[slot].assign(np.ascontiguousarray(frame.rgb, np.float32).reshape(-1, 3))
-        self.depth[slot].assign(np.ascontiguousarray(frame.depth, np.float32).reshape(-1))
-        self.cameras[slot] = (frame.K, frame.T_wc)
-        self.next = (slot + 1) % len(self.rgb)
-        return slot
-
-    def filled(self) -> list[int]:
-        return [i for i, c in enumerate(self.cameras) if c is not None]
 
 
 def _quat_from_normals(n: np.ndarray) -> np.ndarray:
@@ -139,7 +118,9 @@ class Mapper:
                                             "colors": (0.0, 1.0)})
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
         self.raster = Rasterizer(self.device, width, height, same_surface=self.cfg.add_depth_threshold)
-        self.window = _Keyframes(config.resolved_window(), width, height, self.device)
+        self.keyframes = Keyframes(config.resolved_window(), self.cfg.past_frames, width, height, self.device,
+                                   past_share=self.cfg.past_share, min_move=self.cfg.past_min_move,
+                                   min_turn=self.cfg.past_min_turn)
         # Per-surfel state beside the parameters: a stable id (slots move when pruning compacts the
         # arrays, the mesh store needs ids that do not), the oriented point each surfel came from (eq. 5, 6),
         # observation bookkeeping (freezing) and the depth residual of eq. 8.
@@ -185,8 +166,8 @@ class Mapper:
             self.offload.before_step(self, frame.T_wc)
         self._free_uids = np.concatenate([self._free_uids, self._released_uids])
         self._released_uids = np.zeros(0, np.int32)
-        slot = self.window.push(frame)
-        rgb, depth = self.window.rgb[slot], self.window.depth[slot]
+        slot = self.keyframes.push(frame)
+        rgb, depth = self.keyframes.window.rgb[slot], self.keyframes.window.depth[slot]
         rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc, target_depth=depth)
         self._observe(rendered, rgb, depth)
         added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
@@ -297,7 +278,7 @@ class Mapper:
         return np.concatenate([reused, fresh])
 
     def _optimise(self) -> dict[str, float]:
-        """`iterations` steps, each on one random frame of the window; returns the last step's loss terms.
+        """`iterations` steps, each on one random keyframe (warpgs.keyframes); returns the last step's loss terms.
 
         One iteration (render, losses, backward, Adam) is captured once per frame as a graph and replayed:
         between replays the host only writes the chosen frame's camera and copies its images into the
@@ -312,16 +293,17 @@ class Mapper:
         st.total_hidden.zero_()
         if n == 0 or self.iterations == 0:
             return {}
-        K, T = self.window.cameras[(self.window.next - 1) % len(self.window.cameras)]
+        window = self.keyframes.window
+        K, T = window.cameras[window.newest()]
         self.raster.forward(self.surfels, K, T, with_counts=False)  # sized: how many tile keys a view needs
         self._key_capacity = max(self._key_capacity, 2 * self.raster.num_keys)
         self.raster.use_fixed_keys(self._key_capacity)
         graph = self._capture(self._iteration) if self.use_graphs else None
-        for slot in self._rng.choice(self.window.filled(), size=self.iterations):
-            K, T = self.window.cameras[slot]
+        for ring, slot in self.keyframes.choose(self.iterations, self._rng):
+            K, T = ring.cameras[slot]
             self.raster.set_camera(K, T)
-            wp.copy(self._target_rgb, self.window.rgb[slot])
-            wp.copy(self._target_depth, self.window.depth[slot])
+            wp.copy(self._target_rgb, ring.rgb[slot])
+            wp.copy(self._target_depth, ring.depth[slot])
             if graph is not None:
                 wp.capture_launch(graph)
             else:
@@ -412,7 +394,7 @@ class Mapper:
         R_cw = T[:3, :3].T
         t_cw = -R_cw @ T[:3, 3]
         wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
-            n, self.surfels.means, self.surfels.rotations, self.window.depth2d[slot], points.pixel_points,
+            n, self.surfels.means, self.surfels.rotations, self.keyframes.window.depth2d[slot], points.pixel_points,
             points.pixel_normals, points.pixel_valid, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
             RESIDUAL_WINDOW, self.cfg.add_depth_threshold, float(self.normal_consistency), RESIDUAL_MIN_FACING,
@@ -460,9 +442,9 @@ class Mapper:
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything a resumed run needs to continue exactly as this one would: parameters, gradients, Adam
-        moments and per-surfel state (whole capacity, so slot contents match), the keyframe window, the
-        window-choice RNG, frozen regions, the surfel ids free to give out and the surfels moved off the device
-        (warpgs.offload). Flat dict of NumPy arrays (see checkpoint.py)."""
+        moments and per-surfel state (whole capacity, so slot contents match), the keyframes (window and past
+        frames), the keyframe-choice RNG, frozen regions, the surfel ids free to give out and the surfels moved
+        off the device (warpgs.offload). Flat dict of NumPy arrays (see checkpoint.py)."""
         import json
 
         s = self.surfels
@@ -471,13 +453,7 @@ class Mapper:
                "size": np.array([self.width, self.height]),
                "rng": np.array(json.dumps(self._rng.bit_generator.state)),
                "frozen_regions": np.array(sorted(self.frozen_regions), np.int64).reshape(-1, 3),
-               "window_next": np.array(self.window.next),
-               "window_rgb": np.stack([a.numpy() for a in self.window.rgb]),
-               "window_depth": np.stack([a.numpy() for a in self.window.depth])}
-        filled = np.array([c is not None for c in self.window.cameras])
-        out["window_filled"] = filled
-        out["window_K"] = np.stack([c[0] if c is not None else np.zeros((3, 3)) for c in self.window.cameras])
-        out["window_T"] = np.stack([c[1] if c is not None else np.zeros((4, 4)) for c in self.window.cameras])
+               **self.keyframes.state_dict()}
         for name in ("means", "rotations", "log_scales", "opacity_logits", "colors", "flags"):
             out[f"surfels/{name}"] = getattr(s, name).numpy()
         for name in ("means", "rotations", "log_scales", "opacity_logits", "colors"):
@@ -490,16 +466,14 @@ class Mapper:
         return out
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
-        """Restore what `state_dict` returned (same frame size and window length; DataError otherwise)."""
+        """Restore what `state_dict` returned (same frame size, window and past-frame pool; DataError otherwise)."""
         import json
 
         from .errors import DataError
 
         if tuple(int(v) for v in d["size"]) != (self.width, self.height):
             raise DataError(f"checkpoint is for {tuple(d['size'])} frames, this mapper for {self.width}x{self.height}")
-        if len(d["window_rgb"]) != len(self.window.rgb):
-            raise DataError(f"checkpoint has a window of {len(d['window_rgb'])} frames, the config asks for "
-                            f"{len(self.window.rgb)}")
+        self.keyframes.load_state_dict(d)
         def put(dest: wp.array, values: np.ndarray):  # the saved slots; a larger capacity keeps zeros past them
             dest.zero_()
             wp.copy(dest, wp.array(values, dtype=dest.dtype, device=self.device), count=len(values))
@@ -524,8 +498,3 @@ class Mapper:
         self._released_uids = np.asarray(d["released_uids"], np.int32).copy()
         self._rng.bit_generator.state = json.loads(str(d["rng"]))
         self.frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
-        self.window.next = int(d["window_next"])
-        for slot, filled in enumerate(d["window_filled"]):
-            self.window.rgb[slot].assign(d["window_rgb"][slot])
-            self.window.depth[slot].assign(d["window_depth"][slot])
-            self.window.cameras[slot] = (d["window_K"][slot].copy(), d["window_T"][slot].copy()) if filled else None
