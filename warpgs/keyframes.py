@@ -115,6 +115,7 @@ class Keyframes:
                 else (self.window, window[rng.integers(len(window))]) for _ in range(count)]
 
     def state_dict(self) -> dict[str, np.ndarray]:
+        wp.synchronize()  # copies into the past frames' page-locked memory run asynchronously
         out = {f"window_{k}": v for k, v in self.window.state_dict().items()}
         out.update({f"past_{k}": v for k, v in self.past.state_dict().items()})
         return out
