@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import warp as wp
 
 from warpgs.errors import DataError
 from warpgs.frame import Frame
@@ -38,8 +39,31 @@ def test_frames_leaving_the_window_join_the_pool_and_the_oldest_leave_it(device)
     assert _past_indices(kf) == [2, 3, 4]  # 0..4 left the window (5, 6 in it); the pool holds 3
     window = sorted(int(kf.window.depth[s].numpy()[0]) - 1 for s in kf.window.filled())
     assert window == [5, 6]
-    np.testing.assert_allclose(kf.past.rgb[kf.past.newest()].numpy(), 0.04)
     assert kf.past.cameras[kf.past.newest()][1][0, 3] == pytest.approx(0.4)
+
+
+def test_a_loaded_frame_gives_its_images_past_frames_to_8_bits(device):
+    kf = _keyframes(device)
+    rng = np.random.default_rng(1)
+    colours = [rng.random((H, W, 3), dtype=np.float32) for _ in range(4)]
+    for i, c in enumerate(colours):
+        f = _frame(i, 0.1 * i)
+        kf.push(Frame(f.index, f.timestamp, c, f.depth, f.K, f.T_wc))
+    rgb = wp.zeros(W * H, dtype=wp.vec3, device=device)
+    depth = wp.zeros(W * H, dtype=float, device=device)
+    for ring, exact in ((kf.window, True), (kf.past, False)):
+        for slot in ring.filled():
+            K_, T = kf.load(ring, slot, rgb, depth)
+            i = int(round(T[0, 3] / 0.1))
+            expected = colours[i].reshape(-1, 3)
+            got = rgb.numpy()
+            if exact:
+                np.testing.assert_array_equal(got, expected)
+            else:  # the nearest of 256 levels
+                np.testing.assert_allclose(got, np.round(expected * 255) / 255, atol=1e-6)
+                assert np.abs(got - expected).max() <= 0.5 / 255 + 1e-6
+            np.testing.assert_array_equal(depth.numpy(), 1.0 + i)
+            np.testing.assert_array_equal(K_, K)
 
 
 def test_a_frame_joins_the_pool_only_where_the_camera_moved_or_turned_enough(device):

@@ -1,8 +1,9 @@
 """The frames mapping optimises over, and the choice of one per iteration.
 
 The active window (paper §3.3) holds the newest `window` frames on the device. Frames that leave it join a
-pool of `past` earlier frames, kept in host memory (page-locked on a GPU, so the copy of one into the
-iteration's target buffers runs asynchronously): a share of the iterations goes to them. With the window
+pool of `past` earlier frames, kept in host memory with 8-bit colour (7 bytes a pixel: 5.7 MB a 1200x680
+frame; page-locked on a GPU, so the copy of one into the iteration's target buffers runs asynchronously): a
+share of the iterations goes to them. With the window
 alone, the map refits what a surface looks like to the window's views only, and where appearance depends on
 the view (glass, gloss, a sheer curtain against a window) it forgets how it looked from before: on
 livingroom1 (every 3rd frame) the map rendered frame 0 at 36.4 dB four frames after it, at 23.9 dB twelve
@@ -18,16 +19,20 @@ import warp as wp
 
 from .errors import DataError
 from .frame import Frame
+from .kernels import keyframes as kernels
 
 __all__ = ["FrameRing", "Keyframes"]
 
 
 class FrameRing:
-    """`size` frames (colour, depth, camera) in preallocated arrays on one device; the oldest is overwritten."""
+    """`size` frames (colour, depth, camera) in preallocated arrays on one device; the oldest is overwritten.
+    Colour: N vec3 in [0, 1], or with `packed` Nx3 uint8 (kernels/keyframes.py converts)."""
 
-    def __init__(self, size: int, width: int, height: int, device, *, pinned: bool = False):
+    def __init__(self, size: int, width: int, height: int, device, *, packed: bool = False, pinned: bool = False):
         self.pixels = n = width * height
-        self.rgb = [wp.zeros(n, dtype=wp.vec3, device=device, pinned=pinned) for _ in range(size)]
+        self._rgb_dtype = np.uint8 if packed else np.float32
+        self.rgb = [wp.zeros((n, 3), dtype=wp.uint8, device=device, pinned=pinned) if packed
+                    else wp.zeros(n, dtype=wp.vec3, device=device, pinned=pinned) for _ in range(size)]
         self.depth = [wp.zeros(n, dtype=float, device=device, pinned=pinned) for _ in range(size)]
         self.depth2d = [d.reshape((height, width)) for d in self.depth]
         self.cameras: list[tuple[np.ndarray, np.ndarray] | None] = [None] * size
@@ -56,7 +61,7 @@ class FrameRing:
 
     def state_dict(self) -> dict[str, np.ndarray]:
         out = {"next": np.array(self.next), "filled": np.array([c is not None for c in self.cameras], bool),
-               "rgb": np.zeros((len(self), self.pixels, 3), np.float32),
+               "rgb": np.zeros((len(self), self.pixels, 3), self._rgb_dtype),
                "depth": np.zeros((len(self), self.pixels), np.float32),
                "K": np.zeros((len(self), 3, 3)), "T": np.zeros((len(self), 4, 4))}
         for slot, camera in enumerate(self.cameras):
@@ -88,9 +93,10 @@ class Keyframes:
 
     def __init__(self, window: int, past: int, width: int, height: int, device, *, past_share: float,
                  min_move: float, min_turn: float):
-        device = wp.get_device(device)
+        self.device = device = wp.get_device(device)
         self.window = FrameRing(window, width, height, device)
-        self.past = FrameRing(past, width, height, "cpu", pinned=device.is_cuda)
+        self.past = FrameRing(past, width, height, "cpu", packed=True, pinned=device.is_cuda)
+        self._packed = wp.zeros((width * height, 3), dtype=wp.uint8, device=device)  # colour on its way
         self.past_share = past_share if past > 0 else 0.0
         self.min_move, self.min_turn = min_move, min_turn
 
@@ -101,7 +107,9 @@ class Keyframes:
             last = self.past.cameras[self.past.newest()]
             if last is None or _moved(leaving[1], last[1], self.min_move, self.min_turn):
                 slot = self.window.next
-                self.past.push(self.window.rgb[slot], self.window.depth[slot], *leaving)
+                wp.launch(kernels.pack_rgb8, dim=self.window.pixels, device=self.device,
+                          inputs=[self.window.rgb[slot]], outputs=[self._packed])
+                self.past.push(self._packed, self.window.depth[slot], *leaving)
         rgb = np.ascontiguousarray(frame.rgb, np.float32).reshape(-1, 3)
         depth = np.ascontiguousarray(frame.depth, np.float32).reshape(-1)
         return self.window.push(rgb, depth, frame.K, frame.T_wc)
@@ -113,6 +121,16 @@ class Keyframes:
         share = self.past_share if past else 0.0
         return [(self.past, past[rng.integers(len(past))]) if rng.random() < share
                 else (self.window, window[rng.integers(len(window))]) for _ in range(count)]
+
+    def load(self, ring: FrameRing, slot: int, rgb: wp.array, depth: wp.array) -> tuple[np.ndarray, np.ndarray]:
+        """Copy a chosen frame's images into `rgb` (N vec3) and `depth` (N) on the device; returns its (K, T_wc)."""
+        wp.copy(depth, ring.depth[slot])
+        if ring is self.past:
+            wp.copy(self._packed, ring.rgb[slot])
+            wp.launch(kernels.unpack_rgb8, dim=ring.pixels, device=self.device, inputs=[self._packed], outputs=[rgb])
+        else:
+            wp.copy(rgb, ring.rgb[slot])
+        return ring.cameras[slot]
 
     def state_dict(self) -> dict[str, np.ndarray]:
         wp.synchronize()  # copies into the past frames' page-locked memory run asynchronously

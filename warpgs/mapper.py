@@ -300,10 +300,8 @@ class Mapper:
         self.raster.use_fixed_keys(self._key_capacity)
         graph = self._capture(self._iteration) if self.use_graphs else None
         for ring, slot in self.keyframes.choose(self.iterations, self._rng):
-            K, T = ring.cameras[slot]
+            K, T = self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             self.raster.set_camera(K, T)
-            wp.copy(self._target_rgb, ring.rgb[slot])
-            wp.copy(self._target_depth, ring.depth[slot])
             if graph is not None:
                 wp.capture_launch(graph)
             else:
