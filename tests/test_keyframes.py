@@ -88,6 +88,9 @@ def test_iterations_go_to_past_frames_at_their_share(device):
     assert share == pytest.approx(0.3, abs=0.03)
     assert {slot for ring, slot in picks if ring is kf.past} == set(kf.past.filled())
     assert {slot for ring, slot in picks if ring is kf.window} == set(kf.window.filled())
+    near = kf.choose(400, rng, near=(np.array([0.15, 0.0, 0.0]), 0.1))  # cameras at x = 0.1 and 0.2 of 0.1-0.3
+    xs = sorted({round(kf.past.cameras[s][1][0, 3], 6) for ring, s in near if ring is kf.past})
+    assert xs == [0.1, 0.2]
     none = _keyframes(device, past=0)
     for i in range(4):
         none.push(_frame(i, 0.1 * i))

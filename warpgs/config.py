@@ -104,7 +104,8 @@ class MappingConfig:
     as the paper optimises. Without them the map forgets what view-dependent surfaces looked like from before
     (warpgs.keyframes): on livingroom1 (every 3rd frame, every 8th held out) held-out PSNR 21.6 -> 24.5 dB,
     SSIM 0.72 -> 0.80. A frame joins them where the camera moved past_min_move metres or turned past_min_turn
-    degrees since the last one that joined.
+    degrees since the last one that joined. With memory budgets (memory.*) only past frames taken near the
+    camera count, as regions farther than memory.keep_radius may be off the device.
     seed: the choice of keyframe per iteration."""
 
     window: int | None = field(default=None, metadata=_range(1))

@@ -114,10 +114,15 @@ class Keyframes:
         depth = np.ascontiguousarray(frame.depth, np.float32).reshape(-1)
         return self.window.push(rgb, depth, frame.K, frame.T_wc)
 
-    def choose(self, count: int, rng: np.random.Generator) -> list[tuple[FrameRing, int]]:
+    def choose(self, count: int, rng: np.random.Generator, near: tuple[np.ndarray, float] | None = None
+               ) -> list[tuple[FrameRing, int]]:
         """`count` (ring, slot) picks: a past frame with probability past_share (while there are any), else a
-        window frame, each uniformly."""
+        window frame, each uniformly. near (centre, radius): only past frames whose camera lies within the
+        radius of the centre (metres) count."""
         window, past = self.window.filled(), self.past.filled()
+        if near is not None:
+            centre, radius = near
+            past = [s for s in past if np.linalg.norm(self.past.cameras[s][1][:3, 3] - centre) <= radius]
         share = self.past_share if past else 0.0
         return [(self.past, past[rng.integers(len(past))]) if rng.random() < share
                 else (self.window, window[rng.integers(len(window))]) for _ in range(count)]

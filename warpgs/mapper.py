@@ -43,6 +43,10 @@ gives is another surface's beyond a crease (the studio's shelf top, seen from ac
 to 0.1 mm failed eq. 8 from one such view; 0.2, 78 deg, gave 30-frame studio 99.40 % within 5 cm, this 99.45 %,
 room and studio_kinect unchanged)."""
 
+PAST_FRAME_REACH = 0.25
+"""With memory budgets, past frames count only where their camera lies within this share of the offload's
+keep_radius of the newest camera (see Mapper._optimise)."""
+
 RESIDUAL_CLAMP = 1.5
 """One view's contribution to the residual's mean is clamped to this many meshing.tau: a view that measures
 another surface (a near-parallel one within the occlusion test, a pixel plane beside a curved silhouette) cannot
@@ -299,7 +303,11 @@ class Mapper:
         self._key_capacity = max(self._key_capacity, 2 * self.raster.num_keys)
         self.raster.use_fixed_keys(self._key_capacity)
         graph = self._capture(self._iteration) if self.use_graphs else None
-        for ring, slot in self.keyframes.choose(self.iterations, self._rng):
+        # With memory budgets, regions beyond offload.keep_radius of the camera may be off the device, and a
+        # view that saw them would be fitted without them: past frames count only from near the camera, so
+        # that what they see is on the device about as far out as in the window's views.
+        near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
+        for ring, slot in self.keyframes.choose(self.iterations, self._rng, near):
             K, T = self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             self.raster.set_camera(K, T)
             if graph is not None:
