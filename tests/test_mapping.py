@@ -70,6 +70,24 @@ def test_colours_stay_reflectances(device):
         assert np.allclose(colours, 1.0 if push < 0 else 0.0)
 
 
+def test_past_frames_move_no_surfel(device):
+    """Iterations on past frames fit every parameter but the positions (a surfel that moves is re-meshed) and
+    do not count for pruning; on window frames surfels move and count."""
+    for share, window_frames in ((1.0, False), (0.0, True)):
+        cfg = _config(4, iterations=3, window=1, past_share=share)
+        mapper, _ = _map(cfg, list(open_source(cfg.source, device=device)), device)
+        assert len(mapper.keyframes.past.filled()) >= 2
+        n = mapper.surfels.count
+        names = ("means", "rotations", "log_scales", "opacity_logits", "colors")
+        before = {name: getattr(mapper.surfels, name).numpy()[:n].copy() for name in names}
+        mapper._optimise()
+        after = {name: getattr(mapper.surfels, name).numpy()[:n] for name in names}
+        for name in names[1:]:
+            assert not np.array_equal(after[name], before[name]), name
+        assert (not np.array_equal(after["means"], before["means"])) == window_frames
+        assert (mapper.state.total_contrib.numpy()[:n].sum() > 0) == window_frames
+
+
 def _static_frames(count, device):
     cfg = _config(1)
     frame = next(iter(open_source(cfg.source, device=device)))

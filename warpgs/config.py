@@ -100,10 +100,9 @@ class MappingConfig:
     than half that angle (up to 60 deg, along an arc through both oriented points: a thin pipe), the samples
     follow the arc with their normals turned in step, finely enough for the mesher's normal test.
     past_frames / past_share: earlier frames that left the window, kept in host memory (at most past_frames),
-    and the share of the iterations that fit one of them instead of a window frame; 0 frames: the window alone,
-    as the paper optimises. Without them the map forgets what view-dependent surfaces looked like from before
-    (warpgs.keyframes): on livingroom1 (every 3rd frame, every 8th held out) held-out PSNR 21.6 -> 24.5 dB,
-    SSIM 0.72 -> 0.80. A frame joins them where the camera moved past_min_move metres or turned past_min_turn
+    and the share of the iterations that fit one of them instead of a window frame (every parameter but the
+    positions: the window places surfels); 0 frames: the window alone, as the paper optimises. Without them
+    the map forgets what view-dependent surfaces looked like from before (warpgs.keyframes; docs/RESULTS.md). A frame joins them where the camera moved past_min_move metres or turned past_min_turn
     degrees since the last one that joined. With memory budgets (memory.*) only past frames taken near the
     camera count, as regions farther than memory.keep_radius may be off the device.
     seed: the choice of keyframe per iteration."""

@@ -3,7 +3,7 @@
 The active window (paper §3.3) holds the newest `window` frames on the device. Frames that leave it join a
 pool of `past` earlier frames, kept in host memory with 8-bit colour (7 bytes a pixel: 5.7 MB a 1200x680
 frame; page-locked on a GPU, so the copy of one into the iteration's target buffers runs asynchronously): a
-share of the iterations goes to them. With the window
+share of the iterations goes to them (fitting every parameter but the positions, see Mapper._iteration). With the window
 alone, the map refits what a surface looks like to the window's views only, and where appearance depends on
 the view (glass, gloss, a sheer curtain against a window) it forgets how it looked from before: on
 livingroom1 (every 3rd frame) the map rendered frame 0 at 36.4 dB four frames after it, at 23.9 dB twelve

@@ -148,9 +148,11 @@ class Mapper:
         self._grad_color = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
         self._loss = wp.zeros(5, dtype=float, device=self.device)
+        self._past_loss = wp.zeros(5, dtype=float, device=self.device)
         self._target_rgb = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
+        self._window_iterations = 0  # of the last frame's iterations, those on window frames
         # graphs replay an iteration for the cost of one launch; CPU graphs run the same kernels in order
         self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
@@ -295,6 +297,7 @@ class Mapper:
         st.total_contrib.zero_()
         st.total_depth_win.zero_()
         st.total_hidden.zero_()
+        self._window_iterations = 0
         if n == 0 or self.iterations == 0:
             return {}
         window = self.keyframes.window
@@ -302,18 +305,24 @@ class Mapper:
         self.raster.forward(self.surfels, K, T, with_counts=False)  # sized: how many tile keys a view needs
         self._key_capacity = max(self._key_capacity, 2 * self.raster.num_keys)
         self.raster.use_fixed_keys(self._key_capacity)
-        graph = self._capture(self._iteration) if self.use_graphs else None
+        graphs = {}
+        self._loss.zero_()
         # With memory budgets, regions beyond offload.keep_radius of the camera may be off the device, and a
         # view that saw them would be fitted without them: past frames count only from near the camera, so
         # that what they see is on the device about as far out as in the window's views.
         near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
-        for ring, slot in self.keyframes.choose(self.iterations, self._rng, near):
+        picks = self.keyframes.choose(self.iterations, self._rng, near)
+        self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
+        for ring, slot in picks:
             K, T = self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             self.raster.set_camera(K, T)
-            if graph is not None:
-                wp.capture_launch(graph)
-            else:
-                self._iteration()
+            past = ring is self.keyframes.past
+            if not self.use_graphs:
+                self._iteration(past)
+                continue
+            if past not in graphs:
+                graphs[past] = self._capture(lambda: self._iteration(past))
+            wp.capture_launch(graphs[past])
         if self.raster.overflow_count() > 0:
             self._key_capacity *= 2
         self.raster.use_sized_keys()
@@ -325,20 +334,28 @@ class Mapper:
             body()
         return capture.graph
 
-    def _iteration(self):
-        """One optimisation step against the camera and target images already in place."""
+    def _iteration(self, past: bool = False):
+        """One optimisation step against the camera and target images already in place. past (a past frame):
+        every parameter but the positions takes the step, and the view does not count for pruning: the
+        window's views place and keep surfels, as in the paper's mapping, and surfels out of their view do
+        not move (a surfel that moves is re-meshed; moving them there grew the mesh store's rebuilt region by
+        35-70 % for a smaller gain: room 30 frames, held-out PSNR 28.8 dB, this 29.2 dB, colours alone 27.9)."""
         n = self.surfels.count
         s, st, cfg = self.surfels, self.state, self.cfg
-        self._loss.zero_()
+        loss = self._past_loss if past else self._loss  # the terms reported are a window frame's
+        loss.zero_()
         out = self.raster.forward(s, target_depth=self._target_depth)
         wp.launch(losses.image_loss_grad, dim=self.width * self.height, device=self.device, inputs=[
             out.color, out.depth, self._target_rgb, self._target_depth, cfg.lambda_color, cfg.lambda_depth,
-            1.0 / (self.width * self.height), self._loss, self._grad_color, self._grad_depth])
+            1.0 / (self.width * self.height), loss, self._grad_color, self._grad_depth])
         self.raster.backward(out, self.grads, grad_color=self._grad_color, grad_depth=self._grad_depth)
         wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
-            cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, self._loss,
+            cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, loss,
             self.grads.means, self.grads.rotations, self.grads.opacity_logits])
+        if past:
+            self.optimizer.step(keep=("means",))
+            return
         self.optimizer.step()
         wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
             n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
@@ -346,7 +363,8 @@ class Mapper:
 
     def _prune(self) -> int:
         """Among the surfels being optimised (frozen ones stay), drop opaque surfels that were in view in this
-        frame's iterations but never gave the depth, and transparent ones that barely contributed.
+        frame's iterations on window frames but never gave the depth, and transparent ones that barely
+        contributed there.
 
         Except opaque surfels that showed through behind a correct depth (one that agrees with the sensor):
         they are a surface hidden by a nearer one in these views, the only record of what other views saw,
@@ -356,7 +374,7 @@ class Mapper:
         grazing angle, one pixel spanning several surfels, give its depth to one of them only, yet the mesh
         needs them all (surfel centres are its vertices), while a copy of a surfel beside it still goes."""
         n = self.surfels.count
-        if n == 0 or self.iterations == 0:
+        if n == 0 or self._window_iterations == 0:
             return 0
         contrib = self.state.total_contrib.numpy()[:n]
         wins = self.state.total_depth_win.numpy()[:n]
@@ -367,7 +385,7 @@ class Mapper:
         hidden = self.state.total_hidden.numpy()[:n]
         useless_opaque = active & ~transparent & (contrib > 0) & (wins == 0) & (hidden == 0)
         useless_opaque &= self._near_surfels(useless_opaque, ~transparent & ~useless_opaque)
-        useless_transparent = transparent & ((contrib < self.iterations) | (opacity < 0.005))
+        useless_transparent = transparent & ((contrib < self._window_iterations) | (opacity < 0.005))
         drop = active & (useless_opaque | useless_transparent)
         if not drop.any():
             return 0

@@ -67,12 +67,17 @@ class SurfelAdam:
             }
             self._views_for = key
 
-    def step(self):
+    def step(self, keep: tuple[str, ...] = ()):
+        """One step of every parameter kind but those named in `keep`: their gradients are dropped, their
+        values and moments stay."""
         s = self.surfels
         n = s.count
         if n == 0:
             return
         for name, (p, g, m, v, width) in self._views.items():
+            if name in keep:
+                g.zero_()
+                continue
             wp.launch(adam.adam_step, dim=n * width, device=s.device, inputs=[
                 n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
                 self.beta1, self.beta2, self.eps, *self.bounds[name]])
