@@ -207,6 +207,7 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     record = json.loads((out / "bench.json").read_text())
     assert record["settings"]["frames"] == 3 and record["settings"]["held_out"] == 1
     assert record["settings"]["width"] == 48 and record["settings"]["height"] == 36
+    assert (record["settings"]["past_frames"], record["settings"]["past_share"]) == (64, 0.3)
     assert {"optimise", "mesh", "store_update", "points"} <= set(record["stage_ms_median"])
     store = record["store_update_median"]
     assert {"sites", "context", "faces_built", "band_faces"} <= set(store) and store["context"] > 0
@@ -253,7 +254,8 @@ def test_results_table_rows_and_document_update(tmp_path):
                          ("b", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0181, "heldout_psnr": 21.3,
                                 "stage_ms_median": {"optimise": 3565.5}}),
                          ("c", {"scene": "room", "method": "warpgs", "accuracy_cm": 0.0123, "culling": "line_of_sight",
-                                "settings": {**base["settings"], "width": 640, "height": 480}})):
+                                "settings": {**base["settings"], "width": 640, "height": 480, "past_frames": 64,
+                                             "past_share": 0.3}})):
         paths.append(tmp_path / f"{name}.json")
         paths[-1].write_text(json.dumps({**base, **record}))
     text = results.tables(results.load_records(paths))
@@ -266,6 +268,7 @@ def test_results_table_rows_and_document_update(tmp_path):
     assert "| room 160x120 | warpgs (cpu) | 21.30 |" in text and "3565.5" in text
     assert "`python tools/bench.py --scene room`" in text
     assert text.count("culling: line of sight") == 1  # only the record that says so; older ones used the depth test
+    assert text.count("64 past frames at 30 %") == 1
     doc = tmp_path / "RESULTS.md"
     doc.write_text(f"intro\n\n{results.BEGIN}\nold\n{results.END}\n\noutro\n")
     results.update_document(doc, text)

@@ -173,6 +173,7 @@ def main(argv=None) -> int:
                      "width": mapped[0].depth.shape[1] if mapped else None,
                      "height": mapped[0].depth.shape[0] if mapped else None,
                      "iterations": cfg.resolved_iterations(), "window": cfg.resolved_window(),
+                     "past_frames": cfg.mapping.past_frames, "past_share": cfg.mapping.past_share,
                      "depth_noise": cfg.source.depth_noise, "warmup": args.warmup},
         "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,

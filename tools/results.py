@@ -72,6 +72,8 @@ def _settings(record: dict) -> str:
              f"stride {s.get('stride')}"]
     if "iterations" in s:
         parts.append(f"{s['iterations']} it.")
+    if s.get("past_frames"):
+        parts.append(f"{s['past_frames']} past frames at {100 * s['past_share']:g} %")
     if "voxel_m" in s:
         parts.append(f"voxel {100 * s['voxel_m']:g} cm")
     if record.get("culling", "depth") != "depth":  # records before the option was added used the depth test
