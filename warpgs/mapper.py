@@ -284,13 +284,14 @@ class Mapper:
         return np.concatenate([reused, fresh])
 
     def _optimise(self) -> dict[str, float]:
-        """`iterations` steps, each on one random keyframe (warpgs.keyframes); returns the last step's loss terms.
+        """`iterations` steps, each on one random keyframe (warpgs.keyframes); returns the loss terms of the
+        last step on a window frame.
 
-        One iteration (render, losses, backward, Adam) is captured once per frame as a graph and replayed:
-        between replays the host only writes the chosen frame's camera and copies its images into the
-        target buffers, so there is no host sync inside the loop and one launch per iteration. The tile-key
-        buffer has a fixed capacity for that (twice what the newest frame needs); if an iteration needed
-        more, keys were dropped there and the capacity doubles for the next frame.
+        One iteration (render, losses, backward, Adam) is captured once per frame as a graph (one for window
+        frames, one for past frames) and replayed: between replays the host only writes the chosen frame's
+        camera and copies its images into the target buffers, so there is no host sync inside the loop and one
+        launch per iteration. The tile-key buffer has a fixed capacity for that (twice what the newest frame
+        needs); if an iteration needed more, keys were dropped there and the capacity doubles for the next frame.
         """
         n = self.surfels.count
         st = self.state
