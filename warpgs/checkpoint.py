@@ -21,7 +21,7 @@ from .errors import DataError
 __all__ = ["CHECKPOINT_NAME", "CHECKPOINT_VERSION", "write_checkpoint", "read_checkpoint", "nest", "section"]
 
 CHECKPOINT_NAME = "checkpoint.npz"
-CHECKPOINT_VERSION = 3
+CHECKPOINT_VERSION = 4
 _FORMAT = "warpgs-checkpoint"
 
 

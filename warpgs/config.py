@@ -102,8 +102,9 @@ class MappingConfig:
     past_frames / past_share: earlier frames that left the window, kept in host memory (at most past_frames),
     and the share of the iterations that fit one of them instead of a window frame (every parameter but the
     positions: the window places surfels); 0 frames: the window alone, as the paper optimises. Without them
-    the map forgets what view-dependent surfaces looked like from before (warpgs.keyframes; docs/RESULTS.md). A frame joins them where the camera moved past_min_move metres or turned past_min_turn
-    degrees since the last one that joined. With memory budgets (memory.*) only past frames taken near the
+    the map forgets what view-dependent surfaces looked like from before (warpgs.keyframes; docs/RESULTS.md).
+    A frame joins them where the camera moved past_min_move metres or turned past_min_turn degrees since the
+    last one that joined. With memory budgets (memory.*) only past frames taken near the
     camera count, as regions farther than memory.keep_radius may be off the device.
     seed: the choice of keyframe per iteration."""
 

@@ -3,8 +3,8 @@
 The active window (paper §3.3) holds the newest `window` frames on the device. Frames that leave it join a
 pool of `past` earlier frames, kept in host memory with 8-bit colour (7 bytes a pixel: 5.7 MB a 1200x680
 frame; page-locked on a GPU, so the copy of one into the iteration's target buffers runs asynchronously): a
-share of the iterations goes to them (fitting every parameter but the positions, see Mapper._iteration). With the window
-alone, the map refits what a surface looks like to the window's views only, and where appearance depends on
+share of the iterations goes to them (fitting every parameter but the positions, see Mapper._iteration). With
+the window alone, the map refits what a surface looks like to the window's views only, and where appearance depends on
 the view (glass, gloss, a sheer curtain against a window) it forgets how it looked from before: on
 livingroom1 (every 3rd frame) the map rendered frame 0 at 36.4 dB four frames after it, at 23.9 dB twelve
 frames after it. A frame joins the pool only where the camera moved `min_move` metres or turned `min_turn`
@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .checkpoint import nest, section
 from .errors import DataError
 from .frame import Frame
 from .kernels import keyframes as kernels
@@ -139,10 +140,8 @@ class Keyframes:
 
     def state_dict(self) -> dict[str, np.ndarray]:
         wp.synchronize()  # copies into the past frames' page-locked memory run asynchronously
-        out = {f"window_{k}": v for k, v in self.window.state_dict().items()}
-        out.update({f"past_{k}": v for k, v in self.past.state_dict().items()})
-        return out
+        return {**nest("window", self.window.state_dict()), **nest("past", self.past.state_dict())}
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
-        for prefix, ring, what in (("window_", self.window, "a window"), ("past_", self.past, "a past-frame pool")):
-            ring.load_state_dict({k[len(prefix):]: v for k, v in d.items() if k.startswith(prefix)}, what)
+        self.window.load_state_dict(section(d, "window"), "a window")
+        self.past.load_state_dict(section(d, "past"), "a past-frame pool")
