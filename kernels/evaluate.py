@@ -32,19 +32,24 @@ def mark_visible(
     tolerance: float,
     normals: wp.array(dtype=wp.vec3),
     min_cos: float,
+    front_only: int,
     seen: wp.array(dtype=wp.int32),
 ):
     """A point is seen by a frame when it projects inside the image, in front of the camera, where the sensor
     measured depth, and nothing hides it: without `occluders` (0) its depth agrees with the frame's depth at its
     pixel to within `tolerance` metres; with them (a wp.Mesh id: the ground truth) no surface crosses the line
     of sight from the camera to it short of `tolerance` metres before it. With min_cos > -1, only where the
-    ray meets the surface (normals[i]) at an incidence cosine of at least min_cos."""
+    ray meets the surface (normals[i]) at an incidence cosine of at least min_cos: from either side, or with
+    front_only (1) from the side the normal points to alone (a camera behind an opaque surface cannot see it)."""
     i = wp.tid()
     pc = R_cw * points[i] + t_cw
     if pc[2] <= 0.0:
         return
     if min_cos > -1.0:
-        if wp.abs(wp.dot(R_cw * normals[i], pc)) < min_cos * wp.length(pc):
+        facing = -wp.dot(R_cw * normals[i], pc)  # > 0: the normal points towards the camera
+        if front_only == 0:
+            facing = wp.abs(facing)
+        if facing < min_cos * wp.length(pc) or facing <= 0.0:
             return
     u = int(wp.floor(fx * pc[0] / pc[2] + cx + 0.5))
     v = int(wp.floor(fy * pc[1] / pc[2] + cy + 0.5))

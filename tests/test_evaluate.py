@@ -135,17 +135,23 @@ def _rotate_y(v, angle):
     return np.array([c * v[0] + s * v[2], v[1], -s * v[0] + c * v[2]], np.float32)
 
 
+def _plate_view():
+    """The front camera's view of a 60 cm square plate 2 m ahead, centred on its axis, before a wall at 3 m."""
+    view = _front_camera(2.0)
+    x = (np.arange(32) - 15.5) / 20.0  # x / z and y / z of each pixel's ray
+    y = (np.arange(24) - 11.5) / 20.0
+    on_plate = (np.abs(y)[:, None] * 2.0 < 0.3) & (np.abs(x)[None, :] * 2.0 < 0.3)
+    view.depth = np.where(on_plate, 2.0, 3.0).astype(np.float32)
+    return view
+
+
 def test_line_of_sight_culling_hides_the_far_side_of_a_thin_plate(device):
     """A 2 cm plate (front face at z = 2.0, back face at z = 2.02) and a wall at z = 3: the depth test with its
     5 cm tolerance counts the plate's back face as seen, a ray cast against the ground truth does not; both
     see the front face and the wall around the plate."""
     front, back, wall = grid_plane(2.0, half=0.3), grid_plane(2.02, half=0.3), grid_plane(3.0, half=3.0)
     gt_v, gt_f = merge(front, back, wall)
-    view = _front_camera(2.0)
-    x = (np.arange(32) - 15.5) / 20.0  # x / z and y / z of each pixel's ray
-    y = (np.arange(24) - 11.5) / 20.0
-    on_plate = (np.abs(y)[:, None] * 2.0 < 0.3) & (np.abs(x)[None, :] * 2.0 < 0.3)
-    view.depth = np.where(on_plate, 2.0, 3.0).astype(np.float32)
+    view = _plate_view()
     by_depth, _ = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device)
     by_ray, _ = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device, culling="line_of_sight")
     back_face = lambda p: np.abs(p[:, 2] - 2.02) < 1e-5  # noqa: E731
@@ -157,6 +163,34 @@ def test_line_of_sight_culling_hides_the_far_side_of_a_thin_plate(device):
                                             > 0.3 * 1.5 - 0.05)  # none behind the plate's shadow
     with pytest.raises(ValueError, match="culling"):
         seen_ground_truth(gt_v, gt_f, [view], samples=10, device=device, culling="frustum")
+
+
+def _facing(mesh, z_sign):
+    """The mesh with its faces turned so that their normals point along z_sign * z."""
+    v, f = mesh
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return v, np.where((n[:, 2] * z_sign > 0)[:, None], f, f[:, ::-1])
+
+
+def test_front_facing_culling_leaves_out_the_back_of_a_plate(device):
+    """The 2 cm plate of the test above, its faces oriented outwards (front towards the camera, back away) and
+    the wall's towards the camera: the depth test counts the back face as seen, within its tolerance of the
+    front; counting only views from the front leaves it out and keeps the rest."""
+    front = _facing(grid_plane(2.0, half=0.3), -1.0)
+    back = _facing(grid_plane(2.02, half=0.3), 1.0)
+    wall = _facing(grid_plane(3.0, half=3.0), -1.0)
+    gt_v, gt_f = merge(front, back, wall)
+    view = _plate_view()
+    both, _ = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device)
+    ahead, _ = seen_ground_truth(gt_v, gt_f, [view], samples=SAMPLES, device=device, front_facing=True)
+    back_face = np.abs(both[:, 2] - 2.02) < 1e-5
+    assert back_face.sum() > 100
+    np.testing.assert_array_equal(ahead, both[~back_face])
+    # turned inside out, only the back face has the camera in front of it
+    flipped, _ = seen_ground_truth(gt_v, gt_f[:, ::-1], [view], samples=SAMPLES, device=device, front_facing=True)
+    assert len(flipped) > 100 and np.all(np.abs(flipped[:, 2] - 2.02) < 1e-5)
+    with pytest.raises(ValueError, match="normals"):
+        VisibilityTracker(both, device=device, front_facing=True)
 
 
 def test_baseline_tsdf_fuses_a_wall_at_the_right_place():
@@ -230,6 +264,16 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     rescored = json.loads(again.read_text())
     for key in ("completion_cm", "completion_ratio", "ground_truth_seen_fraction"):
         assert rescored[key] == pytest.approx(record[key], rel=1e-6)
+    # a stricter culling sees less, and the record names it
+    assert evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
+                          "--holdout", "4", "--device", "cpu", "--front-facing", "--tolerance", "0.02",
+                          "--json", str(again)]) == 0
+    strict = json.loads(again.read_text())
+    assert strict["front_facing"] is True and strict["culling_tolerance_m"] == 0.02
+    assert 0 < strict["ground_truth_seen_fraction"] < record["ground_truth_seen_fraction"]
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--tolerance", "0"])
+    assert exit_info.value.code == 2
 
 
 def test_bench_gpu_activity_needs_a_cuda_device(tmp_path, capsys):

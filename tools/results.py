@@ -78,8 +78,12 @@ def _settings(record: dict) -> str:
         parts.append(f"voxel {100 * s['voxel_m']:g} cm")
     if record.get("culling", "depth") != "depth":  # records before the option was added used the depth test
         parts.append(f"culling: {record['culling'].replace('_', ' ')}")
+    if "culling_tolerance_m" in record:
+        parts.append(f"culling tolerance {100 * record['culling_tolerance_m']:g} cm")
     if "max_incidence_deg" in record:
         parts.append(f"views within {record['max_incidence_deg']:g} deg of the normal")
+    if record.get("front_facing"):
+        parts.append("views from the front only")
     return ", ".join(parts)
 
 

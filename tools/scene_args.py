@@ -37,6 +37,16 @@ def _incidence_degrees(text: str) -> float:
     return value
 
 
+def _positive_metres(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is no length in metres above 0")
+    return value
+
+
 def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", required=True,
                         help="scene file (YAML), built-in scene name (room, studio) or a Redwood/ICL-NUIM folder")
@@ -54,6 +64,12 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-incidence", type=_incidence_degrees, metavar="DEG",
                         help="with either culling, count only views that see the surface at most this obliquely "
                              "(degrees between its normal and the ray; default: any)")
+    parser.add_argument("--front-facing", action="store_true",
+                        help="with either culling, count only views from the side the ground truth's faces point "
+                             "to (an oriented ground truth: outwards from objects, into rooms)")
+    parser.add_argument("--tolerance", type=_positive_metres, metavar="M",
+                        help="the culling's tolerance in metres (default 0.05 for 'depth', 0.005 for "
+                             "'line_of_sight')")
 
 
 def mesh_edges(faces) -> dict:
@@ -69,10 +85,14 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
     from warpgs.evaluate import GT_SAMPLES, mesh_metrics, seen_ground_truth
 
     samples = getattr(args, "samples", GT_SAMPLES)
-    max_incidence = getattr(args, "max_incidence", None)
+    options = {"max_incidence_deg": getattr(args, "max_incidence", None),
+               "front_facing": getattr(args, "front_facing", False) or None,
+               "tolerance": getattr(args, "tolerance", None)}
+    options = {k: v for k, v in options.items() if v is not None}  # only those given
     seen, drawn = seen_ground_truth(*ground_truth, mapped, samples=samples, device=device, culling=args.culling,
-                                    max_incidence_deg=max_incidence)
-    return {"culling": args.culling, **({"max_incidence_deg": max_incidence} if max_incidence is not None else {}),
+                                    **options)
+    named = {"tolerance": "culling_tolerance_m"}  # record fields: the options' names, tolerance with its unit
+    return {"culling": args.culling, **{named.get(k, k): v for k, v in options.items()},
             **mesh_metrics(vertices, faces, *ground_truth, gt_points=seen, samples=samples, device=device),
             "ground_truth_seen_fraction": len(seen) / drawn}
 

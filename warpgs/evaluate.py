@@ -16,8 +16,10 @@ the ground-truth mesh (hidden where a surface crosses it more than 5 mm before t
 depth test counts the far side of objects thinner than its tolerance as seen. See `VisibilityTracker` and
 `seen_ground_truth`. `max_incidence_deg` (either test) also requires the seeing frame to view the surface
 at most that obliquely: at 160x120 px a surface seen edge-on (88 deg) spans less than a pixel, and what a
-method makes of it there measures its interpolation, not what the sensor saw. The reconstruction is not
-culled: surface it adds where the ground truth has none lowers its accuracy.
+method makes of it there measures its interpolation, not what the sensor saw. `front_facing` (either test)
+counts only frames in front of the surface (the ground truth's faces oriented outwards): the depth test also
+takes the back of a box's top or side for seen where it lies within the tolerance of the front edge's depth.
+The reconstruction is not culled: surface it adds where the ground truth has none lowers its accuracy.
 
 `edge_topology` says how clean a mesh is, whatever the truth: its open edges (one face), edges with three or
 more faces (non-manifold), and edges whose two faces use them in the same direction (flipped orientation).
@@ -109,21 +111,28 @@ class VisibilityTracker:
     more than `tolerance`, default 5 cm), or the ground-truth mesh (vertices, faces) for the line-of-sight
     test (hidden where it crosses the ray to the sample more than `tolerance`, default 5 mm, before it).
     max_incidence_deg with normals (the samples' surface normals): a frame that sees a sample's surface more
-    obliquely than this (angle between its normal and the ray) does not count."""
+    obliquely than this (angle between its normal and the ray) does not count. front_facing with normals
+    (oriented: pointing out of solids, into rooms): a frame behind a sample's surface does not count, where the
+    depth test would take the back of an object for seen when it lies within the tolerance of its front."""
 
     def __init__(self, points: np.ndarray, *, device=None, occluders=None, tolerance: float | None = None,
-                 normals: np.ndarray | None = None, max_incidence_deg: float | None = None):
+                 normals: np.ndarray | None = None, max_incidence_deg: float | None = None,
+                 front_facing: bool = False):
         self.device = wp.get_device(device)
         self.points = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=self.device)
         self.seen = wp.zeros(len(points), dtype=wp.int32, device=self.device)
         self._occluders = None if occluders is None else warp_mesh(*occluders, self.device)
         default = TOLERANCE["depth" if occluders is None else "line_of_sight"]
         self.tolerance = default if tolerance is None else tolerance
-        if max_incidence_deg is not None and normals is None:
-            raise ValueError("max_incidence_deg needs the samples' normals")
-        # |cos| of the incidence a view needs; -1: any (a zero-length normals array is never read then)
-        self._min_cos = -1.0 if max_incidence_deg is None else float(np.cos(np.radians(max_incidence_deg)))
-        normals = np.zeros((0, 3), np.float32) if max_incidence_deg is None else np.asarray(normals, np.float32)
+        uses_normals = max_incidence_deg is not None or front_facing
+        if uses_normals and normals is None:
+            raise ValueError("max_incidence_deg and front_facing need the samples' normals")
+        # the incidence cosine a view needs (0 with front_facing alone: any view from the front); -1: any view
+        # (a zero-length normals array is never read then)
+        self._min_cos = (float(np.cos(np.radians(max_incidence_deg))) if max_incidence_deg is not None
+                         else 0.0 if front_facing else -1.0)
+        self._front_only = int(front_facing)
+        normals = np.asarray(normals, np.float32) if uses_normals else np.zeros((0, 3), np.float32)
         self._normals = wp.array(normals, dtype=wp.vec3, device=self.device)
 
     def observe(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
@@ -133,7 +142,8 @@ class VisibilityTracker:
         wp.launch(kernels.mark_visible, dim=self.points.shape[0], device=self.device, inputs=[
             self.points, wp.array(np.asarray(depth, np.float32), dtype=float, device=self.device),
             float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)),
-            wp.vec3(t_cw.astype(np.float32)), occluders, self.tolerance, self._normals, self._min_cos, self.seen])
+            wp.vec3(t_cw.astype(np.float32)), occluders, self.tolerance, self._normals, self._min_cos,
+            self._front_only, self.seen])
 
     def visible_points(self) -> np.ndarray:
         return self.points.numpy()[self.seen.numpy().astype(bool)]
@@ -141,18 +151,20 @@ class VisibilityTracker:
 
 def seen_ground_truth(gt_vertices: np.ndarray, gt_faces: np.ndarray, frames, *, samples: int = GT_SAMPLES,
                       seed: int = 0, device=None, culling: str = "depth", tolerance: float | None = None,
-                      max_incidence_deg: float | None = None) -> tuple[np.ndarray, int]:
+                      max_incidence_deg: float | None = None, front_facing: bool = False
+                      ) -> tuple[np.ndarray, int]:
     """The ground-truth samples some frame saw, and how many were drawn.
 
     frames: an iterable of objects with `depth` (HxW metres, 0 = none), `K` (3x3) and `T_wc` (4x4
     camera-to-world), e.g. warpgs Frames: the frames the method mapped. culling: "depth" or "line_of_sight"
-    (see the module's text). max_incidence_deg: only views at most this oblique to the surface count."""
+    (see the module's text). max_incidence_deg: only views at most this oblique to the surface count;
+    front_facing: only views from the side the ground truth's faces point to (it must be oriented)."""
     if culling not in CULLING:
         raise ValueError(f"culling must be one of {CULLING}, not {culling!r}")
     occluders = (gt_vertices, gt_faces) if culling == "line_of_sight" else None
     points, normals = sample_surface(gt_vertices, gt_faces, samples, seed, with_normals=True)
     tracker = VisibilityTracker(points, device=device, occluders=occluders, tolerance=tolerance, normals=normals,
-                                max_incidence_deg=max_incidence_deg)
+                                max_incidence_deg=max_incidence_deg, front_facing=front_facing)
     for frame in frames:
         tracker.observe(frame.depth, frame.K, frame.T_wc)
     return tracker.visible_points(), samples
