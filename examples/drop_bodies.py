@@ -187,7 +187,7 @@ def write_stage(path: Path, rec: warpgs.Reconstructor, trajectory: np.ndarray, r
     """bodies.usda: the reconstructed mesh and the spheres' time-sampled translations (time code = frame)."""
     from pxr import Gf, Usd, UsdGeom, Vt
 
-    vertices, faces, _, colors = rec.store.mesh(with_margin=True)  # the surface the bodies collided with
+    vertices, faces, _, colors = rec.store.finished_mesh().arrays()  # the surface the bodies collided with
     stage = Usd.Stage.CreateInMemory(path.name)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
@@ -223,7 +223,8 @@ def parse_args(argv=None):
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
     p.add_argument("--scene", default="room", help="built-in synthetic scene (floor at z = 0)")
     p.add_argument("--frames", type=int, default=8, help="frames to reconstruct")
-    p.add_argument("--first-frame", type=int, default=12, help="first frame of the trajectory (the floor comes into view)")
+    p.add_argument("--first-frame", type=int, default=12,
+                   help="first frame of the trajectory (the floor comes into view)")
     p.add_argument("--width", type=int, default=160, help="image width in pixels (height: 3/4 of it)")
     p.add_argument("--iterations", type=int, default=50, help="mapping iterations per frame")
     p.add_argument("--bodies", type=int, default=4, help="number of spheres")

@@ -80,7 +80,7 @@ def test_mesh_ray_from_above_hits_the_floor(mapped):
     spacing (several centimetres at this resolution), past the tops' rims, by design (tests/test_margin.py)."""
     rec, _, _, (gt_vertices, gt_faces) = mapped
     assert isinstance(rec.mesh(), wp.Mesh)
-    assert rec.mesh().indices.shape[0] == 3 * len(rec.store.mesh(with_margin=True)[1]) > 3 * rec.counts()["triangles"]
+    assert rec.mesh().indices.shape[0] == 3 * len(rec.store.finished_mesh().faces) > 3 * rec.counts()["triangles"]
     vertices, faces, _, _ = rec.store.mesh()
     mesh = warp_mesh(vertices, faces, rec.device)
     # A 2 cm grid of rays from 1 m over the room's floor (4 x 3 m); keep those whose ground-truth hit is

@@ -249,7 +249,7 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert 0.0 <= record["completion_ratio"] <= 1.0 and np.isfinite(record["heldout_psnr"])
     mesh = trimesh.load(out / "mesh.ply", process=False)  # the mesh a run writes: the chunks and their margin
     assert record["margin_triangles"] > 0 and record["margin_triangles"] % 2 == 0  # two per open edge
-    assert len(mesh.faces) == record["triangles"] + record["margin_triangles"]
+    assert len(mesh.faces) == record["triangles"] + record["hole_triangles"] + record["margin_triangles"]
     open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
     assert record["mesh_open_edges"] == open_edges > 0
     assert record["mesh_non_manifold_edges"] == 0 and record["mesh_inconsistent_edges"] == 0

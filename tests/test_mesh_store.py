@@ -307,7 +307,7 @@ def test_wp_mesh_and_bad_input(device):
     store = store_for(device)
     store.update(np.arange(len(surface.positions)), surface.positions, surface.normals, colours(len(surface.positions)))
     mesh = store.wp_mesh(device)
-    v, f, _, _ = store.mesh(with_margin=True)  # what ray casts and collisions see: the mesh and its margin
+    v, f, _, _ = store.finished_mesh().arrays()  # what ray casts and collisions see: as written, with the margin
     assert mesh.points.shape[0] == len(v) and mesh.indices.shape[0] == 3 * len(f) > 3 * len(store.mesh()[1])
     with pytest.raises(DataError, match="positions"):
         store.update([0, 1], np.zeros((3, 3)), np.zeros((2, 3)), np.zeros((2, 3)))

@@ -94,7 +94,7 @@ def test_mesh_ply_matches_the_stage_mesh(run):
         faces = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
         usd_triangles |= triangle_set(np.array(mesh.GetPointsAttr().Get()), faces)
         margin_triangles += len(faces) if str(prim.GetPath()) == MARGIN_PATH else 0
-    assert margin_triangles == summary["margin_triangles"] > 0
+    assert margin_triangles == summary["margin_triangles"] + summary["hole_triangles"] > 0
     assert len(ply.faces) == len(usd_triangles) == summary["triangles"] + margin_triangles
     assert triangle_set(ply.vertices, ply.faces) == usd_triangles
 

@@ -183,10 +183,11 @@ def main(argv=None) -> int:
         **rec.counts(),
         **{f"train_{k}": v for k, v in rec.quality().items()},
     }
-    vertices, faces, normals, colors = rec.store.mesh(with_margin=True)  # what a run writes as mesh.ply
+    finished = rec.store.finished_mesh()  # what a run writes as mesh.ply
+    vertices, faces, normals, colors = finished.arrays()
     mesh_path = write_mesh(out_dir / "mesh.ply", vertices, faces, normals, colors)
     surfel_path = write_surfels_ply(out_dir / "surfels.ply", rec.surfels())
-    result["margin_triangles"] = len(faces) - result["triangles"]  # the boundary margin's, in mesh.ply too
+    result["hole_triangles"], result["margin_triangles"] = finished.hole_faces, finished.margin_faces
     result.update(mesh_edges(faces))
     result["mesh_mb"] = mesh_path.stat().st_size / 2**20
     result["surfels_mb"] = surfel_path.stat().st_size / 2**20

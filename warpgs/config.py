@@ -145,9 +145,11 @@ class MeshingConfig:
     radius. normal_filter_passes: times each surfel normal is averaged with its neighbours' before the
     triangulation (a bilateral filter that steadies noisy normals; 0: off, the paper). chunk_size: the mesh
     chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps wider than this stay open.
-    boundary_margin: the exported mesh's open boundary is carried outward by this many local edge lengths, the
-    reach of the boundary surfels' cover beyond their centres (warpgs.margin; 0: the mesh ends at the centres,
-    the paper)."""
+    max_hole_edges: the exported mesh's holes of up to this many edges are closed where faces no longer than
+    max_edge and agreeing with their vertices' normals (normal_consistency) can fill them (warpgs.holes; the
+    pinholes where neighbouring fans disagree; 0: left open, the paper). boundary_margin: the exported mesh's
+    open boundary is carried outward by this many local edge lengths, the reach of the boundary surfels' cover
+    beyond their centres (warpgs.margin; 0: the mesh ends at the centres, the paper)."""
 
     tau: float = field(default=0.001, metadata=_range(0, lo_open=True))
     tau_depth_exponent: float = field(default=0.0, metadata=_range(0, 4))
@@ -159,6 +161,7 @@ class MeshingConfig:
     remesh_iterations: int = field(default=3, metadata=_range(0))
     chunk_size: float = field(default=1.0, metadata=_range(0, lo_open=True))
     max_edge: float = field(default=0.1, metadata=_range(0, lo_open=True))
+    max_hole_edges: int = field(default=12, metadata=_range(0, 64))
     boundary_margin: float = field(default=0.5, metadata=_range(0, 2))
 
 

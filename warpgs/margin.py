@@ -28,7 +28,7 @@ import warp as wp
 from .evaluate import warp_mesh
 from .kernels import margin as kernels
 
-__all__ = ["with_boundary_margin"]
+__all__ = ["with_boundary_margin", "open_halfedges"]
 
 #: A copy whose end lies nearer to the mesh than this fraction of its reach is dropped (module docstring).
 CLOSED_GAP = 0.5
@@ -36,7 +36,7 @@ CLOSED_GAP = 0.5
 RAY_START = 1e-3
 
 
-def _open_halfedges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def open_halfedges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The directed edges (a, b) of faces whose undirected edge no other face has, and each one's third
     vertex (the face's corner opposite it)."""
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
@@ -72,7 +72,7 @@ def with_boundary_margin(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     the copies' ways out are tested."""
     if margin <= 0:
         return vertices, faces, normals, colors
-    edges, third = _open_halfedges(faces)
+    edges, third = open_halfedges(faces)
     if len(edges) == 0:
         return vertices, faces, normals, colors
     p = vertices.astype(np.float64)

@@ -55,13 +55,14 @@ from .errors import DataError
 from .kernels import mesh_store as msk
 from .kernels import triangulate as tk
 from .knn import NeighbourGrid
+from .holes import with_small_holes_filled
 from .margin import with_boundary_margin
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
 from .scratch import ScratchBuffers
 from .triangulate import TriangulationOptions, Triangulator
 
-__all__ = ["MeshDelta", "MeshStore"]
+__all__ = ["FinishedMesh", "MeshDelta", "MeshStore"]
 
 CORE_REACH = 3.0  # x max_edge: vertices whose faces may change
 CONTEXT_REACH = 4.0  # x max_edge beyond the core: data the core's faces depend on
@@ -69,6 +70,23 @@ CONTEXT_REACH = 4.0  # x max_edge beyond the core: data the core's faces depend 
 # in, or turned by more than this many degrees; smaller moves leave every fan as it is.
 RETRIANGULATE_SHIFT = 0.05
 RETRIANGULATE_TURN_DEG = 10.0
+
+
+@dataclass
+class FinishedMesh:
+    """The mesh as a run writes it (`MeshStore.finished_mesh`): `faces` holds the stored faces, then
+    `hole_faces` faces closing small holes, then `margin_faces` faces of the boundary margin; the vertices
+    (V, 3), normals and colours are those the faces use, stored ones first."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    hole_faces: int
+    margin_faces: int
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self.vertices, self.faces, self.normals, self.colors
 
 
 @dataclass
@@ -737,16 +755,23 @@ class MeshStore:
             out[cid] = MeshChunk(pos[used], index.reshape(-1, 3).astype(np.int32), nrm[used], col[used])
         return out
 
-    def mesh(self, *, with_margin: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The whole map: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3)); with_margin
-        appends the boundary margin (meshing.boundary_margin, warpgs.margin) after the stored faces."""
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The whole map as stored: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3))."""
         faces, _ = self._faces_and_chunks()
         verts, local = np.unique(faces, return_inverse=True)
         pos, nrm, col, _ = self._vertex_data(verts)
-        mesh = pos, local.reshape(-1, 3).astype(np.int32), nrm, col
-        if not with_margin:
-            return mesh
-        return with_boundary_margin(*mesh, self.meshing.boundary_margin, device=self.device)
+        return pos, local.reshape(-1, 3).astype(np.int32), nrm, col
+
+    def finished_mesh(self) -> FinishedMesh:
+        """The whole map as a run writes it: the stored faces, then faces closing its small holes
+        (meshing.max_hole_edges, warpgs.holes), then the boundary margin of what stays open
+        (meshing.boundary_margin, warpgs.margin)."""
+        stored = self.mesh()
+        filled = with_small_holes_filled(*stored, self.max_edge, self.meshing.normal_consistency,
+                                         self.meshing.max_hole_edges)
+        final = with_boundary_margin(*filled, self.meshing.boundary_margin, device=self.device)
+        return FinishedMesh(*final, hole_faces=len(filled[1]) - len(stored[1]),
+                            margin_faces=len(final[1]) - len(filled[1]))
 
     def surfel_faces(self) -> np.ndarray:
         """All faces as (F, 3) surfel ids (-1 for mesh-only vertices), for tests and diagnostics."""
@@ -757,11 +782,11 @@ class MeshStore:
         return id_of_slot[faces]
 
     def wp_mesh(self, device=None) -> wp.Mesh:
-        """The whole map with its boundary margin as a `wp.Mesh` (for ray casts and collision queries); rebuilt
-        after updates."""
+        """The whole map as a run writes it (`finished_mesh`) as a `wp.Mesh` (for ray casts and collision
+        queries); rebuilt after updates."""
         device = wp.get_device(device or self.device)
         if self._wp_mesh is None or self._wp_mesh[0] != device:
-            v, f, _, _ = self.mesh(with_margin=True)
+            v, f, _, _ = self.finished_mesh().arrays()
             points = wp.array(v, dtype=wp.vec3, device=device)
             indices = wp.array(f.ravel(), dtype=wp.int32, device=device)
             self._wp_mesh = (device, wp.Mesh(points=points, indices=indices), points, indices)

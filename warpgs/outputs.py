@@ -92,7 +92,8 @@ class RunOutputs:
         ids = np.array(sorted(self.written_surfels), np.int64)
         seen = self.visibility.seen.numpy().astype(np.uint8) if self.visibility is not None else np.zeros(0, np.uint8)
         return {"frames": np.array(self.frames), "updates": np.array(self.updates),
-                "changed": np.array(sorted(self.changed), np.int64), "removed": np.array(sorted(self.removed), np.int64),
+                "changed": np.array(sorted(self.changed), np.int64),
+                "removed": np.array(sorted(self.removed), np.int64),
                 "written_surfel_chunks": ids,
                 "written_surfel_signatures": np.array([self.written_surfels[i] for i in ids.tolist()],
                                                       np.float64).reshape(-1, 3),
@@ -122,15 +123,17 @@ class RunOutputs:
 
         written = []
         store = self.rec.store
-        vertices, faces, normals, colors = store.mesh(with_margin=True)
-        stored = store.triangle_count()  # the chunks' faces come first, then the margin's
+        finished = store.finished_mesh()
+        vertices, faces, normals, colors = finished.arrays()
+        stored = len(faces) - finished.hole_faces - finished.margin_faces  # the chunks' faces come first
         if self.writer is not None:
             self._write_layer(margin=_faces_from(vertices, faces, normals, colors, stored))
             written.append(str(self.writer.finish(flatten=self.cfg.output.flatten)))
         if self.cfg.output.ply:
             written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
             written.append(str(write_surfels_ply(self.folder / "surfels.ply", self.rec.surfels())))
-        summary = {"outputs": written, "usd_layers": self.updates, "margin_triangles": len(faces) - stored}
+        summary = {"outputs": written, "usd_layers": self.updates, "hole_triangles": finished.hole_faces,
+                   "margin_triangles": finished.margin_faces}
         if self.ground_truth is not None and len(faces):
             seen = self.visibility.visible_points()
             summary.update(mesh_metrics(vertices, faces, *self.ground_truth, gt_points=seen,

@@ -7,8 +7,9 @@ Layout of the output folder:
 
 Prims:
     /World/Mesh/chunk_<id>      UsdGeom.Mesh, world coordinates, per-vertex normals and displayColor
-    /World/Mesh/boundary_margin UsdGeom.Mesh, the strip along the mesh's open boundary (warpgs.margin), written
-                                with the run's last layer
+    /World/Mesh/boundary_margin UsdGeom.Mesh, what the finished mesh adds along the chunks' open boundary: faces
+                                closing small holes (warpgs.holes) and the strip along the rest (warpgs.margin),
+                                written with the run's last layer
     /World/Surfels/chunk_<id>   UsdVol.ParticleField with the Gaussian surflet kernel (or UsdGeom.Points)
     /World/CameraPath           UsdGeom.Camera with a time-sampled transform, one time code per frame index
 

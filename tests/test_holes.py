@@ -1,0 +1,90 @@
+"""Small holes closed at export: which loops are filled, and that the mesh stays clean."""
+
+import numpy as np
+
+from warpgs.evaluate import edge_topology
+from warpgs.holes import with_small_holes_filled
+
+SPACING = 0.02  # metres between grid vertices
+MAX_EDGE = 0.05
+MIN_COS = 0.9
+
+
+def grid(n=10, bump=0.0):
+    """An n x n vertex grid in the plane z = 0 (z = bump * (x^2 + y^2) for a gently curved one), faces facing
+    +z, with the vertices' normals."""
+    u = np.arange(n) * SPACING
+    x, y = np.meshgrid(u, u, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), bump * (x.ravel() ** 2 + y.ravel() ** 2)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]).astype(np.int32)
+    normals = np.stack([-2 * bump * v[:, 0], -2 * bump * v[:, 1], np.ones(len(v))], 1)
+    return v, faces, normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def without(faces, vertices, centre, radius):
+    """The faces whose centroid lies farther than radius from centre (x, y)."""
+    c = vertices[faces].mean(axis=1)[:, :2]
+    return faces[np.linalg.norm(c - np.asarray(centre), axis=1) > radius]
+
+
+def fill(v, f, n, max_edges=12):
+    return with_small_holes_filled(v, f, n, np.zeros_like(v), MAX_EDGE, MIN_COS, max_edges)
+
+
+def outer_boundary_only(v, faces):
+    whole = edge_topology(grid()[1])["open_edges"]
+    return edge_topology(faces) == {"open_edges": whole, "non_manifold_edges": 0, "inconsistent_edges": 0}
+
+
+def test_pinholes_are_closed_with_the_faces_around_them_kept_first():
+    v, full, n = grid(bump=2.0)
+    holed = without(full, v, (8 / 3 * SPACING, 7 / 3 * SPACING), 0.003)  # one face
+    holed = without(holed, v, (6.5 * SPACING, 5.5 * SPACING), 0.006)  # a grid square: a four-edge hole
+    assert len(holed) == len(full) - 3
+    out_v, out_f, out_n, _ = fill(v, holed, n)
+    assert out_v is v and out_n is n  # no vertex added
+    np.testing.assert_array_equal(out_f[:len(holed)], holed)
+    assert len(out_f) == len(full) and outer_boundary_only(v, out_f)
+    normals = np.cross(v[out_f[:, 1]] - v[out_f[:, 0]], v[out_f[:, 2]] - v[out_f[:, 0]])
+    assert np.all(normals[len(holed):, 2] > 0)  # facing like the faces around
+
+
+def test_a_hole_wider_than_max_edge_stays_open():
+    v, full, n = grid()
+    holed = without(full, v, (0.09, 0.09), 0.03)  # about 6 cm across: every cut is longer than 5 cm
+    loop_edges = edge_topology(holed)["open_edges"] - edge_topology(full)["open_edges"]
+    assert 3 <= loop_edges <= 12
+    assert len(fill(v, holed, n)[1]) == len(holed)
+
+
+def test_loops_longer_than_max_edges_stay_open():
+    v, full, n = grid()
+    holed = without(full, v, (4.5 * SPACING, 4.5 * SPACING), 0.016)  # a square and the halves of its four
+    loop_edges = edge_topology(holed)["open_edges"] - edge_topology(full)["open_edges"]
+    assert len(fill(v, holed, n, max_edges=loop_edges)[1]) > len(holed)
+    assert len(fill(v, holed, n, max_edges=loop_edges - 1)[1]) == len(holed)
+    assert len(fill(v, holed, n, max_edges=0)[1]) == len(holed)
+
+
+def test_a_hole_whose_normals_disagree_stays_open():
+    """Vertex normals around the hole turned by 45 deg (as across a crease): no face could agree with them
+    within the normal consistency."""
+    v, full, n = grid()
+    holed = without(full, v, (2.5 * SPACING, 2.5 * SPACING), 0.006)
+    gone = np.array([f for f in full.tolist() if f not in holed.tolist()])
+    turned = n.copy()
+    turned[gone.ravel()] = [np.sqrt(0.5), 0.0, np.sqrt(0.5)]
+    assert len(fill(v, holed, turned)[1]) == len(holed)
+    assert len(fill(v, holed, n)[1]) == len(full)
+
+
+def test_a_small_piece_standing_alone_is_not_doubled():
+    """A lone triangle's outline is a three-edge loop too, but it runs the other way round: closing it would
+    give a face against the normals."""
+    v, full, n = grid()
+    lone = full[:1]
+    assert len(fill(v, lone, n)[1]) == 1
+    pair = full[[0, len(full) // 2]]  # the two faces of one grid square: a four-edge outline
+    assert len(fill(v, pair, n)[1]) == 2
