@@ -17,6 +17,8 @@ the mesh stays edge-manifold.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .margin import open_halfedges
@@ -55,29 +57,31 @@ def _simple_loops(faces: np.ndarray, vertex_count: int, max_edges: int) -> list[
 def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_edge: float,
          min_cos: float) -> list[tuple[int, int, int]] | None:
     """Faces closing the loop (given in the order of its open half-edges), or None where no cut passes."""
-    ring = list(loop[::-1])  # the fill runs against the open half-edges: the faces around keep their side
+    ring = [int(i) for i in loop[::-1]]  # the fill runs against the open half-edges: the faces around keep their side
     axis = normals[ring].sum(axis=0)
     axis /= max(np.linalg.norm(axis), 1e-30)
     u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
-    flat = {int(i): (float(np.dot(p[i], u)), float(np.dot(p[i], v))) for i in ring}
+    # plain floats from here: the loops are short, and NumPy's per-call cost would dominate
+    point = {i: tuple(p[i].tolist()) for i in ring}
+    normal = {i: tuple((normals[i] / max(np.linalg.norm(normals[i]), 1e-30)).tolist()) for i in ring}
+    flat = {i: (float(p[i] @ u), float(p[i] @ v)) for i in ring}
     faces = []
     while len(ring) > 3:
         best, best_length = None, max_edge
         for k in range(len(ring)):
             x, y, z = ring[k - 1], ring[k], ring[(k + 1) % len(ring)]
-            diagonal = float(np.linalg.norm(p[z] - p[x]))
+            diagonal = math.dist(point[x], point[z])
             if diagonal > best_length or _key(x, z) in edges or not _is_ear(flat, ring, k):
                 continue
-            if _agrees(p, normals, (x, y, z), min_cos):
+            if _agrees(point, normal, (x, y, z), min_cos):
                 best, best_length = k, diagonal
         if best is None:
             return None
-        x, y, z = ring[best - 1], ring[best], ring[(best + 1) % len(ring)]
-        faces.append((x, y, z))
+        faces.append((ring[best - 1], ring[best], ring[(best + 1) % len(ring)]))
         del ring[best]
-    if not _agrees(p, normals, tuple(ring), min_cos):
+    if not _agrees(point, normal, tuple(ring), min_cos):
         return None
     return faces + [tuple(ring)]
 
@@ -89,32 +93,30 @@ def _key(i: int, j: int) -> int:
 def _is_ear(flat: dict, ring: list, k: int) -> bool:
     """Whether the corner k of the polygon (counter-clockwise in the plane) is convex with no other corner
     inside the triangle it cuts off."""
-    x, y, z = (flat[ring[k - 1]], flat[ring[k]], flat[ring[(k + 1) % len(ring)]])
-    if _cross(x, y, z) <= 0.0:
+    corner = (ring[k - 1], ring[k], ring[(k + 1) % len(ring)])
+    x, y, z = (flat[i] for i in corner)
+    if _turn(x, y, z) <= 0.0:
         return False
-    for other in ring:
-        q = flat[other]
-        if other in (ring[k - 1], ring[k], ring[(k + 1) % len(ring)]):
-            continue
-        if _cross(x, y, q) >= 0.0 and _cross(y, z, q) >= 0.0 and _cross(z, x, q) >= 0.0:
-            return False
-    return True
+    return not any(_turn(x, y, flat[q]) >= 0.0 and _turn(y, z, flat[q]) >= 0.0 and _turn(z, x, flat[q]) >= 0.0
+                   for q in ring if q not in corner)
 
 
-def _cross(a, b, c) -> float:
+def _turn(a, b, c) -> float:
+    """Twice the signed area of the plane triangle abc (> 0: counter-clockwise)."""
     return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 
 
-def _agrees(p: np.ndarray, normals: np.ndarray, face: tuple, min_cos: float) -> bool:
-    """Whether the face is not degenerate and its normal agrees with each of its vertices' (cosine min_cos)."""
-    x, y, z = face
-    n = np.cross(p[y] - p[x], p[z] - p[x])
-    length = np.linalg.norm(n)
+def _agrees(point: dict, normal: dict, face: tuple, min_cos: float) -> bool:
+    """Whether the face is not degenerate and its normal agrees with each of its vertices' unit normals
+    (cosine min_cos)."""
+    a, b, c = (point[i] for i in face)
+    e = [b[j] - a[j] for j in range(3)]
+    f = [c[j] - a[j] for j in range(3)]
+    n = (e[1] * f[2] - e[2] * f[1], e[2] * f[0] - e[0] * f[2], e[0] * f[1] - e[1] * f[0])
+    length = math.hypot(*n)
     if length <= 1e-12:
         return False
-    vertex_normals = normals[[x, y, z]]
-    cos = vertex_normals @ (n / length) / np.maximum(np.linalg.norm(vertex_normals, axis=1), 1e-30)
-    return bool(np.all(cos >= min_cos))
+    return all(sum(n[j] * normal[i][j] for j in range(3)) >= min_cos * length for i in face)
 
 
 def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray,
