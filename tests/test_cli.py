@@ -75,6 +75,23 @@ def test_missing_scene_file_exits_2(tmp_path, capsys):
     assert code == 2 and "does not exist" in err
 
 
+def test_built_in_scene_names_resolve_to_their_shipped_files(capsys):
+    """`python -m warpgs.run room_kinect` reads the shipped scene file (shown by the error an out-of-range
+    option gets, which names the file)."""
+    for name in ("room", "studio_kinect"):
+        code, err = _main(capsys, name, "--max-frames", "0")
+        assert code == 2 and f"{name}.yaml" in err and "max_frames" in err
+
+
+def test_an_output_that_cannot_be_written_exits_1_and_keeps_the_rest(tmp_path, capsys):
+    """summary.json blocked (a folder of that name): exit 1 naming it, the mesh and the stage written."""
+    out = tmp_path / "o"
+    (out / "summary.json").mkdir(parents=True)
+    code, err = _main(capsys, _write(tmp_path, ROOM), "--out", out)
+    assert code == 1 and str(out / "summary.json") in err and "cannot write" in err
+    assert (out / "mesh.ply").is_file() and (out / "scene.usda").is_file()
+
+
 @pytest.mark.parametrize("device", ["cuda:7", "tpu"])
 def test_unknown_device_exits_2_with_a_message(tmp_path, capsys, device):
     # cuda:7 exists on no machine this runs on; tpu is not a device name at all

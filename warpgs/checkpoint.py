@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from .errors import DataError, WarpgsError
 
 __all__ = ["CHECKPOINT_NAME", "CHECKPOINT_VERSION", "write_checkpoint", "read_checkpoint", "nest", "section"]
 
@@ -50,7 +50,7 @@ def write_checkpoint(path: str | os.PathLike, state: dict[str, np.ndarray]) -> P
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as err:
-        raise DataError(f"{path}: cannot write the checkpoint: {err.strerror or err}") from None
+        raise WarpgsError(f"{path}: cannot write the checkpoint: {err.strerror or err}") from None
     finally:
         tmp.unlink(missing_ok=True)
     return path

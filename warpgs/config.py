@@ -370,10 +370,11 @@ def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, 
 
 
 def builtin_scene_path(name: str) -> Path:
-    """The scene file shipped with warpgs for a built-in scene name (e.g. 'room')."""
+    """The scene file shipped with warpgs for a built-in scene name (e.g. 'room', 'room_kinect'); a path that
+    does not exist for other names."""
     from . import scenes
 
-    return Path(scenes.__file__).resolve().parent / f"{name}.yaml"
+    return Path(scenes.__file__).resolve().parent / f"{Path(name).name}.yaml"
 
 
 def load_config(path: str | os.PathLike) -> Config:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -15,16 +14,16 @@ from .checkpoint import CHECKPOINT_NAME, nest, read_checkpoint, section, write_c
 from .config import Config
 from .device import peak_memory_mb, resolve_device
 from .errors import WarpgsError
+from .export import write_atomically
 from .sources import open_source
 
 __all__ = ["run_scene", "format_summary", "write_json"]
 
 
 def write_json(path: Path, data: dict) -> None:
-    """Write under a temporary name and rename, so a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, path)
+    """Write under a temporary name and rename, so a reader never sees half a file (WarpgsError where it
+    cannot be written)."""
+    write_atomically(path, (json.dumps(data, indent=2, default=_json_default) + "\n").encode())
 
 
 def _json_default(value):

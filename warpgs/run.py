@@ -36,10 +36,9 @@ def _load(args):
     from pathlib import Path
 
     from .config import builtin_scene_path, config_from_dict, load_config
-    from .scenes import scene_names
 
     path = Path(args.scene)
-    if not path.exists() and args.scene in scene_names():
+    if not path.exists() and builtin_scene_path(args.scene).is_file():  # room, studio, room_kinect, ...
         path = builtin_scene_path(args.scene)
     cfg = load_config(path)
     overrides = {}
