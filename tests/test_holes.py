@@ -1,5 +1,7 @@
 """Small holes closed at export: which loops are filled, and that the mesh stays clean."""
 
+import warnings
+
 import numpy as np
 
 from warpgs.evaluate import edge_topology
@@ -77,6 +79,12 @@ def test_a_hole_whose_normals_disagree_stays_open():
     turned = n.copy()
     turned[gone.ravel()] = [np.sqrt(0.5), 0.0, np.sqrt(0.5)]
     assert len(fill(v, holed, turned)[1]) == len(holed)
+    opposed = n.copy()
+    opposed[gone[0, 0]] *= -1.0  # normals of the corners summing to zero
+    opposed[gone[0, 1:]] = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no division by a zero axis
+        assert len(fill(v, holed, opposed)[1]) == len(holed)
     assert len(fill(v, holed, n)[1]) == len(full)
 
 

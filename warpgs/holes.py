@@ -59,7 +59,9 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_e
     """Faces closing the loop (given in the order of its open half-edges), or None where no cut passes."""
     ring = [int(i) for i in loop[::-1]]  # the fill runs against the open half-edges: the faces around keep their side
     axis = normals[ring].sum(axis=0)
-    axis /= max(np.linalg.norm(axis), 1e-30)
+    if np.linalg.norm(axis) < 1e-6 * len(ring):  # normals that cancel: no plane to cut in, nor faces to agree
+        return None
+    axis /= np.linalg.norm(axis)
     u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
