@@ -53,6 +53,19 @@ def test_pinholes_are_closed_with_the_faces_around_them_kept_first():
     assert np.all(normals[len(holed):, 2] > 0)  # facing like the faces around
 
 
+def test_holes_that_touch_at_a_vertex_are_both_closed():
+    """Two missing faces that share one vertex: four open edges leave it and four arrive, and each hole keeps
+    the pair that bounds its own gap there."""
+    v, full, n = grid()
+    first = 33
+    second = next(i for i, f in enumerate(full.tolist()) if len(set(f) & set(full[first].tolist())) == 1)
+    holed = np.delete(full, [first, second], axis=0)
+    shared = np.intersect1d(full[first], full[second])
+    assert len(shared) == 1
+    out_f = fill(v, holed, n)[1]
+    assert len(out_f) == len(full) and outer_boundary_only(v, out_f)
+
+
 def test_a_hole_wider_than_max_edge_stays_open():
     v, full, n = grid()
     holed = without(full, v, (0.09, 0.09), 0.03)  # about 6 cm across: every cut is longer than 5 cm

@@ -2,8 +2,8 @@
 
 The fans of neighbouring surfels do not always agree on the faces between them, and a face that too few of
 its vertices' fans vote for is left out: the mesh gets pinholes of three to a dozen edges inside surfaces
-it otherwise covers (the default room: about a thousand, a third of its open edges). Such a hole is a
-boundary loop whose every vertex has one open edge in and one out; it is filled where it can be cut into
+it otherwise covers. Such a hole is a short boundary loop (where loops touch at a vertex, faces meeting
+only there, each takes the open edges that bound its own gap around it); it is filled where it can be cut into
 triangles whose new edges are no longer than `max_edge` (the mesher's own limit: gaps wider than that stay
 open) and whose normals agree with those of their vertices (`min_cos`, the triangulation's normal
 consistency): so a gap across a sharp crease stays open, and so does the outline of a small piece of mesh
@@ -26,32 +26,53 @@ from .margin import open_halfedges
 __all__ = ["with_small_holes_filled"]
 
 
-def _simple_loops(faces: np.ndarray, vertex_count: int, max_edges: int) -> list[np.ndarray]:
-    """The boundary loops of at most max_edges edges whose vertices each have one open edge in and one out,
-    each as its vertices in the order of the open half-edges (the faces beside them to the left)."""
+def _small_loops(faces: np.ndarray, p: np.ndarray, normals: np.ndarray, max_edges: int) -> list[np.ndarray]:
+    """The boundary loops of at most max_edges edges, each as its vertices in the order of the open half-edges
+    (the faces beside them to the left), a vertex at most once per loop."""
     edges, _ = open_halfedges(faces)
     if len(edges) == 0:
         return []
-    a, b = edges[:, 0], edges[:, 1]
-    simple = (np.bincount(a, minlength=vertex_count) == 1) & (np.bincount(b, minlength=vertex_count) == 1)
-    following = np.full(vertex_count, -1, np.int64)
-    following[a] = b
-    following[~simple] = -1
-    start = a[simple[a]]
+    following = _following_edges(edges, p, normals)
+    start = np.arange(len(edges))
     walk = [start]
     length = np.zeros(len(start), np.int64)
-    for k in range(1, max_edges + 1):  # follow each start round its loop, up to max_edges steps
+    for k in range(1, max_edges + 1):  # follow each open half-edge round its loop, up to max_edges steps
         step = following[np.maximum(walk[-1], 0)]
         step[walk[-1] < 0] = -1
         closed = (step == start) & (length == 0)
         length[closed] = k
         step[length > 0] = -1
         walk.append(step)
-    path = np.stack(walk[:-1], axis=1)  # (starts, max_edges): the loop from each start, -1 past its end
+    path = np.stack(walk[:-1], axis=1)  # (edges, max_edges): the loop's half-edges from each, -1 past its end
     lowest = np.where(path >= 0, path, np.iinfo(np.int64).max).min(axis=1)
-    # one copy of each loop: the one starting at its lowest vertex
-    keep = (length > 0) & (lowest == start)
-    return [row[:n] for row, n in zip(path[keep], length[keep])]
+    keep = (length > 0) & (lowest == start)  # one copy of each loop: the one from its lowest half-edge
+    loops = [edges[row[:n], 0] for row, n in zip(path[keep], length[keep])]
+    return [loop for loop in loops if len(set(loop.tolist())) == len(loop)]
+
+
+def _following_edges(edges: np.ndarray, p: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """For each open half-edge (x, v), the open half-edge (v, y) that continues its loop (-1: none known).
+    Where v has one open edge out, that one; where several loops meet at v (faces touching only there), the
+    loop's gap around v runs counter-clockwise (seen along v's normal) from the way back to x to the way on
+    to y, so the one whose direction follows first counter-clockwise."""
+    a, b = edges[:, 0], edges[:, 1]
+    count = len(p)
+    out_degree, in_degree = np.bincount(a, minlength=count), np.bincount(b, minlength=count)
+    leaving = np.full(count, -1, np.int64)
+    leaving[a] = np.arange(len(edges))  # the only one where out_degree is 1
+    following = np.where(out_degree[b] == 1, leaving[b], -1)
+    by_start, by_end = np.argsort(a, kind="stable"), np.argsort(b, kind="stable")
+    first_out, first_in = np.searchsorted(a[by_start], np.arange(count)), np.searchsorted(b[by_end], np.arange(count))
+    for v in np.nonzero((out_degree > 1) & (out_degree == in_degree))[0]:
+        outs = by_start[first_out[v]:first_out[v] + out_degree[v]]
+        ins = by_end[first_in[v]:first_in[v] + in_degree[v]]
+        u, w = _tangent_frame(normals[v])
+        angle = lambda d: np.arctan2(d @ w, d @ u)  # noqa: E731
+        turn = np.mod(angle(p[b[outs]] - p[v])[None, :] - angle(p[a[ins]] - p[v])[:, None], 2 * np.pi)
+        pick = outs[np.argmin(turn, axis=1)]
+        if len(np.unique(pick)) == len(pick):  # a consistent pairing; else the loops there stay open
+            following[ins] = pick
+    return following
 
 
 def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_edge: float,
@@ -61,10 +82,7 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_e
     axis = normals[ring].sum(axis=0)
     if np.linalg.norm(axis) < 1e-6 * len(ring):  # normals that cancel: no plane to cut in, nor faces to agree
         return None
-    axis /= np.linalg.norm(axis)
-    u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
+    u, v = _tangent_frame(axis)
     # plain floats from here: the loops are short, and NumPy's per-call cost would dominate
     point = {i: tuple(p[i].tolist()) for i in ring}
     normal = {i: tuple((normals[i] / max(np.linalg.norm(normals[i]), 1e-30)).tolist()) for i in ring}
@@ -86,6 +104,18 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_e
     if not _agrees(point, normal, tuple(ring), min_cos):
         return None
     return faces + [tuple(ring)]
+
+
+def _tangent_frame(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors (u, w) with (u, w, normal) a right-handed frame: angles from u towards w run
+    counter-clockwise seen along the normal. Plain floats: NumPy's cross costs more than the sum here."""
+    x, y, z = (normal / np.linalg.norm(normal)).tolist()
+    # u = e x normal, with e the axis least along the normal (x, else y)
+    u = (0.0, -z, y) if abs(x) < 0.9 else (z, 0.0, -x)
+    length = math.hypot(*u)
+    u = (u[0] / length, u[1] / length, u[2] / length)
+    w = (y * u[2] - z * u[1], z * u[0] - x * u[2], x * u[1] - y * u[0])
+    return np.array(u), np.array(w)
 
 
 def _key(i: int, j: int) -> int:
@@ -128,11 +158,11 @@ def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np
     count as holes (longer ones outline regions no surfel covers); max_edges <= 2 returns the input."""
     if max_edges < 3 or len(faces) == 0:
         return vertices, faces, normals, colors
-    loops = _simple_loops(faces, len(vertices), max_edges)
-    if not loops:
-        return vertices, faces, normals, colors
     p = vertices.astype(np.float64)
     n = normals.astype(np.float64)
+    loops = _small_loops(faces, p, n, max_edges)
+    if not loops:
+        return vertices, faces, normals, colors
     f = faces.astype(np.int64)
     edges = set(((np.minimum(f, np.roll(f, -1, axis=1)) << 32) | np.maximum(f, np.roll(f, -1, axis=1))).ravel()
                 .tolist())
