@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 
 from warpgs.evaluate import edge_topology
-from warpgs.holes import with_small_holes_filled
+from warpgs.holes import _is_simple_and_counter_clockwise, with_small_holes_filled
 
 SPACING = 0.02  # metres between grid vertices
 MAX_EDGE = 0.05
@@ -54,7 +54,7 @@ def test_pinholes_are_closed_with_the_faces_around_them_kept_first():
 
 
 def test_holes_that_touch_at_a_vertex_are_both_closed():
-    """Two missing faces that share one vertex: four open edges leave it and four arrive, and each hole keeps
+    """Two missing faces that share one vertex: two open edges leave it and two arrive, and each hole keeps
     the pair that bounds its own gap there."""
     v, full, n = grid()
     first = 33
@@ -109,3 +109,28 @@ def test_a_small_piece_standing_alone_is_not_doubled():
     assert len(fill(v, lone, n)[1]) == 1
     pair = full[[0, len(full) // 2]]  # the two faces of one grid square: a four-edge outline
     assert len(fill(v, pair, n)[1]) == 2
+
+
+def test_a_hole_around_an_island_of_mesh_stays_open():
+    """The ring of faces around one face removed: the outer loop would be short enough to close, but a fill
+    would lie over the face left inside it."""
+    v, full, n = grid()
+    keep = 33
+    ring = [i for i, f in enumerate(full.tolist()) if i != keep and set(f) & set(full[keep].tolist())]
+    holed = np.delete(full, ring, axis=0)
+    assert len(fill(v, holed, n)[1]) == len(holed)
+
+
+def test_loops_that_fold_seen_along_their_normals_are_not_cut():
+    square = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+    assert _is_simple_and_counter_clockwise(square)
+    assert not _is_simple_and_counter_clockwise(square[::-1])  # clockwise: a piece of mesh standing alone
+    crossing = [(0.543, 0.625), (0.582, 0.072), (0.622, 0.752), (0.142, 0.595), (0.819, 0.194)]
+    assert not _is_simple_and_counter_clockwise(crossing)
+
+
+def test_faces_with_a_repeated_vertex_do_not_stop_the_export():
+    v, _, n = grid()
+    for degenerate in ([[0, 0, 1]], [[0, 1, 11], [0, 0, 1]]):
+        faces = np.array(degenerate, np.int32)
+        assert len(fill(v, faces, n)[1]) == len(faces)

@@ -152,7 +152,7 @@ class Reconstructor:
         wp.mesh_query_point / wp.mesh_query_ray in user kernels (pass `mesh.id`). Built once per mesh
         change and cached: call again after `step` for the current mesh; keep a reference while a kernel
         uses it. It includes the boundary margin (warpgs.margin): `mesh.indices` holds the vertex indices of
-        the counts()["triangles"] triangles of the chunks, then of the margin's."""
+        the counts()["triangles"] triangles of the chunks, then those closing small holes, then the margin's."""
         return self.store.wp_mesh(self.device)
 
     def render(self, T_wc, K, width: int, height: int, background=(0.0, 0.0, 0.0)):

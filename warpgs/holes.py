@@ -47,7 +47,7 @@ def _small_loops(faces: np.ndarray, p: np.ndarray, normals: np.ndarray, max_edge
     lowest = np.where(path >= 0, path, np.iinfo(np.int64).max).min(axis=1)
     keep = (length > 0) & (lowest == start)  # one copy of each loop: the one from its lowest half-edge
     loops = [edges[row[:n], 0] for row, n in zip(path[keep], length[keep])]
-    return [loop for loop in loops if len(set(loop.tolist())) == len(loop)]
+    return [loop for loop in loops if len(loop) >= 3 and len(set(loop.tolist())) == len(loop)]
 
 
 def _following_edges(edges: np.ndarray, p: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -63,7 +63,8 @@ def _following_edges(edges: np.ndarray, p: np.ndarray, normals: np.ndarray) -> n
     following = np.where(out_degree[b] == 1, leaving[b], -1)
     by_start, by_end = np.argsort(a, kind="stable"), np.argsort(b, kind="stable")
     first_out, first_in = np.searchsorted(a[by_start], np.arange(count)), np.searchsorted(b[by_end], np.arange(count))
-    for v in np.nonzero((out_degree > 1) & (out_degree == in_degree))[0]:
+    meeting = (out_degree > 1) & (out_degree == in_degree) & np.any(normals != 0.0, axis=1)
+    for v in np.nonzero(meeting)[0]:
         outs = by_start[first_out[v]:first_out[v] + out_degree[v]]
         ins = by_end[first_in[v]:first_in[v] + in_degree[v]]
         u, w = _tangent_frame(normals[v])
@@ -75,9 +76,12 @@ def _following_edges(edges: np.ndarray, p: np.ndarray, normals: np.ndarray) -> n
     return following
 
 
-def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_edge: float,
+def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, near: list[int], max_edge: float,
          min_cos: float) -> list[tuple[int, int, int]] | None:
-    """Faces closing the loop (given in the order of its open half-edges), or None where no cut passes."""
+    """Faces closing the loop (given in the order of its open half-edges), or None where no cut passes: where
+    the loop seen along its normals is no simple counter-clockwise polygon (it folds, or outlines a piece of
+    mesh standing alone), or holds a vertex of another boundary (`near`: open-boundary vertices about it) in
+    it: an island of mesh, which the fill would cover twice. New edges go into `edges`."""
     ring = [int(i) for i in loop[::-1]]  # the fill runs against the open half-edges: the faces around keep their side
     axis = normals[ring].sum(axis=0)
     if np.linalg.norm(axis) < 1e-6 * len(ring):  # normals that cancel: no plane to cut in, nor faces to agree
@@ -87,6 +91,18 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_e
     point = {i: tuple(p[i].tolist()) for i in ring}
     normal = {i: tuple((normals[i] / max(np.linalg.norm(normals[i]), 1e-30)).tolist()) for i in ring}
     flat = {i: (float(p[i] @ u), float(p[i] @ v)) for i in ring}
+    polygon = [flat[i] for i in ring]
+    if not _is_simple_and_counter_clockwise(polygon):
+        return None
+    others = np.array([q for q in near if q not in point], np.int64)
+    if len(others):
+        centre = p[ring].mean(axis=0)
+        reach = np.linalg.norm(p[ring] - centre, axis=1).max()
+        offset = p[others] - centre
+        close = (np.abs(offset @ axis) < reach) & (np.linalg.norm(offset, axis=1) < reach)
+        for q in zip((p[others[close]] @ u).tolist(), (p[others[close]] @ v).tolist()):
+            if _inside(polygon, q):
+                return None
     faces = []
     while len(ring) > 3:
         best, best_length = None, max_edge
@@ -100,10 +116,37 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, max_e
         if best is None:
             return None
         faces.append((ring[best - 1], ring[best], ring[(best + 1) % len(ring)]))
+        edges.add(_key(ring[best - 1], ring[(best + 1) % len(ring)]))
         del ring[best]
     if not _agrees(point, normal, tuple(ring), min_cos):
         return None
     return faces + [tuple(ring)]
+
+
+def _is_simple_and_counter_clockwise(polygon: list) -> bool:
+    """Whether the plane polygon encloses a positive area and no two of its sides cross."""
+    count = len(polygon)
+    if sum(_turn((0.0, 0.0), polygon[k - 1], polygon[k]) for k in range(count)) <= 0.0:
+        return False
+    sides = [(polygon[k - 1], polygon[k]) for k in range(count)]
+    for i in range(count):
+        for j in range(i + 2, count):
+            if i == 0 and j == count - 1:
+                continue  # neighbours: they share a corner
+            (a, b), (c, d) = sides[i], sides[j]
+            if _turn(a, b, c) * _turn(a, b, d) < 0.0 and _turn(c, d, a) * _turn(c, d, b) < 0.0:
+                return False
+    return True
+
+
+def _inside(polygon: list, q) -> bool:
+    """Whether the plane point q lies inside the polygon (crossings of a ray towards +x)."""
+    inside = False
+    for k in range(len(polygon)):
+        (x0, y0), (x1, y1) = polygon[k - 1], polygon[k]
+        if (y0 > q[1]) != (y1 > q[1]) and q[0] < x0 + (q[1] - y0) * (x1 - x0) / (y1 - y0):
+            inside = not inside
+    return inside
 
 
 def _tangent_frame(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +194,22 @@ def _agrees(point: dict, normal: dict, face: tuple, min_cos: float) -> bool:
     return all(sum(n[j] * normal[i][j] for j in range(3)) >= min_cos * length for i in face)
 
 
+def _cells(p: np.ndarray, vertices: np.ndarray, size: float) -> dict:
+    """The vertices by cube of `size` metres they lie in: {(i, j, k): [vertex, ...]}."""
+    cells: dict = {}
+    for v, key in zip(vertices.tolist(), np.floor(p[vertices] / size).astype(np.int64).tolist()):
+        cells.setdefault(tuple(key), []).append(v)
+    return cells
+
+
+def _near(cells: dict, points: np.ndarray, size: float) -> list[int]:
+    """The vertices in the cubes that the points' bounding box (one cube wider each way) touches."""
+    lo = np.floor(points.min(axis=0) / size).astype(np.int64) - 1
+    hi = np.floor(points.max(axis=0) / size).astype(np.int64) + 1
+    return [v for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1) for k in range(lo[2], hi[2] + 1)
+            for v in cells.get((i, j, k), ())]
+
+
 def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray,
                             max_edge: float, min_cos: float, max_edges: int):
     """(vertices, faces, normals, colors) with faces closing the small holes appended (module docstring); the
@@ -163,12 +222,17 @@ def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np
     loops = _small_loops(faces, p, n, max_edges)
     if not loops:
         return vertices, faces, normals, colors
+    # the edges a cut could repeat join two boundary vertices; other boundary vertices could lie in a hole
+    boundary = np.zeros(len(p), bool)
+    boundary[open_halfedges(faces)[0].ravel()] = True
     f = faces.astype(np.int64)
-    edges = set(((np.minimum(f, np.roll(f, -1, axis=1)) << 32) | np.maximum(f, np.roll(f, -1, axis=1))).ravel()
-                .tolist())
+    lo, hi = np.minimum(f, np.roll(f, -1, axis=1)).ravel(), np.maximum(f, np.roll(f, -1, axis=1)).ravel()
+    joins = boundary[lo] & boundary[hi]
+    edges = set(((lo[joins] << 32) | hi[joins]).tolist())
+    cells = _cells(p, np.nonzero(boundary)[0], max_edge)
     fill = []
     for loop in loops:
-        cut = _cut(loop, p, n, edges, max_edge, min_cos)
+        cut = _cut(loop, p, n, edges, _near(cells, p[loop], max_edge), max_edge, min_cos)
         if cut is not None:
             fill += cut
     if not fill:
