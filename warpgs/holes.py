@@ -26,12 +26,9 @@ from .margin import open_halfedges
 __all__ = ["with_small_holes_filled"]
 
 
-def _small_loops(faces: np.ndarray, p: np.ndarray, normals: np.ndarray, max_edges: int) -> list[np.ndarray]:
-    """The boundary loops of at most max_edges edges, each as its vertices in the order of the open half-edges
-    (the faces beside them to the left), a vertex at most once per loop."""
-    edges, _ = open_halfedges(faces)
-    if len(edges) == 0:
-        return []
+def _small_loops(edges: np.ndarray, p: np.ndarray, normals: np.ndarray, max_edges: int) -> list[np.ndarray]:
+    """The loops of at most max_edges of the open half-edges `edges` (E, 2), each as its vertices in the order
+    of the half-edges (the faces beside them to the left), a vertex at most once per loop."""
     following = _following_edges(edges, p, normals)
     start = np.arange(len(edges))
     walk = [start]
@@ -217,14 +214,17 @@ def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np
     count as holes (longer ones outline regions no surfel covers); max_edges <= 2 returns the input."""
     if max_edges < 3 or len(faces) == 0:
         return vertices, faces, normals, colors
+    open_edges, _ = open_halfedges(faces)
+    if len(open_edges) == 0:
+        return vertices, faces, normals, colors
     p = vertices.astype(np.float64)
     n = normals.astype(np.float64)
-    loops = _small_loops(faces, p, n, max_edges)
+    loops = _small_loops(open_edges, p, n, max_edges)
     if not loops:
         return vertices, faces, normals, colors
     # the edges a cut could repeat join two boundary vertices; other boundary vertices could lie in a hole
     boundary = np.zeros(len(p), bool)
-    boundary[open_halfedges(faces)[0].ravel()] = True
+    boundary[open_edges.ravel()] = True
     f = faces.astype(np.int64)
     lo, hi = np.minimum(f, np.roll(f, -1, axis=1)).ravel(), np.maximum(f, np.roll(f, -1, axis=1)).ravel()
     joins = boundary[lo] & boundary[hi]

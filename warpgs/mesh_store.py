@@ -52,10 +52,10 @@ from .arrays import MeshChunk
 from .cells import pack_cells, unpack_cells
 from .config import MeshingConfig
 from .errors import DataError
+from .holes import with_small_holes_filled
 from .kernels import mesh_store as msk
 from .kernels import triangulate as tk
 from .knn import NeighbourGrid
-from .holes import with_small_holes_filled
 from .margin import with_boundary_margin
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
@@ -87,6 +87,11 @@ class FinishedMesh:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return self.vertices, self.faces, self.normals, self.colors
+
+    @property
+    def stored_faces(self) -> int:
+        """How many of the faces, the first ones, are the store's own."""
+        return len(self.faces) - self.hole_faces - self.margin_faces
 
 
 @dataclass

@@ -125,9 +125,8 @@ class RunOutputs:
         store = self.rec.store
         finished = store.finished_mesh()
         vertices, faces, normals, colors = finished.arrays()
-        stored = len(faces) - finished.hole_faces - finished.margin_faces  # the chunks' faces come first
-        if self.writer is not None:
-            self._write_layer(margin=_faces_from(vertices, faces, normals, colors, stored))
+        if self.writer is not None:  # the chunks' faces come first; the rest go to the margin prim
+            self._write_layer(margin=_faces_from(vertices, faces, normals, colors, finished.stored_faces))
             written.append(str(self.writer.finish(flatten=self.cfg.output.flatten)))
         if self.cfg.output.ply:
             written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
