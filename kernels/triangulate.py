@@ -48,14 +48,18 @@ PI = wp.constant(3.141592653589793)
 HULL_EPS = wp.constant(1.0e-6)
 
 
+@wp.func
+def is_geometric(opacity: float, depth_residual: float, opacity_min: float, tau: float) -> bool:
+    """Paper eq. 8: surfel g is geometric when alpha_g > opacity_min and |(T_cw mu_g)_z - D| < tau
+    (residual in metres; NaN or inf, e.g. unobserved, fails)."""
+    return opacity > opacity_min and wp.abs(depth_residual) < tau
+
+
 @wp.kernel
 def select_geometric(opacity: wp.array(dtype=wp.float32), depth_residual: wp.array(dtype=wp.float32),
                      opacity_min: float, tau: float, out_mask: wp.array(dtype=wp.int32)):
-    """Paper eq. 8: surfel g is geometric when alpha_g > opacity_min and |(T_cw mu_g)_z - D| < tau
-    (residual in metres; NaN or inf, e.g. unobserved, fails)."""
     i = wp.tid()
-    r = wp.abs(depth_residual[i])
-    out_mask[i] = wp.where(opacity[i] > opacity_min and r < tau, 1, 0)
+    out_mask[i] = wp.where(is_geometric(opacity[i], depth_residual[i], opacity_min, tau), 1, 0)
 
 
 @wp.kernel

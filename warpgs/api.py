@@ -22,8 +22,7 @@ from .mapper import FrameStats, Mapper
 from .mesh_store import MeshDelta, MeshStore
 from .pointcloud import PointCloudBuilder
 from .render import Rasterizer
-from .surfels import FROZEN, TRANSPARENT
-from .triangulate import geometric_set
+from .store_feed import StoreFeed
 
 __all__ = ["Reconstructor", "MeshDelta"]
 
@@ -43,9 +42,7 @@ class Reconstructor:
         self.frames = 0
         self.last_stats: FrameStats | None = None
         self._quality = _QualityTracker()
-        # per surfel id: in the mesh store's geometric set, and the position the store last got
-        self._in_store = np.zeros(0, bool)
-        self._store_pos = np.zeros((0, 3), np.float32)
+        self._feed = StoreFeed(self.device)
         self._frozen_regions: set = set()
 
     def _start_mapping(self, width: int, height: int):
@@ -77,42 +74,17 @@ class Reconstructor:
         return self._update_mesh()
 
     def _update_mesh(self) -> MeshDelta:
-        """Hand the store the geometric set (eq. 8) where it changed: surfels that joined it or moved by
-        more than tau since the mesh last saw them, and the ids that left it (pruned or no longer accurate).
-        Frozen surfels keep their membership; regions the mapper froze become frozen chunks."""
+        """Hand the store the geometric set (eq. 8) where it changed (warpgs.store_feed): surfels that joined it
+        or moved by more than tau since the mesh last saw them, and the ids that left it (pruned or no longer
+        accurate). Frozen surfels keep their membership; regions the mapper froze become frozen chunks."""
         m = self._mapper
-        s, st = m.surfels, m.state
-        n = s.count
-        cloud = s.to_cloud()
-        flags = s.flags.numpy()[:n]
-        uid = st.uid.numpy()[:n].astype(np.int64)
-        self._grow_uid_tables(m.next_uid)
-        opacity = wp.array(cloud.opacities, dtype=float, device=self.device)
-        geo = geometric_set(opacity, st.geo_residual[:n], self.config.meshing).numpy()[:n].astype(bool)
-        geo &= (flags & TRANSPARENT) == 0  # transparent surfels serve colour only
-        frozen = (flags & FROZEN) != 0
-        member = np.where(frozen, self._in_store[uid], geo)
-        alive = np.zeros(len(self._in_store), bool)
-        alive[uid[member]] = True
-        if m.offload is not None:
-            alive[m.offload.uids()] = True  # moved off the device, still part of the mesh
-        removed = np.flatnonzero(self._in_store & ~alive)
-        moved = np.linalg.norm(cloud.positions - self._store_pos[uid], axis=1) > self.config.meshing.tau
-        send = member & ~frozen & (~self._in_store[uid] | moved)
-        normals = cloud.normals()
-        delta = self.store.update(uid[send], cloud.positions[send], normals[send], cloud.colors[send],
-                                  removed=removed)
-        self._in_store[removed] = False
-        self._in_store[uid[send]] = True
-        self._store_pos[uid[send]] = cloud.positions[send]
+        held = None if m.offload is None else m.offload.uids()  # moved off the device, still part of the mesh
+        sent = self._feed.changes(m.surfels, m.state.uid, m.state.geo_residual, m.next_uid, self.config.meshing,
+                                  held)
+        delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
+        self._feed.commit()
         self._freeze_chunks(m.frozen_regions)
         return delta
-
-    def _grow_uid_tables(self, size: int):
-        if size > len(self._in_store):
-            size = max(size, 2 * len(self._in_store))
-            self._in_store = np.concatenate([self._in_store, np.zeros(size - len(self._in_store), bool)])
-            self._store_pos = np.concatenate([self._store_pos, np.zeros((size - len(self._store_pos), 3), np.float32)])
 
     def _freeze_chunks(self, regions):
         fresh = [r for r in regions if r not in self._frozen_regions]
@@ -179,7 +151,7 @@ class Reconstructor:
         from .checkpoint import nest
 
         out = {"frames": np.array(self.frames), "settings": np.array(_settings_json(self.config)),
-               "in_store": self._in_store.copy(), "store_pos": self._store_pos.copy(),
+               **self._feed.state_dict(),
                "frozen_regions": np.array(sorted(self._frozen_regions), np.int64).reshape(-1, 3),
                **nest("quality", self._quality.state_dict()), **nest("store", self.store.state_dict())}
         if self._mapper is not None:
@@ -203,8 +175,7 @@ class Reconstructor:
             self._mapper.load_state_dict(mapper)
         self.store.load_state_dict(section(d, "store"))
         self.frames = int(d["frames"])
-        self._in_store = d["in_store"].astype(bool)
-        self._store_pos = d["store_pos"].astype(np.float32)
+        self._feed.load_state_dict(d)
         self._frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
         self._quality.load_state_dict(section(d, "quality"))
 
