@@ -7,7 +7,7 @@ import warp as wp
 
 from warpgs.config import config_from_dict
 from warpgs.frame import Frame
-from warpgs.mapper import Mapper
+from warpgs.mapper import Mapper, _median_reaches
 from warpgs.pointcloud import PointCloudBuilder
 from warpgs.sources import open_source
 from warpgs.surfels import FROZEN
@@ -104,6 +104,31 @@ def test_surfel_count_stays_bounded_when_the_camera_stays(device):
         counts.append(mapper.surfels.count)
     assert counts[-1] <= 1.1 * counts[1]
     assert counts[-1] <= 1.1 * counts[0]  # never much more than the one view made of an empty map
+
+
+def test_the_median_test_of_freezing_agrees_with_numpys_median():
+    """Regions freeze on the median observation count of their opaque surfels; the histogram version of that
+    test against np.median, on groups of odd and even sizes, empty ones, and counts far above the threshold."""
+    rng = np.random.default_rng(7)
+    outcomes = set()
+    for threshold in (1, 3, 10):
+        groups = 40
+        group = rng.integers(0, groups - 3, 3000)  # the last three groups stay empty
+        counts = rng.choice([0, 1, threshold - 1, threshold, threshold + 1, 2 * threshold, 5000], 3000)
+        counts = np.maximum(counts + rng.integers(-1, 2, 3000), 0)
+        use = rng.uniform(size=3000) < 0.8
+        # even groups whose middle pair straddles the threshold: (t - 1, t + 1) reaches it, (t - 2, t + 1) not,
+        # (0, 2t) just does
+        for g, pair in zip((0, 1, 2), ((threshold - 1, threshold + 1), (threshold - 2, threshold + 1),
+                                       (0, 2 * threshold))):
+            use[group == g] = False
+            group, counts, use = (np.r_[group, g, g], np.r_[counts, np.maximum(pair, 0)], np.r_[use, True, True])
+        got = _median_reaches(group, counts, use, groups, threshold)
+        expected = np.array([np.median(counts[use & (group == g)]) >= threshold if (use & (group == g)).any()
+                             else False for g in range(groups)])
+        np.testing.assert_array_equal(got, expected)
+        outcomes |= set(expected[: groups - 3].tolist())
+    assert outcomes == {False, True}
 
 
 def test_regions_freeze_after_enough_observations(device):

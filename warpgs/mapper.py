@@ -84,19 +84,23 @@ def _offload_for(config: Config):
                          spill_folder=spill, keep_radius=mem.keep_radius, region_size=config.meshing.chunk_size)
 
 
-def _grouped_median(group: np.ndarray, values: np.ndarray, use: np.ndarray, groups: int) -> np.ndarray:
-    """Median of `values[use]` per group id (0 for groups with none)."""
-    g, v = group[use], values[use]
-    order = np.lexsort((v, g))
-    g, v = g[order], v[order]
-    counts = np.bincount(g, minlength=groups)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    out = np.zeros(groups)
-    has = counts > 0
-    lo = starts[has] + (counts[has] - 1) // 2
-    hi = starts[has] + counts[has] // 2
-    out[has] = 0.5 * (v[lo] + v[hi])
-    return out
+def _median_reaches(group: np.ndarray, counts: np.ndarray, use: np.ndarray, groups: int, threshold: int) -> np.ndarray:
+    """Per group id: whether the median of the non-negative integer `counts[use]` in it (the mean of the two
+    middle values for an even number) is at least `threshold`; False for groups with none.
+
+    From a histogram per group instead of a sort: counts are clipped at 2 x threshold, which changes no
+    answer (a middle pair (a, b) with a < threshold reaches it only if b >= 2 threshold - a, which clipping
+    at 2 threshold keeps), so the histogram stays small however often a long scan observes a surfel."""
+    cap = 2 * int(threshold)
+    g = group[use].astype(np.int64)
+    v = np.minimum(counts[use].astype(np.int64), cap)
+    histogram = np.bincount(g * (cap + 1) + v, minlength=groups * (cap + 1)).reshape(groups, cap + 1)
+    below = np.cumsum(histogram, axis=1)  # below[g, k]: values <= k in group g
+    size = below[:, -1]
+    # the values of rank lo and hi (0-based) in sorted order: the first k with more than rank values <= k
+    lo = np.argmax(below > ((size - 1) // 2)[:, None], axis=1)
+    hi = np.argmax(below > (size // 2)[:, None], axis=1)
+    return (size > 0) & (lo + hi >= 2 * threshold)
 
 
 class Mapper:
@@ -442,14 +446,14 @@ class Mapper:
         keys, inverse = unique_cells(cells)
         flags = self.surfels.flags.numpy()[:n]
         opaque = ((flags & TRANSPARENT) == 0).astype(np.float64)
-        obs = self.state.observations.numpy()[:n].astype(np.float64)
+        obs = self.state.observations.numpy()[:n]
         loss_sum = self.state.loss_sum.numpy()[:n].astype(np.float64)
         loss_hits = self.state.loss_hits.numpy()[:n].astype(np.float64)
         # the median, not the mean: surfels just added to fill a hole must not hold a well-seen region back
-        median_obs = _grouped_median(inverse, obs, opaque > 0, len(keys))
+        observed = _median_reaches(inverse, obs, opaque > 0, len(keys), self.cfg.n_obs)
         hits = np.bincount(inverse, loss_hits)
         mean_loss = np.bincount(inverse, loss_sum) / np.maximum(hits, 1)
-        ready = (median_obs >= self.cfg.n_obs) & (hits > 0) & (mean_loss < self.cfg.eps_gs)
+        ready = observed & (hits > 0) & (mean_loss < self.cfg.eps_gs)
         # only the region's well-observed opaque surfels: one just added to fill a hole must stay prunable, and
         # transparent ones (view-dependent colour, never the front surface) stay prunable for good, or each
         # revisit's would freeze in turn and a long scan of the same place would grow without bound
