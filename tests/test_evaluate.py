@@ -255,6 +255,10 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert record["mesh_non_manifold_edges"] == 0 and record["mesh_inconsistent_edges"] == 0
     saved = np.load(out / "heldout.npz")
     assert saved["render"].shape == (1, 36, 48, 3) and saved["index"].tolist() == [3]
+    frames = json.loads((out / "frames.json").read_text())  # per mapped frame, and their plot
+    assert [f["frame"] for f in frames] == [0, 1, 2] and frames[-1]["triangles"] == record["triangles"]
+    assert all(f["ms"] > 0 and f["fps"] == pytest.approx(1e3 / f["ms"]) and f["host_rss_mb"] > 0 for f in frames)
+    assert (out / "frames.png").stat().st_size > 1000
     # the mesh file scored again, the culling recomputed from the same frames, gives the same figures
     import evaluate
 

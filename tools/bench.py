@@ -22,7 +22,9 @@ surfels.ply are written (their sizes reported, and the mesh's open, non-manifold
 warpgs.evaluate.edge_topology), the mesh is scored against the ground truth where the source
 has one (warpgs.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
 the final map and scored with PSNR / SSIM / LPIPS (warpgs.image_metrics) over the pixels with sensor depth;
-the renders are kept in heldout.npz. --profile adds profile.txt, the Python profile of the frames after
+the renders are kept in heldout.npz. Per mapped frame, frames.json records the frame's milliseconds and FPS,
+host RSS and device pool in use (MiB, after the frame), surfels and triangles, and frames.png plots them
+against the frame index. --profile adds profile.txt, the Python profile of the frames after
 --warmup (time spent waiting for the GPU shows up in the calls that read results back). --gpu-activity FILE
 records the CUDA activity (kernels, copies, memsets) of those frames instead and writes the busy milliseconds
 per frame by name to FILE (JSON); the timing itself slows the frames, so such a run's FPS is not a figure.
@@ -43,6 +45,7 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from frame_record import device_mb, draw_plot, rss_mb  # noqa: E402
 from scene_args import (GpuActivity, add_scene_arguments, command_line, git_commit, load_scene,  # noqa: E402
                         mesh_edges, run_tool, scene_frames, score_held_out, score_mesh_against, write_profile,
                         write_result)
@@ -92,6 +95,12 @@ class StageTimer:
         return {k: float(np.median([f.get(k, 0.0) for f in frames])) for k in keys}
 
 
+#: the lines of frames.png: (label, per-frame record key, BGR colour)
+FRAME_SERIES = [("FPS", "fps", (0, 0, 200)), ("device pool MiB", "device_mb", (200, 60, 0)),
+                ("host RSS MiB", "host_rss_mb", (150, 0, 150)), ("surfels", "surfels", (0, 150, 0)),
+                ("triangles", "triangles", (0, 120, 200))]
+
+
 def instrument(rec, timer: StageTimer):
     timer.wrap(rec._points, "build", "points")
     timer.wrap(rec._mapper, "step", "mapper_step")
@@ -108,7 +117,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--iterations", type=int, help="mapping iterations per frame (default: the scene's)")
     p.add_argument("--warmup", type=int, default=3, help="frames left out of the per-frame medians")
-    p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, surfels.ply, heldout.npz)")
+    p.add_argument("--out", required=True,
+                   help="output folder (bench.json, frames.json / .png, mesh.ply, surfels.ply, heldout.npz)")
     recorders = p.add_mutually_exclusive_group()
     recorders.add_argument("--profile", action="store_true",
                            help="also write profile.txt: the Python profile of the mapped frames (cProfile, "
@@ -134,7 +144,7 @@ def main(argv=None) -> int:
     source = open_source(cfg.source, device=device)
     rec = Reconstructor(cfg, device=device)
     timer = StageTimer(device)
-    mapped, held_out, step_seconds, store_stats = [], [], [], []
+    mapped, held_out, step_seconds, store_stats, per_frame = [], [], [], [], []
     profiler = cProfile.Profile() if args.profile else None
     recorder = GpuActivity() if args.gpu_activity else profiler
     for frame, hold in scene_frames(cfg, args, source):
@@ -154,6 +164,8 @@ def main(argv=None) -> int:
         step_seconds.append(time.perf_counter() - start)
         timer.end_frame()
         store_stats.append(dict(rec.store.stats))
+        per_frame.append({"frame": frame.index, "ms": 1e3 * step_seconds[-1], "fps": 1.0 / step_seconds[-1],
+                          "host_rss_mb": rss_mb(), "device_mb": device_mb(device), **rec.counts()})
         # what culling needs of a mapped frame; colour is not kept
         mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
@@ -163,6 +175,8 @@ def main(argv=None) -> int:
         write_profile(profiler, out_dir / "profile.txt")
     if args.gpu_activity:
         write_result(Path(args.gpu_activity), recorder.report())
+    write_result(out_dir / "frames.json", per_frame)
+    draw_plot(per_frame, FRAME_SERIES, out_dir / "frames.png")
     result = {
         "method": "warpgs",
         "scene": cfg.name,

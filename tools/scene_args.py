@@ -192,7 +192,7 @@ def run_tool(main) -> None:
         sys.exit(err.exit_code)
 
 
-def write_result(path: Path, result: dict) -> Path:
+def write_result(path: Path, result: dict | list) -> Path:
     from warpgs.pipeline import write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
