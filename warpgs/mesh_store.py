@@ -60,7 +60,7 @@ from .margin import with_boundary_margin
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
 from .scratch import ScratchBuffers
-from .triangulate import TriangulationOptions, Triangulator
+from .triangulate import Triangulation, TriangulationOptions, Triangulator
 
 __all__ = ["FinishedMesh", "MeshDelta", "MeshStore"]
 
@@ -440,14 +440,16 @@ class MeshStore:
         new_sets = self._retriangulate(sites[:count], moved) if count else []
         return self._commit(new_sets, moved)
 
-    def _retriangulate(self, sites: wp.array, moved: wp.array, widened: bool = False) -> list[_FaceSet]:
+    def _retriangulate(self, sites: wp.array, moved: wp.array, first: Triangulation | None = None) -> list[_FaceSet]:
         """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `moved` flags the
         slots whose vertices moved this update. Marks the stored faces it replaces FACE_GONE and returns the
         new face sets. Where the new faces leave a gap against kept ones (kept faces that no longer match their
         surfels, which moved a little without a rebuild), the rebuild runs once more with the gap's vertices
-        as sites too, so that those faces are rebuilt as well (`widened`)."""
+        as sites too, so that those faces are rebuilt as well (widened; `first`: the first pass's
+        triangulation)."""
         R = self.max_edge
         t, dev, count = self._table, self.device, self._count
+        widened = first is not None
         self.stats["sites"] = sites.shape[0]
         self.stats["widened"] = int(widened)
         reach = (CORE_REACH + CONTEXT_REACH) * R
@@ -462,12 +464,8 @@ class MeshStore:
                      CORE_REACH * R, reach, zone, in_context)
         context = self._flagged(in_context, "context")
         m = context.shape[0]
+        tri = self._triangulate_context(context, first if widened and m == self.stats["context"] else None)
         self.stats["context"] = m
-        ctx = {}
-        for name in ("raw", "nrm"):
-            ctx[name] = self._buf.get("ctx_" + name, m, wp.vec3)
-            self._launch(msk.gather_vec3, m, t[name], context, ctx[name])
-        tri = self._triangulator.run(ctx["raw"], ctx["nrm"])
         nf = tri.faces.shape[0]
         new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
                        self._buf.get("new_state", nf, wp.int32))
@@ -494,11 +492,25 @@ class MeshStore:
             wider = self._buf.get("wider_sites", sites.shape[0] + gap_slots.shape[0], wp.vec3)
             wp.copy(wider, sites)
             self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
-            return self._retriangulate(wider, moved, widened=True)
+            return self._retriangulate(wider, moved, first=tri)
         sets = [new]
         if self.remesh is not None and defect_count:
             sets.append(self._remesh_seam(new, defects, moved))
         return sets
+
+    def _triangulate_context(self, context: wp.array, same: Triangulation | None) -> Triangulation:
+        """The triangulation of the context surfels' raw means and normals; `same`: that of an earlier pass over
+        the same context, taken as it is. (Widening adds sites, so it only adds context surfels: a context as
+        large as the first pass's is the same surfels in the same slot order, whose raw means and normals that
+        pass left as they were.)"""
+        if same is not None:
+            return same
+        m = context.shape[0]
+        ctx = {}
+        for name in ("raw", "nrm"):
+            ctx[name] = self._buf.get("ctx_" + name, m, wp.vec3)
+            self._launch(msk.gather_vec3, m, self._table[name], context, ctx[name])
+        return self._triangulator.run(ctx["raw"], ctx["nrm"])
 
     def _drop_clashes(self, local: _FaceSet, new: _FaceSet) -> None:
         """Mark FACE_GONE the new faces that share a directed half-edge with a kept face near them (the live
