@@ -431,3 +431,59 @@ def geometric_residual(
     r = wp.clamp(r / wp.pow(d, depth_exponent), -clamp, clamp)
     residual[i] = residual[i] + (r - residual[i]) / float(k)
     residual_count[i] = residual_count[i] + 1
+
+
+PRUNE_KEEP = wp.constant(0)
+PRUNE_OPAQUE = wp.constant(1)  # an opaque surfel that was in view but never gave the depth: pruned unless alone
+PRUNE_TRANSPARENT = wp.constant(2)  # a transparent surfel that barely contributed: pruned
+
+
+@wp.kernel(enable_backward=False)
+def prune_marks(contrib: wp.array(dtype=wp.int32), depth_wins: wp.array(dtype=wp.int32),
+                hidden: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32),
+                opacity_logits: wp.array(dtype=float), window_iterations: int, frozen_bit: int, transparent_bit: int,
+                min_opacity: float, mark: wp.array(dtype=wp.int32)):
+    """What the pruning rules (Mapper._prune) make of each surfel over the window iterations of a frame; frozen
+    surfels are kept."""
+    i = wp.tid()
+    f = flags[i]
+    m = int(PRUNE_KEEP)
+    if (f & frozen_bit) == 0:
+        if (f & transparent_bit) != 0:
+            opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
+            if contrib[i] < window_iterations or opacity < min_opacity:
+                m = PRUNE_TRANSPARENT
+        elif contrib[i] > 0 and depth_wins[i] == 0 and hidden[i] == 0:
+            m = PRUNE_OPAQUE
+    mark[i] = m
+
+
+@wp.kernel(enable_backward=False)
+def prune_kept(grid: wp.uint64, means: wp.array(dtype=wp.vec3), flags: wp.array(dtype=wp.int32),
+               mark: wp.array(dtype=wp.int32), transparent_bit: int, radius: float, keep: wp.array(dtype=wp.int32)):
+    """1 for the surfels that stay: unmarked ones, and marked opaque ones with no opaque surfel that stays (an
+    unmarked one) within `radius` (the hash grid holds every surfel, cells of at least radius)."""
+    i = wp.tid()
+    k = int(1)
+    if mark[i] == PRUNE_TRANSPARENT:
+        k = 0
+    elif mark[i] == PRUNE_OPAQUE:
+        p = means[i]
+        query = wp.hash_grid_query(grid, p, radius)
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if mark[j] != PRUNE_OPAQUE and (flags[j] & transparent_bit) == 0:
+                if wp.length(means[j] - p) <= radius:
+                    k = 0
+    keep[i] = k
+
+
+@wp.kernel(enable_backward=False)
+def split_kept(keep: wp.array(dtype=wp.int32), scan: wp.array(dtype=wp.int32), uid: wp.array(dtype=wp.int32),
+               kept_index: wp.array(dtype=wp.int32), dropped_uids: wp.array(dtype=wp.int32)):
+    """In order: the slots that stay (scan: inclusive prefix sum of keep), and the ids of those that go."""
+    i = wp.tid()
+    if keep[i] != 0:
+        kept_index[scan[i] - 1] = i
+    else:
+        dropped_uids[i - scan[i]] = uid[i]

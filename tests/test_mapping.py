@@ -10,7 +10,7 @@ from warpgs.frame import Frame
 from warpgs.mapper import Mapper, _median_reaches
 from warpgs.pointcloud import PointCloudBuilder
 from warpgs.sources import open_source
-from warpgs.surfels import FROZEN
+from warpgs.surfels import FROZEN, TRANSPARENT
 
 W, H = 64, 48
 CAMERA = {"width": W, "height": H, "fx": 52.0, "fy": 52.0, "cx": 31.5, "cy": 23.5}
@@ -129,6 +129,48 @@ def test_the_median_test_of_freezing_agrees_with_numpys_median():
         np.testing.assert_array_equal(got, expected)
         outcomes |= set(expected[: groups - 3].tolist())
     assert outcomes == {False, True}
+
+
+def test_pruning_follows_its_rules(device):
+    """Mapper._prune on the device against the rules in NumPy with brute-force distances: opaque surfels in
+    view that never gave the depth go where another opaque surfel that stays lies within half the spacing,
+    faint or idle transparent ones go, frozen ones stay; what stays keeps its order and its state."""
+    rng = np.random.default_rng(11)
+    cfg = _config(1)
+    mapper = Mapper(cfg, W, H, device=device)
+    n = 3000
+    spacing = mapper.surfel_spacing
+    means = rng.uniform(0, 40 * spacing, (n, 3)).astype(np.float32)
+    means[:, 2] = 0.0
+    rotations = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)).astype(np.float32)
+    opacities = rng.choice([0.002, 0.5, 0.95], n).astype(np.float32)
+    flags = rng.choice([0, 0, 0, FROZEN, TRANSPARENT], n).astype(np.int32)
+    mapper.surfels.append(means, rotations, np.full((n, 2), 0.01, np.float32), opacities,
+                          rng.uniform(0, 1, (n, 3)).astype(np.float32), flags)
+    mapper._sync_capacity()
+    iterations = 7
+    values = {"total_contrib": rng.choice([0, 3, iterations, 20], n), "total_depth_win": rng.choice([0, 0, 2], n),
+              "total_hidden": rng.choice([0, 0, 0, 1], n), "uid": rng.permutation(10 * n)[:n]}
+    for name, v in values.items():
+        getattr(mapper.state, name).assign(np.r_[v, np.zeros(mapper.state.capacity - n, int)].astype(np.int32))
+    mapper._window_iterations = iterations
+
+    active, transparent = (flags & FROZEN) == 0, (flags & TRANSPARENT) != 0
+    contrib = values["total_contrib"]
+    candidate = active & ~transparent & (contrib > 0) & (values["total_depth_win"] == 0)
+    candidate &= values["total_hidden"] == 0
+    others = ~transparent & ~candidate
+    distance = np.linalg.norm(means[:, None, :] - means[None, others, :], axis=2)
+    candidate &= (distance <= 0.5 * spacing).any(axis=1)
+    drop = candidate | (active & transparent & ((contrib < iterations) | (opacities < 0.005)))
+    assert 0 < drop.sum() < n and candidate.any()
+
+    assert mapper._prune() == drop.sum()
+    assert mapper.surfels.count == n - drop.sum()
+    np.testing.assert_array_equal(mapper.state.uid.numpy()[: n - drop.sum()], values["uid"][~drop])
+    np.testing.assert_array_equal(np.sort(mapper._released_uids), np.sort(values["uid"][drop]))
+    np.testing.assert_allclose(mapper.surfels.means.numpy()[: n - drop.sum()], means[~drop])
+    np.testing.assert_array_equal(mapper.surfels.flags.numpy()[: n - drop.sum()], flags[~drop])
 
 
 def test_regions_freeze_after_enough_observations(device):

@@ -22,7 +22,7 @@ from .config import Config
 from .frame import Frame
 from .kernels import losses, mapping
 from .keyframes import Keyframes
-from .knn import knn, knn_distance_stats
+from .knn import NeighbourGrid, knn, knn_distance_stats
 from .optimizer import SurfelAdam
 from .per_surfel import PerSurfelArrays
 from .pointcloud import OrientedPoints
@@ -51,6 +51,9 @@ RESIDUAL_CLAMP = 1.5
 """One view's contribution to the residual's mean is clamped to this many meshing.tau: a view that measures
 another surface (a near-parallel one within the occlusion test, a pixel plane beside a curved silhouette) cannot
 outvote the views that measured the surfel, while a surfel consistently more than tau off still fails."""
+
+MIN_TRANSPARENT_OPACITY = 0.005
+"""Transparent surfels fainter than this are pruned, however often they contributed."""
 
 
 @dataclass
@@ -116,6 +119,7 @@ class Mapper:
         self.residual_clamp = RESIDUAL_CLAMP * config.meshing.tau
         self.tau_depth_exponent = config.meshing.tau_depth_exponent
         self.surfel_spacing = config.resolved_surfel_spacing()
+        self._prune_grid = NeighbourGrid(self.device)
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.max_scale = config.resolved_max_scale()
@@ -381,37 +385,28 @@ class Mapper:
         n = self.surfels.count
         if n == 0 or self._window_iterations == 0:
             return 0
-        contrib = self.state.total_contrib.numpy()[:n]
-        wins = self.state.total_depth_win.numpy()[:n]
-        flags = self.surfels.flags.numpy()[:n]
-        active = (flags & FROZEN) == 0
-        transparent = (flags & TRANSPARENT) != 0
-        opacity = self.surfels.opacities()
-        hidden = self.state.total_hidden.numpy()[:n]
-        useless_opaque = active & ~transparent & (contrib > 0) & (wins == 0) & (hidden == 0)
-        useless_opaque &= self._near_surfels(useless_opaque, ~transparent & ~useless_opaque)
-        useless_transparent = transparent & ((contrib < self._window_iterations) | (opacity < 0.005))
-        drop = active & (useless_opaque | useless_transparent)
-        if not drop.any():
+        s, st, dev = self.surfels, self.state, self.device
+        mark = wp.empty(n, dtype=wp.int32, device=dev)
+        wp.launch(mapping.prune_marks, n, device=dev, inputs=[
+            st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
+            self._window_iterations, FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
+        radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
+        self._prune_grid.build(s.means[:n], radius)
+        keep, scan = (wp.empty(n, dtype=wp.int32, device=dev) for _ in range(2))
+        wp.launch(mapping.prune_kept, n, device=dev, inputs=[
+            self._prune_grid.grid.id, s.means, s.flags, mark, TRANSPARENT, radius, keep])
+        wp.utils.array_scan(keep, scan, inclusive=True)
+        kept = int(scan[n - 1:].numpy()[0])
+        if kept == n:
             return 0
-        self._released_uids = np.concatenate([self._released_uids, self.state.uid.numpy()[:n][drop]])
-        index = self.surfels.compact(~drop)
-        index_wp = wp.array(index.astype(np.int32), dtype=wp.int32, device=self.device)
-        self.optimizer.state.compact(index_wp, len(index))
-        self.state.compact(index_wp, len(index))
-        return int(drop.sum())
-
-    def _near_surfels(self, queries: np.ndarray, others: np.ndarray) -> np.ndarray:
-        """Per surfel: whether it is a query (boolean mask) with one of `others` within half the surfel spacing."""
-        near = np.zeros(len(queries), bool)
-        if not queries.any() or not others.any():
-            return near
-        means = self.surfels.means.numpy()[: len(queries)]
-        radius = 0.5 * self.surfel_spacing
-        # one neighbour is enough: search the whole radius at once (hash-grid cells of the radius)
-        idx, _ = knn(means[others], means[queries], k=1, radius=radius, start_radius=radius)
-        near[queries] = idx.numpy()[:, 0] >= 0
-        return near
+        index = wp.empty(kept, dtype=wp.int32, device=dev)
+        dropped = wp.empty(n - kept, dtype=wp.int32, device=dev)
+        wp.launch(mapping.split_kept, n, device=dev, inputs=[keep, scan, st.uid, index, dropped])
+        self._released_uids = np.concatenate([self._released_uids, dropped.numpy()])
+        s.keep(index, kept)
+        self.optimizer.state.compact(index, kept)
+        st.compact(index, kept)
+        return n - kept
 
     def _update_residuals(self, frame: Frame, points: OrientedPoints, slot: int):
         """Eq. 8's depth residual from this frame; a pixel's plane counts for surfels whose normal agrees with

@@ -128,15 +128,18 @@ class Surfels:
         if keep.shape != (self.count,):
             raise DataError(f"keep mask must have {self.count} entries, got shape {keep.shape}")
         index = np.flatnonzero(keep.astype(bool))
-        index_wp = wp.array(index.astype(np.int32), dtype=wp.int32, device=self.device)
+        self.keep(wp.array(index.astype(np.int32), dtype=wp.int32, device=self.device), len(index))
+        return index
+
+    def keep(self, index: wp.array, count: int):
+        """Keep only the surfels at the first `count` slots of `index` (a device int32 array, ascending)."""
         for name in (*(f for f, _ in _FIELDS), "flags"):
             src = getattr(self, name)
-            kept = wp.empty(max(len(index), 1), dtype=src.dtype, device=self.device)
-            if len(index):
-                wp.launch(splat.gather, dim=len(index), inputs=[src, index_wp, kept], device=self.device)
-                wp.copy(src, kept, count=len(index))
-        self.count = len(index)
-        return index
+            kept = wp.empty(max(count, 1), dtype=src.dtype, device=self.device)
+            if count:
+                wp.launch(splat.gather, dim=count, inputs=[src, index, kept], device=self.device)
+                wp.copy(src, kept, count=count)
+        self.count = count
 
     def to_cloud(self) -> SurfelCloud:
         """Host copy of the live surfels in natural units (normalized rotations, scales with s3 = FLAT_SCALE)."""
