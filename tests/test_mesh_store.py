@@ -309,6 +309,11 @@ def test_wp_mesh_and_bad_input(device):
     mesh = store.wp_mesh(device)
     v, f, _, _ = store.finished_mesh().arrays()  # what ray casts and collisions see: as written, with the margin
     assert mesh.points.shape[0] == len(v) and mesh.indices.shape[0] == 3 * len(f) > 3 * len(store.mesh()[1])
+    raw = store.wp_mesh(device, finished=False)  # the triangulation alone
+    np.testing.assert_array_equal(raw.indices.numpy().reshape(-1, 3), store.mesh()[1])
+    assert store.wp_mesh(device) is mesh and store.wp_mesh(device, finished=False) is raw  # kept
+    store.update([0], surface.positions[:1] + [0.0, 0.0, 0.001], surface.normals[:1], colours(1))
+    assert store.wp_mesh(device) is not mesh and store.wp_mesh(device, finished=False) is not raw  # rebuilt
     with pytest.raises(DataError, match="positions"):
         store.update([0, 1], np.zeros((3, 3)), np.zeros((2, 3)), np.zeros((2, 3)))
     with pytest.raises(DataError, match="non-negative"):

@@ -119,13 +119,15 @@ class Reconstructor:
         offload = self._mapper.offload
         return live if offload is None else SurfelCloud.concatenate([live, offload.cloud()])
 
-    def mesh(self) -> wp.Mesh:
+    def mesh(self, finished: bool = True) -> wp.Mesh:
         """The whole mesh as a wp.Mesh on the reconstructor's device (world frame, metres), for
         wp.mesh_query_point / wp.mesh_query_ray in user kernels (pass `mesh.id`). Built once per mesh
         change and cached: call again after `step` for the current mesh; keep a reference while a kernel
         uses it. It includes the boundary margin (warpgs.margin): `mesh.indices` holds the vertex indices of
-        the counts()["triangles"] triangles of the chunks, then those closing small holes, then the margin's."""
-        return self.store.wp_mesh(self.device)
+        the counts()["triangles"] triangles of the chunks, then those closing small holes, then the margin's.
+        finished=False: the chunks' triangles alone, without the host work of finishing (which grows with
+        the mesh's open boundary), for queries made while the scan goes on."""
+        return self.store.wp_mesh(self.device, finished)
 
     def render(self, T_wc, K, width: int, height: int, background=(0.0, 0.0, 0.0)):
         """Render the surfel map from camera-to-world pose T_wc (4x4, OpenCV axes) with pinhole K (3x3,

@@ -215,7 +215,7 @@ class MeshStore:
         self._frozen_synced = False
         self._frozen_faces = np.zeros((0, 3), np.int64)  # they never change, so the host keeps a copy
         self._patch: dict[int, int] = {}  # frozen chunk id -> the chunk id of its cube's patch (see _editable)
-        self._wp_mesh = None
+        self._wp_meshes = {}  # (device alias, finished) -> (wp.Mesh, its points, its indices)
 
     def _face_arrays(self, n: int):
         return (wp.empty((n, 3), dtype=wp.int32, device=self.device), wp.empty(n, dtype=wp.int32, device=self.device),
@@ -673,7 +673,7 @@ class MeshStore:
                 (delta.added if old == 0 else delta.changed).append(cid)
             elif old:
                 delta.removed.append(cid)
-        self._wp_mesh = None
+        self._wp_meshes = {}
         return delta
 
     # ---------------------------------------------------------------------------------------- queries
@@ -798,16 +798,18 @@ class MeshStore:
         id_of_slot[self._slot_of_id[valid]] = np.nonzero(valid)[0]
         return id_of_slot[faces]
 
-    def wp_mesh(self, device=None) -> wp.Mesh:
-        """The whole map as a run writes it (`finished_mesh`) as a `wp.Mesh` (for ray casts and collision
-        queries); rebuilt after updates."""
+    def wp_mesh(self, device=None, finished: bool = True) -> wp.Mesh:
+        """The whole map as a run writes it (`finished_mesh`), or with finished=False the triangulation alone
+        (`mesh`: no hole faces or margin, and none of their host work), as a `wp.Mesh` (for ray casts and
+        collision queries); each kept until the next update changes the mesh."""
         device = wp.get_device(device or self.device)
-        if self._wp_mesh is None or self._wp_mesh[0] != device:
-            v, f, _, _ = self.finished_mesh().arrays()
+        key = (device.alias, bool(finished))
+        if key not in self._wp_meshes:
+            v, f, _, _ = self.finished_mesh().arrays() if finished else self.mesh()
             points = wp.array(v, dtype=wp.vec3, device=device)
-            indices = wp.array(f.ravel(), dtype=wp.int32, device=device)
-            self._wp_mesh = (device, wp.Mesh(points=points, indices=indices), points, indices)
-        return self._wp_mesh[1]
+            indices = wp.array(np.asarray(f, np.int32).ravel(), dtype=wp.int32, device=device)
+            self._wp_meshes[key] = (wp.Mesh(points=points, indices=indices), points, indices)
+        return self._wp_meshes[key][0]
 
     # ------------------------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, np.ndarray]:
