@@ -1,11 +1,17 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|all]
+# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|compare|all]
 # rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
 # livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
 # folder: carry it to the GPU machine). ROWS_WIDTH=640 renders the built-in scenes at 640x480 instead of
 # their default 160x120 (records named <scene>_640.json).
+# compare (not in all): tools/bench.py on room (or the scenes in SCENES) with the code in BASE_TREE (a folder
+# with an older commit's warpgs/, kernels/, scenes/ and tools/, e.g. from `git archive OLD warpgs kernels scenes
+# tools | tar -C .base -xf -`, carried to the GPU machine) and with this checkout in turn, ROUNDS (2) times
+# each, so that both run on one machine in one call: OUT_DIR/compare/<scene>_{base,head}<round>.json; then
+# the head once more with --gpu-activity (OUT_DIR/compare/<scene>_activity.json, busy time per kernel, copy
+# and memset). BASE_COMMIT names the older commit in its records.
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
@@ -30,6 +36,25 @@ if [[ $what == bench || $what == all ]]; then
   export MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0
   python3 tools/bench_splat.py --device cuda:0 --gsplat --out "$out/bench_splat.json" 2>&1 | tail -20
   python3 tools/bench_mesh.py --device cuda:0 --surfels 1000000 2>&1 | tail -20 | tee "$out/bench_mesh.txt"
+fi
+if [[ $what == compare ]]; then
+  base=${BASE_TREE:?set BASE_TREE to the folder holding the older code}
+  base_stage=$(mktemp -d)
+  cp -r "$base/warpgs" "$base_stage/" && cp -r "$base/kernels" "$base_stage/warpgs/kernels" \
+    && cp -r "$base/scenes" "$base_stage/warpgs/scenes"
+  mkdir -p "$out/compare"
+  for scene in ${SCENES:-room}; do
+    for round in $(seq 1 "${ROUNDS:-2}"); do
+      (cd "$base" && PYTHONPATH="$base_stage:${PYTHONPATH:-}" WARPGS_COMMIT=${BASE_COMMIT:-base} \
+        python3 tools/bench.py --scene "$scene" --device cuda:0 --out "$out/compare/run" 2>&1 | tail -1)
+      cp "$out/compare/run/bench.json" "$out/compare/${scene}_base$round.json"
+      python3 tools/bench.py --scene "$scene" --device cuda:0 --out "$out/compare/run" 2>&1 | tail -1
+      cp "$out/compare/run/bench.json" "$out/compare/${scene}_head$round.json"
+    done
+    python3 tools/bench.py --scene "$scene" --device cuda:0 --out "$out/compare/run" \
+      --gpu-activity "$out/compare/${scene}_activity.json" 2>&1 | tail -1
+  done
+  rm -rf "$out/compare/run"
 fi
 if [[ $what == rows || $what == all ]]; then
   width=${ROWS_WIDTH:-}
