@@ -73,21 +73,23 @@ def _following_edges(edges: np.ndarray, p: np.ndarray, normals: np.ndarray) -> n
     return following
 
 
-def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, edges: set, near: list[int], max_edge: float,
-         min_cos: float) -> list[tuple[int, int, int]] | None:
+def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, unit: np.ndarray, edges: set, near: list[int],
+         max_edge: float, min_cos: float) -> list[tuple[int, int, int]] | None:
     """Faces closing the loop (given in the order of its open half-edges), or None where no cut passes: where
     the loop seen along its normals is no simple counter-clockwise polygon (it folds, or outlines a piece of
     mesh standing alone), or holds a vertex of another boundary (`near`: open-boundary vertices about it) in
-    it: an island of mesh, which the fill would cover twice. New edges go into `edges`."""
+    it: an island of mesh, which the fill would cover twice. unit: the normals scaled to unit length. New
+    edges go into `edges`."""
     ring = [int(i) for i in loop[::-1]]  # the fill runs against the open half-edges: the faces around keep their side
     axis = normals[ring].sum(axis=0)
     if np.linalg.norm(axis) < 1e-6 * len(ring):  # normals that cancel: no plane to cut in, nor faces to agree
         return None
     u, v = _tangent_frame(axis)
     # plain floats from here: the loops are short, and NumPy's per-call cost would dominate
-    point = {i: tuple(p[i].tolist()) for i in ring}
-    normal = {i: tuple((normals[i] / max(np.linalg.norm(normals[i]), 1e-30)).tolist()) for i in ring}
-    flat = {i: (float(p[i] @ u), float(p[i] @ v)) for i in ring}
+    corners = p[ring]
+    point = dict(zip(ring, map(tuple, corners.tolist())))
+    normal = dict(zip(ring, map(tuple, unit[ring].tolist())))
+    flat = dict(zip(ring, zip((corners @ u).tolist(), (corners @ v).tolist())))
     polygon = [flat[i] for i in ring]
     if not _is_simple_and_counter_clockwise(polygon):
         return None
@@ -230,9 +232,10 @@ def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np
     joins = boundary[lo] & boundary[hi]
     edges = set(((lo[joins] << 32) | hi[joins]).tolist())
     cells = _cells(p, np.nonzero(boundary)[0], max_edge)
+    unit = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
     fill = []
     for loop in loops:
-        cut = _cut(loop, p, n, edges, _near(cells, p[loop], max_edge), max_edge, min_cos)
+        cut = _cut(loop, p, n, unit, edges, _near(cells, p[loop], max_edge), max_edge, min_cos)
         if cut is not None:
             fill += cut
     if not fill:
