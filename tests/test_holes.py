@@ -6,6 +6,7 @@ import numpy as np
 
 from warpgs.evaluate import edge_topology
 from warpgs.holes import _is_simple_and_counter_clockwise, with_small_holes_filled
+from warpgs.margin import open_halfedges, open_halfedges_after
 
 SPACING = 0.02  # metres between grid vertices
 MAX_EDGE = 0.05
@@ -51,6 +52,24 @@ def test_pinholes_are_closed_with_the_faces_around_them_kept_first():
     assert len(out_f) == len(full) and outer_boundary_only(v, out_f)
     normals = np.cross(v[out_f[:, 1]] - v[out_f[:, 0]], v[out_f[:, 2]] - v[out_f[:, 0]])
     assert np.all(normals[len(holed):, 2] > 0)  # facing like the faces around
+
+
+def test_the_open_edges_after_filling_follow_from_those_before():
+    """The export finds the open half-edges once and updates them for the faces that close holes: the same
+    half-edges, with the same opposite corners, as going over the filled mesh again."""
+    v, full, n = grid(bump=2.0)
+    holed = without(without(full, v, (8 / 3 * SPACING, 7 / 3 * SPACING), 0.003), v, (6.5 * SPACING, 5.5 * SPACING),
+                    0.006)
+    holed = without(holed, v, (3 * SPACING, 6 * SPACING), 1.2 * SPACING)  # and a hole too wide to close
+    before = open_halfedges(holed)
+    _, filled, _, _ = with_small_holes_filled(v, holed, n, np.zeros_like(v), MAX_EDGE, MIN_COS, 12,
+                                              open_edges=before[0])
+    assert len(filled) > len(holed)
+    edges, third = open_halfedges_after(*before, filled[len(holed):])
+    expected_edges, expected_third = open_halfedges(filled)
+    assert len(edges) == len(expected_edges) < len(before[0])
+    as_rows = lambda e, c: {tuple(r) for r in np.c_[e, c].tolist()}  # noqa: E731
+    assert as_rows(edges, third) == as_rows(expected_edges, expected_third)
 
 
 def test_holes_that_touch_at_a_vertex_are_both_closed():

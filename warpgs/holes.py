@@ -210,13 +210,16 @@ def _near(cells: dict, points: np.ndarray, size: float) -> list[int]:
 
 
 def with_small_holes_filled(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray,
-                            max_edge: float, min_cos: float, max_edges: int):
+                            max_edge: float, min_cos: float, max_edges: int, *, open_edges: np.ndarray | None = None):
     """(vertices, faces, normals, colors) with faces closing the small holes appended (module docstring); the
     input's vertices and faces come first, unchanged, and no vertex is added. Loops of up to max_edges edges
-    count as holes (longer ones outline regions no surfel covers); max_edges <= 2 returns the input."""
+    count as holes (longer ones outline regions no surfel covers); max_edges <= 2 returns the input.
+    open_edges: the mesh's open half-edges (`warpgs.margin.open_halfedges(faces)[0]`) where the caller has
+    them."""
     if max_edges < 3 or len(faces) == 0:
         return vertices, faces, normals, colors
-    open_edges, _ = open_halfedges(faces)
+    if open_edges is None:
+        open_edges, _ = open_halfedges(faces)
     if len(open_edges) == 0:
         return vertices, faces, normals, colors
     p = vertices.astype(np.float64)

@@ -28,7 +28,7 @@ import warp as wp
 from .evaluate import warp_mesh
 from .kernels import margin as kernels
 
-__all__ = ["with_boundary_margin", "open_halfedges"]
+__all__ = ["with_boundary_margin", "open_halfedges", "open_halfedges_after"]
 
 #: A copy whose end lies nearer to the mesh than this fraction of its reach is dropped (module docstring).
 CLOSED_GAP = 0.5
@@ -39,8 +39,25 @@ RAY_START = 1e-3
 def open_halfedges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The directed edges (a, b) of faces whose undirected edge no other face has, and each one's third
     vertex (the face's corner opposite it)."""
+    return _unshared(*_halfedges(faces))
+
+
+def open_halfedges_after(edges: np.ndarray, third: np.ndarray, added: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """open_halfedges of a mesh with the faces `added` appended, from those of the mesh before (edges,
+    third): for faces that share edges only with its open edges and with one another, as faces closing its
+    holes do, without going over all its faces again."""
+    added_edges, added_third = _halfedges(added)
+    return _unshared(np.concatenate([edges, added_edges]), np.concatenate([third, added_third]))
+
+
+def _halfedges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
     third = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]]).astype(np.int64)
+    return edges, third
+
+
+def _unshared(edges: np.ndarray, third: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The half-edges whose undirected edge occurs once in the list."""
     lo, hi = edges.min(axis=1), edges.max(axis=1)
     _, inverse, count = np.unique((lo << 32) | hi, return_inverse=True, return_counts=True)
     single = count[inverse.ravel()] == 1
@@ -66,13 +83,13 @@ def _clear_ways(vertices, faces, sources, directions, reach, device) -> np.ndarr
 
 
 def with_boundary_margin(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray,
-                         margin: float, *, device=None):
+                         margin: float, *, device=None, open_edges: tuple[np.ndarray, np.ndarray] | None = None):
     """(vertices, faces, normals, colors) with the boundary strip appended (module docstring); the input's
     vertices and faces come first, unchanged. margin <= 0 or a closed mesh returns the input. device: where
-    the copies' ways out are tested."""
+    the copies' ways out are tested. open_edges: `open_halfedges(faces)` where the caller has it."""
     if margin <= 0:
         return vertices, faces, normals, colors
-    edges, third = open_halfedges(faces)
+    edges, third = open_halfedges(faces) if open_edges is None else open_edges
     if len(edges) == 0:
         return vertices, faces, normals, colors
     p = vertices.astype(np.float64)

@@ -56,7 +56,7 @@ from .holes import with_small_holes_filled
 from .kernels import mesh_store as msk
 from .kernels import triangulate as tk
 from .knn import NeighbourGrid
-from .margin import with_boundary_margin
+from .margin import open_halfedges, open_halfedges_after, with_boundary_margin
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
 from .scratch import ScratchBuffers
@@ -784,9 +784,11 @@ class MeshStore:
         (meshing.max_hole_edges, warpgs.holes), then the boundary margin of what stays open
         (meshing.boundary_margin, warpgs.margin)."""
         stored = self.mesh()
+        open_edges = open_halfedges(stored[1])  # found once: the hole faces only close some of them
         filled = with_small_holes_filled(*stored, self.max_edge, self.meshing.normal_consistency,
-                                         self.meshing.max_hole_edges)
-        final = with_boundary_margin(*filled, self.meshing.boundary_margin, device=self.device)
+                                         self.meshing.max_hole_edges, open_edges=open_edges[0])
+        final = with_boundary_margin(*filled, self.meshing.boundary_margin, device=self.device,
+                                     open_edges=open_halfedges_after(*open_edges, filled[1][len(stored[1]):]))
         return FinishedMesh(*final, hole_faces=len(filled[1]) - len(stored[1]),
                             margin_faces=len(final[1]) - len(filled[1]))
 
