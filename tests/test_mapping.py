@@ -7,7 +7,7 @@ import warp as wp
 
 from warpgs.config import config_from_dict
 from warpgs.frame import Frame
-from warpgs.mapper import Mapper, _median_reaches
+from warpgs.mapper import Mapper
 from warpgs.pointcloud import PointCloudBuilder
 from warpgs.sources import open_source
 from warpgs.surfels import FROZEN, TRANSPARENT
@@ -106,29 +106,53 @@ def test_surfel_count_stays_bounded_when_the_camera_stays(device):
     assert counts[-1] <= 1.1 * counts[0]  # never much more than the one view made of an empty map
 
 
-def test_the_median_test_of_freezing_agrees_with_numpys_median():
-    """Regions freeze on the median observation count of their opaque surfels; the histogram version of that
-    test against np.median, on groups of odd and even sizes, empty ones, and counts far above the threshold."""
-    rng = np.random.default_rng(7)
-    outcomes = set()
-    for threshold in (1, 3, 10):
-        groups = 40
-        group = rng.integers(0, groups - 3, 3000)  # the last three groups stay empty
-        counts = rng.choice([0, 1, threshold - 1, threshold, threshold + 1, 2 * threshold, 5000], 3000)
-        counts = np.maximum(counts + rng.integers(-1, 2, 3000), 0)
-        use = rng.uniform(size=3000) < 0.8
-        # even groups whose middle pair straddles the threshold: (t - 1, t + 1) reaches it, (t - 2, t + 1) not,
-        # (0, 2t) just does
-        for g, pair in zip((0, 1, 2), ((threshold - 1, threshold + 1), (threshold - 2, threshold + 1),
-                                       (0, 2 * threshold))):
-            use[group == g] = False
-            group, counts, use = (np.r_[group, g, g], np.r_[counts, np.maximum(pair, 0)], np.r_[use, True, True])
-        got = _median_reaches(group, counts, use, groups, threshold)
-        expected = np.array([np.median(counts[use & (group == g)]) >= threshold if (use & (group == g)).any()
-                             else False for g in range(groups)])
-        np.testing.assert_array_equal(got, expected)
-        outcomes |= set(expected[: groups - 3].tolist())
-    assert outcomes == {False, True}
+def test_freezing_follows_its_rules(device):
+    """Mapper._freeze on the device against the rules in NumPy: a region (cell of chunk_size) is ready when
+    the median observation count of its opaque surfels (np.median, the mean of the middle pair for an even
+    count) reaches n_obs and its mean per-pixel loss is below eps_gs; there the opaque surfels observed n_obs
+    times themselves freeze. Middle pairs that straddle n_obs, far larger counts and transparent surfels
+    included."""
+    rng = np.random.default_rng(5)
+    cfg = _config(1)
+    mapper = Mapper(cfg, W, H, device=device)
+    t, eps = cfg.mapping.n_obs, cfg.mapping.eps_gs
+    size = mapper.region_size
+    regions = rng.integers(-3, 3, (40, 3))
+    region = rng.integers(0, len(regions), 4000)
+    obs = rng.choice([0, t - 1, t, t + 1, 2 * t, 500], len(region))
+    # even regions whose middle pair straddles n_obs: (t - 1, t + 1) reaches it, (t - 2, t + 1) not, (0, 2t) does
+    for pair in ((t - 1, t + 1), (t - 2, t + 1), (0, 2 * t)):
+        regions = np.r_[regions, [[9 + len(regions), 0, 0]]]
+        region, obs = np.r_[region, [len(regions) - 1] * 2], np.r_[obs, pair]
+    n = len(region)
+    means = ((regions[region] + rng.uniform(0.05, 0.95, (n, 3))) * size).astype(np.float32)
+    flags = rng.choice([0, 0, 0, FROZEN, TRANSPARENT], n).astype(np.int32)
+    flags[-6:] = 0
+    loss_hits = rng.integers(0, 5, n)
+    loss_sum = (loss_hits * rng.choice([0.2 * eps, 0.9 * eps, 3 * eps], len(regions))[region]).astype(np.float32)
+    loss_hits[-6:], loss_sum[-6:] = 1, 0.2 * eps  # the straddling regions: well fitted
+    mapper.surfels.append(means, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.full((n, 2), 0.01), np.full(n, 0.9),
+                          np.full((n, 3), 0.5), flags)
+    mapper._sync_capacity()
+    for name, v in (("observations", obs), ("loss_hits", loss_hits), ("loss_sum", loss_sum)):
+        array = getattr(mapper.state, name)
+        array.assign(np.r_[v, np.zeros(array.shape[0] - n)].astype(array.numpy().dtype))
+
+    keys = np.floor(means / size).astype(np.int64)
+    ready = []
+    for g in range(len(regions)):
+        member = np.all(keys == regions[g], axis=1)
+        opaque = member & ((flags & TRANSPARENT) == 0)
+        hits = loss_hits[member].sum()
+        ready.append(opaque.any() and np.median(obs[opaque]) >= t and hits > 0 and
+                     loss_sum[member].astype(np.float64).sum() / hits < eps)
+    ready = np.array(ready)
+    expected = ready[region] & ((flags & FROZEN) == 0) & ((flags & TRANSPARENT) == 0) & (obs >= t)
+    assert ready[-3:].tolist() == [True, False, True] and 0 < expected.sum() and not ready.all()
+
+    assert mapper._freeze() == ready.sum()
+    np.testing.assert_array_equal(mapper.surfels.flags.numpy()[:n], np.where(expected, flags | FROZEN, flags))
+    assert mapper.frozen_regions == {tuple(r) for r in regions[ready].tolist()}
 
 
 def test_pruning_follows_its_rules(device):

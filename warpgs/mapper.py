@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .cells import pack_cells, unique_cells
+from .cells import pack_cells, unpack_cells
 from .checkpoint import nest, section
 from .config import Config
 from .frame import Frame
@@ -85,25 +85,6 @@ def _offload_for(config: Config):
     spill = mem.spill_folder or str(config.output_folder() / "spill")
     return SurfelOffload(device_budget_mb=mem.device_budget_mb, host_budget_mb=mem.host_budget_mb,
                          spill_folder=spill, keep_radius=mem.keep_radius, region_size=config.meshing.chunk_size)
-
-
-def _median_reaches(group: np.ndarray, counts: np.ndarray, use: np.ndarray, groups: int, threshold: int) -> np.ndarray:
-    """Per group id: whether the median of the non-negative integer `counts[use]` in it (the mean of the two
-    middle values for an even number) is at least `threshold`; False for groups with none.
-
-    From a histogram per group instead of a sort: counts are clipped at 2 x threshold, which changes no
-    answer (a middle pair (a, b) with a < threshold reaches it only if b >= 2 threshold - a, which clipping
-    at 2 threshold keeps), so the histogram stays small however often a long scan observes a surfel."""
-    cap = 2 * int(threshold)
-    g = group[use].astype(np.int64)
-    v = np.minimum(counts[use].astype(np.int64), cap)
-    histogram = np.bincount(g * (cap + 1) + v, minlength=groups * (cap + 1)).reshape(groups, cap + 1)
-    below = np.cumsum(histogram, axis=1)  # below[g, k]: values <= k in group g
-    size = below[:, -1]
-    # the values of rank lo and hi (0-based) in sorted order: the first k with more than rank values <= k
-    lo = np.argmax(below > ((size - 1) // 2)[:, None], axis=1)
-    hi = np.argmax(below > (size // 2)[:, None], axis=1)
-    return (size > 0) & (lo + hi >= 2 * threshold)
 
 
 class Mapper:
@@ -437,28 +418,37 @@ class Mapper:
         n = self.surfels.count
         if n == 0:
             return 0
-        cells = self.regions()
-        keys, inverse = unique_cells(cells)
-        flags = self.surfels.flags.numpy()[:n]
-        opaque = ((flags & TRANSPARENT) == 0).astype(np.float64)
-        obs = self.state.observations.numpy()[:n]
-        loss_sum = self.state.loss_sum.numpy()[:n].astype(np.float64)
-        loss_hits = self.state.loss_hits.numpy()[:n].astype(np.float64)
+        s, st, dev, cfg = self.surfels, self.state, self.device, self.cfg
+        # the surfels sorted by region (stable: by index within one), the regions numbered in key order
+        keys, order = (wp.empty(2 * n, dtype=dtype, device=dev) for dtype in (wp.int64, wp.int32))
+        wp.launch(mapping.region_keys, n, device=dev, inputs=[s.means, float(self.region_size), keys, order])
+        wp.utils.radix_sort_pairs(keys, order, n)
+        starts, scan = (wp.empty(n, dtype=wp.int32, device=dev) for _ in range(2))
+        wp.launch(mapping.region_starts, n, device=dev, inputs=[keys, starts])
+        wp.utils.array_scan(starts, scan, inclusive=True)
+        regions = int(scan[n - 1:].numpy()[0])
+        first = wp.empty(regions, dtype=wp.int32, device=dev)
+        region_key = wp.empty(regions, dtype=wp.int64, device=dev)
+        wp.launch(mapping.region_first, n, device=dev, inputs=[keys, starts, scan, first, region_key])
         # the median, not the mean: surfels just added to fill a hole must not hold a well-seen region back
-        observed = _median_reaches(inverse, obs, opaque > 0, len(keys), self.cfg.n_obs)
-        hits = np.bincount(inverse, loss_hits)
-        mean_loss = np.bincount(inverse, loss_sum) / np.maximum(hits, 1)
-        ready = observed & (hits > 0) & (mean_loss < self.cfg.eps_gs)
+        # (counts clipped at twice n_obs decide it the same way: a middle pair (a, b) with a < n_obs reaches
+        # it only if b >= 2 n_obs - a, which the clipping keeps)
+        histogram = wp.zeros((regions, 2 * cfg.n_obs + 1), dtype=wp.int32, device=dev)
+        wp.launch(mapping.region_histogram, n, device=dev, inputs=[
+            scan, order, s.flags, st.observations, TRANSPARENT, histogram])
+        ready = wp.empty(regions, dtype=wp.int32, device=dev)
+        wp.launch(mapping.region_ready, regions, device=dev, inputs=[
+            first, n, order, st.loss_sum, st.loss_hits, histogram, cfg.n_obs, float(cfg.eps_gs), ready])
         # only the region's well-observed opaque surfels: one just added to fill a hole must stay prunable, and
         # transparent ones (view-dependent colour, never the front surface) stay prunable for good, or each
         # revisit's would freeze in turn and a long scan of the same place would grow without bound
-        well_seen = (obs >= self.cfg.n_obs) & ((flags & TRANSPARENT) == 0)
-        freeze = ready[inverse] & ((flags & FROZEN) == 0) & well_seen
-        if not freeze.any():
+        frozen_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(mapping.freeze_ready, n, device=dev, inputs=[
+            scan, order, ready, st.observations, cfg.n_obs, FROZEN, TRANSPARENT, s.flags, frozen_count])
+        if int(frozen_count.numpy()[0]) == 0:
             return 0
-        flags = np.where(freeze, flags | FROZEN, flags).astype(np.int32)
-        wp.copy(self.surfels.flags, wp.array(flags, dtype=wp.int32, device=self.device), count=n)
-        newly = {tuple(k) for k in keys[ready].tolist()} - self.frozen_regions
+        ready_keys = region_key.numpy()[ready.numpy().astype(bool)]
+        newly = {tuple(k) for k in unpack_cells(ready_keys).tolist()} - self.frozen_regions
         self.frozen_regions |= newly
         return len(newly)
 
