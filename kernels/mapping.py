@@ -460,9 +460,10 @@ def prune_marks(contrib: wp.array(dtype=wp.int32), depth_wins: wp.array(dtype=wp
 
 @wp.kernel(enable_backward=False)
 def prune_kept(grid: wp.uint64, means: wp.array(dtype=wp.vec3), flags: wp.array(dtype=wp.int32),
-               mark: wp.array(dtype=wp.int32), transparent_bit: int, radius: float, keep: wp.array(dtype=wp.int32)):
-    """1 for the surfels that stay: unmarked ones, and marked opaque ones with no opaque surfel that stays (an
-    unmarked one) within `radius` (the hash grid holds every surfel, cells of at least radius)."""
+               mark: wp.array(dtype=wp.int32), transparent_bit: int, radius: float, keep: wp.array(dtype=wp.int32),
+               drop: wp.array(dtype=wp.int32)):
+    """keep 1 (drop 0) for the surfels that stay: unmarked ones, and marked opaque ones with no opaque surfel
+    that stays (an unmarked one) within `radius` (the hash grid holds every surfel, cells of at least radius)."""
     i = wp.tid()
     k = int(1)
     if mark[i] == PRUNE_TRANSPARENT:
@@ -476,17 +477,7 @@ def prune_kept(grid: wp.uint64, means: wp.array(dtype=wp.vec3), flags: wp.array(
                 if wp.length(means[j] - p) <= radius:
                     k = 0
     keep[i] = k
-
-
-@wp.kernel(enable_backward=False)
-def split_kept(keep: wp.array(dtype=wp.int32), scan: wp.array(dtype=wp.int32), uid: wp.array(dtype=wp.int32),
-               kept_index: wp.array(dtype=wp.int32), dropped_uids: wp.array(dtype=wp.int32)):
-    """In order: the slots that stay (scan: inclusive prefix sum of keep), and the ids of those that go."""
-    i = wp.tid()
-    if keep[i] != 0:
-        kept_index[scan[i] - 1] = i
-    else:
-        dropped_uids[i - scan[i]] = uid[i]
+    drop[i] = 1 - k
 
 
 CELL_OFFSET = wp.constant(wp.int64(1 << 20))  # warpgs.cells' packing: 21 bits per axis, offset by 2^20

@@ -201,21 +201,6 @@ def release_slots(refs: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32
         freed[int(wp.atomic_add(table, row, 0, wp.int64(1)))] = s
 
 
-# ------------------------------------------------------------------------------------------ compaction
-@wp.kernel
-def flagged_indices(flags: wp.array(dtype=wp.int32), inclusive_scan: wp.array(dtype=wp.int32),
-                    out: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    if flags[i] != 0:
-        out[inclusive_scan[i] - 1] = i
-
-
-@wp.kernel
-def scan_total(inclusive_scan: wp.array(dtype=wp.int32), n: int, out: wp.array(dtype=wp.int32), i: int):
-    """out[i] = the count of flags an inclusive scan of n entries summed (one thread)."""
-    out[i] = wp.where(n > 0, inclusive_scan[n - 1], 0)
-
-
 @wp.kernel
 def gather_vec3(src: wp.array(dtype=wp.vec3), index: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3)):
     i = wp.tid()

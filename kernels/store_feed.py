@@ -4,7 +4,7 @@ import warp as wp
 
 from .triangulate import is_geometric
 
-__all__ = ["mark_members", "mark_alive", "mark_left", "gather_sent", "gather_left", "record_sent", "forget_left"]
+__all__ = ["mark_members", "mark_alive", "mark_left", "gather_sent", "record_sent", "forget_left"]
 
 
 @wp.kernel(enable_backward=False)
@@ -60,33 +60,17 @@ def mark_left(in_store: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp.int32
 
 
 @wp.kernel(enable_backward=False)
-def gather_sent(
-    send: wp.array(dtype=wp.int32),
-    scan: wp.array(dtype=wp.int32),
-    uid: wp.array(dtype=wp.int32),
-    means: wp.array(dtype=wp.vec3),
-    rotations: wp.array(dtype=wp.quat),
-    colors: wp.array(dtype=wp.vec3),
-    out_ids: wp.array(dtype=wp.int32),
-    out_vectors: wp.array2d(dtype=wp.vec3),
-):
-    """Compact the sent surfels in order (scan: inclusive prefix sum of send): their ids and, as columns of
-    out_vectors, positions, unit normals (the local Z axis of the normalized rotation) and colours."""
-    i = wp.tid()
-    if send[i] == 0:
-        return
-    k = scan[i] - 1
+def gather_sent(index: wp.array(dtype=wp.int32), uid: wp.array(dtype=wp.int32), means: wp.array(dtype=wp.vec3),
+                rotations: wp.array(dtype=wp.quat), colors: wp.array(dtype=wp.vec3), out_ids: wp.array(dtype=wp.int32),
+                out_vectors: wp.array2d(dtype=wp.vec3)):
+    """The sent surfels (index: their slots): their ids and, as columns of out_vectors, positions, unit
+    normals (the local Z axis of the normalized rotation) and colours."""
+    k = wp.tid()
+    i = index[k]
     out_ids[k] = uid[i]
     out_vectors[k, 0] = means[i]
     out_vectors[k, 1] = wp.normalize(wp.quat_rotate(wp.normalize(rotations[i]), wp.vec3(0.0, 0.0, 1.0)))
     out_vectors[k, 2] = colors[i]
-
-
-@wp.kernel(enable_backward=False)
-def gather_left(left: wp.array(dtype=wp.int32), scan: wp.array(dtype=wp.int32), out_ids: wp.array(dtype=wp.int32)):
-    u = wp.tid()
-    if left[u] != 0:
-        out_ids[scan[u] - 1] = u
 
 
 @wp.kernel(enable_backward=False)

@@ -20,13 +20,14 @@ from .cells import pack_cells, unpack_cells
 from .checkpoint import nest, section
 from .config import Config
 from .frame import Frame
-from .kernels import losses, mapping
+from .kernels import losses, mapping, splat
 from .keyframes import Keyframes
 from .knn import NeighbourGrid, knn, knn_distance_stats
 from .optimizer import SurfelAdam
 from .per_surfel import PerSurfelArrays
 from .pointcloud import OrientedPoints
 from .render import Rasterizer
+from .scratch import ScratchBuffers
 from .surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
 __all__ = ["Mapper", "FrameStats", "RESIDUAL_WINDOW"]
@@ -101,6 +102,7 @@ class Mapper:
         self.tau_depth_exponent = config.meshing.tau_depth_exponent
         self.surfel_spacing = config.resolved_surfel_spacing()
         self._prune_grid = NeighbourGrid(self.device)
+        self._scratch = ScratchBuffers(self.device)  # per-frame arrays of pruning and freezing
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.max_scale = config.resolved_max_scale()
@@ -366,24 +368,22 @@ class Mapper:
         n = self.surfels.count
         if n == 0 or self._window_iterations == 0:
             return 0
-        s, st, dev = self.surfels, self.state, self.device
-        mark = wp.empty(n, dtype=wp.int32, device=dev)
+        s, st, dev, scratch = self.surfels, self.state, self.device, self._scratch
+        mark, keep, drop = (scratch.get(name, n, wp.int32) for name in ("prune_mark", "prune_keep", "prune_drop"))
         wp.launch(mapping.prune_marks, n, device=dev, inputs=[
             st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
             self._window_iterations, FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
         radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
         self._prune_grid.build(s.means[:n], radius)
-        keep, scan = (wp.empty(n, dtype=wp.int32, device=dev) for _ in range(2))
         wp.launch(mapping.prune_kept, n, device=dev, inputs=[
-            self._prune_grid.grid.id, s.means, s.flags, mark, TRANSPARENT, radius, keep])
-        wp.utils.array_scan(keep, scan, inclusive=True)
-        kept = int(scan[n - 1:].numpy()[0])
-        if kept == n:
+            self._prune_grid.grid.id, s.means, s.flags, mark, TRANSPARENT, radius, keep, drop])
+        index, dropped = scratch.flagged([keep, drop], "prune")
+        if dropped.shape[0] == 0:
             return 0
-        index = wp.empty(kept, dtype=wp.int32, device=dev)
-        dropped = wp.empty(n - kept, dtype=wp.int32, device=dev)
-        wp.launch(mapping.split_kept, n, device=dev, inputs=[keep, scan, st.uid, index, dropped])
-        self._released_uids = np.concatenate([self._released_uids, dropped.numpy()])
+        dropped_uids = scratch.get("prune_uids", dropped.shape[0], wp.int32)
+        wp.launch(splat.gather, dropped.shape[0], device=dev, inputs=[st.uid, dropped, dropped_uids])
+        self._released_uids = np.concatenate([self._released_uids, scratch.read(dropped_uids)])
+        kept = index.shape[0]
         s.keep(index, kept)
         self.optimizer.state.compact(index, kept)
         st.compact(index, kept)
@@ -418,36 +418,39 @@ class Mapper:
         n = self.surfels.count
         if n == 0:
             return 0
-        s, st, dev, cfg = self.surfels, self.state, self.device, self.cfg
+        s, st, dev, cfg, scratch = self.surfels, self.state, self.device, self.cfg, self._scratch
         # the surfels sorted by region (stable: by index within one), the regions numbered in key order
-        keys, order = (wp.empty(2 * n, dtype=dtype, device=dev) for dtype in (wp.int64, wp.int32))
+        keys = scratch.get("region_keys", 2 * n, wp.int64)  # (the sort's room)
+        order = scratch.get("region_order", 2 * n, wp.int32)
         wp.launch(mapping.region_keys, n, device=dev, inputs=[s.means, float(self.region_size), keys, order])
         wp.utils.radix_sort_pairs(keys, order, n)
-        starts, scan = (wp.empty(n, dtype=wp.int32, device=dev) for _ in range(2))
+        starts, scan = (scratch.get(name, n, wp.int32) for name in ("region_starts", "region_scan"))
         wp.launch(mapping.region_starts, n, device=dev, inputs=[keys, starts])
         wp.utils.array_scan(starts, scan, inclusive=True)
-        regions = int(scan[n - 1:].numpy()[0])
-        first = wp.empty(regions, dtype=wp.int32, device=dev)
-        region_key = wp.empty(regions, dtype=wp.int64, device=dev)
+        regions = int(scratch.read(scan[n - 1:])[0])
+        first = scratch.get("region_first", regions, wp.int32)
+        region_key = scratch.get("region_key", regions, wp.int64)
         wp.launch(mapping.region_first, n, device=dev, inputs=[keys, starts, scan, first, region_key])
         # the median, not the mean: surfels just added to fill a hole must not hold a well-seen region back
         # (counts clipped at twice n_obs decide it the same way: a middle pair (a, b) with a < n_obs reaches
         # it only if b >= 2 n_obs - a, which the clipping keeps)
-        histogram = wp.zeros((regions, 2 * cfg.n_obs + 1), dtype=wp.int32, device=dev)
+        histogram = scratch.get("region_histogram", (regions, 2 * cfg.n_obs + 1), wp.int32)
+        histogram.zero_()
         wp.launch(mapping.region_histogram, n, device=dev, inputs=[
             scan, order, s.flags, st.observations, TRANSPARENT, histogram])
-        ready = wp.empty(regions, dtype=wp.int32, device=dev)
+        ready = scratch.get("region_ready", regions, wp.int32)
         wp.launch(mapping.region_ready, regions, device=dev, inputs=[
             first, n, order, st.loss_sum, st.loss_hits, histogram, cfg.n_obs, float(cfg.eps_gs), ready])
         # only the region's well-observed opaque surfels: one just added to fill a hole must stay prunable, and
         # transparent ones (view-dependent colour, never the front surface) stay prunable for good, or each
         # revisit's would freeze in turn and a long scan of the same place would grow without bound
-        frozen_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        frozen_count = scratch.get("frozen_count", 1, wp.int32)
+        frozen_count.zero_()
         wp.launch(mapping.freeze_ready, n, device=dev, inputs=[
             scan, order, ready, st.observations, cfg.n_obs, FROZEN, TRANSPARENT, s.flags, frozen_count])
-        if int(frozen_count.numpy()[0]) == 0:
+        if int(scratch.read(frozen_count)[0]) == 0:
             return 0
-        ready_keys = region_key.numpy()[ready.numpy().astype(bool)]
+        ready_keys = scratch.read(region_key)[scratch.read(ready).astype(bool)]
         newly = {tuple(k) for k in unpack_cells(ready_keys).tolist()} - self.frozen_regions
         self.frozen_regions |= newly
         return len(newly)

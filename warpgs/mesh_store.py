@@ -234,27 +234,6 @@ class MeshStore:
         a.zero_()
         return a
 
-    def _flagged(self, flags: wp.array, name: str) -> wp.array:
-        """Indices (int32, ascending) of the nonzero entries of `flags`; one read-back."""
-        return self._flagged_many([flags], name)[0]
-
-    def _flagged_many(self, flag_arrays: list[wp.array], name: str) -> list[wp.array]:
-        """`_flagged` of several flag arrays with one read-back."""
-        totals = self._buf.get(name + "_totals", len(flag_arrays), wp.int32)
-        scans = []
-        for i, flags in enumerate(flag_arrays):
-            scan = self._buf.get(f"{name}{i}_scan", flags.shape[0], wp.int32)
-            if flags.shape[0]:
-                wp.utils.array_scan(flags, scan, inclusive=True)
-            wp.launch(msk.scan_total, dim=1, device=self.device, inputs=[scan, flags.shape[0], totals, i])
-            scans.append(scan)
-        out = []
-        for i, (flags, scan, count) in enumerate(zip(flag_arrays, scans, self._buf.read(totals).tolist())):
-            index = self._buf.get(f"{name}{i}", count, wp.int32)
-            self._launch(msk.flagged_indices, flags.shape[0], flags, scan, index)
-            out.append(index)
-        return out
-
     def _gather_faces(self, faces: _FaceSet, index: wp.array, name: str) -> _FaceSet:
         n = index.shape[0]
         out = _FaceSet(self._buf.get(name + "_faces", (n, 3), wp.int32), self._buf.get(name + "_chunk", n, wp.int32),
@@ -267,7 +246,7 @@ class MeshStore:
         """The faces in the given state, in order."""
         flags = self._buf.get(name + "_sel", len(faces), wp.int32)
         self._launch(tk.flag_state, len(faces), faces.state, int(state), flags)
-        return self._gather_faces(faces, self._flagged(flags, name + "_idx"), name)
+        return self._gather_faces(faces, self._buf.flagged([flags], name + "_idx")[0], name)
 
     def _vertex_data(self, slots: np.ndarray):
         """(positions, normals, colours, flags) of the given slots, read back."""
@@ -462,7 +441,7 @@ class MeshStore:
         in_context = self._buf.get("in_context", count, wp.int32)
         self._launch(msk.site_zones, count, self._grid.grid.id, sites, bounds, self._flags, t["pos"], t["raw"],
                      CORE_REACH * R, reach, zone, in_context)
-        context = self._flagged(in_context, "context")
+        context = self._buf.flagged([in_context], "context")[0]
         m = context.shape[0]
         tri = self._triangulate_context(context, first if widened and m == self.stats["context"] else None)
         self.stats["context"] = m
@@ -480,7 +459,8 @@ class MeshStore:
         in_local = self._buf.get("in_local", len(stored), wp.int32)
         self._launch(msk.classify_stored, len(stored), stored.faces, stored.chunk, self._frozen_mask, zone, in_new,
                      stored.state, in_local)
-        local = self._gather_faces(stored, self._flagged(in_local, "local_index"), "local")  # near new ones, replaced
+        # near new ones, replaced
+        local = self._gather_faces(stored, self._buf.flagged([in_local], "local_index")[0], "local")
         # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
         # faces that fill a hole of a frozen chunk go to its patch chunk.
         self._drop_clashes(local, new)
@@ -577,7 +557,7 @@ class MeshStore:
         for faces in (stored, new):
             flags = self._buf.get("outside_flags", len(faces), wp.int32)
             self._launch(msk.touching_flags, len(faces), faces.faces, faces.state, in_band, flags)
-            touching = self._gather_faces(faces, self._flagged(flags, "outside_idx"), "outside")
+            touching = self._gather_faces(faces, self._buf.flagged([flags], "outside_idx")[0], "outside")
             outside.append(self._buf.read(touching.faces))
         outside = np.concatenate(outside).astype(np.int64)
         band = _without_edge_clashes(band, outside)
@@ -640,7 +620,7 @@ class MeshStore:
                 columns = (-1, 0) if i == 0 else (2, -1)  # stored faces that go, new faces that come
                 self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, *columns, tally,
                              self._refs, flags[-1])
-            indices = self._flagged_many(flags, "live_index")
+            indices = self._buf.flagged(flags, "live_index")
             # two buffers in turn: the new faces are gathered from the ones in the other
             self._stored_buffer ^= 1
             total, name = sum(index.shape[0] for index in indices), f"stored{self._stored_buffer}"
@@ -719,7 +699,7 @@ class MeshStore:
             selected[np.asarray(list(cids), np.int64)] = 1
             flags = self._buf.get("chunk_sel", len(faces), wp.int32)
             self._launch(msk.chunk_flags, len(faces), faces.chunk, self._upload(selected, wp.int32), flags)
-            faces = self._gather_faces(faces, self._flagged(flags, "chunk_idx"), "chunk")
+            faces = self._gather_faces(faces, self._buf.flagged([flags], "chunk_idx")[0], "chunk")
         f, c = faces.faces.numpy().astype(np.int64).reshape(-1, 3), faces.chunk.numpy().astype(np.int64)
         order = np.argsort(c, kind="stable")
         return f[order], c[order]

@@ -1,9 +1,12 @@
-"""Scratch device arrays reused between calls, and read-backs through a reused pinned host buffer."""
+"""Scratch device arrays reused between calls, read-backs through a reused pinned host buffer, and stream
+compaction into them."""
 
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
+
+from .kernels import compaction
 
 __all__ = ["ScratchBuffers"]
 
@@ -70,3 +73,21 @@ class ScratchBuffers:
             self._in_flight = False
         host = stage.numpy()[: a.size]
         return host.reshape(a.shape + host.shape[1:]).copy()
+
+    def flagged(self, flag_arrays: list[wp.array], name: str) -> list[wp.array]:
+        """For each int32 flag array, the indices (int32, ascending) of its nonzero entries, in scratch arrays
+        named after `name`; one read-back for all of them."""
+        totals = self.get(name + "_totals", len(flag_arrays), wp.int32)
+        scans = []
+        for i, flags in enumerate(flag_arrays):
+            scan = self.get(f"{name}{i}_scan", flags.shape[0], wp.int32)
+            if flags.shape[0]:
+                wp.utils.array_scan(flags, scan, inclusive=True)
+            wp.launch(compaction.scan_total, dim=1, device=self.device, inputs=[scan, flags.shape[0], totals, i])
+            scans.append(scan)
+        out = []
+        for i, (flags, scan, count) in enumerate(zip(flag_arrays, scans, self.read(totals).tolist())):
+            index = self.get(f"{name}{i}", count, wp.int32)
+            wp.launch(compaction.flagged_indices, flags.shape[0], device=self.device, inputs=[flags, scan, index])
+            out.append(index)
+        return out

@@ -72,22 +72,11 @@ class StoreFeed:
             wp.launch(kernels.mark_alive, len(held_elsewhere), device=dev, inputs=[ids, alive])
         left = self._buf.get("left", size, wp.int32)
         wp.launch(kernels.mark_left, size, device=dev, inputs=[self._in_store, alive, left])
-        counts = self._buf.get("counts", 2, wp.int32)
-        counts.zero_()
-        scans = []
-        for i, flags in enumerate((send, left)):
-            scan = self._buf.get(f"scan{i}", flags.shape[0], wp.int32)
-            if flags.shape[0]:
-                wp.utils.array_scan(flags, scan, inclusive=True)
-                wp.copy(counts, scan, dest_offset=i, src_offset=flags.shape[0] - 1, count=1)
-            scans.append(scan)
-        sent_count, left_count = self._buf.read(counts).tolist()
-        ids = self._buf.get("sent_ids", sent_count, wp.int32)
-        vectors = self._buf.get("sent_vectors", (sent_count, 3), wp.vec3)
-        wp.launch(kernels.gather_sent, n, device=dev, inputs=[
-            send, scans[0], uid, surfels.means, surfels.rotations, surfels.colors, ids, vectors])
-        removed = self._buf.get("left_ids", left_count, wp.int32)
-        wp.launch(kernels.gather_left, size, device=dev, inputs=[left, scans[1], removed])
+        sent, removed = self._buf.flagged([send, left], "feed")  # surfel slots; ids (the tables' index)
+        ids = self._buf.get("sent_ids", sent.shape[0], wp.int32)
+        vectors = self._buf.get("sent_vectors", (sent.shape[0], 3), wp.vec3)
+        wp.launch(kernels.gather_sent, sent.shape[0], device=dev, inputs=[
+            sent, uid, surfels.means, surfels.rotations, surfels.colors, ids, vectors])
         self._pending = (ids, vectors, removed)
         columns = self._buf.read(vectors)
         return StoreChanges(self._buf.read(ids).astype(np.int64), *(columns[:, c] for c in range(3)),
