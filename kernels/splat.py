@@ -29,7 +29,7 @@ from typing import Any
 import warp as wp
 
 TILE = 16
-TILE_PIXELS = TILE * TILE
+"""Default tile edge in pixels (Rasterizer(tile=...) picks another)."""
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
@@ -118,6 +118,7 @@ def project_surfels(
     cam: wp.array(dtype=float),
     width: int,
     height: int,
+    tile: int,
     near: float,
     opaque_threshold: float,
     transparent_flag: int,
@@ -184,7 +185,7 @@ def project_surfels(
         rec.opaque = 1
     proj[i] = rec
     pixel_rect[i] = wp.vec4i(px0, py0, px1, py1)
-    rect = wp.vec4i(px0 / TILE, py0 / TILE, px1 / TILE, py1 / TILE)
+    rect = wp.vec4i(px0 / tile, py0 / tile, px1 / tile, py1 / tile)
     tile_rect[i] = rect
     tile_count[i] = (rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1)
 
@@ -251,13 +252,13 @@ def tile_ranges_from_keys(
 
 
 @wp.func
-def tile_pixel(tid: int, tiles_x: int):
-    """Thread -> (tile, x, y): consecutive runs of TILE_PIXELS threads cover one 16x16 tile row by row."""
-    tile = tid / TILE_PIXELS
-    local = tid - tile * TILE_PIXELS
+def tile_pixel(tid: int, tiles_x: int, size: int):
+    """Thread -> (tile, x, y): consecutive runs of size x size threads cover one tile row by row."""
+    tile = tid / (size * size)
+    local = tid - tile * size * size
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
-    return wp.vec3i(tile, tx * TILE + local % TILE, ty * TILE + local / TILE)
+    return wp.vec3i(tile, tx * size + local % size, ty * size + local / size)
 
 
 @wp.kernel
@@ -265,6 +266,7 @@ def rasterize_tiles(
     cam: wp.array(dtype=float),
     width: int,
     height: int,
+    tile: int,
     tiles_x: int,
     tile_start: wp.array(dtype=wp.int32),
     tile_end: wp.array(dtype=wp.int32),
@@ -290,7 +292,7 @@ def rasterize_tiles(
     hidden_count: wp.array(dtype=wp.int32),
 ):
     """Blend one pixel front to back; images are flat row-major (y * width + x)."""
-    tp = tile_pixel(wp.tid(), tiles_x)
+    tp = tile_pixel(wp.tid(), tiles_x, tile)
     x = tp[1]
     y = tp[2]
     if x >= width or y >= height:

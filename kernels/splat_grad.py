@@ -60,6 +60,7 @@ def rasterize_tiles_grad(
     cam: wp.array(dtype=float),
     width: int,
     height: int,
+    tile: int,
     tiles_x: int,
     tile_start: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
@@ -77,7 +78,7 @@ def rasterize_tiles_grad(
     grad_rgb: wp.array(dtype=wp.vec3),
 ):
     """Colour and alpha gradients of one pixel, contributors walked back to front."""
-    tp = tile_pixel(wp.tid(), tiles_x)
+    tp = tile_pixel(wp.tid(), tiles_x, tile)
     x = tp[1]
     y = tp[2]
     if x >= width or y >= height:

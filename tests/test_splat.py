@@ -26,19 +26,21 @@ def stored(surfels: Surfels) -> dict:
     return params
 
 
-def render_both(device, seed, n=40, **options):
+def render_both(device, seed, n=40, tile=16, **options):
     params, K, T_wc, bg = random_scene(np.random.default_rng(seed), n, W, H)
     surfels = upload(params, device)
-    raster = Rasterizer(device, W, H, **options)
+    raster = Rasterizer(device, W, H, tile=tile, **options)
     out = raster.forward(surfels, K, T_wc, bg)
     ref = render(stored(surfels), K, T_wc, W, H, bg, **options)
     return out, ref, raster
 
 
+@pytest.mark.parametrize("tile", [16, 8, 5])
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_forward_matches_reference(device, seed):
-    """Every pixel, except the few where a cut-off is met within float32 rounding (either outcome is right)."""
-    out, ref, _ = render_both(device, seed)
+def test_forward_matches_reference(device, seed, tile):
+    """Every pixel, except the few where a cut-off is met within float32 rounding (either outcome is right), at
+    any tile size (5: tiles that overhang the image's edges)."""
+    out, ref, _ = render_both(device, seed, tile=tile)
     ok = ~ref["borderline"]
     assert ok.mean() > 0.99
     np.testing.assert_allclose(out.color_image()[ok], ref["color"][ok], atol=2e-4)

@@ -21,8 +21,8 @@ def losses(out: dict, target: dict, term: str) -> float:
     return float(np.sum((out[term] - target[term]) ** 2))
 
 
-def analytic_grads(device, surfels, K, T_wc, bg, target, term):
-    raster = Rasterizer(device, W, H)
+def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16):
+    raster = Rasterizer(device, W, H, tile=tile)
     out = raster.forward(surfels, K, T_wc, bg)
     images = {"color": out.color_image(), "depth": out.depth_image(), "alpha": out.alpha.numpy().reshape(H, W)}
     g = 2.0 * (images[term] - target[term])
@@ -66,6 +66,22 @@ def test_gradients_match_finite_differences(device, term, seed):
         scale = np.abs(fd).max()
         assert scale > 1e-3, f"{field}: finite differences are all ~0, the check would be vacuous"
         np.testing.assert_allclose(an, fd, rtol=2e-3, atol=2e-3 * scale, err_msg=f"{term} gradient of {field}")
+
+
+@pytest.mark.parametrize("tile", [8, 5])
+def test_gradients_do_not_depend_on_the_tile_size(device, tile):
+    """The same gradients as with 16-pixel tiles (which the finite differences above check)."""
+    rng = np.random.default_rng(7)
+    params, K, T_wc, bg = random_scene(rng, 25, W, H)
+    surfels = upload(params, device)
+    target = {k: v + 0.3 * rng.normal(size=v.shape) for k, v in render(stored(surfels), K, T_wc, W, H, bg).items()
+              if k in ("color", "depth", "alpha")}
+    for term in ("color", "depth", "alpha"):
+        expected, _ = analytic_grads(device, surfels, K, T_wc, bg, target, term)
+        got, _ = analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=tile)
+        assert any(np.abs(expected[f]).max() > 1e-3 for f in FIELDS), term
+        for field in FIELDS:
+            np.testing.assert_allclose(got[field], expected[field], rtol=1e-5, atol=1e-6, err_msg=f"{term}, {field}")
 
 
 def test_frozen_surfels_get_no_gradient(device):

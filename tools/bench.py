@@ -119,6 +119,9 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=3, help="frames left out of the per-frame medians")
     p.add_argument("--out", required=True,
                    help="output folder (bench.json, frames.json / .png, mesh.ply, surfels.ply, heldout.npz)")
+    p.add_argument("--no-graphs", action="store_true",
+                   help="launch each iteration's kernels one by one instead of replaying a captured graph (with "
+                        "--gpu-activity: the kernels inside the iterations by name)")
     recorders = p.add_mutually_exclusive_group()
     recorders.add_argument("--profile", action="store_true",
                            help="also write profile.txt: the Python profile of the mapped frames (cProfile, "
@@ -153,6 +156,7 @@ def main(argv=None) -> int:
             continue
         if rec.frames == 0:
             rec._ensure_size(frame)
+            rec._mapper.use_graphs = not args.no_graphs
             instrument(rec, timer)
         wp.synchronize_device(device)
         start = time.perf_counter()

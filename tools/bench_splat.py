@@ -17,6 +17,7 @@ import time
 import numpy as np
 import warp as wp
 
+from warpgs.kernels.splat import TILE
 from warpgs.render import Rasterizer
 from warpgs.surfels import SurfelGrads, Surfels
 
@@ -86,12 +87,12 @@ def median_ms(fn, device, runs: int, warmup: int) -> float:
     return float(np.median(times))
 
 
-def bench_warpgs(scene, K, width, height, device, runs, warmup, max_keys):
+def bench_warpgs(scene, K, width, height, device, runs, warmup, max_keys, tile):
     means, quats, scales, opacities, colors = scene
     surfels = Surfels(len(means), device=device)
     surfels.append(means, quats, scales, opacities, colors)
     grads = SurfelGrads(surfels)
-    raster = Rasterizer(device, width, height, max_keys=max_keys)
+    raster = Rasterizer(device, width, height, max_keys=max_keys, tile=tile)
     rng = np.random.default_rng(1)
     grad_color = wp.array(rng.normal(size=(width * height, 3)).astype(np.float32), dtype=wp.vec3, device=device)
     grad_depth = wp.array(rng.normal(size=width * height).astype(np.float32), dtype=float, device=device)
@@ -178,6 +179,7 @@ def main(argv=None):
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--max-keys", type=int, default=None,
                         help="fixed tile-key capacity (no host sync per frame); default sizes it per frame")
+    parser.add_argument("--tile", type=int, default=TILE, help="warpgs' tile edge in pixels")
     parser.add_argument("--gsplat", action="store_true", help="also time gsplat's rasterization_2dgs and rasterization")
     parser.add_argument("--out", default=None, help="JSON file for the results")
     args = parser.parse_args(argv)
@@ -190,7 +192,7 @@ def main(argv=None):
         scene = room_surfels(n, K, args.width, args.height)
         row = {"surfels": n, "width": args.width, "height": args.height, "device": str(wp.get_device(args.device)),
                "warpgs": bench_warpgs(scene, K, args.width, args.height, args.device, args.runs, args.warmup,
-                                      args.max_keys)}
+                                      args.max_keys, args.tile)}
         if args.gsplat:
             row["gsplat"] = bench_gsplat(scene, K, args.width, args.height, args.device, args.runs, args.warmup)
         rows.append(row)

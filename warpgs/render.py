@@ -71,19 +71,23 @@ class Rasterizer:
     back to the centre depth. count_weight: blending weight from which a pixel counts as contributed to.
     same_surface: relative depth difference within which two depths are the same surface (hidden_count).
     max_keys: fixed tile-key capacity with no host sync (see the module docstring); None sizes it per frame.
+    tile: edge of the square pixel tiles whose surfel lists each pixel walks (kernels.splat.TILE by default).
     """
 
     def __init__(self, device, width: int, height: int, *, near: float = 0.01, opaque_threshold: float = 0.5,
                  grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, same_surface: float = 0.05,
-                 max_keys: int | None = None):
+                 max_keys: int | None = None, tile: int = splat.TILE):
         if width <= 0 or height <= 0:
             raise DataError(f"render size must be positive, got {width}x{height}")
         self.device = wp.get_device(device)
         self.width, self.height = int(width), int(height)
         self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
-        self.tiles_x = -(-self.width // splat.TILE)
-        self.tiles_y = -(-self.height // splat.TILE)
+        if tile <= 0:
+            raise DataError(f"tile size must be positive, got {tile}")
+        self.tile = int(tile)
+        self.tiles_x = -(-self.width // self.tile)
+        self.tiles_y = -(-self.height // self.tile)
         self.num_tiles = self.tiles_x * self.tiles_y
         # keys sort on the depth bits and just enough tile bits to hold the sentinel tile id num_tiles
         self._end_bit = 32 + int(self.num_tiles).bit_length()
@@ -191,8 +195,8 @@ class Rasterizer:
         if n > 0:
             wp.launch(splat.project_surfels, dim=n, device=dev, inputs=[
                 surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
-                surfels.flags, self.camera, self.width, self.height, self.near, self.opaque_threshold, TRANSPARENT,
-                self.proj, self.tile_rect, self.tile_count, self.pixel_rect])
+                surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.opaque_threshold,
+                TRANSPARENT, self.proj, self.tile_rect, self.tile_count, self.pixel_rect])
             wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
             if self.fixed_keys:
                 self.num_keys = self.key_capacity
@@ -208,8 +212,8 @@ class Rasterizer:
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
                 wp.launch(splat.tile_ranges_from_keys, dim=self.num_keys, device=dev,
                           inputs=[self.keys, self.num_keys, self.num_tiles, self.tile_start, self.tile_end])
-        wp.launch(splat.rasterize_tiles, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
-            self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.tile_end, self.values,
+        wp.launch(splat.rasterize_tiles, dim=self.num_tiles * self.tile**2, device=dev, inputs=[
+            self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.tile_end, self.values,
             self.proj, self.pixel_rect, surfels.rotations, self.grazing_cos, self.opaque_threshold,
             self.count_weight, self.same_surface, int(with_counts),
             target_depth if target_depth is not None else self.no_depth,
@@ -235,8 +239,8 @@ class Rasterizer:
             g.zero_()
         acc = [self.grad_p, self.grad_a, self.grad_b, self.grad_n]
         if grad_color is not None or grad_alpha is not None:
-            wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * splat.TILE_PIXELS, device=dev, inputs=[
-                self.camera, self.width, self.height, self.tiles_x, self.tile_start, self.values, self.proj,
+            wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * self.tile**2, device=dev, inputs=[
+                self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.values, self.proj,
                 self.pixel_rect, self.final_t, self.n_contrib,
                 grad_color if grad_color is not None else self.zero_color_grad,
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
