@@ -50,20 +50,6 @@ def test_run_succeeds_and_summarises(run):
     for key in ("accuracy_cm", "completion_cm", "accuracy_ratio", "completion_ratio", "fscore", "psnr"):
         assert np.isfinite(summary[key]), key
     assert summary["usd_layers"] == FRAMES // LAYER_EVERY + 1  # and the last, with the boundary margin
-    assert summary["geometric_share"] > warpgs.api.MIN_GEOMETRIC_SHARE and "warnings" not in summary
-
-
-def test_noisy_depth_against_the_papers_tau_is_reported(tmp_path, capsys):
-    """Kinect-like depth with the default tau (1 mm, for exact depth): most surfels fail eq. 8, and the run
-    says so on stderr and in the summary, naming the setting."""
-    scene_file = tmp_path / "noisy.yaml"
-    scene_file.write_text(yaml.safe_dump({**SCENE, "source": {**SCENE["source"], "depth_noise": True}}))
-    assert main([str(scene_file), "--out", str(tmp_path / "out"), "--device", "cpu", "--no-progress"]) == 0
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["geometric_share"] < 0.9 and summary["residual_median_tau"] > 0.3
-    (warning,) = summary["warnings"]
-    assert "meshing.tau = 1 mm" in warning and "tau_depth_exponent" in warning
-    assert f"warpgs: warning: {warning}" in capsys.readouterr().err
 
 
 def test_stage_metrics_mesh_particle_fields_and_camera(run):

@@ -24,12 +24,7 @@ from .pointcloud import PointCloudBuilder
 from .render import Rasterizer
 from .store_feed import StoreFeed
 
-__all__ = ["Reconstructor", "MeshDelta", "MIN_GEOMETRIC_SHARE"]
-
-MIN_GEOMETRIC_SHARE = 0.95
-"""Below this share of opaque surfels meeting eq. 8's depth test, warnings() says tau is tighter than the depth
-(built-in scenes after 12 frames: exact depth 0.999, Kinect-like depth with tau following it 0.998, the same
-depth with the paper's 1 mm 0.74-0.78)."""
+__all__ = ["Reconstructor", "MeshDelta"]
 
 
 class Reconstructor:
@@ -147,25 +142,8 @@ class Reconstructor:
         return np.clip(out.color_image(), 0.0, 1.0), out.depth_image()
 
     def quality(self) -> dict[str, float]:
-        """Rendering quality on the training views seen so far (PSNR, depth error, see _QualityTracker) and how
-        the map meets eq. 8's depth test (`geometric_share`, `residual_median_tau`, see Mapper.depth_fidelity)."""
-        out = self._quality.summary()
-        if self._mapper is not None:
-            meshing = self.config.meshing
-            out.update(self._mapper.depth_fidelity(meshing.tau, meshing.opacity_min))
-        return out
-
-    def warnings(self, quality: dict[str, float] | None = None) -> list[str]:
-        """What in the run so far suggests a setting does not suit the data, one sentence each (`quality`: a
-        result of quality() to reuse). Now one: most surfels failing eq. 8's depth test, where the mesh then
-        has holes: the depth is noisier than meshing.tau, which is the paper's value for exact depth."""
-        share = (self.quality() if quality is None else quality).get("geometric_share", 1.0)
-        if share >= MIN_GEOMETRIC_SHARE:
-            return []
-        meshing = self.config.meshing
-        return [f"only {share:.0%} of the opaque surfels meet meshing.tau = {meshing.tau * 1000:g} mm (eq. 8's depth "
-                "fidelity), so the mesh leaves out the rest: the depth is noisier than that; for a depth sensor set "
-                "meshing.tau to about twice its noise at 1 m with meshing.tau_depth_exponent: 2 (see the README)"]
+        """Rendering quality on the training views seen so far (PSNR, depth error), see _QualityTracker."""
+        return self._quality.summary()
 
     # ---- checkpoints ---------------------------------------------------------------------------------------------
 

@@ -406,21 +406,6 @@ class Mapper:
             float(self.residual_clamp), float(self.tau_depth_exponent),
             self.state.geo_residual, self.state.geo_residual_count])
 
-    def depth_fidelity(self, tau: float, opacity_min: float) -> dict[str, float]:
-        """How the map meets eq. 8's depth test (one read-back of four per-surfel arrays): of the opaque surfels
-        (opacity above opacity_min, not transparent) that some view measured, the share whose residual is below
-        tau (`geometric_share`) and their median |residual| in units of tau (`residual_median_tau`). Exact
-        depth gives a share near 1 and a median near 0; depth noisier than tau a share well below 1 and a
-        median near the clamp (1.5). Empty where no surfel qualifies."""
-        n = self.surfels.count
-        residual = self.state.geo_residual.numpy()[:n]
-        opaque = (self.surfels.opacities() > opacity_min) & ((self.surfels.flags.numpy()[:n] & TRANSPARENT) == 0)
-        measured = np.abs(residual[opaque & (self.state.geo_residual_count.numpy()[:n] > 0)])
-        if measured.size == 0:
-            return {}
-        return {"geometric_share": float(np.mean(measured < tau)),
-                "residual_median_tau": float(np.median(measured) / tau)}
-
     def regions(self) -> np.ndarray:
         """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
         return np.floor(self.surfels.means.numpy()[: self.surfels.count] / self.region_size).astype(np.int64)

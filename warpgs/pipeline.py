@@ -104,7 +104,6 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     finally:
         progress.close()
     seconds = seconds_before + time.perf_counter() - start
-    quality = rec.quality()
     summary = {
         "scene": cfg.name,
         "scene_file": cfg.file,
@@ -115,13 +114,8 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
         "fps": frames / seconds if seconds > 0 else 0.0,
         **rec.counts(),
         **peak_memory_mb(device),
-        **quality,
+        **rec.quality(),
     }
-    warnings = rec.warnings(quality)
-    for warning in warnings:
-        print(f"warpgs: warning: {warning}", file=sys.stderr)
-    if warnings:
-        summary["warnings"] = warnings
     if saved is not None:
         summary["resumed_at_frame"] = int(saved["run/frames"])
     summary.update(outputs.finish())
