@@ -29,7 +29,11 @@ from typing import Any
 import warp as wp
 
 TILE = 16
-"""Default tile edge in pixels (Rasterizer(tile=...) picks another)."""
+"""Tile edge in pixels on CUDA devices, the one the GPU benchmarks in docs/RESULTS.md ran with."""
+CPU_TILE = 8
+"""Tile edge on the CPU: each pixel walks its tile's surfel list, and the mapper's surfels are one to a few
+pixels wide, so smaller tiles mean shorter lists: the room's optimisation stage 13-19 % faster than with 16
+(160x120 and 640x480, 2-core x86_64), the renders 20-30 %."""
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4

@@ -17,7 +17,6 @@ import time
 import numpy as np
 import warp as wp
 
-from warpgs.kernels.splat import TILE
 from warpgs.render import Rasterizer
 from warpgs.surfels import SurfelGrads, Surfels
 
@@ -179,7 +178,7 @@ def main(argv=None):
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--max-keys", type=int, default=None,
                         help="fixed tile-key capacity (no host sync per frame); default sizes it per frame")
-    parser.add_argument("--tile", type=int, default=TILE, help="warpgs' tile edge in pixels")
+    parser.add_argument("--tile", type=int, help="warpgs' tile edge in pixels (default: the device's, see Rasterizer)")
     parser.add_argument("--gsplat", action="store_true", help="also time gsplat's rasterization_2dgs and rasterization")
     parser.add_argument("--out", default=None, help="JSON file for the results")
     args = parser.parse_args(argv)

@@ -71,18 +71,21 @@ class Rasterizer:
     back to the centre depth. count_weight: blending weight from which a pixel counts as contributed to.
     same_surface: relative depth difference within which two depths are the same surface (hidden_count).
     max_keys: fixed tile-key capacity with no host sync (see the module docstring); None sizes it per frame.
-    tile: edge of the square pixel tiles whose surfel lists each pixel walks (kernels.splat.TILE by default).
+    tile: edge of the square pixel tiles whose surfel lists each pixel walks (default: kernels.splat.TILE on CUDA
+    devices, kernels.splat.CPU_TILE on the CPU; every tile size renders the same images).
     """
 
     def __init__(self, device, width: int, height: int, *, near: float = 0.01, opaque_threshold: float = 0.5,
                  grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, same_surface: float = 0.05,
-                 max_keys: int | None = None, tile: int = splat.TILE):
+                 max_keys: int | None = None, tile: int | None = None):
         if width <= 0 or height <= 0:
             raise DataError(f"render size must be positive, got {width}x{height}")
         self.device = wp.get_device(device)
         self.width, self.height = int(width), int(height)
         self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
+        if tile is None:
+            tile = splat.CPU_TILE if self.device.is_cpu else splat.TILE
         if tile <= 0:
             raise DataError(f"tile size must be positive, got {tile}")
         self.tile = int(tile)
