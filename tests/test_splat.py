@@ -51,6 +51,18 @@ def test_forward_matches_reference(device, seed, tile):
     assert (ref["front_id"] >= 0).mean() > 0.1, "scene should cover a good part of the image with depth"
 
 
+def test_switching_the_tile_size_renders_the_same(device):
+    out, _, raster = render_both(device, 0)
+    before = (out.color_image().copy(), out.depth_image().copy(), out.front_id.numpy().copy())
+    raster.use_tile(5)
+    again = raster.forward(out.surfels)
+    np.testing.assert_allclose(again.color_image(), before[0], atol=1e-6)
+    np.testing.assert_allclose(again.depth_image(), before[1], atol=1e-6)
+    np.testing.assert_array_equal(again.front_id.numpy(), before[2])
+    with pytest.raises(DataError):
+        raster.use_tile(0)
+
+
 @pytest.mark.parametrize("seed", [2, 4])
 def test_counts_match_reference(device, seed):
     """Counts against the reference, hidden counts with a measured depth that is the rendered one (true) on the

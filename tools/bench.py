@@ -122,6 +122,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-graphs", action="store_true",
                    help="launch each iteration's kernels one by one instead of replaying a captured graph (with "
                         "--gpu-activity: the kernels inside the iterations by name)")
+    p.add_argument("--tile", type=int, help="the rasterizer's tile edge in pixels (default: the device's)")
     recorders = p.add_mutually_exclusive_group()
     recorders.add_argument("--profile", action="store_true",
                            help="also write profile.txt: the Python profile of the mapped frames (cProfile, "
@@ -157,6 +158,8 @@ def main(argv=None) -> int:
         if rec.frames == 0:
             rec._ensure_size(frame)
             rec._mapper.use_graphs = not args.no_graphs
+            if args.tile is not None:
+                rec._mapper.raster.use_tile(args.tile)
             instrument(rec, timer)
         wp.synchronize_device(device)
         start = time.perf_counter()
@@ -192,7 +195,8 @@ def main(argv=None) -> int:
                      "height": mapped[0].depth.shape[0] if mapped else None,
                      "iterations": cfg.resolved_iterations(), "window": cfg.resolved_window(),
                      "past_frames": cfg.mapping.past_frames, "past_share": cfg.mapping.past_share,
-                     "depth_noise": cfg.source.depth_noise, "warmup": args.warmup},
+                     "depth_noise": cfg.source.depth_noise, "warmup": args.warmup,
+                     "tile": rec._mapper.raster.tile if rec._mapper is not None else None},
         "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
         "stage_ms_median": timer.medians(args.warmup),

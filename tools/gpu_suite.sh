@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|compare|all]
+# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|compare|tiles|all]
 # rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
 # livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
@@ -12,6 +12,9 @@
 # each, so that both run on one machine in one call: OUT_DIR/compare/<scene>_{base,head}<round>.json; then
 # the head once more with --gpu-activity (OUT_DIR/compare/<scene>_activity.json, busy time per kernel, copy
 # and memset). BASE_COMMIT names the older commit in its records.
+# tiles (not in all): the rasterizer's tile edge, 16 against 8 pixels (TILES), on room through tools/bench.py
+# (ROUNDS times each, in turn: OUT_DIR/tiles/room_t<tile>_<round>.json) and tools/bench_splat.py at 160x120
+# and 1200x680 (OUT_DIR/tiles/splat_<width>_t<tile>.json).
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
@@ -55,6 +58,21 @@ if [[ $what == compare ]]; then
       --gpu-activity "$out/compare/${scene}_activity.json" 2>&1 | tail -1
   done
   rm -rf "$out/compare/run"
+fi
+if [[ $what == tiles ]]; then
+  mkdir -p "$out/tiles"
+  for round in $(seq 1 "${ROUNDS:-2}"); do
+    for tile in ${TILES:-16 8}; do
+      python3 tools/bench.py --scene room --device cuda:0 --tile "$tile" --out "$out/tiles/run" 2>&1 | tail -1
+      cp "$out/tiles/run/bench.json" "$out/tiles/room_t${tile}_$round.json"
+    done
+  done
+  rm -rf "$out/tiles/run"
+  for tile in ${TILES:-16 8}; do
+    python3 tools/bench_splat.py --device cuda:0 --tile "$tile" --width 160 --height 120 --focal 130 \
+      --sizes 50000 200000 --out "$out/tiles/splat_160_t$tile.json" 2>&1 | tail -2
+    python3 tools/bench_splat.py --device cuda:0 --tile "$tile" --out "$out/tiles/splat_1200_t$tile.json" 2>&1 | tail -3
+  done
 fi
 if [[ $what == rows || $what == all ]]; then
   width=${ROWS_WIDTH:-}

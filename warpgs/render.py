@@ -86,15 +86,7 @@ class Rasterizer:
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
         if tile is None:
             tile = splat.CPU_TILE if self.device.is_cpu else splat.TILE
-        if tile <= 0:
-            raise DataError(f"tile size must be positive, got {tile}")
-        self.tile = int(tile)
-        self.tiles_x = -(-self.width // self.tile)
-        self.tiles_y = -(-self.height // self.tile)
-        self.num_tiles = self.tiles_x * self.tiles_y
-        # keys sort on the depth bits and just enough tile bits to hold the sentinel tile id num_tiles
-        self._end_bit = 32 + int(self.num_tiles).bit_length()
-        self._sentinel = self.num_tiles << 32
+        self.use_tile(tile)
         self.fixed_keys = max_keys is not None
         n = self.width * self.height
         dev = self.device
@@ -109,8 +101,6 @@ class Rasterizer:
         self.zero_alpha_grad = wp.zeros(n, dtype=float, device=dev)
         self.zero_color_grad = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.no_depth = wp.zeros(0, dtype=float, device=dev)
-        self.tile_start = wp.zeros(self.num_tiles, dtype=wp.int32, device=dev)
-        self.tile_end = wp.zeros(self.num_tiles, dtype=wp.int32, device=dev)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
         self.surfel_capacity = 0
         self.key_capacity = 0
@@ -118,6 +108,20 @@ class Rasterizer:
         self._grow_keys(max_keys if max_keys is not None else 1 << 16)
 
     # ---- buffers -------------------------------------------------------------------------------------------
+
+    def use_tile(self, tile: int):
+        """From the next forward on, walk tiles of tile x tile pixels (see the class docstring)."""
+        if tile <= 0:
+            raise DataError(f"tile size must be positive, got {tile}")
+        self.tile = int(tile)
+        self.tiles_x = -(-self.width // self.tile)
+        self.tiles_y = -(-self.height // self.tile)
+        self.num_tiles = self.tiles_x * self.tiles_y
+        # keys sort on the depth bits and just enough tile bits to hold the sentinel tile id num_tiles
+        self._end_bit = 32 + int(self.num_tiles).bit_length()
+        self._sentinel = self.num_tiles << 32
+        self.tile_start = wp.zeros(self.num_tiles, dtype=wp.int32, device=self.device)
+        self.tile_end = wp.zeros(self.num_tiles, dtype=wp.int32, device=self.device)
 
     def _grow_keys(self, capacity: int):
         self.key_capacity = int(capacity)
