@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 
 from warpgs.evaluate import edge_topology
-from warpgs.holes import _is_simple_and_counter_clockwise, with_small_holes_filled
+from warpgs.holes import _cut, _is_simple_and_counter_clockwise, _key, with_small_holes_filled
 from warpgs.margin import open_halfedges, open_halfedges_after
 
 SPACING = 0.02  # metres between grid vertices
@@ -153,3 +153,20 @@ def test_faces_with_a_repeated_vertex_do_not_stop_the_export():
     for degenerate in ([[0, 0, 1]], [[0, 1, 11], [0, 0, 1]]):
         faces = np.array(degenerate, np.int32)
         assert len(fill(v, faces, n)[1]) == len(faces)
+
+
+def test_a_cut_that_fails_adds_no_edge():
+    """A square hole whose last triangle would face against one corner's normal stays open, and the diagonal
+    its first ear drew does not stay behind among the mesh's edges (it would bar other loops' cuts)."""
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    loop = np.array([3, 2, 1, 0])  # the open half-edges' order, faces to their left
+    up = np.tile([0.0, 0.0, 1.0], (4, 1))
+    edges = set()
+    assert _cut(loop, square, up, up, edges, [], 2.0, 0.9) == [(2, 3, 0), (0, 1, 2)]
+    assert edges == {_key(0, 2)}
+    tilted = up.copy()
+    tilted[3] = [1.0, 0.0, 0.2]
+    edges = set()
+    assert _cut(loop, square, tilted, tilted / np.linalg.norm(tilted, axis=1, keepdims=True), edges, [], 2.0,
+                0.9) is None
+    assert edges == set()

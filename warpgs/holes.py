@@ -78,8 +78,8 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, unit: np.ndarray,
     """Faces closing the loop (given in the order of its open half-edges), or None where no cut passes: where
     the loop seen along its normals is no simple counter-clockwise polygon (it folds, or outlines a piece of
     mesh standing alone), or holds a vertex of another boundary (`near`: open-boundary vertices about it) in
-    it: an island of mesh, which the fill would cover twice. unit: the normals scaled to unit length. New
-    edges go into `edges`."""
+    it: an island of mesh, which the fill would cover twice. unit: the normals scaled to unit length. A cut that
+    closes the loop adds its new edges to `edges`."""
     ring = [int(i) for i in loop[::-1]]  # the fill runs against the open half-edges: the faces around keep their side
     axis = normals[ring].sum(axis=0)
     if np.linalg.norm(axis) < 1e-6 * len(ring):  # normals that cancel: no plane to cut in, nor faces to agree
@@ -102,7 +102,7 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, unit: np.ndarray,
         for q in zip((p[others[close]] @ u).tolist(), (p[others[close]] @ v).tolist()):
             if _inside(polygon, q):
                 return None
-    faces = []
+    faces, diagonals = [], set()
     while len(ring) > 3:
         best, best_length = None, max_edge
         for k in range(len(ring)):
@@ -115,10 +115,11 @@ def _cut(loop: np.ndarray, p: np.ndarray, normals: np.ndarray, unit: np.ndarray,
         if best is None:
             return None
         faces.append((ring[best - 1], ring[best], ring[(best + 1) % len(ring)]))
-        edges.add(_key(ring[best - 1], ring[(best + 1) % len(ring)]))
+        diagonals.add(_key(ring[best - 1], ring[(best + 1) % len(ring)]))
         del ring[best]
     if not _agrees(point, normal, tuple(ring), min_cos):
         return None
+    edges |= diagonals  # only a cut that closes the loop adds edges
     return faces + [tuple(ring)]
 
 
