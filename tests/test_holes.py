@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 
 from warpgs.evaluate import edge_topology
-from warpgs.holes import _cut, _is_simple_and_counter_clockwise, _key, with_small_holes_filled
+from warpgs.holes import _cut_all, _Cubes, _simple_and_counter_clockwise, with_small_holes_filled
 from warpgs.margin import open_halfedges, open_halfedges_after
 
 SPACING = 0.02  # metres between grid vertices
@@ -141,11 +141,11 @@ def test_a_hole_around_an_island_of_mesh_stays_open():
 
 
 def test_loops_that_fold_seen_along_their_normals_are_not_cut():
-    square = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
-    assert _is_simple_and_counter_clockwise(square)
-    assert not _is_simple_and_counter_clockwise(square[::-1])  # clockwise: a piece of mesh standing alone
-    crossing = [(0.543, 0.625), (0.582, 0.072), (0.622, 0.752), (0.142, 0.595), (0.819, 0.194)]
-    assert not _is_simple_and_counter_clockwise(crossing)
+    square = np.array([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
+    # clockwise: a piece of mesh standing alone
+    np.testing.assert_array_equal(_simple_and_counter_clockwise(np.stack([square, square[::-1]])), [True, False])
+    crossing = np.array([(0.543, 0.625), (0.582, 0.072), (0.622, 0.752), (0.142, 0.595), (0.819, 0.194)])
+    assert not _simple_and_counter_clockwise(crossing[None])[0]
 
 
 def test_faces_with_a_repeated_vertex_do_not_stop_the_export():
@@ -155,18 +155,24 @@ def test_faces_with_a_repeated_vertex_do_not_stop_the_export():
         assert len(fill(v, faces, n)[1]) == len(faces)
 
 
-def test_a_cut_that_fails_adds_no_edge():
-    """A square hole whose last triangle would face against one corner's normal stays open, and the diagonal
-    its first ear drew does not stay behind among the mesh's edges (it would bar other loops' cuts)."""
+def as_set(faces: np.ndarray) -> set:
+    """The faces, each turned to start at its lowest vertex (the same face, the same way round)."""
+    return {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in faces}
+
+
+def test_the_cut_takes_the_shortest_ear_and_fails_as_a_whole():
+    """A square hole is cut along a diagonal into two faces that keep the turn of the faces around; where the
+    last triangle would face against one corner's normal the whole loop stays open; a diagonal already in the
+    mesh is not drawn again, so that square takes the other one."""
     square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
-    loop = np.array([3, 2, 1, 0])  # the open half-edges' order, faces to their left
+    ring = np.array([[0, 1, 2, 3]])  # against the open half-edges' order: counter-clockwise seen from +z
     up = np.tile([0.0, 0.0, 1.0], (4, 1))
-    edges = set()
-    assert _cut(loop, square, up, up, edges, [], 2.0, 0.9) == [(2, 3, 0), (0, 1, 2)]
-    assert edges == {_key(0, 2)}
+    boundary = _Cubes(square, np.arange(4), 2.0)
+    ok, faces, keys = _cut_all(ring, square, up, up, np.zeros(0, np.int64), boundary, 2.0, 0.9)
+    assert ok[0] and as_set(faces[0]) == {(0, 2, 3), (0, 1, 2)} and keys[0, 0] == 2
+    ok, faces, keys = _cut_all(ring, square, up, up, np.array([2], np.int64), boundary, 2.0, 0.9)
+    assert ok[0] and as_set(faces[0]) == {(0, 1, 3), (1, 2, 3)} and keys[0, 0] == (1 << 32) | 3
     tilted = up.copy()
     tilted[3] = [1.0, 0.0, 0.2]
-    edges = set()
-    assert _cut(loop, square, tilted, tilted / np.linalg.norm(tilted, axis=1, keepdims=True), edges, [], 2.0,
-                0.9) is None
-    assert edges == set()
+    unit = tilted / np.linalg.norm(tilted, axis=1, keepdims=True)
+    assert not _cut_all(ring, square, tilted, unit, np.zeros(0, np.int64), boundary, 2.0, 0.9)[0][0]
