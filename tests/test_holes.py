@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 
 from warpgs.evaluate import edge_topology
-from warpgs.holes import _cut_all, _Cubes, _simple_and_counter_clockwise, with_small_holes_filled
+from warpgs.holes import _cut_all, _Cubes, _rounds, _simple_and_counter_clockwise, with_small_holes_filled
 from warpgs.margin import open_halfedges, open_halfedges_after
 
 SPACING = 0.02  # metres between grid vertices
@@ -176,3 +176,10 @@ def test_the_cut_takes_the_shortest_ear_and_fails_as_a_whole():
     tilted[3] = [1.0, 0.0, 0.2]
     unit = tilted / np.linalg.norm(tilted, axis=1, keepdims=True)
     assert not _cut_all(ring, square, tilted, unit, np.zeros(0, np.int64), boundary, 2.0, 0.9)[0][0]
+
+
+def test_loops_that_could_draw_the_same_diagonal_are_cut_one_after_the_other():
+    """Loops sharing two vertices (which a diagonal of either could join) wait for the earlier one; sharing one
+    vertex, or none, they are cut together."""
+    loops = [np.array(x) for x in ([0, 1, 2, 3], [2, 5, 0, 6], [7, 8, 9], [5, 6, 10], [3, 7, 11])]
+    np.testing.assert_array_equal(_rounds(loops), [0, 1, 0, 2, 0])
