@@ -259,6 +259,15 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert [f["frame"] for f in frames] == [0, 1, 2] and frames[-1]["triangles"] == record["triangles"]
     assert all(f["ms"] > 0 and f["fps"] == pytest.approx(1e3 / f["ms"]) and f["host_rss_mb"] > 0 for f in frames)
     assert (out / "frames.png").stat().st_size > 1000
+    assert record["settings"]["tile"] == 8  # the CPU's
+    # the finishing of that mesh timed again: the same hole and margin faces as the run made
+    import bench_finish
+
+    finish = tmp_path / "finish.json"
+    assert bench_finish.main(["--run", str(out), "--runs", "1", "--warmup", "0", "--json", str(finish)]) == 0
+    timing = json.loads(finish.read_text())
+    assert (timing["hole_faces"], timing["margin_faces"]) == (record["hole_triangles"], record["margin_triangles"])
+    assert set(timing["median_ms"]) == {"open_edges", "holes", "margin", "wp_mesh"} and timing["total_ms"] > 0
     # the mesh file scored again, the culling recomputed from the same frames, gives the same figures
     import evaluate
 
