@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ wp.config.quiet = True  # the figures are the output
 wp.config.log_level = wp.LOG_WARNING
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from bench_splat import median_ms  # noqa: E402
 from scene_args import run_tool, write_result  # noqa: E402
 
 from warpgs.config import MeshingConfig, builtin_scene_path, load_config  # noqa: E402
@@ -55,17 +55,9 @@ def meshing_of(scene: str) -> MeshingConfig:
     return load_config(path).meshing if path.is_file() else MeshingConfig()
 
 
-def median_ms(fn, runs: int, warmup: int, device) -> tuple[float, object]:
-    for _ in range(warmup):
-        out = fn()
-    times = []
-    for _ in range(runs):
-        wp.synchronize_device(device)
-        start = time.perf_counter()
-        out = fn()
-        wp.synchronize_device(device)
-        times.append(1e3 * (time.perf_counter() - start))
-    return float(np.median(times)), out
+def timed(fn, args, device) -> tuple[float, object]:
+    """(median milliseconds of fn over args.runs after args.warmup, one result of it)."""
+    return median_ms(fn, device, args.runs, args.warmup), fn()
 
 
 def main(argv=None) -> int:
@@ -84,16 +76,16 @@ def main(argv=None) -> int:
     meshing = meshing_of(record["scene"])
     stored = (vertices, faces, normals, colors)
     ms = {}
-    ms["open_edges"], open_edges = median_ms(lambda: open_halfedges(faces), args.runs, args.warmup, device)
-    ms["holes"], filled = median_ms(lambda: with_small_holes_filled(
+    ms["open_edges"], open_edges = timed(lambda: open_halfedges(faces), args, device)
+    ms["holes"], filled = timed(lambda: with_small_holes_filled(
         *stored, meshing.max_edge, meshing.normal_consistency, meshing.max_hole_edges, open_edges=open_edges[0]),
-        args.runs, args.warmup, device)
-    ms["margin"], final = median_ms(lambda: with_boundary_margin(
+        args, device)
+    ms["margin"], final = timed(lambda: with_boundary_margin(
         *filled, meshing.boundary_margin, device=device,
-        open_edges=open_halfedges_after(*open_edges, filled[1][len(faces):])), args.runs, args.warmup, device)
+        open_edges=open_halfedges_after(*open_edges, filled[1][len(faces):])), args, device)
     points = wp.array(final[0], dtype=wp.vec3, device=device)
     indices = wp.array(final[1].astype(np.int32).ravel(), dtype=wp.int32, device=device)
-    ms["wp_mesh"], _ = median_ms(lambda: wp.Mesh(points=points, indices=indices), args.runs, args.warmup, device)
+    ms["wp_mesh"] = median_ms(lambda: wp.Mesh(points=points, indices=indices), device, args.runs, args.warmup)
     holes, margin = len(filled[1]) - len(faces), len(final[1]) - len(filled[1])
     if (holes, margin) != (record["hole_triangles"], record["margin_triangles"]):
         raise DataError(f"{args.run}: finishing gave {holes} hole and {margin} margin faces, the run "

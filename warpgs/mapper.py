@@ -406,10 +406,6 @@ class Mapper:
             float(self.residual_clamp), float(self.tau_depth_exponent),
             self.state.geo_residual, self.state.geo_residual_count])
 
-    def regions(self) -> np.ndarray:
-        """Integer region (cell of `meshing.chunk_size` metres) of every live surfel, Nx3."""
-        return np.floor(self.surfels.means.numpy()[: self.surfels.count] / self.region_size).astype(np.int64)
-
     def _freeze(self) -> int:
         """Freeze every region whose opaque surfels were observed n_obs times (median) and whose mean
         per-pixel loss is below eps_gs: its opaque surfels observed n_obs times themselves leave the

@@ -443,7 +443,7 @@ class MeshStore:
                      CORE_REACH * R, reach, zone, in_context)
         context = self._buf.flagged([in_context], "context")[0]
         m = context.shape[0]
-        tri = self._triangulate_context(context, first if widened and m == self.stats["context"] else None)
+        tri = self._triangulate_context(context, first if m == self.stats["context"] else None)
         self.stats["context"] = m
         nf = tri.faces.shape[0]
         new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
