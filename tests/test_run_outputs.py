@@ -38,6 +38,11 @@ def run(request, tmp_path_factory):
     return out, code, json.loads((out / "summary.json").read_text())
 
 
+def stage_triangles(stage) -> int:
+    """Triangles of all mesh prims the composed stage shows."""
+    return sum(len(UsdGeom.Mesh(p).GetFaceVertexIndicesAttr().Get()) // 3 for p in stage_prims(stage, UsdGeom.Mesh))
+
+
 def stage_prims(stage, kind) -> list:
     return [p for p in stage.Traverse() if p.IsA(kind)]  # Traverse skips inactive prims
 
@@ -123,10 +128,25 @@ def test_stage_opened_between_updates_is_valid_and_complete(tmp_path, device):
         stage = open_stage(tmp_path / "scene.usda")
         assert validation_errors(stage) == []
         assert len(stage.GetRootLayer().subLayerPaths) == layers + 1  # the updates and the camera path
-        faces = sum(len(UsdGeom.Mesh(p).GetFaceVertexIndicesAttr().Get()) // 3 for p in stage_prims(stage, UsdGeom.Mesh))
-        assert faces == rec.counts()["triangles"]
+        assert stage_triangles(stage) == rec.counts()["triangles"]
         assert len(read_surfels(tmp_path / "scene.usda")) == rec.counts()["surfels"]
     assert layers == FRAMES // LAYER_EVERY
+
+
+def test_a_run_with_overlapped_mesh_updates_writes_the_same_mesh(run, tmp_path):
+    """meshing.overlap: the updates trail the map by a frame, and the run brings them in before each checkpoint
+    and at the end, so the files hold the same mesh."""
+    out, _, summary = run
+    scene_file = tmp_path / "tiny.yaml"
+    scene_file.write_text(yaml.safe_dump({**SCENE, "meshing": {"overlap": True}}))
+    device = summary["device"]
+    assert main([str(scene_file), "--out", str(tmp_path / "out"), "--device", device, "--no-progress"]) == 0
+    overlapped = json.loads((tmp_path / "out" / "summary.json").read_text())
+    for key in ("triangles", "surfels", "usd_layers", "hole_triangles", "margin_triangles"):
+        assert overlapped[key] == summary[key], key
+    assert (tmp_path / "out" / "mesh.ply").read_bytes() == (out / "mesh.ply").read_bytes()
+    stage = open_stage(tmp_path / "out" / "scene.usda")
+    assert stage_triangles(stage) == summary["triangles"] + summary["hole_triangles"] + summary["margin_triangles"]
 
 
 def test_pictures_tool_draws_an_output_folder(run, tmp_path):

@@ -14,6 +14,10 @@ asynchronous work of the one before); per-frame figures are medians over the fra
   quality      the training-view render behind the run's PSNR figure
   mesh         the geometric set handed to the mesh store (includes store_update)
   store_update MeshStore.update: local re-triangulation and remeshing
+With --overlap (meshing.overlap) each frame's mesh update runs during the next frame's optimise stage, on a
+stream of its own on CUDA: mesh and store_update are then timed without synchronising the device (the host's
+time in them, which the optimise stage includes), and the last frame's update, run after the loop, counts
+towards the last frame.
 store_update_median: per-frame medians of the store's counts (sites, context: surfels re-triangulated around
 them, faces_built, band_faces), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
@@ -63,8 +67,9 @@ class StageTimer:
         self.frame: dict[str, float] = {}
         self.frames: list[dict[str, float]] = []
 
-    def wrap(self, obj, attr: str, name: str):
-        """Time obj.attr() as stage `name`; a method the code no longer has is left out of the figures."""
+    def wrap(self, obj, attr: str, name: str, sync: bool = True):
+        """Time obj.attr() as stage `name` (sync: with the device synchronised before and after); a method the
+        code no longer has is left out of the figures."""
         inner = getattr(obj, attr, None)
         if inner is None:
             print(f"bench: no {type(obj).__name__}.{attr}: stage {name!r} not timed", file=sys.stderr)
@@ -72,12 +77,14 @@ class StageTimer:
 
         @functools.wraps(inner)
         def timed(*args, **kwargs):
-            wp.synchronize_device(self.device)
+            if sync:
+                wp.synchronize_device(self.device)
             start = time.perf_counter()
             try:
                 return inner(*args, **kwargs)
             finally:
-                wp.synchronize_device(self.device)
+                if sync:
+                    wp.synchronize_device(self.device)
                 self.frame[name] = self.frame.get(name, 0.0) + 1e3 * (time.perf_counter() - start)
 
         setattr(obj, attr, timed)
@@ -107,8 +114,11 @@ def instrument(rec, timer: StageTimer):
     for method, name in MAPPER_STAGES.items():
         timer.wrap(rec._mapper, method, name)
     timer.wrap(rec._quality, "add", "quality")
-    timer.wrap(rec, "_update_mesh", "mesh")
-    timer.wrap(rec.store, "update", "store_update")
+    timer.wrap(rec, "_mesh_changes", "mesh")
+    # an overlapped update runs beside the optimisation: a device sync around it would wait for that
+    sync = not rec.config.meshing.overlap
+    timer.wrap(rec, "_update_mesh", "mesh", sync=sync)
+    timer.wrap(rec.store, "update", "store_update", sync=sync)
 
 
 def main(argv=None) -> int:
@@ -123,6 +133,8 @@ def main(argv=None) -> int:
                    help="launch each iteration's kernels one by one instead of replaying a captured graph (with "
                         "--gpu-activity: the kernels inside the iterations by name)")
     p.add_argument("--tile", type=int, help="the rasterizer's tile edge in pixels (default: the device's)")
+    p.add_argument("--overlap", action="store_true",
+                   help="meshing.overlap: each frame's mesh update runs while the device optimises the next frame")
     recorders = p.add_mutually_exclusive_group()
     recorders.add_argument("--profile", action="store_true",
                            help="also write profile.txt: the Python profile of the mapped frames (cProfile, "
@@ -140,6 +152,7 @@ def main(argv=None) -> int:
     cfg = load_scene(args)
     if args.iterations is not None:
         cfg.mapping.iterations = args.iterations
+    cfg.meshing.overlap = cfg.meshing.overlap or args.overlap
     device = resolve_device(args.device)
     if args.gpu_activity and not device.is_cuda:
         p.error(f"--gpu-activity needs a CUDA device, not {device}")
@@ -177,6 +190,11 @@ def main(argv=None) -> int:
         mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
 
+    if step_seconds:  # the update still waiting with meshing.overlap belongs to the last frame
+        start = time.perf_counter()
+        rec.flush()
+        wp.synchronize_device(device)
+        step_seconds[-1] += time.perf_counter() - start
     warm = step_seconds[args.warmup:] or step_seconds
     if profiler is not None:
         write_profile(profiler, out_dir / "profile.txt")
@@ -196,6 +214,7 @@ def main(argv=None) -> int:
                      "iterations": cfg.resolved_iterations(), "window": cfg.resolved_window(),
                      "past_frames": cfg.mapping.past_frames, "past_share": cfg.mapping.past_share,
                      "depth_noise": cfg.source.depth_noise, "warmup": args.warmup,
+                     "overlap": cfg.meshing.overlap,
                      "tile": rec._mapper.raster.tile if rec._mapper is not None else None},
         "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|compare|tiles|all]
+# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|compare|tiles|overlap|all]
 # rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
 # livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
@@ -15,6 +15,9 @@
 # tiles (not in all): the rasterizer's tile edge, 16 against 8 pixels (TILES), on room through tools/bench.py
 # (ROUNDS times each, in turn: OUT_DIR/tiles/room_t<tile>_<round>.json) and tools/bench_splat.py at 160x120
 # and 1200x680 (OUT_DIR/tiles/splat_<width>_t<tile>.json).
+# overlap (not in all): tools/bench.py on room with the mesh update in its own step and overlapped with the next
+# frame's optimisation (--overlap), ROUNDS times each, in turn (OUT_DIR/overlap/room_{alone,overlap}<round>.json);
+# BENCH_FLAGS adds options to every run (e.g. "--tile 8").
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
@@ -73,6 +76,18 @@ if [[ $what == tiles ]]; then
       --sizes 50000 200000 --out "$out/tiles/splat_160_t$tile.json" 2>&1 | tail -2
     python3 tools/bench_splat.py --device cuda:0 --tile "$tile" --out "$out/tiles/splat_1200_t$tile.json" 2>&1 | tail -3
   done
+fi
+if [[ $what == overlap ]]; then
+  mkdir -p "$out/overlap"
+  for round in $(seq 1 "${ROUNDS:-2}"); do
+    for mode in alone overlap; do
+      flag=""; [[ $mode == overlap ]] && flag=--overlap
+      # shellcheck disable=SC2086  # BENCH_FLAGS holds several words, flag none or one
+      python3 tools/bench.py --scene room --device cuda:0 ${BENCH_FLAGS:-} $flag --out "$out/overlap/run" 2>&1 | tail -1
+      cp "$out/overlap/run/bench.json" "$out/overlap/room_$mode$round.json"
+    done
+  done
+  rm -rf "$out/overlap/run"
 fi
 if [[ $what == rows || $what == all ]]; then
   width=${ROWS_WIDTH:-}

@@ -10,6 +10,8 @@
 from __future__ import annotations
 
 import json
+from contextlib import nullcontext
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,7 @@ from .mapper import FrameStats, Mapper
 from .mesh_store import MeshDelta, MeshStore
 from .pointcloud import PointCloudBuilder
 from .render import Rasterizer
-from .store_feed import StoreFeed
+from .store_feed import StoreChanges, StoreFeed
 
 __all__ = ["Reconstructor", "MeshDelta"]
 
@@ -44,6 +46,10 @@ class Reconstructor:
         self._quality = _QualityTracker()
         self._feed = StoreFeed(self.device)
         self._frozen_regions: set = set()
+        # meshing.overlap: the last frame's mesh update, waiting to run during the next step (or flush)
+        self._pending: _PendingUpdate | None = None
+        self._carried = MeshDelta()  # what an internal flush changed, reported with the next delta
+        self._mesh_stream = wp.Stream(self.device) if config.meshing.overlap and self.device.is_cuda else None
 
     def _start_mapping(self, width: int, height: int):
         """The per-frame point-cloud builder and the mapper, for frames of this size."""
@@ -65,25 +71,67 @@ class Reconstructor:
         """Map one frame (warpgs.Frame: rgb, depth in metres, K in pixels, T_wc camera-to-world in OpenCV
         axes) and update the mesh where it changed. Returns the MeshDelta of chunk ids added, changed and
         removed by this frame (contents: `self.store.chunk(id)`). FrameError if the frame's size differs
-        from the first frame's."""
+        from the first frame's.
+
+        With meshing.overlap the mesh update of a frame runs during the next step, while the device optimises
+        that frame's map: the delta returned is then the previous frame's, and `flush()` brings the mesh up to
+        date (`mesh()`, `state_dict()` and `save()` do so themselves)."""
         self._ensure_size(frame)
         points = self._points.build(frame)
-        self.last_stats = self._mapper.step(frame, points)
+        pending, self._pending = self._pending, None
+        started, done = [], []
+
+        def update_beside():
+            started.append(True)
+            done.append(self._update_mesh(pending))
+
+        try:
+            self.last_stats = self._mapper.step(frame, points, None if pending is None else update_beside)
+        except BaseException:
+            if done:  # the update ran: its delta comes with the next one
+                self._carried = self._carried.then(done[0])
+            elif not started:  # it never ran: it still waits (a failed one is sent again by the next changes)
+                self._pending = pending
+            raise
         self.frames += 1
         self._quality.add(self._mapper, frame)
-        return self._update_mesh()
+        changes = self._mesh_changes()
+        if self.config.meshing.overlap:
+            self._pending = changes
+            return self._reported(done[0] if done else MeshDelta())
+        return self._reported(self._update_mesh(changes))
 
-    def _update_mesh(self) -> MeshDelta:
-        """Hand the store the geometric set (eq. 8) where it changed (warpgs.store_feed): surfels that joined it
-        or moved by more than tau since the mesh last saw them, and the ids that left it (pruned or no longer
-        accurate). Frozen surfels keep their membership; regions the mapper froze become frozen chunks."""
+    def flush(self) -> MeshDelta:
+        """Run the mesh update still waiting with meshing.overlap (none without it): the mesh then matches
+        the map. Returns what it changed, with anything an earlier internal flush changed."""
+        pending, self._pending = self._pending, None
+        return self._reported(MeshDelta() if pending is None else self._update_mesh(pending))
+
+    def _reported(self, delta: MeshDelta) -> MeshDelta:
+        carried, self._carried = self._carried, MeshDelta()
+        return carried.then(delta)
+
+    def _mesh_changes(self) -> _PendingUpdate:
+        """What the store needs to bring the mesh up to date with the map as it is now: the geometric set (eq. 8)
+        where it changed (warpgs.store_feed: surfels that joined it or moved by more than tau since the mesh last
+        saw them, and the ids that left it, pruned or no longer accurate; frozen surfels keep their membership),
+        and the regions the mapper froze. Host copies: the map may change before the update runs."""
         m = self._mapper
         held = None if m.offload is None else m.offload.uids()  # moved off the device, still part of the mesh
         sent = self._feed.changes(m.surfels, m.state.uid, m.state.geo_residual, m.next_uid, self.config.meshing,
                                   held)
-        delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
-        self._feed.commit()
-        self._freeze_chunks(m.frozen_regions)
+        return _PendingUpdate(sent, frozenset(m.frozen_regions))
+
+    def _update_mesh(self, changes: _PendingUpdate) -> MeshDelta:
+        """Hand the store `changes`; the frozen regions become frozen chunks. With a mesh stream (overlap on
+        CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns."""
+        with wp.ScopedStream(self._mesh_stream, sync_enter=False) if self._mesh_stream else nullcontext():
+            sent = changes.sent
+            delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
+            self._feed.commit()
+            self._freeze_chunks(changes.frozen_regions)
+            if self._mesh_stream is not None:
+                wp.synchronize_stream(self._mesh_stream)
         return delta
 
     def _freeze_chunks(self, regions):
@@ -127,6 +175,7 @@ class Reconstructor:
         the counts()["triangles"] triangles of the chunks, then those closing small holes, then the margin's.
         finished=False: the chunks' triangles alone, without the host work of finishing (which grows with
         the mesh's open boundary), for queries made while the scan goes on."""
+        self._flush_internally()
         return self.store.wp_mesh(self.device, finished)
 
     def render(self, T_wc, K, width: int, height: int, background=(0.0, 0.0, 0.0)):
@@ -152,6 +201,7 @@ class Reconstructor:
         with the settings it depends on, so `load_state_dict` can refuse a config that would not continue it."""
         from .checkpoint import nest
 
+        self._flush_internally()
         out = {"frames": np.array(self.frames), "settings": np.array(_settings_json(self.config)),
                **self._feed.state_dict(),
                "frozen_regions": np.array(sorted(self._frozen_regions), np.int64).reshape(-1, 3),
@@ -189,6 +239,11 @@ class Reconstructor:
         self.checkpoint_written()
         return path
 
+    def _flush_internally(self) -> None:
+        """flush() for views and checkpoints; its delta comes with the next step's or flush's."""
+        if self._pending is not None:
+            self._carried = self._carried.then(self.flush())
+
     def checkpoint_written(self) -> None:
         """Tell the reconstructor that its `state_dict()` is safely on disk: surfels spilled to disk and read
         back since the last checkpoint no longer need their files (see warpgs.offload)."""
@@ -206,15 +261,27 @@ class Reconstructor:
         return rec
 
 
+@dataclass
+class _PendingUpdate:
+    """A mesh update taken from the map (StoreFeed.changes) and the regions frozen by then."""
+
+    sent: StoreChanges
+    frozen_regions: frozenset
+
+
+UNCHECKED_SETTINGS = (("source", "max_frames"), ("source", "on_bad_frame"), ("meshing", "overlap"))
+
+
 def _settings_json(config: Config) -> str:
     """The settings a saved reconstruction depends on, as JSON of dotted keys: mapping, meshing and the source
-    (except max_frames, so a scan can be continued for longer, and on_bad_frame)."""
+    (except max_frames, so a scan can be continued for longer, on_bad_frame, and meshing.overlap, which changes
+    when the mesh is updated, not how)."""
     import dataclasses
 
     flat = {}
     for name in ("mapping", "meshing", "source"):
         for key, value in dataclasses.asdict(getattr(config, name)).items():
-            if (name, key) not in (("source", "max_frames"), ("source", "on_bad_frame")):
+            if (name, key) not in UNCHECKED_SETTINGS:
                 flat[f"{name}.{key}"] = value
     flat["mapping.window"], flat["mapping.iterations"] = config.resolved_window(), config.resolved_iterations()
     return json.dumps(flat, sort_keys=True)

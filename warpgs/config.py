@@ -149,7 +149,9 @@ class MeshingConfig:
     max_edge and agreeing with their vertices' normals (normal_consistency) can fill them (warpgs.holes; the
     pinholes where neighbouring fans disagree; 0: left open, the paper). boundary_margin: the exported mesh's
     open boundary is carried outward by this many local edge lengths, the reach of the boundary surfels' cover
-    beyond their centres (warpgs.margin; 0: the mesh ends at the centres, the paper)."""
+    beyond their centres (warpgs.margin; 0: the mesh ends at the centres, the paper). overlap: each frame's
+    mesh update runs while the device optimises the next frame (on CUDA its kernels on a stream of their own),
+    so the mesh trails the map by one frame until `Reconstructor.flush()`; the mesh is the same, only later."""
 
     tau: float = field(default=0.001, metadata=_range(0, lo_open=True))
     tau_depth_exponent: float = field(default=0.0, metadata=_range(0, 4))
@@ -163,6 +165,7 @@ class MeshingConfig:
     max_edge: float = field(default=0.1, metadata=_range(0, lo_open=True))
     max_hole_edges: int = field(default=12, metadata=_range(0, 64))
     boundary_margin: float = field(default=0.5, metadata=_range(0, 2))
+    overlap: bool = False
 
 
 @dataclass

@@ -11,6 +11,7 @@ per frame (how many surfels to add, what to prune, which regions froze), never i
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,7 +159,10 @@ class Mapper:
 
     # ---- one frame --------------------------------------------------------------------------------------------
 
-    def step(self, frame: Frame, points: OrientedPoints) -> FrameStats:
+    def step(self, frame: Frame, points: OrientedPoints, beside: Callable[[], None] | None = None) -> FrameStats:
+        """Map one frame. beside: work of the caller's to run once while the device optimises (after the
+        iterations are queued, before the first read-back of their results), so that host work and work on
+        another stream overlap the optimisation (the reconstructor's mesh update of the frame before)."""
         if self.offload is not None:
             self.offload.before_step(self, frame.T_wc)
         self._free_uids = np.concatenate([self._free_uids, self._released_uids])
@@ -168,7 +172,7 @@ class Mapper:
         rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc, target_depth=depth)
         self._observe(rendered, rgb, depth)
         added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
-        loss = self._optimise()
+        loss = self._optimise(beside)
         pruned = self._prune()
         self._update_residuals(frame, points, slot)
         frozen = self._freeze()
@@ -274,9 +278,9 @@ class Mapper:
         self.next_uid += len(fresh)
         return np.concatenate([reused, fresh])
 
-    def _optimise(self) -> dict[str, float]:
+    def _optimise(self, beside: Callable[[], None] | None = None) -> dict[str, float]:
         """`iterations` steps, each on one random keyframe (warpgs.keyframes); returns the loss terms of the
-        last step on a window frame.
+        last step on a window frame. `beside` runs once, while the device works through the queued steps.
 
         One iteration (render, losses, backward, Adam) is captured once per frame as a graph (one for window
         frames, one for past frames) and replayed: between replays the host only writes the chosen frame's
@@ -291,6 +295,8 @@ class Mapper:
         st.total_hidden.zero_()
         self._window_iterations = 0
         if n == 0 or self.iterations == 0:
+            if beside is not None:
+                beside()
             return {}
         window = self.keyframes.window
         K, T = window.cameras[window.newest()]
@@ -315,6 +321,8 @@ class Mapper:
             if past not in graphs:
                 graphs[past] = self._capture(lambda: self._iteration(past))
             wp.capture_launch(graphs[past])
+        if beside is not None:
+            beside()
         if self.raster.overflow_count() > 0:
             self._key_capacity *= 2
         self.raster.use_sized_keys()

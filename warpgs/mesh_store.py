@@ -106,6 +106,26 @@ class MeshDelta:
     def __bool__(self) -> bool:
         return bool(self.added or self.changed or self.removed)
 
+    def then(self, later: MeshDelta) -> MeshDelta:
+        """This delta followed by `later`, as one delta from the state before this one to the state after
+        `later` (a chunk added by this one and removed by `later` is in neither)."""
+        out, mine, theirs = MeshDelta(), self._ids(), later._ids()
+        for cid in sorted(mine | theirs):
+            first = self if cid in mine else later  # the first delta that knows the chunk ...
+            last = later if cid in theirs else self  # ... and the last
+            before = cid not in first.added  # existed before the first
+            after = cid not in last.removed  # exists after the last
+            if before and after:
+                out.changed.append(cid)
+            elif after:
+                out.added.append(cid)
+            elif before:
+                out.removed.append(cid)
+        return out
+
+    def _ids(self) -> set[int]:
+        return {*self.added, *self.changed, *self.removed}
+
 
 def _edge_keys(faces: np.ndarray) -> np.ndarray:
     """Directed half-edge keys (u << 32 | v) of (F, 3) int64 faces, shape (F, 3)."""

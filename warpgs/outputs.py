@@ -51,19 +51,24 @@ class RunOutputs:
             self.visibility = VisibilityTracker(gt_points, device=reconstructor.device)
 
     def after_frame(self, frame: Frame, delta: MeshDelta):
+        """A frame was mapped and `delta` is what the mesh update during its step changed."""
         self.frames += 1
         self.last_frame = frame
+        self.after_update(delta)
+        self.cameras.append((frame.index, frame.T_wc, frame.K, frame.width, frame.height))
+        if self.visibility is not None:
+            self.visibility.observe(frame.depth, frame.K, frame.T_wc)
+        if self.writer is not None and self.frames % self.cfg.output.layer_every == 0:
+            self._write_layer()
+
+    def after_update(self, delta: MeshDelta):
+        """The chunks `delta` changed go into the next layer."""
         for cid in (*delta.added, *delta.changed):
             self.changed.add(cid)
             self.removed.discard(cid)
         for cid in delta.removed:
             self.removed.add(cid)
             self.changed.discard(cid)
-        self.cameras.append((frame.index, frame.T_wc, frame.K, frame.width, frame.height))
-        if self.visibility is not None:
-            self.visibility.observe(frame.depth, frame.K, frame.T_wc)
-        if self.writer is not None and self.frames % self.cfg.output.layer_every == 0:
-            self._write_layer()
 
     def _surfels_by_chunk(self) -> dict[int, SurfelCloud]:
         """The surfels of every chunk whose surfels changed since its last layer (an empty cloud where all

@@ -95,12 +95,15 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
             fresh += 1
             outputs.after_frame(frame, delta)
             if frames % cfg.output.layer_every == 0:
+                outputs.after_update(rec.flush())  # the checkpoint holds the mesh of every frame so far
                 _write_run_checkpoint(checkpoint_path, rec, outputs, frames, frame.index,
                                       seconds_before + time.perf_counter() - start)
             elapsed = time.perf_counter() - start
             progress.update({**rec.counts(), "fps": f"{fresh / elapsed:.1f}", **_short_memory(device)})
+        outputs.after_update(rec.flush())
     except WarpgsError as err:
         error = err
+        _flush_after(error, rec, outputs)
     finally:
         progress.close()
     seconds = seconds_before + time.perf_counter() - start
@@ -125,6 +128,15 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     if error is not None:
         raise error
     return summary
+
+
+def _flush_after(error: WarpgsError, rec, outputs) -> None:
+    """After a failed frame, the mesh update of the frame before it (meshing.overlap) still goes into the
+    outputs; if that update fails too, the outputs keep the mesh as it was, and the first error stands."""
+    try:
+        outputs.after_update(rec.flush())
+    except WarpgsError as err:
+        print(f"warpgs: the last mesh update failed too: {err}", file=sys.stderr)
 
 
 def _open_outputs(cfg: Config, out_dir: Path, rec, source, saved):

@@ -1,0 +1,89 @@
+"""meshing.overlap: a frame's mesh update runs during the next step, beside the optimisation. Checked against
+the same frames mapped with the update in its own step: the same deltas one step later, the same mesh."""
+
+import itertools
+
+import numpy as np
+import pytest
+from test_api import FLOOR_FRAMES, tiny_config
+
+import warpgs
+from warpgs import MeshDelta
+
+FRAMES = 4
+
+
+def _reconstructor(device: str, overlap: bool) -> warpgs.Reconstructor:
+    cfg = tiny_config(device, iterations=3)
+    cfg.meshing.overlap = overlap
+    return warpgs.Reconstructor(cfg, device=device)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    cfg = tiny_config("cpu")
+    source = warpgs.open_source(cfg.source, device="cpu")
+    return list(itertools.islice(source, FLOOR_FRAMES.start, FLOOR_FRAMES.start + FRAMES))
+
+
+def _mesh(rec: warpgs.Reconstructor):
+    return rec.store.finished_mesh().arrays()
+
+
+def test_overlapped_updates_make_the_same_mesh_one_step_later(device, frames):
+    alone, overlapped = _reconstructor(device, False), _reconstructor(device, True)
+    expected = [alone.step(f) for f in frames]
+    got = [overlapped.step(f) for f in frames]
+    assert got[0] == MeshDelta()  # nothing to update before the first frame was mapped
+    assert got[1:] == expected[:-1]
+    assert any(expected)
+    assert alone.counts()["surfels"] == overlapped.counts()["surfels"]
+    trailing = overlapped.counts()["triangles"]
+    assert overlapped.flush() == expected[-1]
+    assert overlapped.flush() == MeshDelta()  # nothing waits any more
+    assert overlapped.counts()["triangles"] == alone.counts()["triangles"] != trailing
+    for a, b in zip(_mesh(alone), _mesh(overlapped)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_views_and_checkpoints_bring_the_mesh_up_to_date_and_report_it_later(frames):
+    """state_dict() and mesh() run the waiting update; what it changed comes with the next delta."""
+    alone, overlapped = _reconstructor("cpu", False), _reconstructor("cpu", True)
+    expected = [alone.step(f) for f in frames[:2]]
+    overlapped.step(frames[0])
+    assert overlapped.counts()["triangles"] == 0
+    overlapped.state_dict()  # runs frame 0's update
+    assert overlapped.counts()["triangles"] > 0
+    assert overlapped.step(frames[1]) == expected[0]  # nothing waited during this step: frame 0's, reported now
+    overlapped.mesh(finished=False)  # runs frame 1's update
+    assert overlapped.flush() == expected[1]
+    for a, b in zip(_mesh(alone), _mesh(overlapped)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_failed_map_step_keeps_the_waiting_update(frames, monkeypatch):
+    rec = _reconstructor("cpu", True)
+    rec.step(frames[0])
+    waiting = rec._pending
+
+    def fails(*args, **kwargs):
+        raise warpgs.DataError("a map step that fails before its optimisation")
+
+    monkeypatch.setattr(rec._mapper, "step", fails)
+    with pytest.raises(warpgs.DataError):
+        rec.step(frames[1])
+    assert rec._pending is waiting
+    assert rec.flush()  # frame 0's update still runs
+
+
+@pytest.mark.parametrize("first, later, expected", [
+    (MeshDelta([1], [2], [3]), MeshDelta(), MeshDelta([1], [2], [3])),
+    (MeshDelta(), MeshDelta([1], [2], [3]), MeshDelta([1], [2], [3])),
+    (MeshDelta(added=[1]), MeshDelta(changed=[1]), MeshDelta(added=[1])),
+    (MeshDelta(added=[1]), MeshDelta(removed=[1]), MeshDelta()),  # never seen: not reported
+    (MeshDelta(removed=[1]), MeshDelta(added=[1]), MeshDelta(changed=[1])),  # there before and after
+    (MeshDelta(changed=[1]), MeshDelta(removed=[1]), MeshDelta(removed=[1])),
+    (MeshDelta(changed=[2, 1]), MeshDelta(changed=[1], added=[4]), MeshDelta([4], [1, 2], [])),
+])
+def test_deltas_compose(first, later, expected):
+    assert first.then(later) == expected
