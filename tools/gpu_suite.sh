@@ -18,6 +18,7 @@
 # overlap (not in all): tools/bench.py on room with the mesh update in its own step and overlapped with the next
 # frame's optimisation (--overlap), ROUNDS times each, in turn (OUT_DIR/overlap/room_{alone,overlap}<round>.json);
 # BENCH_FLAGS adds options to every run (e.g. "--tile 8").
+# tests: TESTS names the test files to run (default: all of tests/).
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
@@ -33,7 +34,7 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 if [[ $what == tests || $what == all ]]; then
   # every test parametrized over devices, on cuda:0 only (the CPU half runs in CI)
-  python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tail -25 | tee "$out/tests.txt"
+  python3 -m pytest -q -p no:cacheprovider -k cuda ${TESTS:-tests} 2>&1 | tail -25 | tee "$out/tests.txt"
 fi
 if [[ $what == run || $what == all ]]; then
   python3 -m warpgs.run scenes/room.yaml --device cuda:0 --out "$out/room" --no-progress 2>&1 | tail -15
