@@ -124,7 +124,11 @@ class Reconstructor:
 
     def _update_mesh(self, changes: _PendingUpdate) -> MeshDelta:
         """Hand the store `changes`; the frozen regions become frozen chunks. With a mesh stream (overlap on
-        CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns."""
+        CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns.
+        What keeps the two apart: the store reads back through ScratchBuffers (pinned buffers, the current
+        stream), while `array.numpy()` reads through the legacy stream and so waits for the optimisation too;
+        and Warp frees device memory on the legacy stream, which joins the streams, so the update keeps its
+        temporaries until its end (Warp before 1.20 also freed the scratch of every array_scan that way)."""
         with wp.ScopedStream(self._mesh_stream, sync_enter=False) if self._mesh_stream else nullcontext():
             sent = changes.sent
             delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
