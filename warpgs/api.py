@@ -127,8 +127,9 @@ class Reconstructor:
         CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns.
         What keeps the two apart: the store reads back through ScratchBuffers (pinned buffers, the current
         stream), while `array.numpy()` reads through the legacy stream and so waits for the optimisation too;
-        and Warp frees device memory on the legacy stream, which joins the streams, so the update keeps its
-        temporaries until its end (Warp before 1.20 also freed the scratch of every array_scan that way)."""
+        and Warp frees device memory on the legacy stream, which joins the streams: the store's temporaries (the
+        triangulation of its context) live until it commits (Warp before 1.20 also freed every array_scan's
+        scratch that way)."""
         with wp.ScopedStream(self._mesh_stream, sync_enter=False) if self._mesh_stream else nullcontext():
             sent = changes.sent
             delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
