@@ -247,7 +247,7 @@ class Reconstructor:
     def _flush_internally(self) -> None:
         """flush() for views and checkpoints; its delta comes with the next step's or flush's."""
         if self._pending is not None:
-            self._carried = self._carried.then(self.flush())
+            self._carried = self.flush()  # which includes what was carried so far
 
     def checkpoint_written(self) -> None:
         """Tell the reconstructor that its `state_dict()` is safely on disk: surfels spilled to disk and read
