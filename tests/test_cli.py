@@ -41,17 +41,18 @@ def _main(capsys, *args):
     return code, err
 
 
-def _replica(tmp_path, n=4, **source):
-    """A tiny Replica-format dataset and a scene file reading it (CPU, 2 iterations, a layer per frame). Depth is
-    a wall 1.5 m in front of every camera, so the run has a mesh to write."""
+def _replica(tmp_path, n=4, meshing=None, output=None, **source):
+    """A tiny Replica-format dataset and a scene file reading it (CPU, 2 iterations, a layer per frame; meshing,
+    output: more settings of those sections). Depth is a wall 1.5 m in front of every camera, so the run has a
+    mesh to write."""
     frames = write_replica(tmp_path / "data", n=n)
     for f in frames:
         cv2.imwrite(f.files[1], np.full(f.depth.shape, round(1.5 * 6553.5), np.uint16))
     intr = {k: (int(v) if k in ("width", "height") else float(v))
             for k, v in dataclasses.asdict(intrinsics_config(frames[0])).items()}
     scene = _write(tmp_path, {"source": {"type": "replica", "path": "data", "intrinsics": intr, **source},
-                              "mapping": {"iterations": 2}, "meshing": {"max_edge": 0.2},
-                              "output": {"progress": False, "layer_every": 1},
+                              "mapping": {"iterations": 2}, "meshing": {"max_edge": 0.2, **(meshing or {})},
+                              "output": {"progress": False, "layer_every": 1, **(output or {})},
                               "device": "cpu"})
     return scene, frames
 
@@ -130,6 +131,21 @@ def test_corrupt_frame_stops_with_the_file_named_and_keeps_valid_outputs(tmp_pat
     stage = Usd.Stage.Open(str(out / "scene.usda"))
     assert stage.GetPrimAtPath("/World/Surfels")
     assert len([p for p in stage.GetRootLayer().subLayerPaths if "update_" in p]) >= 2
+
+
+def test_a_corrupt_frame_after_an_overlapped_update_keeps_that_update(tmp_path, capsys):
+    """meshing.overlap: frame 1's mesh update waits for frame 2's step, which never comes (no checkpoint
+    flushed it: one layer per 10 frames); the run still writes it."""
+    meshes = []
+    for overlap in (False, True):
+        scene, _ = _replica(tmp_path / str(overlap), meshing={"overlap": overlap}, output={"layer_every": 10})
+        (tmp_path / str(overlap) / "data" / "results" / "frame000002.jpg").write_bytes(b"\xff\xd8 not a JPEG")
+        code, err = _main(capsys, scene, "--out", tmp_path / str(overlap) / "out")
+        assert code == 3 and "frame 2" in err
+        summary = json.loads((tmp_path / str(overlap) / "out" / "summary.json").read_text())
+        assert summary["frames"] == 2 and summary["triangles"] > 0
+        meshes.append((tmp_path / str(overlap) / "out" / "mesh.ply").read_bytes())
+    assert meshes[0] == meshes[1]
 
 
 def test_on_bad_frame_skip_continues_past_a_corrupt_frame(tmp_path, capsys):
