@@ -87,3 +87,23 @@ def test_a_failed_map_step_keeps_the_waiting_update(frames, monkeypatch):
 ])
 def test_deltas_compose(first, later, expected):
     assert first.then(later) == expected
+
+
+def test_overlapped_updates_with_surfels_moving_off_the_device_make_the_same_mesh():
+    """With a device budget far below the map, frozen regions leave the device between a frame's changes and
+    its overlapped update; the update works from its own copy, so the mesh is still the sequential one."""
+    meshes = []
+    for overlap in (False, True):
+        cfg = warpgs.config_from_dict({
+            "source": {"type": "synthetic", "scene": "room", "max_frames": 6,
+                       "intrinsics": {"width": 32, "height": 24, "fx": 26, "fy": 26, "cx": 15.5, "cy": 11.5}},
+            "mapping": {"iterations": 5, "n_obs": 2}, "meshing": {"overlap": overlap},
+            "memory": {"device_budget_mb": 0.01, "keep_radius": 0.5}, "device": "cpu"})
+        rec = warpgs.Reconstructor(cfg, device="cpu")
+        for frame in warpgs.open_source(cfg.source, device="cpu"):
+            rec.step(frame)
+        rec.flush()
+        assert rec.counts()["surfels_on_host"] > 0
+        meshes.append(_mesh(rec))
+    for a, b in zip(*meshes):
+        np.testing.assert_array_equal(a, b)
