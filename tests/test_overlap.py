@@ -76,11 +76,59 @@ def test_a_failed_map_step_keeps_the_waiting_update(frames, monkeypatch):
     assert rec.flush()  # frame 0's update still runs
 
 
+def test_a_step_failing_after_the_update_ran_keeps_its_delta(frames, monkeypatch):
+    alone = _reconstructor("cpu", False)
+    expected = alone.step(frames[0])
+    rec = _reconstructor("cpu", True)
+    rec.step(frames[0])
+
+    def fails(*args, **kwargs):
+        raise warpgs.DataError("a failure after the map step")
+
+    monkeypatch.setattr(rec._quality, "add", fails)
+    with pytest.raises(warpgs.DataError):
+        rec.step(frames[1])
+    monkeypatch.undo()
+    assert rec.flush() == expected  # frame 0's update ran during the failed step: reported now
+
+
+def test_a_failed_overlapped_update_lets_the_frame_finish_and_is_sent_again(frames, monkeypatch):
+    alone, rec = _reconstructor("cpu", False), _reconstructor("cpu", True)
+    for f in frames[:3]:
+        alone.step(f)
+    rec.step(frames[0])
+    update = rec.store.update
+
+    def fails_once(*args, **kwargs):
+        monkeypatch.setattr(rec.store, "update", update)
+        raise warpgs.DataError("a store update that fails")
+
+    monkeypatch.setattr(rec.store, "update", fails_once)
+    with pytest.raises(warpgs.DataError):
+        rec.step(frames[1])
+    assert rec.frames == 2 and not rec._mapper.raster.fixed_keys  # the map step finished
+    rec.step(frames[2])
+    rec.flush()
+    # frame 0's surfels came with frame 1's: the store holds the same surfels (their faces may differ, as
+    # one update over both frames' changes rebuilds differently from two)
+    np.testing.assert_array_equal(rec._feed.state_dict()["in_store"], alone._feed.state_dict()["in_store"])
+    assert rec.counts()["triangles"] > 0
+
+
+def test_loading_a_state_drops_a_waiting_update(frames):
+    rec = _reconstructor("cpu", True)
+    rec.step(frames[0])
+    state = rec.state_dict()  # frame 0's mesh
+    rec.step(frames[1])  # frame 1's update waits
+    rec.load_state_dict(state)
+    assert rec.flush() == MeshDelta()
+
+
 @pytest.mark.parametrize("first, later, expected", [
     (MeshDelta([1], [2], [3]), MeshDelta(), MeshDelta([1], [2], [3])),
     (MeshDelta(), MeshDelta([1], [2], [3]), MeshDelta([1], [2], [3])),
     (MeshDelta(added=[1]), MeshDelta(changed=[1]), MeshDelta(added=[1])),
-    (MeshDelta(added=[1]), MeshDelta(removed=[1]), MeshDelta()),  # never seen: not reported
+    (MeshDelta(added=[1]), MeshDelta(removed=[1]), MeshDelta(removed=[1])),  # as taking both in turn would
     (MeshDelta(removed=[1]), MeshDelta(added=[1]), MeshDelta(changed=[1])),  # there before and after
     (MeshDelta(changed=[1]), MeshDelta(removed=[1]), MeshDelta(removed=[1])),
     (MeshDelta(changed=[2, 1]), MeshDelta(changed=[1], added=[4]), MeshDelta([4], [1, 2], [])),
@@ -90,8 +138,8 @@ def test_deltas_compose(first, later, expected):
 
 
 def test_overlapped_updates_with_surfels_moving_off_the_device_make_the_same_mesh():
-    """With a device budget far below the map, frozen regions leave the device between a frame's changes and
-    its overlapped update; the update works from its own copy, so the mesh is still the sequential one."""
+    """With a device budget far below the map, frozen regions leave the device and come back while updates
+    wait; an update works from its own host copy of the changes, so the mesh is still the sequential one."""
     meshes = []
     for overlap in (False, True):
         cfg = warpgs.config_from_dict({

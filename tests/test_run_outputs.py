@@ -133,19 +133,24 @@ def test_stage_opened_between_updates_is_valid_and_complete(tmp_path, device):
     assert layers == FRAMES // LAYER_EVERY
 
 
-def test_a_run_with_overlapped_mesh_updates_writes_the_same_mesh(run, tmp_path):
-    """meshing.overlap: the updates trail the map by a frame, and the run brings them in before each checkpoint
-    and at the end, so the files hold the same mesh."""
-    out, _, summary = run
-    scene_file = tmp_path / "tiny.yaml"
-    scene_file.write_text(yaml.safe_dump({**SCENE, "meshing": {"overlap": True}}))
-    device = summary["device"]
-    assert main([str(scene_file), "--out", str(tmp_path / "out"), "--device", device, "--no-progress"]) == 0
-    overlapped = json.loads((tmp_path / "out" / "summary.json").read_text())
+def test_a_run_with_overlapped_mesh_updates_writes_the_same_files(tmp_path, device):
+    """meshing.overlap: the updates trail the map by a frame, and the run brings them in before each layer and
+    checkpoint and at the end, so the files hold the same mesh, its chunks numbered alike (small chunks: many
+    are made along the run)."""
+    outputs = []
+    for overlap in (False, True):
+        scene_file = tmp_path / f"tiny_{overlap}.yaml"
+        scene_file.write_text(yaml.safe_dump({**SCENE, "meshing": {"chunk_size": 0.25, "overlap": overlap}}))
+        out = tmp_path / f"out_{overlap}"
+        assert main([str(scene_file), "--out", str(out), "--device", device, "--no-progress"]) == 0
+        outputs.append((out, json.loads((out / "summary.json").read_text())))
+    (alone, expected), (overlapped, summary) = outputs
     for key in ("triangles", "surfels", "usd_layers", "hole_triangles", "margin_triangles"):
-        assert overlapped[key] == summary[key], key
-    assert (tmp_path / "out" / "mesh.ply").read_bytes() == (out / "mesh.ply").read_bytes()
-    stage = open_stage(tmp_path / "out" / "scene.usda")
+        assert summary[key] == expected[key], key
+    assert (overlapped / "mesh.ply").read_bytes() == (alone / "mesh.ply").read_bytes()
+    for layer in sorted((alone / "layers").glob("*.usd*")):
+        assert (overlapped / "layers" / layer.name).read_bytes() == layer.read_bytes(), layer.name
+    stage = open_stage(overlapped / "scene.usda")
     assert stage_triangles(stage) == summary["triangles"] + summary["hole_triangles"] + summary["margin_triangles"]
 
 

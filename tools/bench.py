@@ -15,9 +15,10 @@ asynchronous work of the one before); per-frame figures are medians over the fra
   mesh         the geometric set handed to the mesh store (includes store_update)
   store_update MeshStore.update: local re-triangulation and remeshing
 With --overlap (meshing.overlap) each frame's mesh update runs during the next frame's optimise stage, on a
-stream of its own on CUDA: mesh and store_update are then timed without synchronising the device (the host's
-time in them, which the optimise stage includes), and the last frame's update, run after the loop, counts
-towards the last frame.
+stream of its own on CUDA: the update (store_update and its part of mesh) is then timed without synchronising
+the device (the host's time in it, which the optimise stage includes), the store's counts of a frame are those of the update that
+ran during its step (the frame before's), and the last frame's update, run after the loop, counts towards the
+last frame.
 store_update_median: per-frame medians of the store's counts (sites, context: surfels re-triangulated around
 them, faces_built, band_faces), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
@@ -195,6 +196,7 @@ def main(argv=None) -> int:
         rec.flush()
         wp.synchronize_device(device)
         step_seconds[-1] += time.perf_counter() - start
+        per_frame[-1].update(ms=1e3 * step_seconds[-1], fps=1.0 / step_seconds[-1], **rec.counts())
     warm = step_seconds[args.warmup:] or step_seconds
     if profiler is not None:
         write_profile(profiler, out_dir / "profile.txt")

@@ -83,9 +83,10 @@ if [[ $what == overlap ]]; then
   for round in $(seq 1 "${ROUNDS:-2}"); do
     for mode in alone overlap; do
       flag=""; [[ $mode == overlap ]] && flag=--overlap
+      rm -f "$out/overlap/run/bench.json"  # a failed run must not pass the last one's record off as its own
       # shellcheck disable=SC2086  # BENCH_FLAGS holds several words, flag none or one
       python3 tools/bench.py --scene room --device cuda:0 ${BENCH_FLAGS:-} $flag --out "$out/overlap/run" 2>&1 | tail -1
-      cp "$out/overlap/run/bench.json" "$out/overlap/room_$mode$round.json"
+      cp "$out/overlap/run/bench.json" "$out/overlap/room_$mode$round.json" || echo "overlap: $mode $round failed"
     done
   done
   rm -rf "$out/overlap/run"

@@ -79,27 +79,33 @@ class Reconstructor:
         self._ensure_size(frame)
         points = self._points.build(frame)
         pending, self._pending = self._pending, None
-        started, done = [], []
+        started, failed = [], []
 
         def update_beside():
+            # What the update changed is carried at once, so that nothing failing later in this step loses it.
+            # A failing update lets the map step finish (the map stays as it would without overlap) and is raised
+            # once the frame is mapped; the feed did not commit it, so the next changes send it again.
             started.append(True)
-            done.append(self._update_mesh(pending))
+            try:
+                self._carried = self._carried.then(self._update_mesh(pending))
+            except Exception as err:  # noqa: BLE001 - raised again below
+                failed.append(err)
 
         try:
             self.last_stats = self._mapper.step(frame, points, None if pending is None else update_beside)
         except BaseException:
-            if done:  # the update ran: its delta comes with the next one
-                self._carried = self._carried.then(done[0])
-            elif not started:  # it never ran: it still waits (a failed one is sent again by the next changes)
+            if not started:  # the update never ran: it still waits
                 self._pending = pending
             raise
         self.frames += 1
         self._quality.add(self._mapper, frame)
         changes = self._mesh_changes()
-        if self.config.meshing.overlap:
-            self._pending = changes
-            return self._reported(done[0] if done else MeshDelta())
-        return self._reported(self._update_mesh(changes))
+        if not self.config.meshing.overlap:
+            return self._reported(self._update_mesh(changes))
+        self._pending = changes
+        if failed:
+            raise failed[0]
+        return self._reported(MeshDelta())
 
     def flush(self) -> MeshDelta:
         """Run the mesh update still waiting with meshing.overlap (none without it): the mesh then matches
@@ -127,16 +133,18 @@ class Reconstructor:
         CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns.
         What keeps the two apart: the store reads back through ScratchBuffers (pinned buffers, the current
         stream), while `array.numpy()` reads through the legacy stream and so waits for the optimisation too;
-        and Warp frees device memory on the legacy stream, which joins the streams: the store's temporaries (the
-        triangulation of its context) live until it commits (Warp before 1.20 also freed every array_scan's
-        scratch that way)."""
+        and Warp frees device memory on the legacy stream, which joins the streams: the store's triangulation of
+        its context lives until the rebuild returns, just before the commit, whose read-backs may then wait for
+        the optimisation (Warp before 1.20 also freed every array_scan's scratch that way)."""
         with wp.ScopedStream(self._mesh_stream, sync_enter=False) if self._mesh_stream else nullcontext():
-            sent = changes.sent
-            delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
-            self._feed.commit()
-            self._freeze_chunks(changes.frozen_regions)
-            if self._mesh_stream is not None:
-                wp.synchronize_stream(self._mesh_stream)
+            try:
+                sent = changes.sent
+                delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
+                self._feed.commit()
+                self._freeze_chunks(changes.frozen_regions)
+            finally:  # nothing of it may still run when the store is read from the other stream
+                if self._mesh_stream is not None:
+                    wp.synchronize_stream(self._mesh_stream)
         return delta
 
     def _freeze_chunks(self, regions):
@@ -235,6 +243,7 @@ class Reconstructor:
         self._feed.load_state_dict(d)
         self._frozen_regions = {tuple(int(v) for v in r) for r in d["frozen_regions"]}
         self._quality.load_state_dict(section(d, "quality"))
+        self._pending, self._carried = None, MeshDelta()  # the state holds the mesh of all its frames
 
     def save(self, path) -> Path:
         """Write the reconstruction to `path` (a .npz checkpoint, written atomically); returns the path."""

@@ -151,7 +151,8 @@ class Mapper:
         self.frozen_regions: set[tuple[int, int, int]] = set()
         # Surfel ids: ids of pruned surfels are given out again, so per-id tables (the mesh store's, the
         # reconstructor's) stay as large as the map is, not as the number of surfels a long scan ever made.
-        # An id pruned in one step is reused from the next one on, after the mesh has seen it leave.
+        # An id pruned in one step is reused from the next one on (the store's update of the step that pruned it,
+        # which may run later with meshing.overlap, removes the old surfel before the new one is sent).
         self.next_uid = 0  # ids below this have been given out
         self._free_uids = np.zeros(0, np.int32)
         self._released_uids = np.zeros(0, np.int32)

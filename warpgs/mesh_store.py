@@ -108,19 +108,20 @@ class MeshDelta:
 
     def then(self, later: MeshDelta) -> MeshDelta:
         """This delta followed by `later`, as one delta from the state before this one to the state after
-        `later` (a chunk added by this one and removed by `later` is in neither)."""
+        `later`. A chunk removed last is removed, even one this delta added: what a consumer of the two deltas
+        in turn would have done (RunOutputs hides it in the next layer)."""
         out, mine, theirs = MeshDelta(), self._ids(), later._ids()
         for cid in sorted(mine | theirs):
             first = self if cid in mine else later  # the first delta that knows the chunk ...
             last = later if cid in theirs else self  # ... and the last
             before = cid not in first.added  # existed before the first
             after = cid not in last.removed  # exists after the last
-            if before and after:
-                out.changed.append(cid)
-            elif after:
-                out.added.append(cid)
-            elif before:
+            if not after:
                 out.removed.append(cid)
+            elif before:
+                out.changed.append(cid)
+            else:
+                out.added.append(cid)
         return out
 
     def _ids(self) -> set[int]:

@@ -93,9 +93,10 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
             delta = rec.step(frame)
             frames += 1
             fresh += 1
+            if frames % cfg.output.layer_every == 0:  # the layer and the checkpoint hold every frame's mesh
+                delta = delta.then(rec.flush())
             outputs.after_frame(frame, delta)
             if frames % cfg.output.layer_every == 0:
-                outputs.after_update(rec.flush())  # the checkpoint holds the mesh of every frame so far
                 _write_run_checkpoint(checkpoint_path, rec, outputs, frames, frame.index,
                                       seconds_before + time.perf_counter() - start)
             elapsed = time.perf_counter() - start
@@ -103,7 +104,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
         outputs.after_update(rec.flush())
     except WarpgsError as err:
         error = err
-        _flush_after(error, rec, outputs)
+        _flush_after(rec, outputs)
     finally:
         progress.close()
     seconds = seconds_before + time.perf_counter() - start
@@ -130,12 +131,12 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     return summary
 
 
-def _flush_after(error: WarpgsError, rec, outputs) -> None:
+def _flush_after(rec, outputs) -> None:
     """After a failed frame, the mesh update of the frame before it (meshing.overlap) still goes into the
     outputs; if that update fails too, the outputs keep the mesh as it was, and the first error stands."""
     try:
         outputs.after_update(rec.flush())
-    except WarpgsError as err:
+    except Exception as err:  # noqa: BLE001 - whatever it is, the first error stands and the outputs are written
         print(f"warpgs: the last mesh update failed too: {err}", file=sys.stderr)
 
 

@@ -159,12 +159,13 @@ class Triangulator:
         for name, a in (("positions", positions), ("normals", normals), ("colors", colors)):
             if a is not None and (a.dtype != wp.vec3 or a.shape[0] != n or a.device != dev):
                 raise ValueError(f"{name} must be a wp.array(vec3) of length {n} on {dev}")
-        if colors is None:
-            colors = wp.zeros(n, dtype=wp.vec3, device=dev)
+        # the result's own colours (zeros without input); a temporary freed before the caller is done would
+        # join the device's streams (see Reconstructor._update_mesh)
+        out_colors = wp.zeros(n, dtype=wp.vec3, device=dev) if colors is None else wp.clone(colors)
         vertices = wp.clone(positions)
         stats = {"surfels": n}
         if n == 0:
-            return Triangulation(vertices, wp.clone(normals), wp.clone(colors),
+            return Triangulation(vertices, wp.clone(normals), out_colors,
                                  wp.empty((0, 3), dtype=wp.int32, device=dev), stats | {"active": 0, "faces": 0})
 
         # Compact the geometric set (no mask: all of it, no count to read back).
@@ -185,7 +186,7 @@ class Triangulator:
                   outputs=[pos, nrm, active])
         out_normals = wp.clone(normals)
         faces = self._faces(pos, nrm, active, m, vertices, stats)
-        return Triangulation(vertices, out_normals, wp.clone(colors), faces, stats)
+        return Triangulation(vertices, out_normals, out_colors, faces, stats)
 
     def _faces(self, pos, nrm, active, m, vertices, stats) -> wp.array:
         o = self.options
