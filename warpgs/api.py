@@ -133,9 +133,8 @@ class Reconstructor:
         CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns.
         What keeps the two apart: the store reads back through ScratchBuffers (pinned buffers, the current
         stream), while `array.numpy()` reads through the legacy stream and so waits for the optimisation too;
-        and Warp frees device memory on the legacy stream, which joins the streams: the store's triangulation of
-        its context lives until the rebuild returns, just before the commit, whose read-backs may then wait for
-        the optimisation (Warp before 1.20 also freed every array_scan's scratch that way)."""
+        and Warp frees device memory on the legacy stream, which joins the streams: the store keeps its context
+        triangulations until `release()` here (Warp before 1.20 also freed every array_scan's scratch that way)."""
         with wp.ScopedStream(self._mesh_stream, sync_enter=False) if self._mesh_stream else nullcontext():
             try:
                 sent = changes.sent
@@ -145,6 +144,7 @@ class Reconstructor:
             finally:  # nothing of it may still run when the store is read from the other stream
                 if self._mesh_stream is not None:
                     wp.synchronize_stream(self._mesh_stream)
+        self.store.release()  # its temporaries, freed once it is done
         return delta
 
     def _freeze_chunks(self, regions):

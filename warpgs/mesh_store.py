@@ -209,6 +209,9 @@ class MeshStore:
         # remesh: a callable with the warpgs.remesh.remesh contract, None for that one, False for none.
         self.remesh = isotropic_remesh if remesh is None else (remesh or None)
         self._triangulator = Triangulator(self.device, self.options)
+        # The last update's context triangulations, kept until `release` or the next update: freeing device
+        # memory joins all streams, which an update running beside other work should not do before it ends.
+        self._held: list[Triangulation] = []
         self._buf = ScratchBuffers(self.device)
         self._grid = NeighbourGrid(self.device)
         #: What the last update did: sites, context surfels, faces the triangulation built, whether it widened,
@@ -417,6 +420,7 @@ class MeshStore:
         gone = gone[gone >= 0]
         self._slot_of_id[known] = -1
         slots = self._slots_for(ids)
+        self.release()
         self.stats = {"sites": 0, "context": 0, "faces_built": 0, "widened": 0, "band_faces": 0}
         if n == 0 and len(gone) == 0:
             return MeshDelta()
@@ -439,6 +443,10 @@ class MeshStore:
         count = int(self._buf.read(site_count)[0])
         new_sets = self._retriangulate(sites[:count], moved) if count else []
         return self._commit(new_sets, moved)
+
+    def release(self) -> None:
+        """Free what the last update kept of its temporaries (see `_held`); the next update does it anyway."""
+        self._held = []
 
     def _retriangulate(self, sites: wp.array, moved: wp.array, first: Triangulation | None = None) -> list[_FaceSet]:
         """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `moved` flags the
@@ -465,6 +473,7 @@ class MeshStore:
         context = self._buf.flagged([in_context], "context")[0]
         m = context.shape[0]
         tri = self._triangulate_context(context, first if m == self.stats["context"] else None)
+        self._held.append(tri)
         self.stats["context"] = m
         nf = tri.faces.shape[0]
         new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
