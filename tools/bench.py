@@ -16,9 +16,9 @@ asynchronous work of the one before); per-frame figures are medians over the fra
   store_update MeshStore.update: local re-triangulation and remeshing
 With --overlap (meshing.overlap) each frame's mesh update runs during the next frame's optimise stage, on a
 stream of its own on CUDA: the update (store_update and its part of mesh) is then timed without synchronising
-the device (the host's time in it, which the optimise stage includes), the store's counts of a frame are those of the update that
-ran during its step (the frame before's), and the last frame's update, run after the loop, counts towards the
-last frame.
+the device (the host's time in it, which the optimise stage includes), the store's counts of a frame are those
+of the update that ran during its step (the frame before's), and the last frame's update, run after the loop,
+counts towards the last frame.
 store_update_median: per-frame medians of the store's counts (sites, context: surfels re-triangulated around
 them, faces_built, band_faces), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).

@@ -93,10 +93,11 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
             delta = rec.step(frame)
             frames += 1
             fresh += 1
-            if frames % cfg.output.layer_every == 0:  # the layer and the checkpoint hold every frame's mesh
+            layer_frame = frames % cfg.output.layer_every == 0
+            if layer_frame:  # the layer and the checkpoint hold every frame's mesh
                 delta = delta.then(rec.flush())
             outputs.after_frame(frame, delta)
-            if frames % cfg.output.layer_every == 0:
+            if layer_frame:
                 _write_run_checkpoint(checkpoint_path, rec, outputs, frames, frame.index,
                                       seconds_before + time.perf_counter() - start)
             elapsed = time.perf_counter() - start
