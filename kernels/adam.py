@@ -27,21 +27,25 @@ def adam_step(
     lower: float,
     upper: float,
 ):
-    """params -= lr * m_hat / (sqrt(v_hat) + eps), kept within [lower, upper]; the gradient is consumed."""
-    j = wp.tid()
-    i = j / width
+    """params -= lr * m_hat / (sqrt(v_hat) + eps), kept within [lower, upper]; the gradient is consumed.
+    One thread per surfel walks its `width` floats: the bias correction is computed once per surfel."""
+    i = wp.tid()
     if i >= count or (flags[i] & frozen_bit) != 0:
         return
-    g = grads[j]
-    grads[j] = 0.0
-    mj = beta1 * m[j] + (1.0 - beta1) * g
-    vj = beta2 * v[j] + (1.0 - beta2) * g * g
-    m[j] = mj
-    v[j] = vj
     t = float(steps[i] + 1)
-    m_hat = mj / (1.0 - wp.pow(beta1, t))
-    v_hat = vj / (1.0 - wp.pow(beta2, t))
-    params[j] = wp.clamp(params[j] - lr * m_hat / (wp.sqrt(v_hat) + eps), lower, upper)
+    m_correction = 1.0 - wp.pow(beta1, t)
+    v_correction = 1.0 - wp.pow(beta2, t)
+    for c in range(width):
+        j = i * width + c
+        g = grads[j]
+        grads[j] = 0.0
+        mj = beta1 * m[j] + (1.0 - beta1) * g
+        vj = beta2 * v[j] + (1.0 - beta2) * g * g
+        m[j] = mj
+        v[j] = vj
+        m_hat = mj / m_correction
+        v_hat = vj / v_correction
+        params[j] = wp.clamp(params[j] - lr * m_hat / (wp.sqrt(v_hat) + eps), lower, upper)
 
 
 @wp.kernel(enable_backward=False)

@@ -78,7 +78,7 @@ class SurfelAdam:
             if name in keep:
                 g.zero_()
                 continue
-            wp.launch(adam.adam_step, dim=n * width, device=s.device, inputs=[
+            wp.launch(adam.adam_step, dim=n, device=s.device, inputs=[
                 n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
                 self.beta1, self.beta2, self.eps, *self.bounds[name]])
         wp.launch(adam.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])
