@@ -33,3 +33,18 @@ def test_views_are_reused_only_for_the_same_shape(device):
     assert b.shape == (6,) and b.ptr == a.ptr  # the same memory, a shorter view
     c = buf.get("x", 30, wp.int32)  # grows
     assert c.shape == (30,) and buf.get("x", 30, wp.int32) is c
+
+
+def test_a_multi_row_array_reuses_its_memory_when_its_rows_change_length(device):
+    """Sized by element count: a (3, n) array whose n varies keeps one allocation while it fits (reallocating
+    would free the old one, which on a GPU joins the streams)."""
+    buf = ScratchBuffers(device)
+    a = buf.get("rows", (3, 40), wp.vec3)
+    b = buf.get("rows", (3, 25), wp.vec3)
+    assert b.shape == (3, 25) and b.ptr == a.ptr and b.is_contiguous
+    c = buf.get("rows", (2, 60), wp.vec3)
+    assert c.shape == (2, 60) and c.ptr == a.ptr
+    values = np.arange(2 * 60 * 3, dtype=np.float32).reshape(2, 60, 3)
+    np.testing.assert_array_equal(buf.read(buf.write("rows", values, wp.vec3)), values)
+    assert buf.get("rows", (4, 60), wp.vec3).shape == (4, 60)  # grows
+    assert buf.get("rows", (3, 25), wp.int32).dtype == wp.int32  # another dtype gets its own array

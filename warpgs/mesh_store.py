@@ -366,7 +366,7 @@ class MeshStore:
             return
         mask = np.zeros(max(len(self._chunk_key), 1), np.int32)
         mask[list(self._frozen)] = 1
-        self._frozen_mask = self._upload(mask, wp.int32)
+        self._frozen_mask = self._buf.write("frozen_mask", mask, wp.int32)  # in place: no free mid-update
         self._frozen_synced = True
 
     def _assign_chunks(self, new: _FaceSet) -> None:

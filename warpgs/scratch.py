@@ -23,16 +23,24 @@ class ScratchBuffers:
         self._in_flight = False  # an upload from a pinned buffer may still be running
 
     def get(self, name: str, shape, dtype) -> wp.array:
+        """A `shape` view of the flat array kept for `name`, which grows by doubling. Sized by element count,
+        so a (k, n) array whose n changes from call to call reuses its memory too: reallocating it would free
+        the old one, which on a GPU waits for every stream's work (see warpgs.api's overlapped updates)."""
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
         view = self._views.get(name)
-        if view is not None and view.shape == shape:  # making a view costs more than most kernels it feeds
+        # making a view costs more than most kernels it feeds
+        if view is not None and view.shape == shape and view.dtype == dtype:
             return view
+        size = int(np.prod(shape))
         a = self._arrays.get(name)
-        if a is None or a.shape[0] < shape[0] or a.shape[1:] != shape[1:]:
-            cap = max(shape[0], 2 * a.shape[0] if a is not None and a.shape[1:] == shape[1:] else 0, 1)
-            a = wp.empty((cap, *shape[1:]), dtype=dtype, device=self.device)
+        if a is None or a.shape[0] < size or a.dtype != dtype:
+            cap = max(size, 2 * a.shape[0] if a is not None and a.dtype == dtype else 0, 1)
+            a = wp.empty(cap, dtype=dtype, device=self.device)
             self._arrays[name] = a
-        view = self._views[name] = a[: shape[0]]
+        view = a[:size]
+        if len(shape) > 1:
+            view = view.reshape(shape)
+        self._views[name] = view
         return view
 
     def write(self, name: str, a: np.ndarray, dtype) -> wp.array:
