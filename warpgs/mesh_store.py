@@ -730,7 +730,7 @@ class MeshStore:
             flags = self._buf.get("chunk_sel", len(faces), wp.int32)
             self._launch(msk.chunk_flags, len(faces), faces.chunk, self._upload(selected, wp.int32), flags)
             faces = self._gather_faces(faces, self._buf.flagged([flags], "chunk_idx")[0], "chunk")
-        f, c = faces.faces.numpy().astype(np.int64).reshape(-1, 3), faces.chunk.numpy().astype(np.int64)
+        f, c = self._buf.read(faces.faces).astype(np.int64).reshape(-1, 3), self._buf.read(faces.chunk).astype(np.int64)
         order = np.argsort(c, kind="stable")
         return f[order], c[order]
 
