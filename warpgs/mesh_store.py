@@ -715,7 +715,8 @@ class MeshStore:
         self._set_flags(np.flatnonzero(mark), msk.INSIDE)
 
     def _set_flags(self, slots: np.ndarray, bits: int) -> None:
-        self._launch(msk.set_flags, len(slots), self._upload(slots.astype(np.int32), wp.int32), int(bits), self._flags)
+        slots = self._buf.write("flag_slots", slots.astype(np.int32), wp.int32)
+        self._launch(msk.set_flags, len(slots), slots, int(bits), self._flags)
 
     def _faces_of(self, cids) -> np.ndarray:
         """(F, 3) int64 slots of the faces of the given chunks, in store order."""
@@ -728,9 +729,11 @@ class MeshStore:
             selected = np.zeros(max(len(self._chunk_key), 1), np.int32)
             selected[np.asarray(list(cids), np.int64)] = 1
             flags = self._buf.get("chunk_sel", len(faces), wp.int32)
-            self._launch(msk.chunk_flags, len(faces), faces.chunk, self._upload(selected, wp.int32), flags)
+            selected = self._buf.write("chunk_selected", selected, wp.int32)
+            self._launch(msk.chunk_flags, len(faces), faces.chunk, selected, flags)
             faces = self._gather_faces(faces, self._buf.flagged([flags], "chunk_idx")[0], "chunk")
-        f, c = self._buf.read(faces.faces).astype(np.int64).reshape(-1, 3), self._buf.read(faces.chunk).astype(np.int64)
+        f = self._buf.read(faces.faces).astype(np.int64).reshape(-1, 3)
+        c = self._buf.read(faces.chunk).astype(np.int64)
         order = np.argsort(c, kind="stable")
         return f[order], c[order]
 
