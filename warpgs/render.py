@@ -151,7 +151,10 @@ class Rasterizer:
     def use_fixed_keys(self, capacity: int):
         """From now on sort a fixed `capacity` of tile keys: no host sync, so forward + backward can be
         captured in a graph (keys past the capacity are dropped and counted, see overflow_count)."""
-        capacity = 1 << max(int(capacity) - 1, 1).bit_length()  # powers of two: few reallocations
+        # rounded up to a sixteenth of its power of two: few reallocations, and every iteration sorts the whole
+        # capacity, so at most 1/8 more keys than asked for (a power of two would sort up to twice as many)
+        step = 1 << max(int(capacity).bit_length() - 4, 0)
+        capacity = max(-(-int(capacity) // step) * step, 1)
         if capacity != self.key_capacity:
             self._grow_keys(capacity)
         self.fixed_keys = True
