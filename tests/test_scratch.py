@@ -47,4 +47,4 @@ def test_a_multi_row_array_reuses_its_memory_when_its_rows_change_length(device)
     values = np.arange(2 * 60 * 3, dtype=np.float32).reshape(2, 60, 3)
     np.testing.assert_array_equal(buf.read(buf.write("rows", values, wp.vec3)), values)
     assert buf.get("rows", (4, 60), wp.vec3).shape == (4, 60)  # grows
-    assert buf.get("rows", (3, 25), wp.int32).dtype == wp.int32  # another dtype gets its own array
+    assert buf.get("rows", (3, 25), wp.int32).dtype == wp.int32  # another dtype replaces the array

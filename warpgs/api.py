@@ -77,6 +77,9 @@ class Reconstructor:
         that frame's map: the delta returned is then the previous frame's, and `flush()` brings the mesh up to
         date (`mesh()`, `state_dict()` and `save()` do so themselves)."""
         self._ensure_size(frame)
+        # The update beside this step waits for what the device stream did before it (store arrays written
+        # between steps, such as the frozen-chunk mask that chunk_ids_at may extend), not for this step's work.
+        before = None if self._mesh_stream is None else wp.get_stream(self.device).record_event()
         points = self._points.build(frame)
         pending, self._pending = self._pending, None
         started, failed = [], []
@@ -87,7 +90,7 @@ class Reconstructor:
             # once the frame is mapped; the feed did not commit it, so the next changes send it again.
             started.append(True)
             try:
-                self._carried = self._carried.then(self._update_mesh(pending))
+                self._carried = self._carried.then(self._update_mesh(pending, after=before))
             except Exception as err:  # noqa: BLE001 - raised again below
                 failed.append(err)
 
@@ -128,14 +131,21 @@ class Reconstructor:
                                   held)
         return _PendingUpdate(sent, frozenset(m.frozen_regions))
 
-    def _update_mesh(self, changes: _PendingUpdate) -> MeshDelta:
+    def _update_mesh(self, changes: _PendingUpdate, after: wp.Event | None = None) -> MeshDelta:
         """Hand the store `changes`; the frozen regions become frozen chunks. With a mesh stream (overlap on
-        CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns.
+        CUDA) its kernels queue there, beside the optimisation's, and it is drained before this returns; it
+        starts once the device stream has reached `after` (an event recorded there), or all its work without.
         What keeps the two apart: the store reads back through ScratchBuffers (pinned buffers, the current
         stream), while `array.numpy()` reads through the legacy stream and so waits for the optimisation too;
         and Warp frees device memory on the legacy stream, which joins the streams: the store keeps its context
         triangulations until `release()` here (Warp before 1.20 also freed every array_scan's scratch that way)."""
-        with wp.ScopedStream(self._mesh_stream, sync_enter=False) if self._mesh_stream else nullcontext():
+        if self._mesh_stream is None:
+            scope = nullcontext()
+        else:
+            scope = wp.ScopedStream(self._mesh_stream, sync_enter=after is None)
+            if after is not None:
+                self._mesh_stream.wait_event(after)
+        with scope:
             try:
                 sent = changes.sent
                 delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)

@@ -23,9 +23,10 @@ class ScratchBuffers:
         self._in_flight = False  # an upload from a pinned buffer may still be running
 
     def get(self, name: str, shape, dtype) -> wp.array:
-        """A `shape` view of the flat array kept for `name`, which grows by doubling. Sized by element count,
-        so a (k, n) array whose n changes from call to call reuses its memory too: reallocating it would free
-        the old one, which on a GPU waits for every stream's work (see warpgs.api's overlapped updates)."""
+        """A `shape` view of the flat array kept for `name`, which grows by doubling (another dtype replaces
+        it: keep one dtype per name). Sized by element count, so a (k, n) array whose n changes from call to
+        call reuses its memory too: reallocating it would free the old one, which on a GPU waits for every
+        stream's work (see warpgs.api's overlapped updates)."""
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
         view = self._views.get(name)
         # making a view costs more than most kernels it feeds
