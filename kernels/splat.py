@@ -225,26 +225,27 @@ def emit_tile_keys(
 
 
 @wp.kernel
-def fill_keys(keys: wp.array(dtype=wp.int64), value: wp.int64):
-    keys[wp.tid()] = value
-
-
-@wp.kernel
 def tile_ranges_from_keys(
     keys: wp.array(dtype=wp.int64),
     num_keys: int,
     num_tiles: int,
+    sorted_ids: wp.array(dtype=wp.int32),
+    pixel_rect: wp.array(dtype=wp.vec4i),
     tile_start: wp.array(dtype=wp.int32),
     tile_end: wp.array(dtype=wp.int32),
+    key_rect: wp.array(dtype=wp.vec4i),
 ):
-    """[tile_start, tile_end) of each tile's keys in the sorted list (both zeroed beforehand). Start and end
-    are separate arrays because the first and the last key of a tile are written by different threads."""
+    """[tile_start, tile_end) of each tile's keys in the sorted list (both zeroed beforehand), and each key's
+    pixel rectangle in that order (`key_rect`): the per-pixel walks test it from consecutive memory and read a
+    surfel's id and record only where it covers the pixel (most entries of a tile's list do not). Start and
+    end are separate arrays because the first and the last key of a tile are written by different threads."""
     k = wp.tid()
     if k >= num_keys:
         return
     tile = int(keys[k] >> wp.int64(32))
     if tile >= num_tiles:
         return
+    key_rect[k] = pixel_rect[sorted_ids[k]]
     if k == 0:
         tile_start[tile] = k
     elif int(keys[k - 1] >> wp.int64(32)) != tile:
@@ -275,8 +276,8 @@ def rasterize_tiles(
     tile_start: wp.array(dtype=wp.int32),
     tile_end: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
+    key_rect: wp.array(dtype=wp.vec4i),
     proj: wp.array(dtype=Projected),
-    pixel_rect: wp.array(dtype=wp.vec4i),
     rotations: wp.array(dtype=wp.quat),
     grazing_cos: float,
     opaque_threshold: float,
@@ -315,9 +316,9 @@ def rasterize_tiles(
     front_true = int(0)
     start = tile_start[tp[0]]
     for k in range(start, tile_end[tp[0]]):
-        sid = sorted_ids[k]
-        if not inside(pixel_rect[sid], x, y):
+        if not inside(key_rect[k], x, y):
             continue
+        sid = sorted_ids[k]
         s = proj[sid]
         hit = surfel_hit(s, d)
         a = wp.min(s.opacity * hit[3], ALPHA_MAX)

@@ -64,8 +64,8 @@ def rasterize_tiles_grad(
     tiles_x: int,
     tile_start: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
+    key_rect: wp.array(dtype=wp.vec4i),
     proj: wp.array(dtype=Projected),
-    pixel_rect: wp.array(dtype=wp.vec4i),
     final_t: wp.array(dtype=float),
     n_contrib: wp.array(dtype=wp.int32),
     grad_color: wp.array(dtype=wp.vec3),
@@ -93,9 +93,9 @@ def rasterize_tiles_grad(
     behind_a = float(0.0)
     for j in range(n_contrib[pix]):
         k = start + n_contrib[pix] - 1 - j
-        sid = sorted_ids[k]
-        if not inside(pixel_rect[sid], x, y):
+        if not inside(key_rect[k], x, y):
             continue
+        sid = sorted_ids[k]
         s = proj[sid]
         hit = surfel_hit(s, d)
         raw = s.opacity * hit[3]

@@ -127,6 +127,7 @@ class Rasterizer:
         self.key_capacity = int(capacity)
         self.keys = wp.zeros(2 * self.key_capacity, dtype=wp.int64, device=self.device)
         self.values = wp.zeros(2 * self.key_capacity, dtype=wp.int32, device=self.device)
+        self.key_rect = wp.zeros(self.key_capacity, dtype=wp.vec4i, device=self.device)
 
     def _grow_surfels(self, capacity: int):
         if capacity == self.surfel_capacity:
@@ -221,10 +222,11 @@ class Rasterizer:
             if self.num_keys > 0:
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
                 wp.launch(splat.tile_ranges_from_keys, dim=self.num_keys, device=dev,
-                          inputs=[self.keys, self.num_keys, self.num_tiles, self.tile_start, self.tile_end])
+                          inputs=[self.keys, self.num_keys, self.num_tiles, self.values, self.pixel_rect,
+                                  self.tile_start, self.tile_end, self.key_rect])
         wp.launch(splat.rasterize_tiles, dim=self.num_tiles * self.tile**2, device=dev, inputs=[
             self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.tile_end, self.values,
-            self.proj, self.pixel_rect, surfels.rotations, self.grazing_cos, self.opaque_threshold,
+            self.key_rect, self.proj, surfels.rotations, self.grazing_cos, self.opaque_threshold,
             self.count_weight, self.same_surface, int(with_counts),
             target_depth if target_depth is not None else self.no_depth,
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
@@ -250,8 +252,8 @@ class Rasterizer:
         acc = [self.grad_p, self.grad_a, self.grad_b, self.grad_n]
         if grad_color is not None or grad_alpha is not None:
             wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * self.tile**2, device=dev, inputs=[
-                self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.values, self.proj,
-                self.pixel_rect, self.final_t, self.n_contrib,
+                self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.values,
+                self.key_rect, self.proj, self.final_t, self.n_contrib,
                 grad_color if grad_color is not None else self.zero_color_grad,
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                 *acc, self.grad_opacity, self.grad_rgb])
