@@ -166,6 +166,16 @@ def test_key_buffer_grows_and_fixed_capacity_reports_overflow(device):
     assert small.overflow_count() == 3
 
 
+def test_fixed_key_capacity_holds_what_was_asked_for_and_at_most_an_eighth_more(device):
+    """Every captured iteration sorts the whole fixed capacity, so it is rounded up only a little: to a
+    sixteenth of its power of two (sizes like 2**k + 1 would otherwise double)."""
+    raster = Rasterizer(device, W, H)
+    for asked in (1, 5, 100, 1000, 4097, 134_814, 262_144, 262_145):
+        raster.use_fixed_keys(asked)
+        assert asked <= raster.key_capacity <= max(asked * 9 // 8, asked + 1)
+        assert raster.keys.shape[0] == 2 * raster.key_capacity and raster.key_rect.shape[0] == raster.key_capacity
+
+
 def test_captured_forward_replays_for_a_new_camera(device):
     rng = np.random.default_rng(11)
     params, K, T_wc, bg = random_scene(rng, 30, W, H)
