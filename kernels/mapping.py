@@ -568,11 +568,17 @@ def region_ready(first: wp.array(dtype=wp.int32), count: int, order: wp.array(dt
 @wp.kernel(enable_backward=False)
 def freeze_ready(scan: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32), ready: wp.array(dtype=wp.int32),
                  observations: wp.array(dtype=wp.int32), n_obs: int, frozen_bit: int, transparent_bit: int,
-                 flags: wp.array(dtype=wp.int32), frozen_count: wp.array(dtype=wp.int32)):
-    """In ready regions, the opaque surfels observed n_obs times themselves freeze (counted)."""
+                 flags: wp.array(dtype=wp.int32), frozen_count: wp.array(dtype=wp.int32),
+                 live: wp.array(dtype=wp.int32)):
+    """In ready regions, the opaque surfels observed n_obs times themselves freeze (counted); regions keeping an
+    opaque surfel that is still optimised are marked live (zeroed beforehand)."""
     j = wp.tid()
     i = order[j]
     f = flags[i]
-    if ready[scan[j] - 1] != 0 and (f & frozen_bit) == 0 and (f & transparent_bit) == 0 and observations[i] >= n_obs:
+    if (f & frozen_bit) != 0 or (f & transparent_bit) != 0:
+        return
+    if ready[scan[j] - 1] != 0 and observations[i] >= n_obs:
         flags[i] = f | frozen_bit
         wp.atomic_add(frozen_count, 0, 1)
+    else:
+        live[scan[j] - 1] = 1

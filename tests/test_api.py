@@ -131,3 +131,21 @@ def test_frames_of_another_size_are_refused(mapped):
     small = warpgs.Frame(frame.index, frame.timestamp, frame.rgb[:-2], frame.depth[:-2], frame.K, frame.T_wc)
     with pytest.raises(warpgs.FrameError, match="scan started at"):
         rec.step(small)
+
+
+def test_chunks_freeze_only_once_no_live_region_is_within_reach():
+    """A frozen region's mesh chunk stays editable while a region next to it still holds optimised surfels
+    (their changes rebuild faces up to MeshStore.edit_reach around them), and freezes once none does."""
+    rec = warpgs.Reconstructor(tiny_config("cpu"), device="cpu")
+    x, y = np.meshgrid(np.arange(0.02, 3.0, 0.04), np.arange(0.02, 1.0, 0.04))
+    points = np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.5)], axis=1)
+    rec.store.update(np.arange(len(points)), points, np.tile([0.0, 0.0, 1.0], (len(points), 1)),
+                     np.full(points.shape, 0.5))
+    assert rec.config.meshing.chunk_size == 1.0 and rec.store.edit_reach < 1.0  # one cube each way is enough
+    chunk = {cell: int(rec.store.chunk_ids_at([np.add(cell, 0.5)], create=False)[0]) for cell in
+             ((0, 0, 0), (1, 0, 0), (2, 0, 0))}
+    assert min(chunk.values()) >= 0 and all(len(rec.store.chunk(c).faces) for c in chunk.values())
+    rec._freeze_chunks({(1, 0, 0), (2, 0, 0)}, live={(0, 0, 0)})
+    assert rec.store.frozen == {chunk[(2, 0, 0)]}
+    rec._freeze_chunks({(1, 0, 0), (2, 0, 0)}, live=set())
+    assert rec.store.frozen == {chunk[(1, 0, 0)], chunk[(2, 0, 0)]}

@@ -111,7 +111,7 @@ def test_freezing_follows_its_rules(device):
     the median observation count of its opaque surfels (np.median, the mean of the middle pair for an even
     count) reaches n_obs and its mean per-pixel loss is below eps_gs; there the opaque surfels observed n_obs
     times themselves freeze. Middle pairs that straddle n_obs, far larger counts and transparent surfels
-    included."""
+    included. The regions left with an opaque surfel not frozen are the live ones."""
     rng = np.random.default_rng(5)
     cfg = _config(1)
     mapper = Mapper(cfg, W, H, device=device)
@@ -120,17 +120,18 @@ def test_freezing_follows_its_rules(device):
     regions = rng.integers(-3, 3, (40, 3))
     region = rng.integers(0, len(regions), 4000)
     obs = rng.choice([0, t - 1, t, t + 1, 2 * t, 500], len(region))
-    # even regions whose middle pair straddles n_obs: (t - 1, t + 1) reaches it, (t - 2, t + 1) not, (0, 2t) does
-    for pair in ((t - 1, t + 1), (t - 2, t + 1), (0, 2 * t)):
+    # even regions whose middle pair straddles n_obs: (t - 1, t + 1) reaches it, (t - 2, t + 1) not, (0, 2t) does;
+    # (t, 2t): every opaque surfel of the region freezes, so it is not live after
+    for pair in ((t - 1, t + 1), (t - 2, t + 1), (0, 2 * t), (t, 2 * t)):
         regions = np.r_[regions, [[9 + len(regions), 0, 0]]]
         region, obs = np.r_[region, [len(regions) - 1] * 2], np.r_[obs, pair]
     n = len(region)
     means = ((regions[region] + rng.uniform(0.05, 0.95, (n, 3))) * size).astype(np.float32)
     flags = rng.choice([0, 0, 0, FROZEN, TRANSPARENT], n).astype(np.int32)
-    flags[-6:] = 0
+    flags[-8:] = 0
     loss_hits = rng.integers(0, 5, n)
     loss_sum = (loss_hits * rng.choice([0.2 * eps, 0.9 * eps, 3 * eps], len(regions))[region]).astype(np.float32)
-    loss_hits[-6:], loss_sum[-6:] = 1, 0.2 * eps  # the straddling regions: well fitted
+    loss_hits[-8:], loss_sum[-8:] = 1, 0.2 * eps  # the straddling regions: well fitted
     mapper.surfels.append(means, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.full((n, 2), 0.01), np.full(n, 0.9),
                           np.full((n, 3), 0.5), flags)
     mapper._sync_capacity()
@@ -148,11 +149,15 @@ def test_freezing_follows_its_rules(device):
                      loss_sum[member].astype(np.float64).sum() / hits < eps)
     ready = np.array(ready)
     expected = ready[region] & ((flags & FROZEN) == 0) & ((flags & TRANSPARENT) == 0) & (obs >= t)
-    assert ready[-3:].tolist() == [True, False, True] and 0 < expected.sum() and not ready.all()
+    assert ready[-4:].tolist() == [True, False, True, True] and 0 < expected.sum() and not ready.all()
 
     assert mapper._freeze() == ready.sum()
-    np.testing.assert_array_equal(mapper.surfels.flags.numpy()[:n], np.where(expected, flags | FROZEN, flags))
+    after = np.where(expected, flags | FROZEN, flags)
+    np.testing.assert_array_equal(mapper.surfels.flags.numpy()[:n], after)
     assert mapper.frozen_regions == {tuple(r) for r in regions[ready].tolist()}
+    # live regions: those keeping an opaque surfel that is still optimised
+    live = {tuple(k) for k in keys[(after & (FROZEN | TRANSPARENT)) == 0].tolist()}
+    assert mapper.live_regions == live and tuple(regions[-1]) not in live and tuple(regions[-2]) in live
 
 
 def test_pruning_follows_its_rules(device):

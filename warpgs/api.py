@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import json
+import math
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,7 +130,7 @@ class Reconstructor:
         held = None if m.offload is None else m.offload.uids()  # moved off the device, still part of the mesh
         sent = self._feed.changes(m.surfels, m.state.uid, m.state.geo_residual, m.next_uid, self.config.meshing,
                                   held)
-        return _PendingUpdate(sent, frozenset(m.frozen_regions))
+        return _PendingUpdate(sent, frozenset(m.frozen_regions), frozenset(m.live_regions))
 
     def _update_mesh(self, changes: _PendingUpdate, after: wp.Event | None = None) -> MeshDelta:
         """Hand the store `changes`; the frozen regions become frozen chunks. With a mesh stream (overlap on
@@ -150,15 +151,20 @@ class Reconstructor:
                 sent = changes.sent
                 delta = self.store.update(sent.ids, sent.positions, sent.normals, sent.colors, removed=sent.removed)
                 self._feed.commit()
-                self._freeze_chunks(changes.frozen_regions)
+                self._freeze_chunks(changes.frozen_regions, changes.live_regions)
             finally:  # nothing of it may still run when the store is read from the other stream
                 if self._mesh_stream is not None:
                     wp.synchronize_stream(self._mesh_stream)
         self.store.release()  # its temporaries, freed once it is done
         return delta
 
-    def _freeze_chunks(self, regions):
-        fresh = [r for r in regions if r not in self._frozen_regions]
+    def _freeze_chunks(self, regions, live):
+        """Freeze the chunks of frozen regions that no live region (one still holding an optimised opaque
+        surfel) lies close enough to for its changes to edit their faces (MeshStore.freeze)."""
+        size = self.config.meshing.chunk_size
+        span = range(-math.ceil(self.store.edit_reach / size), math.ceil(self.store.edit_reach / size) + 1)
+        near_live = {(x + i, y + j, z + k) for x, y, z in live for i in span for j in span for k in span}
+        fresh = [r for r in regions if r not in self._frozen_regions and r not in near_live]
         if not fresh:
             return
         centres = (np.asarray(fresh, np.float64) + 0.5) * self.config.meshing.chunk_size
@@ -287,10 +293,12 @@ class Reconstructor:
 
 @dataclass
 class _PendingUpdate:
-    """A mesh update taken from the map (StoreFeed.changes) and the regions frozen by then."""
+    """A mesh update taken from the map (StoreFeed.changes), the regions frozen by then and those still holding
+    optimised opaque surfels."""
 
     sent: StoreChanges
     frozen_regions: frozenset
+    live_regions: frozenset
 
 
 UNCHECKED_SETTINGS = (("source", "max_frames"), ("source", "on_bad_frame"), ("meshing", "overlap"))

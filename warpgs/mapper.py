@@ -149,6 +149,8 @@ class Mapper:
         self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
         self.frozen_regions: set[tuple[int, int, int]] = set()
+        # regions (cells of region_size) that hold an opaque surfel still optimised, as of the last step
+        self.live_regions: set[tuple[int, int, int]] = set()
         # Surfel ids: ids of pruned surfels are given out again, so per-id tables (the mesh store's, the
         # reconstructor's) stay as large as the map is, not as the number of surfels a long scan ever made.
         # An id pruned in one step is reused from the next one on (the store's update of the step that pruned it,
@@ -419,9 +421,11 @@ class Mapper:
         """Freeze every region whose opaque surfels were observed n_obs times (median) and whose mean
         per-pixel loss is below eps_gs: its opaque surfels observed n_obs times themselves leave the
         optimisation. The others, and surfels added later, freeze once observed as often; transparent ones
-        never do. Returns the number of regions frozen for the first time."""
+        never do. Returns the number of regions frozen for the first time; `live_regions` becomes the regions
+        still holding an opaque surfel that is optimised."""
         n = self.surfels.count
         if n == 0:
+            self.live_regions = set()
             return 0
         s, st, dev, cfg, scratch = self.surfels, self.state, self.device, self.cfg, self._scratch
         # the surfels sorted by region (stable: by index within one), the regions numbered in key order
@@ -451,11 +455,15 @@ class Mapper:
         # revisit's would freeze in turn and a long scan of the same place would grow without bound
         frozen_count = scratch.get("frozen_count", 1, wp.int32)
         frozen_count.zero_()
+        live = scratch.get("region_live", regions, wp.int32)
+        live.zero_()
         wp.launch(mapping.freeze_ready, n, device=dev, inputs=[
-            scan, order, ready, st.observations, cfg.n_obs, FROZEN, TRANSPARENT, s.flags, frozen_count])
+            scan, order, ready, st.observations, cfg.n_obs, FROZEN, TRANSPARENT, s.flags, frozen_count, live])
+        keys = scratch.read(region_key)
+        self.live_regions = {tuple(k) for k in unpack_cells(keys[scratch.read(live).astype(bool)]).tolist()}
         if int(scratch.read(frozen_count)[0]) == 0:
             return 0
-        ready_keys = scratch.read(region_key)[scratch.read(ready).astype(bool)]
+        ready_keys = keys[scratch.read(ready).astype(bool)]
         newly = {tuple(k) for k in unpack_cells(ready_keys).tolist()} - self.frozen_regions
         self.frozen_regions |= newly
         return len(newly)

@@ -687,8 +687,16 @@ class MeshStore:
         return delta
 
     # ---------------------------------------------------------------------------------------- queries
+    @property
+    def edit_reach(self) -> float:
+        """How far (metres) from a surfel that changes an update may replace faces: the core's reach, and the
+        length of a face across it."""
+        return (CORE_REACH + 1.0) * self.max_edge
+
     def freeze(self, chunk_ids) -> None:
-        """Chunks whose faces and vertex positions never change again."""
+        """Chunks whose faces and vertex positions never change again. Freeze only chunks that no surfel still
+        changing lies within `edit_reach` of: faces such a surfel's rebuild would replace stay as they are in a
+        frozen chunk, and the new faces beside them then leave gaps (which the update widens and remeshes)."""
         fresh = []
         for cid in np.asarray(list(chunk_ids), np.int64).tolist():
             if not 0 <= cid < len(self._chunk_key):
