@@ -320,46 +320,38 @@ def test_wp_mesh_and_bad_input(device):
         store.update([-1], np.zeros((1, 3)), np.ones((1, 3)), np.zeros((1, 3)))
 
 
-class _RecomputingStore(MeshStore):
-    """The reference: every pass triangulates its context afresh."""
+class _UnwidenedStore(MeshStore):
+    """The reference: no second rebuild around the gaps (the first one remeshes what it leaves)."""
 
-    def _triangulate_context(self, context, same):
-        return super()._triangulate_context(context, None)
+    def _retriangulate(self, sites, moved, widen):
+        return super()._retriangulate(sites, moved, False)
 
 
-def test_a_widened_pass_over_the_same_context_reuses_the_first_triangulation(device):
-    """Where the first pass leaves gaps against kept faces, the second pass (with the gaps' vertices as sites)
-    takes the first one's triangulation when its context is the same surfels: the same mesh as triangulating
-    again, with one triangulation less."""
+def test_gaps_left_by_drifted_surfels_close_in_a_local_second_rebuild(device):
+    """Where the first rebuild leaves gaps against kept faces (their surfels drifted a little without a rebuild),
+    a second rebuild with the gaps' vertices alone as its sites closes most of them: the plane keeps fewer than
+    half the open edges away from its border that the first rebuild and the remesher alone leave."""
     surface = S.plane(size=0.8)
-    rng = np.random.default_rng(3)  # (a seed under which widened passes both keep and grow the context)
+    rng = np.random.default_rng(3)  # (a seed under which the drift leaves gaps)
     col = colours(len(surface.positions))
     ids = np.arange(len(surface.positions))
     stores = [kind(MeshingConfig(chunk_size=0.1), device=device, max_edge=MAX_EDGE)  # with the seam remesher
-              for kind in (MeshStore, _RecomputingStore)]
-    runs = {id(s): 0 for s in stores}
-    for store in stores:
-        run = store._triangulator.run
-
-        def counted(*args, _store=store, _run=run):
-            runs[id(_store)] += 1
-            return _run(*args)
-
-        store._triangulator.run = counted
+              for kind in (MeshStore, _UnwidenedStore)]
     positions = surface.positions.copy()
-    widened = 0
+    widened, inside_open = 0, np.zeros(2, int)
     for _ in range(6):
-        for store in stores:
+        for k, store in enumerate(stores):
             store.update(ids, positions, surface.normals, col)
+            v, f, _, _ = store.mesh()
+            ends = v[S.boundary_edges(f).ravel()]
+            inside_open[k] += int((surface.border_distance(ends).reshape(-1, 2).min(axis=1) > 3 * MAX_EDGE).sum())
         widened += stores[0].stats["widened"]
-        assert stores[0].stats == stores[1].stats
-        np.testing.assert_array_equal(stores[0].surfel_faces(), stores[1].surfel_faces())
+        assert stores[1].stats["widened"] == 0
         # every surfel drifts a little (no fan rebuilt for that alone), a disc of them by more (rebuilt)
         positions = positions + np.c_[rng.normal(0, 0.3 * RETRIANGULATE_SHIFT * MAX_EDGE, (len(ids), 2)),
                                       np.zeros(len(ids))].astype(np.float32)
         centre = rng.uniform(0.2, 0.6, 2)
         patch = np.linalg.norm(positions[:, :2] - centre, axis=1) < 0.08
         positions[patch, :2] += 2 * RETRIANGULATE_SHIFT * MAX_EDGE
-    assert widened > 0
-    assert runs[id(stores[1])] - widened <= runs[id(stores[0])] < runs[id(stores[1])]
+    assert widened > 0 and 2 * inside_open[0] < inside_open[1]
     check_mesh(surface, stores[0])

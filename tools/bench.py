@@ -20,7 +20,8 @@ the device (the host's time in it, which the optimise stage includes), the store
 of the update that ran during its step (the frame before's), and the last frame's update, run after the loop,
 counts towards the last frame.
 store_update_median: per-frame medians of the store's counts (sites, context: surfels re-triangulated around
-them, faces_built, band_faces), which the store_update time follows.
+them, faces_built, band_faces; widened: 1 where a second rebuild ran around the first one's gaps, with
+widened_sites and widened_context), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
 Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RSS. Afterwards mesh.ply and
 surfels.ply are written (their sizes reported, and the mesh's open, non-manifold and flipped edges:
@@ -245,7 +246,8 @@ def main(argv=None) -> int:
 
 def _store_medians(frames: list[dict]) -> dict[str, float]:
     """Per-frame medians of MeshStore.update's counts: sites (positions where surfels appeared, moved or left),
-    context (surfels triangulated around them), faces_built, band_faces (handed to the seam remesher)."""
+    context (surfels triangulated around them), faces_built, band_faces (handed to the seam remesher), widened,
+    widened_sites and widened_context (the second rebuild around the first one's gaps)."""
     keys = sorted({k for f in frames for k in f})
     return {k: float(np.median([f.get(k, 0) for f in frames])) for k in keys}
 

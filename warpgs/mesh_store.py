@@ -20,8 +20,9 @@ radius and so on every edge):
     face that shares a directed half-edge with a kept face (a seam conflict: overlap or flipped
     orientation) is dropped, so the union stays edge-manifold and consistently oriented. Where new faces
     meet kept ones (the seam: vertices both share) and leave a gap (an edge open now that was not before:
-    the kept faces there belong to surfels that moved a little without a rebuild), the rebuild runs once
-    more with the gap's vertices as sites, which replaces those kept faces too.
+    the kept faces there belong to surfels that moved a little without a rebuild), the first rebuild is
+    committed and a second one runs with the gaps' vertices alone as its sites, which replaces those kept faces
+    too (its context is the gaps' neighbourhood, not the first one's again).
   * seam remesh: where the stitch made an edge (one the mesh did not have) that the remesher would split or
     collapse, or a gap is still left, the faces within two rings of those defects (the band) are handed to
     `remesh(vertices, faces, region=free, target_length=, iterations=, attributes=)` (the contract of
@@ -214,8 +215,9 @@ class MeshStore:
         self._held: list[Triangulation] = []
         self._buf = ScratchBuffers(self.device)
         self._grid = NeighbourGrid(self.device)
-        #: What the last update did: sites, context surfels, faces the triangulation built, whether it widened,
-        #: faces remeshed at the seam.
+        #: What the last update did: sites, context surfels, faces the triangulation built, whether it widened
+        #: (a second rebuild around the gaps the first left, with its own sites and context), faces remeshed at
+        #: the seam.
         self.stats: dict[str, int] = {}
         self._clear()
 
@@ -421,7 +423,8 @@ class MeshStore:
         self._slot_of_id[known] = -1
         slots = self._slots_for(ids)
         self.release()
-        self.stats = {"sites": 0, "context": 0, "faces_built": 0, "widened": 0, "band_faces": 0}
+        self.stats = {"sites": 0, "context": 0, "faces_built": 0, "widened": 0, "widened_sites": 0,
+                      "widened_context": 0, "band_faces": 0}
         if n == 0 and len(gone) == 0:
             return MeshDelta()
         # Write the surfels into their slots; those whose fans may change give sites (old and new positions,
@@ -441,25 +444,29 @@ class MeshStore:
                          float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
                          t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_count)
         count = int(self._buf.read(site_count)[0])
-        new_sets = self._retriangulate(sites[:count], moved) if count else []
-        return self._commit(new_sets, moved)
+        if count == 0:
+            return self._commit([], moved)
+        new_sets, gaps = self._retriangulate(sites[:count], moved, widen=True)
+        delta = self._commit(new_sets, moved)
+        if gaps is not None:  # a second, local rebuild with the gaps' vertices as its sites
+            self.stats["widened"] = 1
+            new_sets, _ = self._retriangulate(gaps, moved, widen=False)
+            delta = delta.then(self._commit(new_sets, moved))
+        return delta
 
     def release(self) -> None:
         """Free what the last update kept of its temporaries (see `_held`); the next update does it anyway."""
         self._held = []
 
-    def _retriangulate(self, sites: wp.array, moved: wp.array, first: Triangulation | None = None) -> list[_FaceSet]:
+    def _retriangulate(self, sites: wp.array, moved: wp.array, widen: bool) -> tuple[list[_FaceSet], wp.array | None]:
         """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `moved` flags the
         slots whose vertices moved this update. Marks the stored faces it replaces FACE_GONE and returns the
-        new face sets. Where the new faces leave a gap against kept ones (kept faces that no longer match their
-        surfels, which moved a little without a rebuild), the rebuild runs once more with the gap's vertices
-        as sites too, so that those faces are rebuilt as well (widened; `first`: the first pass's
-        triangulation)."""
+        new face sets, and with `widen` the positions of the gaps the new faces leave against kept ones (kept
+        faces that no longer match their surfels, which moved a little without a rebuild; None: no gap), for a
+        second rebuild around them alone (`update`); that one remeshes what is left, this one does not."""
         R = self.max_edge
-        t, dev, count = self._table, self.device, self._count
-        widened = first is not None
-        self.stats["sites"] = sites.shape[0]
-        self.stats["widened"] = int(widened)
+        t, count = self._table, self._count
+        self.stats["sites" if widen else "widened_sites"] = sites.shape[0]
         reach = (CORE_REACH + CONTEXT_REACH) * R
         self._grid.build(sites, CORE_REACH * R)
         bounds = self._buf.get("site_bounds", 6, wp.float32)
@@ -472,9 +479,9 @@ class MeshStore:
                      CORE_REACH * R, reach, zone, in_context)
         context = self._buf.flagged([in_context], "context")[0]
         m = context.shape[0]
-        tri = self._triangulate_context(context, first if m == self.stats["context"] else None)
+        tri = self._triangulate_context(context)
         self._held.append(tri)
-        self.stats["context"] = m
+        self.stats["context" if widen else "widened_context"] = m
         nf = tri.faces.shape[0]
         new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
                        self._buf.get("new_state", nf, wp.int32))
@@ -496,25 +503,19 @@ class MeshStore:
         self._drop_clashes(local, new)
         if len(new):
             self._assign_chunks(new)
-        self.stats["faces_built"] = len(new)
+        self.stats["faces_built"] += len(new)
         defects, gap_slots, defect_count = self._seam_tests(local, new)
-        if not widened and gap_slots.shape[0]:
-            wider = self._buf.get("wider_sites", sites.shape[0] + gap_slots.shape[0], wp.vec3)
-            wp.copy(wider, sites)
-            self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, wider[sites.shape[0]:])
-            return self._retriangulate(wider, moved, first=tri)
+        if widen and gap_slots.shape[0]:
+            gaps = self._buf.get("gap_sites", gap_slots.shape[0], wp.vec3)
+            self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, gaps)
+            return [new], gaps
         sets = [new]
         if self.remesh is not None and defect_count:
             sets.append(self._remesh_seam(new, defects, moved))
-        return sets
+        return sets, None
 
-    def _triangulate_context(self, context: wp.array, same: Triangulation | None) -> Triangulation:
-        """The triangulation of the context surfels' raw means and normals; `same`: that of an earlier pass over
-        the same context, taken as it is. (Widening adds sites, so it only adds context surfels: a context as
-        large as the first pass's is the same surfels in the same slot order, whose raw means and normals that
-        pass left as they were.)"""
-        if same is not None:
-            return same
+    def _triangulate_context(self, context: wp.array) -> Triangulation:
+        """The triangulation of the context surfels' raw means and normals."""
         m = context.shape[0]
         ctx = {}
         for name in ("raw", "nrm"):
