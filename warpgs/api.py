@@ -161,13 +161,17 @@ class Reconstructor:
     def _freeze_chunks(self, regions, live):
         """Freeze the chunks of frozen regions that no live region (one still holding an optimised opaque
         surfel) lies close enough to for its changes to edit their faces (MeshStore.freeze)."""
+        pending = [r for r in regions if r not in self._frozen_regions]
+        if not pending:
+            return
         size = self.config.meshing.chunk_size
-        span = range(-math.ceil(self.store.edit_reach / size), math.ceil(self.store.edit_reach / size) + 1)
+        cubes = math.ceil(self.store.edit_reach / size)
+        span = range(-cubes, cubes + 1)
         near_live = {(x + i, y + j, z + k) for x, y, z in live for i in span for j in span for k in span}
-        fresh = [r for r in regions if r not in self._frozen_regions and r not in near_live]
+        fresh = [r for r in pending if r not in near_live]
         if not fresh:
             return
-        centres = (np.asarray(fresh, np.float64) + 0.5) * self.config.meshing.chunk_size
+        centres = (np.asarray(fresh, np.float64) + 0.5) * size
         ids = self.store.chunk_ids_at(centres)
         self.store.freeze(ids)
         self._frozen_regions.update(fresh)
