@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpgs.evaluate import VisibilityTracker, edge_topology, mesh_metrics, sample_surface, seen_ground_truth
+from warpgs.evaluate import (VisibilityTracker, depth_sample_distances, edge_topology, measured_ratios, mesh_metrics,
+                             sample_surface, seen_ground_truth)
 from warpgs.frame import intrinsics_matrix
 
 SAMPLES = 20_000
@@ -113,6 +114,45 @@ def test_occlusion_tolerance_and_missing_depth(device):
     tracker.observe(view.depth, view.K, view.T_wc)
     np.testing.assert_array_equal(tracker.visible_points(), points[:2])
 
+
+
+def _back_projected(view) -> np.ndarray:
+    """Every pixel with depth of a view, in world coordinates, one pixel at a time (the slow reference)."""
+    K, T = view.K, view.T_wc
+    out = []
+    for v in range(view.depth.shape[0]):
+        for u in range(view.depth.shape[1]):
+            z = float(view.depth[v, u])
+            if z > 0:
+                ray = np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
+                out.append(T[:3, :3] @ (z * ray) + T[:3, 3])
+    return np.array(out)
+
+
+def test_measured_ratios_are_the_share_of_points_near_some_depth_sample(device):
+    """Against brute-force nearest distances to every back-projected pixel: two views of a wall, one turned
+    and moved, each with a block of pixels without depth, searched in batches smaller than one view."""
+    first = _front_camera(2.0)
+    first.depth[:, :14] = 0.0  # the left of the first view measured nothing
+    second = _front_camera(1.5)
+    angle = np.radians(20.0)
+    second.T_wc = np.eye(4)
+    second.T_wc[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    second.T_wc[:3, 3] = [0.4, 0.1, 0.2]
+    second.depth[10:, :] = 0.0
+    samples = np.concatenate([_back_projected(first), _back_projected(second)])
+    rng = np.random.default_rng(3)
+    points = np.concatenate([samples[rng.integers(0, len(samples), 1000)] + rng.normal(0.0, 0.03, (1000, 3)),
+                             rng.uniform([-2.0, -1.5, 1.9], [2.0, 1.5, 2.1], (500, 3))])
+    reference = np.min(np.linalg.norm(points[:, None] - samples[None], axis=2), axis=1)
+    found = depth_sample_distances(points, [first, second], device=device, batch=500)
+    near = reference < 0.05
+    assert 0.2 < near.mean() < 0.8  # both kinds are there
+    np.testing.assert_allclose(found[near], reference[near], atol=1e-5)
+    assert np.all(found[~near] == np.float32(0.05))
+    ratios = measured_ratios(points, [first, second], device=device)
+    for key, t in (("measured_ratio_1cm", 0.01), ("measured_ratio_3cm", 0.03), ("measured_ratio", 0.05)):
+        assert ratios[key] == pytest.approx((reference < t).mean(), abs=1.5 / len(points))
 
 def test_an_incidence_limit_leaves_out_views_along_the_surface(device):
     """Two samples on the wall 2 m ahead, one facing the camera, one on a surface the ray meets at 85 deg: both
@@ -275,7 +315,7 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
                           "--holdout", "4", "--device", "cpu", "--json", str(again)]) == 0
     rescored = json.loads(again.read_text())
-    for key in ("completion_cm", "completion_ratio", "ground_truth_seen_fraction"):
+    for key in ("completion_cm", "completion_ratio", "ground_truth_seen_fraction", "measured_ratio"):
         assert rescored[key] == pytest.approx(record[key], rel=1e-6)
     # a stricter culling sees less, and the record names it
     assert evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",

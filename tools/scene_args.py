@@ -81,8 +81,9 @@ def mesh_edges(faces) -> dict:
 
 def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> dict:
     """Mesh metrics of (vertices, faces) against the ground truth (vertices, faces) culled to what the mapped
-    frames saw (args.culling), with the culling and the fraction of ground-truth samples seen."""
-    from warpgs.evaluate import GT_SAMPLES, mesh_metrics, seen_ground_truth
+    frames saw (args.culling), with the culling, the fraction of ground-truth samples seen and how much of the
+    seen ground truth the mapped frames' depth samples came near (measured ratios: the same for every method)."""
+    from warpgs.evaluate import GT_SAMPLES, measured_ratios, mesh_metrics, seen_ground_truth
 
     samples = getattr(args, "samples", GT_SAMPLES)
     options = {"max_incidence_deg": getattr(args, "max_incidence", None),
@@ -94,7 +95,7 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
     named = {"tolerance": "culling_tolerance_m"}  # record fields: the options' names, tolerance with its unit
     return {"culling": args.culling, **{named.get(k, k): v for k, v in options.items()},
             **mesh_metrics(vertices, faces, *ground_truth, gt_points=seen, samples=samples, device=device),
-            "ground_truth_seen_fraction": len(seen) / drawn}
+            "ground_truth_seen_fraction": len(seen) / drawn, **measured_ratios(seen, mapped, device=device)}
 
 
 def load_scene(args: argparse.Namespace) -> Config:

@@ -21,6 +21,12 @@ counts only frames in front of the surface (the ground truth's faces oriented ou
 takes the back of a box's top or side for seen where it lies within the tolerance of the front edge's depth.
 The reconstruction is not culled: surface it adds where the ground truth has none lowers its accuracy.
 
+What the frames measured bounds what a method can complete from them: `measured_ratios` gives, for the seen
+ground truth, the share within 1, 3 and 5 cm of some depth sample (a pixel with depth, back-projected) of those
+frames: the completion ratios of the raw measurements. The depth test counts as seen points that no pixel
+landed near (a box's side seen edge-on, its top just behind the front edge); a method covers them only by
+carrying surface beyond its measurements, as TSDF fusion's truncation band does.
+
 `edge_topology` says how clean a mesh is, whatever the truth: its open edges (one face), edges with three or
 more faces (non-manifold), and edges whose two faces use them in the same direction (flipped orientation).
 """
@@ -33,7 +39,7 @@ import warp as wp
 from .kernels import evaluate as kernels
 
 __all__ = ["sample_surface", "distance_to_mesh", "warp_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
-           "edge_face_counts", "edge_topology", "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
+           "measured_ratios", "edge_face_counts", "edge_topology", "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
 
 THRESHOLDS_CM = (1.0, 3.0, 5.0)
 GT_SAMPLES = 200_000
@@ -168,6 +174,49 @@ def seen_ground_truth(gt_vertices: np.ndarray, gt_faces: np.ndarray, frames, *, 
     for frame in frames:
         tracker.observe(frame.depth, frame.K, frame.T_wc)
     return tracker.visible_points(), samples
+
+
+def depth_sample_distances(points: np.ndarray, frames, *, reach: float = 0.01 * max(THRESHOLDS_CM),
+                           device=None, batch: int = 1 << 20) -> np.ndarray:
+    """Distance (metres) from each point to the nearest depth sample of the frames (every pixel with depth,
+    back-projected by its frame's K and T_wc), `reach` where none lies within it. The samples of consecutive
+    frames are searched together, up to `batch` of them at a time (one neighbour grid each)."""
+    from .knn import NeighbourGrid, knn
+
+    device = wp.get_device(device)
+    nearest = np.full(len(points), reach, np.float32)
+    if len(points) == 0:
+        return nearest
+    queries = wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=device)
+    grid = NeighbourGrid(device, batch)
+
+    def search(pending: list[np.ndarray]):
+        samples = wp.array(np.concatenate(pending), dtype=wp.vec3, device=device)
+        _, dist = knn(samples, queries, k=1, radius=reach, device=device, grid=grid)
+        np.minimum(nearest, dist.numpy()[:, 0], out=nearest)
+
+    pending, held = [], 0
+    for frame in frames:
+        v, u = np.nonzero(frame.depth > 0)
+        z = frame.depth[v, u].astype(np.float64)
+        K, T = frame.K, frame.T_wc
+        camera = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+        if held + len(z) > batch and pending:
+            search(pending)
+            pending, held = [], 0
+        pending.append((camera @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+        held += len(z)
+    if held:
+        search(pending)
+    return nearest
+
+
+def measured_ratios(points: np.ndarray, frames, *, device=None) -> dict[str, float]:
+    """The share of `points` (the seen ground truth) within 1, 3 and 5 cm of some depth sample of the frames:
+    `measured_ratio_1cm`, `measured_ratio_3cm`, `measured_ratio` (5 cm, like `completion_ratio`)."""
+    nearest = depth_sample_distances(points, frames, device=device) * 100.0
+    return {"measured_ratio" + ("" if t == 5.0 else f"_{t:g}cm"): float((nearest < t).mean()) if len(nearest) else 0.0
+            for t in THRESHOLDS_CM}
 
 
 def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray, *,
