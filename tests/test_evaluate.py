@@ -115,7 +115,6 @@ def test_occlusion_tolerance_and_missing_depth(device):
     np.testing.assert_array_equal(tracker.visible_points(), points[:2])
 
 
-
 def _back_projected(view) -> np.ndarray:
     """Every pixel with depth of a view, in world coordinates, one pixel at a time (the slow reference)."""
     K, T = view.K, view.T_wc
@@ -153,6 +152,7 @@ def test_measured_ratios_are_the_share_of_points_near_some_depth_sample(device):
     ratios = measured_ratios(points, [first, second], device=device)
     for key, t in (("measured_ratio_1cm", 0.01), ("measured_ratio_3cm", 0.03), ("measured_ratio", 0.05)):
         assert ratios[key] == pytest.approx((reference < t).mean(), abs=1.5 / len(points))
+
 
 def test_an_incidence_limit_leaves_out_views_along_the_surface(device):
     """Two samples on the wall 2 m ahead, one facing the camera, one on a surface the ray meets at 85 deg: both

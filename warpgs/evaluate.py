@@ -45,6 +45,11 @@ THRESHOLDS_CM = (1.0, 3.0, 5.0)
 GT_SAMPLES = 200_000
 
 
+def _suffix(threshold_cm: float) -> str:
+    """The record key's suffix of a ratio at this threshold: none at 5 cm (the usual ratio), else "_1cm" etc."""
+    return "" if threshold_cm == 5.0 else f"_{threshold_cm:g}cm"
+
+
 def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(undirected edges (E, 2), smaller vertex first; faces per edge; how many of them run it from the smaller
     vertex to the larger) of (F, 3) faces."""
@@ -215,7 +220,7 @@ def measured_ratios(points: np.ndarray, frames, *, device=None) -> dict[str, flo
     """The share of `points` (the seen ground truth) within 1, 3 and 5 cm of some depth sample of the frames:
     `measured_ratio_1cm`, `measured_ratio_3cm`, `measured_ratio` (5 cm, like `completion_ratio`)."""
     nearest = depth_sample_distances(points, frames, device=device) * 100.0
-    return {"measured_ratio" + ("" if t == 5.0 else f"_{t:g}cm"): float((nearest < t).mean()) if len(nearest) else 0.0
+    return {f"measured_ratio{_suffix(t)}": float((nearest < t).mean()) if len(nearest) else 0.0
             for t in THRESHOLDS_CM}
 
 
@@ -233,7 +238,7 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarra
     if len(rec_points) == 0 or len(gt_points) == 0:
         out = {"accuracy_cm": float("nan"), "completion_cm": float("nan")}
         for t in THRESHOLDS_CM:
-            suffix = "" if t == 5.0 else f"_{t:g}cm"
+            suffix = _suffix(t)
             out.update({f"accuracy_ratio{suffix}": 0.0, f"completion_ratio{suffix}": 0.0, f"fscore{suffix}": 0.0})
         return out
     acc = distance_to_mesh(rec_points, gt_vertices, gt_faces, device=device) * 100.0
@@ -241,7 +246,7 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_vertices: np.ndarra
     out = {"accuracy_cm": float(acc.mean()), "completion_cm": float(comp.mean())}
     for t in THRESHOLDS_CM:
         a, c = float((acc < t).mean()), float((comp < t).mean())
-        suffix = "" if t == 5.0 else f"_{t:g}cm"
+        suffix = _suffix(t)
         out[f"accuracy_ratio{suffix}"] = a
         out[f"completion_ratio{suffix}"] = c
         out[f"fscore{suffix}"] = 2 * a * c / (a + c) if a + c > 0 else 0.0
