@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|bench|run|rows|compare|tiles|overlap|all]
+# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|run|sanitize|bench|rows|compare|tiles|overlap|all]
+# run: the default scene through the command line, overlap off and on (OUT_DIR/room*_summary.json).
+# sanitize: compute-sanitizer memcheck and racecheck on SANITIZE_FRAMES (3) frames of the default scene.
 # rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
 # livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
@@ -37,7 +39,22 @@ if [[ $what == tests || $what == all ]]; then
   python3 -m pytest -q -p no:cacheprovider -k cuda ${TESTS:-tests} 2>&1 | tail -25 | tee "$out/tests.txt"
 fi
 if [[ $what == run || $what == all ]]; then
-  python3 -m warpgs.run scenes/room.yaml --device cuda:0 --out "$out/room" --no-progress 2>&1 | tail -15
+  # the default scene through the command line, the mesh update in its own step and overlapped with the next
+  # frame's optimisation on a stream of its own (meshing.overlap)
+  python3 -m warpgs.run scenes/room.yaml --device cuda:0 --out "$out/room" --no-progress 2>&1 | tail -8
+  { cat scenes/room.yaml; printf 'meshing:\n  overlap: true\n'; } > "$out/room_overlap.yaml"
+  python3 -m warpgs.run "$out/room_overlap.yaml" --device cuda:0 --out "$out/room_overlap" --no-progress 2>&1 | tail -8
+  for run in room room_overlap; do cp "$out/$run/summary.json" "$out/${run}_summary.json" 2>/dev/null; done
+fi
+if [[ $what == sanitize || $what == all ]]; then
+  # compute-sanitizer's memcheck and racecheck on a short run (its own output folder each; the reports'
+  # last lines, "ERROR SUMMARY: 0 errors" when clean, in OUT_DIR/sanitize_<tool>.txt)
+  for tool in memcheck racecheck; do
+    compute-sanitizer --tool "$tool" --print-limit 20 python3 -m warpgs.run scenes/room.yaml --device cuda:0 \
+      --max-frames "${SANITIZE_FRAMES:-3}" --out "$out/sanitize_$tool" --no-progress > "$out/sanitize_$tool.log" 2>&1
+    tail -5 "$out/sanitize_$tool.log" | tee "$out/sanitize_$tool.txt"
+    rm -rf "$out/sanitize_$tool"
+  done
 fi
 if [[ $what == bench || $what == all ]]; then
   export MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0
