@@ -26,12 +26,23 @@ def adam_step(
     eps: float,
     lower: float,
     upper: float,
+    skip_unseen: int,
 ):
     """params -= lr * m_hat / (sqrt(v_hat) + eps), kept within [lower, upper]; the gradient is consumed.
-    One thread per surfel walks its `width` floats: the bias correction is computed once per surfel."""
+    One thread per surfel walks its `width` floats: the bias correction is computed once per surfel.
+    skip_unseen: a surfel whose gradient is zero in all `width` floats keeps its value and moments (a step
+    over a sample of the image, where most surfels are not seen: their moments would otherwise carry them on,
+    a sample's rare gradients giving steps many times the learning rate)."""
     i = wp.tid()
     if i >= count or (flags[i] & frozen_bit) != 0:
         return
+    if skip_unseen != 0:
+        seen = int(0)
+        for c in range(width):
+            if grads[i * width + c] != 0.0:
+                seen = 1
+        if seen == 0:
+            return
     t = float(steps[i] + 1)
     m_correction = 1.0 - wp.pow(beta1, t)
     v_correction = 1.0 - wp.pow(beta2, t)

@@ -1,6 +1,6 @@
 """The mapping losses of the paper (eq. 4-7) and their hand-written gradients.
 
-Image terms (per pixel, averaged over the image):  lambda_c |C - C_hat|_1 / 3  +  lambda_d |D - D_hat|
+Image terms (per pixel, averaged over the image or estimated from a sample of its tiles):  lambda_c |C - C_hat|_1 / 3  +  lambda_d |D - D_hat|
 Surfel terms (per optimized surfel, averaged over them):
   plane   lambda_p |n_p . (mu - p)|          (eq. 5; p, n_p: the oriented point the surfel was made from)
   normal  lambda_n (1 - |n_g . n_p|)         (eq. 6; n_g: third column of the surfel's rotation)
@@ -10,6 +10,8 @@ optimizer's gradient arrays. Frozen surfels get neither.
 """
 
 import warp as wp
+
+from .splat import tile_pixel
 
 __all__ = ["image_loss_grad", "surfel_loss_grad", "quat_third_column", "LOSS_COLOR", "LOSS_DEPTH",
            "LOSS_PLANE", "LOSS_NORMAL", "LOSS_SPARSE"]
@@ -32,6 +34,11 @@ def sign(x: float):
 
 @wp.kernel(enable_backward=False)
 def image_loss_grad(
+    width: int,
+    height: int,
+    tile: int,
+    tiles_x: int,
+    tile_ids: wp.array(dtype=wp.int32),
     color: wp.array(dtype=wp.vec3),
     depth: wp.array(dtype=float),
     target_color: wp.array(dtype=wp.vec3),
@@ -43,8 +50,12 @@ def image_loss_grad(
     grad_color: wp.array(dtype=wp.vec3),
     grad_depth: wp.array(dtype=float),
 ):
-    """L1 colour and depth residuals of one render; depth only where both the render and the sensor have it."""
-    i = wp.tid()
+    """L1 colour and depth residuals of one render on the pixels of the listed tiles (those the render wrote),
+    each weighted by inv_pixels; depth only where both the render and the sensor have it."""
+    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
+    if tp[1] >= width or tp[2] >= height:
+        return
+    i = tp[2] * width + tp[1]
     r = color[i] - target_color[i]
     wc = lambda_color * inv_pixels / 3.0
     grad_color[i] = wp.vec3(sign(r[0]), sign(r[1]), sign(r[2])) * wc

@@ -12,10 +12,27 @@ ADD_OPAQUE = wp.constant(1)
 ADD_TRANSPARENT = wp.constant(2)
 
 
+@wp.func
+def pixel_block(depth: float, focal: float, stride: int, spacing: float):
+    """Pixels (along one image axis, of focal length `focal`) that one new surfel stands for at this depth: as
+    many as span `spacing` metres on a surface facing the camera, at least `stride` and at least one."""
+    return wp.max(float(stride), spacing * focal / depth)
+
+
+@wp.func
+def starts_block(u: int, block: float):
+    """Whether pixel u is the first of a run of `block` pixels (block may be fractional: runs of floor or ceil
+    pixels, `block` on average; for an integer block, every block-th pixel)."""
+    return u == 0 or int(wp.floor(float(u) / block)) != int(wp.floor(float(u - 1) / block))
+
+
 @wp.kernel(enable_backward=False)
 def mark_additions(
     width: int,
     stride: int,
+    spacing: float,
+    fx: float,
+    fy: float,
     valid: wp.array(dtype=wp.int32),
     depth: wp.array(dtype=float),
     rgb: wp.array(dtype=wp.vec3),
@@ -28,13 +45,15 @@ def mark_additions(
 ):
     """Opaque where the map gives no depth, a depth far from the sensor's, or an uncovered pixel;
     transparent where the geometry is right but the colour residual (mean over RGB) is large.
-    Only every `stride`-th pixel in each direction is a candidate (surfel density control)."""
+    Candidates lie `spacing` metres apart on a surface facing the camera (see `pixel_block`), and at least
+    `stride` pixels apart, so that the surfel count follows the scene, not the image resolution."""
     i = wp.tid()
     u = i % width
     v = i / width
     k = ADD_NONE
-    if valid[i] != 0 and u % stride == 0 and v % stride == 0:
-        d = depth[i]
+    d = depth[i]
+    if valid[i] != 0 and starts_block(u, pixel_block(d, fx, stride, spacing)) and starts_block(
+            v, pixel_block(d, fy, stride, spacing)):
         dr = rendered_depth[i]
         if dr <= 0.0 or wp.abs(dr - d) > depth_rel_threshold * d or rendered_alpha[i] < 0.5:
             k = ADD_OPAQUE
@@ -161,6 +180,9 @@ def footprint_subdivisions(
     width: int,
     height: int,
     stride: int,
+    add_spacing: float,
+    fx: float,
+    fy: float,
     kind: wp.array(dtype=wp.int32),
     depth: wp.array(dtype=float),
     pixel_points: wp.array(dtype=wp.vec3),
@@ -175,7 +197,8 @@ def footprint_subdivisions(
     grid: wp.array(dtype=wp.vec2i),
     additions: wp.array(dtype=wp.int32),
 ):
-    """How many surfels each marked pixel adds. A pixel's footprint on the surface (stride pixels wide, stretched
+    """How many surfels each marked pixel adds. A pixel's footprint on the surface (its block of candidates,
+    `pixel_block` with stride and add_spacing as `mark_additions` took them, stretched
     by 1 / |cos| of the view angle) can be wider than the spacing the mesher joins, and on a tightly curved
     surface its normal can turn across it by more than the mesher's normal consistency: an opaque addition then
     samples its footprint on a grid of sub-pixel positions between its point and its neighbours' on the same
@@ -192,9 +215,11 @@ def footprint_subdivisions(
     if k == ADD_OPAQUE:
         u = i % width
         v = i / width
-        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, stride, 0,
+        du = int(wp.round(pixel_block(depth[i], fx, stride, add_spacing)))
+        dv = int(wp.round(pixel_block(depth[i], fy, stride, add_spacing)))
+        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, du, 0,
                         rel_depth, min_cos, steps, step_normals, 0)
-        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, stride,
+        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, dv,
                         rel_depth, min_cos, steps, step_normals, 2)
         sample_turn = 0.5 * wp.acos(min_cos)
         m = wp.vec2i(
@@ -235,8 +260,39 @@ def footprint_offset(sample: int, count: int, n: wp.vec3, plus: wp.vec3, n_plus:
     return along_step(n, minus, n_minus, -t)
 
 
+@wp.func
+def block_color(rgb: wp.array(dtype=wp.vec3), depth: wp.array(dtype=float), valid: wp.array(dtype=wp.int32),
+                width: int, height: int, i: int, du: int, dv: int, rel_depth: float):
+    """The mean colour over the du x dv pixels centred on pixel i that show the same surface (valid, depth
+    within rel_depth of i's): what the sensor saw over the surface a new surfel stands for, not one pixel's
+    sample of it (which aliases the texture once a surfel spans several pixels)."""
+    u = i % width
+    v = i / width
+    d = depth[i]
+    total = wp.vec3(0.0)
+    count = float(0.0)
+    for y in range(wp.max(v - (dv - 1) / 2, 0), wp.min(v + dv / 2, height - 1) + 1):
+        for x in range(wp.max(u - (du - 1) / 2, 0), wp.min(u + du / 2, width - 1) + 1):
+            j = y * width + x
+            if valid[j] != 0 and wp.abs(depth[j] - d) <= rel_depth * d:
+                total += rgb[j]
+                count += 1.0
+    if count == 0.0:
+        return rgb[i]
+    return total / count
+
+
 @wp.kernel(enable_backward=False)
 def init_surfels(
+    width: int,
+    height: int,
+    stride: int,
+    add_spacing: float,
+    fx: float,
+    fy: float,
+    depth: wp.array(dtype=float),
+    pixel_valid: wp.array(dtype=wp.int32),
+    rel_depth: float,
     offsets: wp.array(dtype=wp.int32),
     additions: wp.array(dtype=wp.int32),
     grid: wp.array(dtype=wp.vec2i),
@@ -254,10 +310,17 @@ def init_surfels(
 ):
     """Gather the marked pixels into the new surfels' point, normal, colour and kind (dense, by offsets): one per
     sample of the pixel's footprint grid, at its offsets along u and v (their normals' turns combined), each with
-    the colour the sensor measured over that footprint."""
+    the colour the sensor measured over that footprint (the mean over the candidate's block of pixels where it
+    stands for several, see `pixel_block`)."""
     i = wp.tid()
     m = grid[i]
     n = pixel_normals[i]
+    color = rgb[i]
+    if additions[i] > 0:
+        block_u = int(wp.round(pixel_block(depth[i], fx, stride, add_spacing)))
+        block_v = int(wp.round(pixel_block(depth[i], fy, stride, add_spacing)))
+        if block_u > 1 or block_v > 1:
+            color = block_color(rgb, depth, pixel_valid, width, height, i, block_u, block_v, rel_depth)
     for s in range(additions[i]):
         j = offsets[i] + s
         du, nu = footprint_offset(s % m[0], m[0], n, steps[i, 0], step_normals[i, 0], steps[i, 1],
@@ -267,7 +330,7 @@ def init_surfels(
         point_index[j] = i
         points[j] = pixel_points[i] + du + dv
         normals[j] = wp.normalize(nu + nv - n)
-        colors[j] = rgb[i]
+        colors[j] = color
         transparent[j] = wp.where(kind[i] == ADD_TRANSPARENT, 1, 0)
 
 
@@ -441,17 +504,18 @@ PRUNE_TRANSPARENT = wp.constant(2)  # a transparent surfel that barely contribut
 @wp.kernel(enable_backward=False)
 def prune_marks(contrib: wp.array(dtype=wp.int32), depth_wins: wp.array(dtype=wp.int32),
                 hidden: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32),
-                opacity_logits: wp.array(dtype=float), window_iterations: int, frozen_bit: int, transparent_bit: int,
+                opacity_logits: wp.array(dtype=float), min_contrib: float, frozen_bit: int, transparent_bit: int,
                 min_opacity: float, mark: wp.array(dtype=wp.int32)):
     """What the pruning rules (Mapper._prune) make of each surfel over the window iterations of a frame; frozen
-    surfels are kept."""
+    surfels are kept. min_contrib: the pixels a transparent surfel must have contributed to (one per window
+    iteration, times the share of the image the iterations rendered)."""
     i = wp.tid()
     f = flags[i]
     m = int(PRUNE_KEEP)
     if (f & frozen_bit) == 0:
         if (f & transparent_bit) != 0:
             opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
-            if contrib[i] < window_iterations or opacity < min_opacity:
+            if float(contrib[i]) < min_contrib or opacity < min_opacity:
                 m = PRUNE_TRANSPARENT
         elif contrib[i] > 0 and depth_wins[i] == 0 and hidden[i] == 0:
             m = PRUNE_OPAQUE

@@ -126,13 +126,16 @@ def project_surfels(
     near: float,
     opaque_threshold: float,
     transparent_flag: int,
+    tiles_x: int,
+    tile_on: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
     tile_rect: wp.array(dtype=wp.vec4i),
     tile_count: wp.array(dtype=wp.int32),
     pixel_rect: wp.array(dtype=wp.vec4i),
 ):
-    """Camera-frame record, pixel and tile rectangles (x0, y0, x1, y1 inclusive) and tile count of each surfel
-    (0 = culled). The pixel rectangle lets the per-pixel loops skip a surfel with four integer compares."""
+    """Camera-frame record, pixel and tile rectangles (x0, y0, x1, y1 inclusive) and count of the tiles it
+    overlaps that the pass renders (tile_on, per tile: 1 where rendered; 0 = culled). The pixel rectangle lets the
+    per-pixel loops skip a surfel with four integer compares."""
     i = wp.tid()
     tile_count[i] = 0
     opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
@@ -191,7 +194,11 @@ def project_surfels(
     pixel_rect[i] = wp.vec4i(px0, py0, px1, py1)
     rect = wp.vec4i(px0 / tile, py0 / tile, px1 / tile, py1 / tile)
     tile_rect[i] = rect
-    tile_count[i] = (rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1)
+    count = int(0)
+    for ty in range(rect[1], rect[3] + 1):
+        for tx in range(rect[0], rect[2] + 1):
+            count += tile_on[ty * tiles_x + tx]
+    tile_count[i] = count
 
 
 @wp.kernel
@@ -201,12 +208,14 @@ def emit_tile_keys(
     tile_offset_inclusive: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
     tiles_x: int,
+    tile_on: wp.array(dtype=wp.int32),
     max_keys: int,
     keys: wp.array(dtype=wp.int64),
     values: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """One (tile << 32 | depth bits) key per overlapped tile; keys past max_keys are counted in overflow[0]."""
+    """One (tile << 32 | depth bits) key per overlapped tile that the pass renders; keys past max_keys are
+    counted in overflow[0]."""
     i = wp.tid()
     n = tile_count[i]
     if n == 0:
@@ -218,10 +227,12 @@ def emit_tile_keys(
     depth_bits = wp.int64(wp.cast(proj[i].p[2], wp.int32))  # positive floats sort like their bit patterns
     for ty in range(rect[1], rect[3] + 1):
         for tx in range(rect[0], rect[2] + 1):
-            if off < max_keys:
-                keys[off] = (wp.int64(ty * tiles_x + tx) << wp.int64(32)) | depth_bits
-                values[off] = i
-            off += 1
+            t = ty * tiles_x + tx
+            if tile_on[t] != 0:
+                if off < max_keys:
+                    keys[off] = (wp.int64(t) << wp.int64(32)) | depth_bits
+                    values[off] = i
+                off += 1
 
 
 @wp.kernel
@@ -257,10 +268,12 @@ def tile_ranges_from_keys(
 
 
 @wp.func
-def tile_pixel(tid: int, tiles_x: int, size: int):
-    """Thread -> (tile, x, y): consecutive runs of size x size threads cover one tile row by row."""
-    tile = tid / (size * size)
-    local = tid - tile * size * size
+def tile_pixel(tid: int, tile_ids: wp.array(dtype=wp.int32), tiles_x: int, size: int):
+    """Thread -> (tile, x, y): consecutive runs of size x size threads cover one tile of the list `tile_ids` row
+    by row (a pass renders the tiles listed, all of them or a sample)."""
+    run = tid / (size * size)
+    local = tid - run * size * size
+    tile = tile_ids[run]
     ty = tile / tiles_x
     tx = tile - ty * tiles_x
     return wp.vec3i(tile, tx * size + local % size, ty * size + local / size)
@@ -273,6 +286,7 @@ def rasterize_tiles(
     height: int,
     tile: int,
     tiles_x: int,
+    tile_ids: wp.array(dtype=wp.int32),
     tile_start: wp.array(dtype=wp.int32),
     tile_end: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
@@ -296,8 +310,8 @@ def rasterize_tiles(
     depth_win_count: wp.array(dtype=wp.int32),
     hidden_count: wp.array(dtype=wp.int32),
 ):
-    """Blend one pixel front to back; images are flat row-major (y * width + x)."""
-    tp = tile_pixel(wp.tid(), tiles_x, tile)
+    """Blend one pixel front to back; images are flat row-major (y * width + x), written on the listed tiles."""
+    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
     x = tp[1]
     y = tp[2]
     if x >= width or y >= height:

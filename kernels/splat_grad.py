@@ -62,6 +62,7 @@ def rasterize_tiles_grad(
     height: int,
     tile: int,
     tiles_x: int,
+    tile_ids: wp.array(dtype=wp.int32),
     tile_start: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
     key_rect: wp.array(dtype=wp.vec4i),
@@ -78,7 +79,7 @@ def rasterize_tiles_grad(
     grad_rgb: wp.array(dtype=wp.vec3),
 ):
     """Colour and alpha gradients of one pixel, contributors walked back to front."""
-    tp = tile_pixel(wp.tid(), tiles_x, tile)
+    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
     x = tp[1]
     y = tp[2]
     if x >= width or y >= height:
@@ -117,6 +118,10 @@ def rasterize_tiles_grad(
 def depth_grad(
     cam: wp.array(dtype=float),
     width: int,
+    height: int,
+    tile: int,
+    tiles_x: int,
+    tile_ids: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
     front_id: wp.array(dtype=wp.int32),
     grazing_cos: float,
@@ -126,14 +131,19 @@ def depth_grad(
     grad_b: wp.array(dtype=wp.vec3),
     grad_n: wp.array(dtype=wp.vec3),
 ):
-    """Eq. 3 gradient: through the plane hit t of the front opaque surfel, or its centre depth when grazing."""
-    pix = wp.tid()
+    """Eq. 3 gradient: through the plane hit t of the front opaque surfel, or its centre depth when grazing; on
+    the pixels of the listed tiles."""
+    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
+    x = tp[1]
+    y = tp[2]
+    if x >= width or y >= height:
+        return
+    pix = y * width + x
     sid = front_id[pix]
     g = grad_depth[pix]
     if sid < 0 or g == 0.0:
         return
-    y = pix / width
-    d = pixel_ray(cam, pix - y * width, y)
+    d = pixel_ray(cam, x, y)
     s = proj[sid]
     if wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
         add_hit_grad(sid, s, d, s.pn / wp.dot(d, s.n), 0.0, 0.0, g, grad_p, grad_a, grad_b, grad_n)

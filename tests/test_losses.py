@@ -89,24 +89,31 @@ def test_frozen_surfels_get_no_gradient(device):
     assert gm[2].any()
 
 
-def test_image_loss_gradient_is_sign_of_residual(device):
+@pytest.mark.parametrize("tiles", [[0, 1], [1]])
+def test_image_loss_gradient_is_sign_of_residual(device, tiles):
+    """On the listed 5 x 5 tiles of a 10 x 5 image: the L1 terms and their sign gradients; pixels of tiles not
+    listed keep what their gradient buffers held."""
     rng = np.random.default_rng(3)
-    n = 50
+    width, height, tile = 10, 5, 5
+    n = width * height
     color, target = rng.random((n, 3)).astype(np.float32), rng.random((n, 3)).astype(np.float32)
     depth, target_depth = rng.random(n).astype(np.float32) + 0.5, rng.random(n).astype(np.float32) + 0.5
     depth[:5] = 0.0  # no render: no depth term
     target_depth[5:10] = 0.0  # no sensor depth: no depth term
     arr = lambda a, t: wp.array(a, dtype=t, device=device)
     loss = wp.zeros(5, dtype=float, device=device)
-    gc, gd = wp.zeros(n, dtype=wp.vec3, device=device), wp.zeros(n, dtype=float, device=device)
-    wp.launch(losses.image_loss_grad, dim=n, device=device, inputs=[
+    gc, gd = arr(np.full((n, 3), 7.0), wp.vec3), arr(np.full(n, 7.0), float)
+    wp.launch(losses.image_loss_grad, dim=len(tiles) * tile**2, device=device, inputs=[
+        width, height, tile, 2, arr(np.int32(tiles), wp.int32),
         arr(color, wp.vec3), arr(depth, float), arr(target, wp.vec3), arr(target_depth, float), 0.8, 1.0, 1.0 / n,
         loss, gc, gd])
+    listed = np.isin(np.arange(n) % width // tile, tiles)
     both = (depth > 0) & (target_depth > 0)
-    expected_loss = 0.8 * np.abs(color - target).sum() / (3 * n) + np.abs(depth - target_depth)[both].sum() / n
+    expected_loss = (0.8 * np.abs(color - target)[listed].sum() / (3 * n)
+                     + np.abs(depth - target_depth)[both & listed].sum() / n)
     assert loss.numpy()[:2].sum() == pytest.approx(expected_loss, rel=1e-5)
-    assert np.allclose(gc.numpy(), 0.8 / (3 * n) * np.sign(color - target))
-    assert np.allclose(gd.numpy(), np.where(both, np.sign(depth - target_depth) / n, 0.0))
+    assert np.allclose(gc.numpy(), np.where(listed[:, None], 0.8 / (3 * n) * np.sign(color - target), 7.0))
+    assert np.allclose(gd.numpy(), np.where(listed, np.where(both, np.sign(depth - target_depth) / n, 0.0), 7.0))
 
 
 @pytest.mark.parametrize("bound", [None, 0.3])
@@ -135,6 +142,31 @@ def test_adam_step_matches_reference(device, bound):
     assert np.allclose(got[[0, 1, 3, 4]], p[[0, 1, 3, 4]], atol=1e-5)
     assert np.array_equal(got[2], means0[2].astype(np.float32))  # frozen: untouched
     assert not grads.means.numpy()[[0, 1, 3, 4]].any()  # consumed
+
+
+def test_adam_skips_unseen_surfels_only_when_asked(device):
+    """With skip_unseen a surfel whose gradient is zero keeps its colour and moments while the others step as
+    usual; without it, its moments carry it on."""
+    surfels = Surfels(4, device=device)
+    surfels.append(np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), np.full((2, 2), 0.01), np.full(2, 0.9),
+                   np.full((2, 3), 0.5))
+    grads = SurfelGrads(surfels)
+    opt = SurfelAdam(surfels, grads)
+    colors = []
+    for skip in (True, False):  # (the second round starts where the first ended)
+        grads.colors.assign(np.float32([[1, 1, 1], [1, 1, 1], [0, 0, 0], [0, 0, 0]]))
+        opt.step()  # both seen: both step and gather moments
+        before = surfels.colors.numpy()[:2].copy()
+        moments = opt.state.m_colors.numpy()[:2].copy()
+        grads.colors.assign(np.float32([[1, 1, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]))
+        opt.step(skip_unseen=skip)
+        colors.append(surfels.colors.numpy()[:2])
+        assert colors[-1][0, 0] < before[0, 0]  # seen: steps
+        if skip:
+            assert np.array_equal(colors[-1][1], before[1])
+            assert np.array_equal(opt.state.m_colors.numpy()[1], moments[1])
+        else:
+            assert colors[-1][1, 0] < before[1, 0] - 0.01  # its momentum moved it on
 
 
 def test_per_surfel_arrays_keep_their_entries_when_the_map_grows_past_them(device):

@@ -94,6 +94,51 @@ def _static_frames(count, device):
     return [Frame(i, i / 30.0, frame.rgb, frame.depth, frame.K, frame.T_wc) for i in range(count)]
 
 
+def _first_frame_surfels(device, scale, **mapping):
+    """Surfels that the first frame of room adds at `scale` times the test camera's resolution (no iterations)."""
+    camera = {k: v * scale if k != "cx" and k != "cy" else (v + 0.5) * scale - 0.5 for k, v in CAMERA.items()}
+    cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room", "max_frames": 1, "intrinsics": camera},
+                            "mapping": {"iterations": 0, **mapping}})
+    frame = next(iter(open_source(cfg.source, device=device)))
+    mapper = Mapper(cfg, frame.width, frame.height, device=device)
+    mapper.step(frame, PointCloudBuilder(frame.width, frame.height, device=device).build(frame))
+    return mapper.surfels.count
+
+
+def test_surfel_count_follows_the_scene_not_the_resolution(device):
+    """With add_spacing wider than a pixel's footprint, four times the resolution (sixteen times the pixels)
+    adds about as many surfels; without it, about one per pixel."""
+    # metres: wider than the 128 x 96 camera's pixels (1 cm at 1 m) up to 4 m, narrower than the 5 cm
+    # meshing.max_edge / 2 from which a candidate's footprint is subdivided
+    spacing = 0.04
+    coarse, fine = (_first_frame_surfels(device, scale, add_spacing=spacing) for scale in (2, 8))
+    assert 0.67 * coarse <= fine <= 1.5 * coarse
+    per_pixel = _first_frame_surfels(device, 8, add_spacing=0.0)
+    assert per_pixel > 8 * fine
+
+
+def test_a_surfel_for_a_block_of_pixels_takes_their_mean_colour(device):
+    """A wall 2 m ahead with a one-pixel checkerboard: where a new surfel stands for 4 x 4 pixels (0.625 cm
+    each, add_spacing 2.5 cm) it is the blocks' grey; one per pixel, the pixels' black or white."""
+    from warpgs.frame import intrinsics_matrix
+
+    w, h = 64, 48
+    checker = ((np.arange(h)[:, None] + np.arange(w)[None, :]) % 2).astype(np.float32)
+    frame = Frame(0, 0.0, np.repeat(checker[..., None], 3, axis=2), np.full((h, w), 2.0, np.float32),
+                  intrinsics_matrix(320.0, 320.0, 31.5, 23.5), np.eye(4))
+    for spacing, expected in ((0.025, 0.5), (0.0, None)):
+        cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room"},
+                                "mapping": {"iterations": 0, "add_spacing": spacing}})
+        mapper = Mapper(cfg, w, h, device=device)
+        mapper.step(frame, PointCloudBuilder(w, h, device=device).build(frame))
+        colors = mapper.surfels.colors.numpy()[: mapper.surfels.count, 0]
+        if expected is None:
+            assert set(np.unique(colors)) == {0.0, 1.0}
+        else:  # (blocks cut by the image's edge hold a few pixels more of one colour)
+            inner = np.abs(colors - 0.5) < 0.01
+            assert inner.mean() > 0.8 and np.all(np.abs(colors - 0.5) <= 0.25)
+
+
 def test_surfel_count_stays_bounded_when_the_camera_stays(device):
     cfg = _config(1)
     mapper, stats = _map(cfg, [], device)

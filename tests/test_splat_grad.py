@@ -84,6 +84,41 @@ def test_gradients_do_not_depend_on_the_tile_size(device, tile):
             np.testing.assert_allclose(got[field], expected[field], rtol=1e-5, atol=1e-6, err_msg=f"{term}, {field}")
 
 
+def test_a_sample_of_tiles_renders_and_differentiates_its_pixels_alone(device):
+    """A pass over a sample of tiles: on those tiles the images of a full pass, and the gradients of a full pass
+    whose pixel gradients are zero off them (the full pass is the one the finite differences above check)."""
+    rng = np.random.default_rng(11)
+    params, K, T_wc, bg = random_scene(rng, 25, W, H)
+    surfels = upload(params, device)
+    raster = Rasterizer(device, W, H, tile=8)
+    full = raster.forward(surfels, K, T_wc, bg)
+    full_color, full_depth = full.color_image().copy(), full.depth_image().copy()
+    sample = np.array([4, 0, 7])  # of the 4 x 3 tiles
+    tile_of_pixel = (np.arange(H)[:, None] // 8) * 4 + np.arange(W)[None, :] // 8
+    on = np.isin(tile_of_pixel, sample)
+    g_color = rng.normal(size=(H, W, 3)).astype(np.float32)
+    g_depth = rng.normal(size=(H, W)).astype(np.float32)
+
+    def grads_of(pass_color, pass_depth):
+        grads = SurfelGrads(surfels)
+        raster.backward(raster.forward(surfels, K, T_wc, bg), grads,
+                        grad_color=wp.array(pass_color.reshape(-1, 3), dtype=wp.vec3, device=device),
+                        grad_depth=wp.array(pass_depth.reshape(-1), dtype=float, device=device))
+        return {f: getattr(grads, f).numpy()[: surfels.count] for f in FIELDS}
+
+    expected = grads_of(np.where(on[..., None], g_color, 0), np.where(on, g_depth, 0))
+    raster.sample_tiles(len(sample))
+    raster.choose_tiles(sample)
+    assert raster.sampled_share == pytest.approx(3 / 12)
+    part = raster.forward(surfels, K, T_wc, bg)
+    np.testing.assert_allclose(part.color_image()[on], full_color[on], atol=1e-6)
+    np.testing.assert_allclose(part.depth_image()[on], full_depth[on], atol=1e-6)
+    got = grads_of(g_color, g_depth)  # the pixels off the sample are not read
+    assert any(np.abs(expected[f]).max() > 1e-3 for f in FIELDS)
+    for field in FIELDS:
+        np.testing.assert_allclose(got[field], expected[field], rtol=1e-5, atol=1e-6, err_msg=field)
+
+
 def test_frozen_surfels_get_no_gradient(device):
     rng = np.random.default_rng(3)
     params, K, T_wc, bg = random_scene(rng, 20, W, H)

@@ -85,7 +85,11 @@ class MappingConfig:
     takes new (opaque) surfels only where the map shows no surface.
     add_depth_threshold: relative depth disagreement (of the sensor depth) above which an opaque surfel is added;
     add_color_threshold: mean absolute RGB residual above which a transparent one is added (opacity
-    transparent_opacity); add_stride: only every n-th pixel in each direction may add a surfel.
+    transparent_opacity). add_spacing: the smallest spacing (metres) of new surfel centres on a surface facing
+    the camera: a pixel may add a surfel only where it starts a run of pixels that spans add_spacing at its depth
+    (along each image axis), so the map's density, its surfel count and the mesh's vertex count follow the scene
+    and not the image resolution; where one pixel spans more, every pixel may add. add_stride: at least every
+    n-th pixel in each direction, whatever the depth.
     max_scale: largest surfel scale (metres) at creation and through optimisation; default a quarter of
     meshing.max_edge. Surfel centres are the mesh's vertices: where a few wide surfels cover a surface, their
     centres lie further apart than the triangulation connects and the mesh has holes there, so surfels are
@@ -106,7 +110,10 @@ class MappingConfig:
     A frame joins them where the camera moved past_min_move metres or turned past_min_turn degrees since the
     last one that joined. With memory budgets (memory.*) only past frames taken near the
     camera count, as regions farther than memory.keep_radius may be off the device.
-    seed: the choice of keyframe per iteration."""
+    pixels_per_iteration: each iteration renders and fits a uniform random sample of the image's tiles holding
+    at least this many pixels (the image terms then estimate the whole image's mean, unbiased), so an
+    iteration's cost is bounded whatever the resolution; None, or a budget the image does not exceed: every
+    pixel. seed: the choice of keyframe per iteration and of the tiles sampled."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -123,6 +130,8 @@ class MappingConfig:
     eps_gs: float = field(default=0.1, metadata=_range(0))
     add_depth_threshold: float = field(default=0.05, metadata=_range(0, lo_open=True))
     add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
+    add_spacing: float = field(default=0.01, metadata=_range(0))
+    pixels_per_iteration: int | None = field(default=20000, metadata=_range(1))
     add_stride: int = field(default=1, metadata=_range(1))
     knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
     max_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))

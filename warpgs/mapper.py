@@ -145,6 +145,7 @@ class Mapper:
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
         self._window_iterations = 0  # of the last frame's iterations, those on window frames
+        self._window_share = 1.0
         # graphs replay an iteration for the cost of one launch; CPU graphs run the same kernels in order
         self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
@@ -207,12 +208,13 @@ class Mapper:
         opaque one per sub-pixel sample where the pixel's footprint is wider than the surfel spacing."""
         n_pix = self.width * self.height
         valid = points.pixel_valid.flatten()
+        density = (self.cfg.add_stride, self.cfg.add_spacing, float(frame.K[0, 0]), float(frame.K[1, 1]))
         wp.launch(mapping.mark_additions, dim=n_pix, device=self.device, inputs=[
-            self.width, self.cfg.add_stride, valid, depth, rgb, rendered.depth, rendered.alpha, rendered.color,
+            self.width, *density, valid, depth, rgb, rendered.depth, rendered.alpha, rendered.color,
             self.cfg.add_depth_threshold, self.cfg.add_color_threshold, self._kind])
         pixel_points, pixel_normals = points.pixel_points.flatten(), points.pixel_normals.flatten()
         wp.launch(mapping.footprint_subdivisions, dim=n_pix, device=self.device, inputs=[
-            self.width, self.height, self.cfg.add_stride, self._kind, depth, pixel_points, pixel_normals, valid,
+            self.width, self.height, *density, self._kind, depth, pixel_points, pixel_normals, valid,
             self.cfg.add_depth_threshold, float(self.normal_consistency), self.surfel_spacing,
             self.cfg.max_subdivisions, self._footprint_steps, self._footprint_step_normals, self._footprint_grid,
             self._additions])
@@ -224,7 +226,7 @@ class Mapper:
         if count > new.capacity:
             new.match(2 * count, 0)
         wp.launch(mapping.init_surfels, dim=n_pix, device=self.device, inputs=[
-            self._offsets, self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals,
+            self.width, self.height, *density, depth, valid, self.cfg.add_depth_threshold, self._offsets, self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals,
             self._kind, pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors,
             new.transparent])
         # eq. 1 over all new points: where a footprint is subdivided, the scale follows the sub-pixel spacing
@@ -236,7 +238,8 @@ class Mapper:
         scale = self.cfg.init_scale * largest.numpy()
         # An isolated point has no neighbours within the radius: give it the footprint of its pixel block.
         focal = 0.5 * (frame.K[0, 0] + frame.K[1, 1])
-        pixel_size = np.linalg.norm(pts - frame.T_wc[:3, 3], axis=1) / focal * self.cfg.add_stride
+        pixel_size = np.maximum(np.linalg.norm(pts - frame.T_wc[:3, 3], axis=1) / focal * self.cfg.add_stride,
+                                self.cfg.add_spacing)
         scale = np.where(scale > 0, scale, self.cfg.init_scale * pixel_size)
         scale = np.minimum(scale, self.max_scale).astype(np.float32)
         opacity = np.where(transparent, self.cfg.transparent_opacity, self.cfg.init_opacity).astype(np.float32)
@@ -304,7 +307,9 @@ class Mapper:
         window = self.keyframes.window
         K, T = window.cameras[window.newest()]
         self.raster.forward(self.surfels, K, T, with_counts=False)  # sized: how many tile keys a view needs
-        self._key_capacity = max(self._key_capacity, 2 * self.raster.num_keys)
+        self.raster.sample_tiles(self._tiles_per_iteration())
+        # (a sample of tiles holds about its share of the keys)
+        self._key_capacity = max(self._key_capacity, int(2 * self.raster.num_keys * self.raster.sampled_share))
         self.raster.use_fixed_keys(self._key_capacity)
         graphs = {}
         self._loss.zero_()
@@ -314,9 +319,13 @@ class Mapper:
         near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
         picks = self.keyframes.choose(self.iterations, self._rng, near)
         self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
+        self._window_share = self.raster.sampled_share  # of each view's pixels
         for ring, slot in picks:
             K, T = self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             self.raster.set_camera(K, T)
+            if self.raster.sampled_share < 1.0:
+                self.raster.choose_tiles(self._rng.choice(self.raster.num_tiles, self.raster.tile_list.shape[0],
+                                                          replace=False))
             past = ring is self.keyframes.past
             if not self.use_graphs:
                 self._iteration(past)
@@ -329,8 +338,16 @@ class Mapper:
         if self.raster.overflow_count() > 0:
             self._key_capacity *= 2
         self.raster.use_sized_keys()
+        self.raster.sample_tiles(None)
         terms = self._loss.numpy()
         return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
+
+    def _tiles_per_iteration(self) -> int | None:
+        """Tiles each iteration renders under mapping.pixels_per_iteration (None: all of them)."""
+        budget = self.cfg.pixels_per_iteration
+        if budget is None:
+            return None
+        return max(1, -(-budget // self.raster.tile**2))
 
     def _capture(self, body):
         with wp.ScopedCapture(device=self.device) as capture:
@@ -348,18 +365,22 @@ class Mapper:
         loss = self._past_loss if past else self._loss  # the terms reported are a window frame's
         loss.zero_()
         out = self.raster.forward(s, target_depth=self._target_depth)
-        wp.launch(losses.image_loss_grad, dim=self.width * self.height, device=self.device, inputs=[
-            out.color, out.depth, self._target_rgb, self._target_depth, cfg.lambda_color, cfg.lambda_depth,
-            1.0 / (self.width * self.height), loss, self._grad_color, self._grad_depth])
+        pixels, pass_inputs = self.raster.pixel_pass()
+        # the image terms are means over the whole image, estimated from the tiles rendered
+        inv_pixels = 1.0 / (self.width * self.height * self.raster.sampled_share)
+        wp.launch(losses.image_loss_grad, dim=pixels, device=self.device, inputs=[
+            *pass_inputs, out.color, out.depth, self._target_rgb, self._target_depth, cfg.lambda_color,
+            cfg.lambda_depth, inv_pixels, loss, self._grad_color, self._grad_depth])
         self.raster.backward(out, self.grads, grad_color=self._grad_color, grad_depth=self._grad_depth)
         wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
             cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, loss,
             self.grads.means, self.grads.rotations, self.grads.opacity_logits])
+        sampled = self.raster.sampled_share < 1.0
         if past:
-            self.optimizer.step(keep=("means",))
+            self.optimizer.step(keep=("means",), skip_unseen=sampled)
             return
-        self.optimizer.step()
+        self.optimizer.step(skip_unseen=sampled)
         wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
             n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
             st.total_hidden])
@@ -383,7 +404,8 @@ class Mapper:
         mark, keep, drop = (scratch.get(name, n, wp.int32) for name in ("prune_mark", "prune_keep", "prune_drop"))
         wp.launch(mapping.prune_marks, n, device=dev, inputs=[
             st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
-            self._window_iterations, FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
+            float(self._window_iterations * self._window_share), FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY,
+            mark])
         radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
         self._prune_grid.build(s.means[:n], radius)
         wp.launch(mapping.prune_kept, n, device=dev, inputs=[

@@ -67,9 +67,10 @@ class SurfelAdam:
             }
             self._views_for = key
 
-    def step(self, keep: tuple[str, ...] = ()):
+    def step(self, keep: tuple[str, ...] = (), skip_unseen: bool = False):
         """One step of every parameter kind but those named in `keep`: their gradients are dropped, their
-        values and moments stay."""
+        values and moments stay. skip_unseen: surfels with a zero gradient in a parameter keep its value and
+        moments (for steps over a sample of the image, see kernels.adam)."""
         s = self.surfels
         n = s.count
         if n == 0:
@@ -80,5 +81,5 @@ class SurfelAdam:
                 continue
             wp.launch(adam.adam_step, dim=n, device=s.device, inputs=[
                 n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
-                self.beta1, self.beta2, self.eps, *self.bounds[name]])
+                self.beta1, self.beta2, self.eps, *self.bounds[name], int(skip_unseen)])
         wp.launch(adam.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])

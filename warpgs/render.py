@@ -122,6 +122,47 @@ class Rasterizer:
         self._sentinel = self.num_tiles << 32
         self.tile_start = wp.zeros(self.num_tiles, dtype=wp.int32, device=self.device)
         self.tile_end = wp.zeros(self.num_tiles, dtype=wp.int32, device=self.device)
+        # a pass renders the tiles of tile_list, those where tile_on is 1 (all of them, or a sample)
+        self._all_tiles = wp.array(np.arange(self.num_tiles, dtype=np.int32), device=self.device)
+        self._all_on = wp.ones(self.num_tiles, dtype=wp.int32, device=self.device)
+        self.tile_list, self.tile_on = self._all_tiles, self._all_on
+        self._sampled_tiles = None
+        self._sampled_on = wp.zeros(self.num_tiles, dtype=wp.int32, device=self.device)
+
+    # ---- which tiles a pass renders ------------------------------------------------------------------------
+
+    def sample_tiles(self, count: int | None):
+        """From the next forward on, render `count` tiles (their ids written by `choose_tiles` before each pass:
+        a fixed launch size, so passes stay capture-safe), or every tile with None or a count that reaches them
+        all. Images hold the current pass only on its tiles (`pixel_pass`)."""
+        if count is None or count >= self.num_tiles:
+            self.tile_list, self.tile_on = self._all_tiles, self._all_on
+            return
+        if self._sampled_tiles is None or self._sampled_tiles.shape[0] != count:
+            self._sampled_tiles = wp.zeros(count, dtype=wp.int32, device=self.device)
+        self.tile_list, self.tile_on = self._sampled_tiles, self._sampled_on
+        self.choose_tiles(np.arange(count))
+
+    def choose_tiles(self, tile_ids: np.ndarray):
+        """Write the ids of the tiles the next passes render (as many as `sample_tiles` set, all different) in
+        place."""
+        ids = np.asarray(tile_ids, np.int32)
+        on = np.zeros(self.num_tiles, np.int32)
+        on[ids] = 1
+        self.tile_list.assign(ids)
+        self.tile_on.assign(on)
+
+    @property
+    def sampled_share(self) -> float:
+        """The share of the image's tiles a pass renders: a sum over its pixels divided by this estimates the
+        sum over the whole image (each tile is in a uniform sample with this probability)."""
+        return self.tile_list.shape[0] / self.num_tiles
+
+    def pixel_pass(self) -> tuple[int, tuple]:
+        """Launch size and leading inputs (width, height, tile, tiles_x, tile ids) of a per-pixel kernel over the
+        tiles the passes render, for kernels that read `splat.tile_pixel`."""
+        return (self.tile_list.shape[0] * self.tile**2,
+                (self.width, self.height, self.tile, self.tiles_x, self.tile_list))
 
     def _grow_keys(self, capacity: int):
         self.key_capacity = int(capacity)
@@ -207,7 +248,8 @@ class Rasterizer:
             wp.launch(splat.project_surfels, dim=n, device=dev, inputs=[
                 surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
                 surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.opaque_threshold,
-                TRANSPARENT, self.proj, self.tile_rect, self.tile_count, self.pixel_rect])
+                TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
+                self.pixel_rect])
             wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
             if self.fixed_keys:
                 self.num_keys = self.key_capacity
@@ -217,15 +259,18 @@ class Rasterizer:
                 if self.num_keys > self.key_capacity:
                     self._grow_keys(max(self.num_keys, self.key_capacity * 3 // 2))
             wp.launch(splat.emit_tile_keys, dim=n, device=dev, inputs=[
-                self.tile_rect, self.tile_count, self.tile_offset, self.proj, self.tiles_x, self.key_capacity,
+                self.tile_rect, self.tile_count, self.tile_offset, self.proj, self.tiles_x, self.tile_on,
+                self.key_capacity,
                 self.keys, self.values, self.overflow])
             if self.num_keys > 0:
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
                 wp.launch(splat.tile_ranges_from_keys, dim=self.num_keys, device=dev,
                           inputs=[self.keys, self.num_keys, self.num_tiles, self.values, self.pixel_rect,
                                   self.tile_start, self.tile_end, self.key_rect])
-        wp.launch(splat.rasterize_tiles, dim=self.num_tiles * self.tile**2, device=dev, inputs=[
-            self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.tile_end, self.values,
+        pixels, _ = self.pixel_pass()
+        wp.launch(splat.rasterize_tiles, dim=pixels, device=dev, inputs=[
+            self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_list, self.tile_start,
+            self.tile_end, self.values,
             self.key_rect, self.proj, surfels.rotations, self.grazing_cos, self.opaque_threshold,
             self.count_weight, self.same_surface, int(with_counts),
             target_depth if target_depth is not None else self.no_depth,
@@ -250,16 +295,19 @@ class Rasterizer:
         for g in (self.grad_p, self.grad_a, self.grad_b, self.grad_n, self.grad_opacity, self.grad_rgb):
             g.zero_()
         acc = [self.grad_p, self.grad_a, self.grad_b, self.grad_n]
+        pixels, pass_inputs = self.pixel_pass()
         if grad_color is not None or grad_alpha is not None:
-            wp.launch(splat_grad.rasterize_tiles_grad, dim=self.num_tiles * self.tile**2, device=dev, inputs=[
-                self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_start, self.values,
+            wp.launch(splat_grad.rasterize_tiles_grad, dim=pixels, device=dev, inputs=[
+                self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_list, self.tile_start,
+                self.values,
                 self.key_rect, self.proj, self.final_t, self.n_contrib,
                 grad_color if grad_color is not None else self.zero_color_grad,
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                 *acc, self.grad_opacity, self.grad_rgb])
         if grad_depth is not None:
-            wp.launch(splat_grad.depth_grad, dim=self.width * self.height, device=dev, inputs=[
-                self.camera, self.width, self.proj, self.front_id, self.grazing_cos, grad_depth, *acc])
+            wp.launch(splat_grad.depth_grad, dim=pixels, device=dev, inputs=[
+                self.camera, *pass_inputs, self.proj, self.front_id, self.grazing_cos,
+                grad_depth, *acc])
         wp.launch(splat_grad.surfel_param_grad, dim=n, device=dev, inputs=[
             surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.flags, FROZEN, self.camera,
             *acc, self.grad_opacity, self.grad_rgb,
