@@ -166,7 +166,7 @@ def test_adam_skips_unseen_surfels_only_when_asked(device):
             assert np.array_equal(colors[-1][1], before[1])
             assert np.array_equal(opt.state.m_colors.numpy()[1], moments[1])
         else:
-            assert colors[-1][1, 0] < before[1, 0] - 0.01  # its momentum moved it on
+            assert colors[-1][1, 0] < before[1, 0] - 0.25 * opt.lr["colors"]  # its momentum moved it on
 
 
 def test_per_surfel_arrays_keep_their_entries_when_the_map_grows_past_them(device):

@@ -62,7 +62,7 @@ def test_colours_stay_reflectances(device):
     n = mapper.surfels.count
     for push in (-1e3, 1e3):  # the gradient: descent raises colours, then lowers them
         mapper.grads.colors.fill_(wp.vec3(push, push, push))
-        for _ in range(80):  # steps of about the learning rate, 0.02
+        for _ in range(int(2.0 / mapper.optimizer.lr["colors"])):  # steps of about the learning rate
             mapper.optimizer.step()
             mapper.grads.colors.fill_(wp.vec3(push, push, push))
         colours = mapper.surfels.colors.numpy()[:n]

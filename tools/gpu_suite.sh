@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [tests|run|sanitize|bench|rows|compare|tiles|overlap|all]
+# Usage: bash tools/gpu_suite.sh OUT_DIR [STEP ...]   steps: tests run sanitize bench rows compare tiles overlap, or
+# all (the default: tests run sanitize bench rows). docs/GPU.md: how to run it on a machine without a package index.
 # run: the default scene through the command line, overlap off and on (OUT_DIR/room*_summary.json).
 # sanitize: compute-sanitizer memcheck and racecheck on SANITIZE_FRAMES (3) frames of the default scene.
 # rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
@@ -24,7 +25,11 @@
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
 set -uo pipefail
-out=${1:?output folder}; what=${2:-all}
+out=${1:?output folder}; shift
+steps=" ${*:-all} "
+wants() {  # wants STEP [all]: STEP was named, or "all" was and STEP is one of its steps
+  [[ $steps == *" $1 "* ]] || [[ ${2:-} == all && $steps == *" all "* ]]
+}
 mkdir -p "$out"
 # (tested from / : in the checkout `import warpgs` finds the source folder, but the tools run from tools/)
 if ! (cd / && python3 -c "import warpgs.kernels" 2>/dev/null); then
@@ -34,11 +39,11 @@ if ! (cd / && python3 -c "import warpgs.kernels" 2>/dev/null); then
 fi
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-if [[ $what == tests || $what == all ]]; then
+if wants tests all; then
   # every test parametrized over devices, on cuda:0 only (the CPU half runs in CI)
   python3 -m pytest -q -p no:cacheprovider -k cuda ${TESTS:-tests} 2>&1 | tail -25 | tee "$out/tests.txt"
 fi
-if [[ $what == run || $what == all ]]; then
+if wants run all; then
   # the default scene through the command line, the mesh update in its own step and overlapped with the next
   # frame's optimisation on a stream of its own (meshing.overlap)
   python3 -m warpgs.run scenes/room.yaml --device cuda:0 --out "$out/room" --no-progress 2>&1 | tail -8
@@ -46,7 +51,7 @@ if [[ $what == run || $what == all ]]; then
   python3 -m warpgs.run "$out/room_overlap.yaml" --device cuda:0 --out "$out/room_overlap" --no-progress 2>&1 | tail -8
   for run in room room_overlap; do cp "$out/$run/summary.json" "$out/${run}_summary.json" 2>/dev/null; done
 fi
-if [[ $what == sanitize || $what == all ]]; then
+if wants sanitize all; then
   # compute-sanitizer's memcheck and racecheck on a short run (its own output folder each; the reports'
   # last lines, "ERROR SUMMARY: 0 errors" when clean, in OUT_DIR/sanitize_<tool>.txt)
   for tool in memcheck racecheck; do
@@ -56,12 +61,12 @@ if [[ $what == sanitize || $what == all ]]; then
     rm -rf "$out/sanitize_$tool"
   done
 fi
-if [[ $what == bench || $what == all ]]; then
+if wants bench all; then
   export MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0
   python3 tools/bench_splat.py --device cuda:0 --gsplat --out "$out/bench_splat.json" 2>&1 | tail -20
   python3 tools/bench_mesh.py --device cuda:0 --surfels 1000000 2>&1 | tail -20 | tee "$out/bench_mesh.txt"
 fi
-if [[ $what == compare ]]; then
+if wants compare; then
   base=${BASE_TREE:?set BASE_TREE to the folder holding the older code}
   base_stage=$(mktemp -d)
   cp -r "$base/warpgs" "$base_stage/" && cp -r "$base/kernels" "$base_stage/warpgs/kernels" \
@@ -80,7 +85,7 @@ if [[ $what == compare ]]; then
   done
   rm -rf "$out/compare/run"
 fi
-if [[ $what == tiles ]]; then
+if wants tiles; then
   mkdir -p "$out/tiles"
   for round in $(seq 1 "${ROUNDS:-2}"); do
     for tile in ${TILES:-16 8}; do
@@ -95,7 +100,7 @@ if [[ $what == tiles ]]; then
     python3 tools/bench_splat.py --device cuda:0 --tile "$tile" --out "$out/tiles/splat_1200_t$tile.json" 2>&1 | tail -3
   done
 fi
-if [[ $what == overlap ]]; then
+if wants overlap; then
   mkdir -p "$out/overlap"
   for round in $(seq 1 "${ROUNDS:-2}"); do
     for mode in alone overlap; do
@@ -108,7 +113,7 @@ if [[ $what == overlap ]]; then
   done
   rm -rf "$out/overlap/run"
 fi
-if [[ $what == rows || $what == all ]]; then
+if wants rows all; then
   width=${ROWS_WIDTH:-}
   for scene in room room_kinect studio studio_kinect; do
     name=$scene${width:+_$width}

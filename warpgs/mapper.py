@@ -145,7 +145,6 @@ class Mapper:
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
         self._window_iterations = 0  # of the last frame's iterations, those on window frames
-        self._window_share = 1.0
         # graphs replay an iteration for the cost of one launch; CPU graphs run the same kernels in order
         self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
@@ -319,7 +318,6 @@ class Mapper:
         near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
         picks = self.keyframes.choose(self.iterations, self._rng, near)
         self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
-        self._window_share = self.raster.sampled_share  # of each view's pixels
         for ring, slot in picks:
             K, T = self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             self.raster.set_camera(K, T)
@@ -338,9 +336,32 @@ class Mapper:
         if self.raster.overflow_count() > 0:
             self._key_capacity *= 2
         self.raster.use_sized_keys()
+        sampled = self.raster.sampled_share < 1.0
         self.raster.sample_tiles(None)
+        if sampled:
+            self._count_window_views()
         terms = self._loss.numpy()
         return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
+
+    def _count_window_views(self):
+        """The pruning counts from a whole render of each window frame. Iterations over a sample of tiles cannot
+        give them: a surfel whose footprint straddles the sample could show its faint edge there and win its
+        depth outside, and would be pruned as a surfel that never gives depth."""
+        st, window = self.state, self.keyframes.window
+        for total in (st.total_contrib, st.total_depth_win, st.total_hidden):
+            total.zero_()
+        slots = window.filled()
+        for slot in slots:
+            K, T = window.cameras[slot]
+            out = self.raster.forward(self.surfels, K, T, target_depth=window.depth[slot])
+            self._accumulate_counts(out)
+        self._window_iterations = len(slots)
+
+    def _accumulate_counts(self, out):
+        st, n = self.state, self.surfels.count
+        wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
+            n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
+            st.total_hidden])
 
     def _tiles_per_iteration(self) -> int | None:
         """Tiles each iteration renders under mapping.pixels_per_iteration (None: all of them)."""
@@ -364,7 +385,8 @@ class Mapper:
         s, st, cfg = self.surfels, self.state, self.cfg
         loss = self._past_loss if past else self._loss  # the terms reported are a window frame's
         loss.zero_()
-        out = self.raster.forward(s, target_depth=self._target_depth)
+        sampled = self.raster.sampled_share < 1.0  # (then the pruning counts come from whole renders)
+        out = self.raster.forward(s, with_counts=not sampled, target_depth=self._target_depth)
         pixels, pass_inputs = self.raster.pixel_pass()
         # the image terms are means over the whole image, estimated from the tiles rendered
         inv_pixels = 1.0 / (self.width * self.height * self.raster.sampled_share)
@@ -376,14 +398,12 @@ class Mapper:
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
             cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, loss,
             self.grads.means, self.grads.rotations, self.grads.opacity_logits])
-        sampled = self.raster.sampled_share < 1.0
         if past:
             self.optimizer.step(keep=("means",), skip_unseen=sampled)
             return
         self.optimizer.step(skip_unseen=sampled)
-        wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
-            n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
-            st.total_hidden])
+        if not sampled:
+            self._accumulate_counts(out)
 
     def _prune(self) -> int:
         """Among the surfels being optimised (frozen ones stay), drop opaque surfels that were in view in this
@@ -404,8 +424,7 @@ class Mapper:
         mark, keep, drop = (scratch.get(name, n, wp.int32) for name in ("prune_mark", "prune_keep", "prune_drop"))
         wp.launch(mapping.prune_marks, n, device=dev, inputs=[
             st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
-            float(self._window_iterations * self._window_share), FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY,
-            mark])
+            float(self._window_iterations), FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
         radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
         self._prune_grid.build(s.means[:n], radius)
         wp.launch(mapping.prune_kept, n, device=dev, inputs=[
