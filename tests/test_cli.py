@@ -84,6 +84,32 @@ def test_built_in_scene_names_resolve_to_their_shipped_files(capsys):
         assert code == 2 and f"{name}.yaml" in err and "max_frames" in err
 
 
+def test_built_in_scene_names_load_from_python_too():
+    import warpgs
+
+    cfg = warpgs.load_config("studio_kinect")
+    assert cfg.source.scene == "studio" and cfg.source.depth_noise
+
+
+def test_version_and_usage_name_the_program(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    import warpgs
+
+    assert capsys.readouterr().out.strip() == f"warpgs {warpgs.__version__}"
+    code, err = _main(capsys)
+    assert code == 2 and err.startswith("usage: python -m warpgs.run")
+
+
+def test_a_missing_cuda_device_is_a_config_error_in_the_api_too():
+    import warpgs
+    from warpgs.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cuda:7"):
+        warpgs.Reconstructor(warpgs.load_config("room"), device="cuda:7")
+
+
 def test_an_output_that_cannot_be_written_exits_1_and_keeps_the_rest(tmp_path, capsys):
     """summary.json blocked (a folder of that name): exit 1 naming it, the mesh and the stage written."""
     out = tmp_path / "o"

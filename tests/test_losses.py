@@ -116,6 +116,40 @@ def test_image_loss_gradient_is_sign_of_residual(device, tiles):
     assert np.allclose(gd.numpy(), np.where(listed, np.where(both, np.sign(depth - target_depth) / n, 0.0), 7.0))
 
 
+def test_image_loss_over_a_sample_of_tiles_estimates_the_whole_images(device):
+    """Scaled by the sampled share as the mapper scales it, the loss and gradients of samples that partition the
+    tiles average to the whole image's: a uniform sample of tiles is an unbiased estimate."""
+    from warpgs.render import Rasterizer
+
+    rng = np.random.default_rng(5)
+    width, height = 24, 16
+    raster = Rasterizer(device, width, height, tile=4)  # 6 x 4 tiles, in samples of 8
+    n = width * height
+    arr = lambda a, t: wp.array(a, dtype=t, device=device)
+    color, target = arr(rng.random((n, 3)), wp.vec3), arr(rng.random((n, 3)), wp.vec3)
+    depth, target_depth = arr(rng.random(n) + 0.5, float), arr(rng.random(n) + 0.5, float)
+
+    def loss_and_grads():
+        loss = wp.zeros(5, dtype=float, device=device)
+        gc, gd = wp.zeros(n, dtype=wp.vec3, device=device), wp.zeros(n, dtype=float, device=device)
+        pixels, pass_inputs = raster.pixel_pass()
+        wp.launch(losses.image_loss_grad, dim=pixels, device=device, inputs=[
+            *pass_inputs, color, depth, target, target_depth, 0.8, 1.0, 1.0 / (n * raster.sampled_share), loss,
+            gc, gd])
+        return loss.numpy()[:2].sum(), gc.numpy(), gd.numpy()
+
+    full_loss, full_gc, full_gd = loss_and_grads()
+    raster.sample_tiles(8)
+    estimates = []
+    for sample in rng.permutation(raster.num_tiles).reshape(3, 8):
+        raster.choose_tiles(sample)
+        estimates.append(loss_and_grads())
+    assert np.mean([e[0] for e in estimates]) == pytest.approx(full_loss, rel=1e-5)
+    # each pixel lies in one sample, where its gradient is the whole image's scaled by 1 / share
+    np.testing.assert_allclose(sum(e[1] for e in estimates) / 3, full_gc, rtol=1e-5)
+    np.testing.assert_allclose(sum(e[2] for e in estimates) / 3, full_gd, rtol=1e-5)
+
+
 @pytest.mark.parametrize("bound", [None, 0.3])
 def test_adam_step_matches_reference(device, bound):
     """Adam with per-surfel bias correction, frozen surfels skipped, and optional bounds on the parameter."""

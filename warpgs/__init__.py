@@ -2,7 +2,7 @@
 
     import warpgs
     cfg = warpgs.load_config("scenes/room.yaml")
-    rec = warpgs.Reconstructor(cfg, device="cuda:0")
+    rec = warpgs.Reconstructor(cfg, device="auto")
     for frame in warpgs.open_source(cfg.source, device=rec.device):
         delta = rec.step(frame)              # MeshDelta: chunk ids added / changed / removed
     mesh = rec.mesh()                        # wp.Mesh for wp.mesh_query_point / wp.mesh_query_ray

@@ -20,6 +20,7 @@ import warp as wp
 
 from .arrays import SurfelCloud
 from .config import Config
+from .device import resolve_device
 from .frame import Frame
 from .mapper import FrameStats, Mapper
 from .mesh_store import MeshDelta, MeshStore
@@ -31,14 +32,16 @@ __all__ = ["Reconstructor", "MeshDelta"]
 
 
 class Reconstructor:
-    """Online reconstruction of one scene on one device (`device`: a Warp device or its name; default: Warp's).
+    """Online reconstruction of one scene on one device (`device`: a Warp device, or its name as the command line
+    takes it: 'auto', 'cpu', 'cuda', 'cuda:N'; default: Warp's).
 
     Frames must all have the same size. Lengths are metres, poses camera-to-world in OpenCV axes.
     """
 
     def __init__(self, config: Config, *, device=None):
         self.config = config
-        self.device = wp.get_device(device)
+        # a name goes through the command line's rules: "auto", and a clear error for a CUDA device not there
+        self.device = resolve_device(device, "Reconstructor") if isinstance(device, str) else wp.get_device(device)
         self._points: PointCloudBuilder | None = None
         self._mapper: Mapper | None = None
         self.store = MeshStore(config.meshing, device=self.device)

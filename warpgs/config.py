@@ -26,6 +26,7 @@ __all__ = [
     "load_config",
     "config_from_dict",
     "builtin_scene_path",
+    "scene_file",
 ]
 
 SOURCE_TYPES = ("synthetic", "replica", "tum", "redwood", "scannetpp")
@@ -389,11 +390,20 @@ def builtin_scene_path(name: str) -> Path:
     return Path(scenes.__file__).resolve().parent / f"{Path(name).name}.yaml"
 
 
+def scene_file(path: str | os.PathLike) -> Path:
+    """The scene file at `path`, or the shipped one of the built-in scene of that name (room, studio_kinect, ...)."""
+    path = Path(path)
+    if not path.exists() and builtin_scene_path(str(path)).is_file():
+        return builtin_scene_path(str(path))
+    return path
+
+
 def load_config(path: str | os.PathLike) -> Config:
-    """Read and validate a scene file; every problem raises ConfigError naming the file and key."""
+    """Read and validate a scene file, or the file of a built-in scene given by name ('room', 'studio', ...);
+    every problem raises ConfigError naming the file and key."""
     import yaml
 
-    path = Path(path)
+    path = scene_file(path)
     if not path.is_file():
         raise ConfigError(str(path), "", "scene file does not exist")
     try:

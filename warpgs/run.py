@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from .errors import ConfigError, WarpgsError
 
@@ -21,7 +22,12 @@ class _ArgumentParser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _ArgumentParser(prog="python -m warpgs.run", description=__doc__.splitlines()[0])
+    from . import __version__
+
+    # the name it was started by: the console script, or the module
+    prog = "warpgs" if Path(sys.argv[0]).name == "warpgs" else "python -m warpgs.run"
+    p = _ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"warpgs {__version__}")
     p.add_argument("scene", help="scene file (YAML), or the name of a built-in scene such as 'room'")
     p.add_argument("--out", help="output folder (default: output.folder of the scene file, else out/<scene>)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
@@ -33,13 +39,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args):
-    from pathlib import Path
+    from .config import config_from_dict, load_config, scene_file
 
-    from .config import builtin_scene_path, config_from_dict, load_config
-
-    path = Path(args.scene)
-    if not path.exists() and builtin_scene_path(args.scene).is_file():  # room, studio, room_kinect, ...
-        path = builtin_scene_path(args.scene)
+    path = scene_file(args.scene)  # a file, or a built-in scene's name: room, studio, room_kinect, ...
     cfg = load_config(path)
     overrides = {}
     if args.max_frames is not None:
