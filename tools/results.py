@@ -61,9 +61,11 @@ def _cell(record: dict, key: str, fmt: str) -> str:
 
 
 def _scene(record: dict) -> str:
-    """The scene and its image size: the same scene may have rows at several resolutions."""
+    """The scene, its image size and the frames taken: the same scene may have rows at several resolutions and
+    strides."""
     s = record.get("settings", {})
-    return f"{record['scene']} {s['width']}x{s['height']}" if s.get("width") else record["scene"]
+    name = f"{record['scene']} {s['width']}x{s['height']}" if s.get("width") else record["scene"]
+    return f"{name}, stride {s['stride']}" if (s.get("stride") or 1) > 1 else name
 
 
 def _settings(record: dict) -> str:
