@@ -376,18 +376,15 @@ def accumulate_counts(
     contrib: wp.array(dtype=wp.int32),
     depth_win: wp.array(dtype=wp.int32),
     hidden: wp.array(dtype=wp.int32),
-    whole: wp.array(dtype=wp.int32),
     total_contrib: wp.array(dtype=wp.int32),
     total_depth_win: wp.array(dtype=wp.int32),
     total_hidden: wp.array(dtype=wp.int32),
-    total_views: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     if i < count:
         total_contrib[i] = total_contrib[i] + contrib[i]
         total_depth_win[i] = total_depth_win[i] + depth_win[i]
         total_hidden[i] = total_hidden[i] + hidden[i]
-        total_views[i] = total_views[i] + whole[i]
 
 
 @wp.func
@@ -507,18 +504,18 @@ PRUNE_TRANSPARENT = wp.constant(2)  # a transparent surfel that barely contribut
 @wp.kernel(enable_backward=False)
 def prune_marks(contrib: wp.array(dtype=wp.int32), depth_wins: wp.array(dtype=wp.int32),
                 hidden: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32),
-                opacity_logits: wp.array(dtype=float), views: wp.array(dtype=wp.int32), frozen_bit: int,
-                transparent_bit: int, min_opacity: float, mark: wp.array(dtype=wp.int32)):
+                opacity_logits: wp.array(dtype=float), min_contrib: float, frozen_bit: int, transparent_bit: int,
+                min_opacity: float, mark: wp.array(dtype=wp.int32)):
     """What the pruning rules (Mapper._prune) make of each surfel over the window iterations of a frame; frozen
-    surfels are kept. views: the iterations whose counts hold for the surfel (those that rendered it whole, see
-    kernels.splat.project_surfels); a transparent surfel must have contributed to a pixel per such iteration."""
+    surfels are kept. min_contrib: the pixels a transparent surfel must have contributed to (one per window
+    iteration, times the share of the image the iterations rendered)."""
     i = wp.tid()
     f = flags[i]
     m = int(PRUNE_KEEP)
     if (f & frozen_bit) == 0:
         if (f & transparent_bit) != 0:
             opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
-            if contrib[i] < views[i] or opacity < min_opacity:
+            if float(contrib[i]) < min_contrib or opacity < min_opacity:
                 m = PRUNE_TRANSPARENT
         elif contrib[i] > 0 and depth_wins[i] == 0 and hidden[i] == 0:
             m = PRUNE_OPAQUE

@@ -132,15 +132,12 @@ def project_surfels(
     tile_rect: wp.array(dtype=wp.vec4i),
     tile_count: wp.array(dtype=wp.int32),
     pixel_rect: wp.array(dtype=wp.vec4i),
-    whole: wp.array(dtype=wp.int32),
 ):
     """Camera-frame record, pixel and tile rectangles (x0, y0, x1, y1 inclusive) and count of the tiles it
     overlaps that the pass renders (tile_on, per tile: 1 where rendered; 0 = culled). The pixel rectangle lets the
-    per-pixel loops skip a surfel with four integer compares. whole: 1 where the pass renders all of the surfel's
-    footprint, or it has none in the image (its per-surfel counts are then those of a whole render)."""
+    per-pixel loops skip a surfel with four integer compares."""
     i = wp.tid()
     tile_count[i] = 0
-    whole[i] = 1
     opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
     if opacity < ALPHA_MIN:
         return
@@ -202,7 +199,6 @@ def project_surfels(
         for tx in range(rect[0], rect[2] + 1):
             count += tile_on[ty * tiles_x + tx]
     tile_count[i] = count
-    whole[i] = wp.where(count == (rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1), 1, 0)
 
 
 @wp.kernel
@@ -313,11 +309,8 @@ def rasterize_tiles(
     contrib_count: wp.array(dtype=wp.int32),
     depth_win_count: wp.array(dtype=wp.int32),
     hidden_count: wp.array(dtype=wp.int32),
-    whole: wp.array(dtype=wp.int32),
 ):
-    """Blend one pixel front to back; images are flat row-major (y * width + x), written on the listed tiles.
-    Per-surfel counts only for surfels the pass renders whole (see project_surfels): a sample of tiles would give
-    a surfel straddling it counts of part of its footprint (its faint edge inside, its depth won outside)."""
+    """Blend one pixel front to back; images are flat row-major (y * width + x), written on the listed tiles."""
     tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
     x = tp[1]
     y = tp[2]
@@ -349,7 +342,7 @@ def rasterize_tiles(
         if t_next < T_MIN:
             break
         c += s.color * (a * T)
-        if with_counts != 0 and a * T >= count_weight and whole[sid] != 0:
+        if with_counts != 0 and a * T >= count_weight:
             wp.atomic_add(contrib_count, sid, 1)
             # a surface hidden behind the true one (not a copy of it on the same surface)
             if front_true != 0 and s.opaque != 0:
@@ -375,7 +368,7 @@ def rasterize_tiles(
         nrm = wp.vec3(r[0, 2], r[1, 2], r[2, 2])
         if wp.dot(proj[front].n, d) > 0.0:  # face the camera
             nrm = -nrm
-        if with_counts != 0 and whole[front] != 0:
+        if with_counts != 0:
             wp.atomic_add(depth_win_count, front, 1)
     normal[pix] = nrm
 

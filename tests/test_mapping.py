@@ -208,7 +208,7 @@ def test_freezing_follows_its_rules(device):
 def test_pruning_follows_its_rules(device):
     """Mapper._prune on the device against the rules in NumPy with brute-force distances: opaque surfels in
     view that never gave the depth go where another opaque surfel that stays lies within half the spacing,
-    faint or idle transparent ones go (a pixel per iteration that counted for them), frozen ones stay; what stays keeps its order and its state."""
+    faint or idle transparent ones go, frozen ones stay; what stays keeps its order and its state."""
     rng = np.random.default_rng(11)
     cfg = _config(1)
     mapper = Mapper(cfg, W, H, device=device)
@@ -224,9 +224,7 @@ def test_pruning_follows_its_rules(device):
     mapper._sync_capacity()
     iterations = 7
     values = {"total_contrib": rng.choice([0, 3, iterations, 20], n), "total_depth_win": rng.choice([0, 0, 2], n),
-              "total_hidden": rng.choice([0, 0, 0, 1], n), "uid": rng.permutation(10 * n)[:n],
-              # the iterations whose counts hold for each surfel (all of them, or those that rendered it whole)
-              "total_views": rng.choice([iterations, 2], n)}
+              "total_hidden": rng.choice([0, 0, 0, 1], n), "uid": rng.permutation(10 * n)[:n]}
     for name, v in values.items():
         getattr(mapper.state, name).assign(np.r_[v, np.zeros(mapper.state.capacity - n, int)].astype(np.int32))
     mapper._window_iterations = iterations
@@ -238,7 +236,7 @@ def test_pruning_follows_its_rules(device):
     others = ~transparent & ~candidate
     distance = np.linalg.norm(means[:, None, :] - means[None, others, :], axis=2)
     candidate &= (distance <= 0.5 * spacing).any(axis=1)
-    drop = candidate | (active & transparent & ((contrib < values["total_views"]) | (opacities < 0.005)))
+    drop = candidate | (active & transparent & ((contrib < iterations) | (opacities < 0.005)))
     assert 0 < drop.sum() < n and candidate.any()
 
     assert mapper._prune() == drop.sum()

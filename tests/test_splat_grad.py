@@ -93,9 +93,6 @@ def test_a_sample_of_tiles_renders_and_differentiates_its_pixels_alone(device):
     raster = Rasterizer(device, W, H, tile=8)
     full = raster.forward(surfels, K, T_wc, bg)
     full_color, full_depth = full.color_image().copy(), full.depth_image().copy()
-    n = surfels.count
-    full_counts = [c.numpy()[:n].copy() for c in (full.contrib_count, full.depth_win_count)]
-    assert full.whole.numpy()[:n].all()
     sample = np.array([4, 0, 7])  # of the 4 x 3 tiles
     tile_of_pixel = (np.arange(H)[:, None] // 8) * 4 + np.arange(W)[None, :] // 8
     on = np.isin(tile_of_pixel, sample)
@@ -116,16 +113,6 @@ def test_a_sample_of_tiles_renders_and_differentiates_its_pixels_alone(device):
     part = raster.forward(surfels, K, T_wc, bg)
     np.testing.assert_allclose(part.color_image()[on], full_color[on], atol=1e-6)
     np.testing.assert_allclose(part.depth_image()[on], full_depth[on], atol=1e-6)
-    # surfels rendered whole (footprint inside the sample, or none in the image) keep a whole render's counts,
-    # the others get none
-    rect = raster.pixel_rect.numpy()[:n]
-    inside = np.array([on[y0:y1 + 1, x0:x1 + 1].all() for x0, y0, x1, y1 in rect])
-    whole = part.whole.numpy()[:n].astype(bool)
-    seen = full_counts[0] > 0
-    np.testing.assert_array_equal(whole[seen], inside[seen])
-    assert whole[seen].any() and not whole[seen].all()
-    for count, whole_render in zip((part.contrib_count, part.depth_win_count), full_counts):
-        np.testing.assert_array_equal(count.numpy()[:n], np.where(whole, whole_render, 0))
     got = grads_of(g_color, g_depth)  # the pixels off the sample are not read
     assert any(np.abs(expected[f]).max() > 1e-3 for f in FIELDS)
     for field in FIELDS:

@@ -123,8 +123,7 @@ class Mapper:
         self.state = PerSurfelArrays(self.device, {
             "uid": wp.int32, "anchor_points": wp.vec3, "anchor_normals": wp.vec3, "observations": wp.int32,
             "loss_sum": float, "loss_hits": wp.int32,
-            "total_contrib": wp.int32, "total_depth_win": wp.int32, "total_hidden": wp.int32, "total_views": wp.int32,
-            "geo_residual": float,
+            "total_contrib": wp.int32, "total_depth_win": wp.int32, "total_hidden": wp.int32, "geo_residual": float,
             "geo_residual_count": wp.int32})
         self.state.match(self.surfels.capacity, 0)
         n = width * height
@@ -299,7 +298,6 @@ class Mapper:
         st.total_contrib.zero_()
         st.total_depth_win.zero_()
         st.total_hidden.zero_()
-        st.total_views.zero_()
         self._window_iterations = 0
         if n == 0 or self.iterations == 0:
             if beside is not None:
@@ -338,9 +336,32 @@ class Mapper:
         if self.raster.overflow_count() > 0:
             self._key_capacity *= 2
         self.raster.use_sized_keys()
+        sampled = self.raster.sampled_share < 1.0
         self.raster.sample_tiles(None)
+        if sampled:
+            self._count_window_views()
         terms = self._loss.numpy()
         return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
+
+    def _count_window_views(self):
+        """The pruning counts from a whole render of each window frame. Iterations over a sample of tiles cannot
+        give them: a surfel whose footprint straddles the sample could show its faint edge there and win its
+        depth outside, and would be pruned as a surfel that never gives depth."""
+        st, window = self.state, self.keyframes.window
+        for total in (st.total_contrib, st.total_depth_win, st.total_hidden):
+            total.zero_()
+        slots = window.filled()
+        for slot in slots:
+            K, T = window.cameras[slot]
+            out = self.raster.forward(self.surfels, K, T, target_depth=window.depth[slot])
+            self._accumulate_counts(out)
+        self._window_iterations = len(slots)
+
+    def _accumulate_counts(self, out):
+        st, n = self.state, self.surfels.count
+        wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
+            n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
+            st.total_hidden])
 
     def _tiles_per_iteration(self) -> int | None:
         """Tiles each iteration renders under mapping.pixels_per_iteration (None: all of them)."""
@@ -364,8 +385,8 @@ class Mapper:
         s, st, cfg = self.surfels, self.state, self.cfg
         loss = self._past_loss if past else self._loss  # the terms reported are a window frame's
         loss.zero_()
-        sampled = self.raster.sampled_share < 1.0
-        out = self.raster.forward(s, target_depth=self._target_depth)
+        sampled = self.raster.sampled_share < 1.0  # (then the pruning counts come from whole renders)
+        out = self.raster.forward(s, with_counts=not sampled, target_depth=self._target_depth)
         pixels, pass_inputs = self.raster.pixel_pass()
         # the image terms are means over the whole image, estimated from the tiles rendered
         inv_pixels = 1.0 / (self.width * self.height * self.raster.sampled_share)
@@ -381,9 +402,8 @@ class Mapper:
             self.optimizer.step(keep=("means",), skip_unseen=sampled)
             return
         self.optimizer.step(skip_unseen=sampled)
-        wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
-            n, out.contrib_count, out.depth_win_count, out.hidden_count, out.whole, st.total_contrib,
-            st.total_depth_win, st.total_hidden, st.total_views])
+        if not sampled:
+            self._accumulate_counts(out)
 
     def _prune(self) -> int:
         """Among the surfels being optimised (frozen ones stay), drop opaque surfels that were in view in this
@@ -404,7 +424,7 @@ class Mapper:
         mark, keep, drop = (scratch.get(name, n, wp.int32) for name in ("prune_mark", "prune_keep", "prune_drop"))
         wp.launch(mapping.prune_marks, n, device=dev, inputs=[
             st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
-            st.total_views, FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
+            float(self._window_iterations), FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
         radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
         self._prune_grid.build(s.means[:n], radius)
         wp.launch(mapping.prune_kept, n, device=dev, inputs=[

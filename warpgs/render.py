@@ -16,8 +16,6 @@ Per surfel (length = surfel capacity, first `count` live), filled when `with_cou
   hidden_count    with a measured depth image (`target_depth`): pixels where it contributed (as above), could give
                   depth itself and lies more than `same_surface` (relative) behind a depth that agrees with the
                   measured one to within `same_surface`: a surface hidden by the true one, not a copy of it
-  whole           1 where the pass rendered the surfel's whole footprint (or it had none in the image): its counts
-                  are those of a whole render; over a sample of tiles (`sample_tiles`) the others get no counts
 See kernels/splat.py for the exact model (ray-plane hit, cut-offs, opaque threshold, grazing rule).
 
 Host syncs: `forward` reads one int (the number of tile keys) to size the sort. With `max_keys=N` it never
@@ -54,7 +52,6 @@ class RenderOutputs:
     contrib_count: wp.array
     depth_win_count: wp.array
     hidden_count: wp.array
-    whole: wp.array
     width: int
     height: int
     surfels: Surfels
@@ -186,7 +183,6 @@ class Rasterizer:
         self.contrib_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.depth_win_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.hidden_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
-        self.whole = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.grad_p = wp.zeros(capacity, dtype=wp.vec3, device=dev)
         self.grad_a = wp.zeros(capacity, dtype=wp.vec3, device=dev)
         self.grad_b = wp.zeros(capacity, dtype=wp.vec3, device=dev)
@@ -253,7 +249,7 @@ class Rasterizer:
                 surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
                 surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.opaque_threshold,
                 TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
-                self.pixel_rect, self.whole])
+                self.pixel_rect])
             wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
             if self.fixed_keys:
                 self.num_keys = self.key_capacity
@@ -279,9 +275,9 @@ class Rasterizer:
             self.count_weight, self.same_surface, int(with_counts),
             target_depth if target_depth is not None else self.no_depth,
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
-            self.contrib_count, self.depth_win_count, self.hidden_count, self.whole])
+            self.contrib_count, self.depth_win_count, self.hidden_count])
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
-                             self.depth_win_count, self.hidden_count, self.whole, self.width, self.height, surfels)
+                             self.depth_win_count, self.hidden_count, self.width, self.height, surfels)
 
     def backward(self, outputs: RenderOutputs, grads: SurfelGrads, grad_color: wp.array | None = None,
                  grad_depth: wp.array | None = None, grad_alpha: wp.array | None = None):
