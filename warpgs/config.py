@@ -131,7 +131,7 @@ class MappingConfig:
     eps_gs: float = field(default=0.1, metadata=_range(0))
     add_depth_threshold: float = field(default=0.05, metadata=_range(0, lo_open=True))
     add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
-    add_spacing: float = field(default=0.01, metadata=_range(0))
+    add_spacing: float = field(default=0.015, metadata=_range(0))
     pixels_per_iteration: int | None = field(default=20000, metadata=_range(1))
     add_stride: int = field(default=1, metadata=_range(1))
     knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
