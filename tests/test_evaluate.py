@@ -358,11 +358,11 @@ def test_results_table_rows_and_document_update(tmp_path):
     text = results.tables(results.load_records(paths))
     mesh_table = text.split("**Held-out")[0]
     mesh_rows = [line for line in mesh_table.splitlines() if line.startswith("| room ")]
-    # by image size, then warpgs before the baseline; the Scene column names the image size
-    assert mesh_rows[0].startswith("| room 160x120 | warpgs (cpu) | 0.02 |")
-    assert mesh_rows[1].startswith("| room 160x120 | open3d_tsdf_1cm (cpu) | 0.63 |")
-    assert mesh_rows[2].startswith("| room 640x480 | warpgs (cpu) | 0.01 |")
-    assert "| room 160x120 | warpgs (cpu) | 21.30 |" in text and "3565.5" in text
+    # by image size, then warpgs before the baseline; the Scene column names the image size and the stride
+    assert mesh_rows[0].startswith("| room 160x120, stride 3 | warpgs (cpu) | 0.02 |")
+    assert mesh_rows[1].startswith("| room 160x120, stride 3 | open3d_tsdf_1cm (cpu) | 0.63 |")
+    assert mesh_rows[2].startswith("| room 640x480, stride 3 | warpgs (cpu) | 0.01 |")
+    assert "| room 160x120, stride 3 | warpgs (cpu) | 21.30 |" in text and "3565.5" in text
     assert "`python tools/bench.py --scene room`" in text
     assert text.count("culling: line of sight") == 1  # only the record that says so; older ones used the depth test
     assert text.count("64 past frames at 30 %") == 1
