@@ -1,6 +1,7 @@
 """The mapping losses of the paper (eq. 4-7) and their hand-written gradients.
 
-Image terms (per pixel, averaged over the image or estimated from a sample of its tiles):  lambda_c |C - C_hat|_1 / 3  +  lambda_d |D - D_hat|
+Image terms (per pixel, averaged over the image):  lambda_c |C - C_hat|_1 / 3  +  lambda_d |D - D_hat|
+(over a sample of the image's tiles, scaled to estimate that average)
 Surfel terms (per optimized surfel, averaged over them):
   plane   lambda_p |n_p . (mu - p)|          (eq. 5; p, n_p: the oriented point the surfel was made from)
   normal  lambda_n (1 - |n_g . n_p|)         (eq. 6; n_g: third column of the surfel's rotation)

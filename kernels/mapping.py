@@ -504,18 +504,17 @@ PRUNE_TRANSPARENT = wp.constant(2)  # a transparent surfel that barely contribut
 @wp.kernel(enable_backward=False)
 def prune_marks(contrib: wp.array(dtype=wp.int32), depth_wins: wp.array(dtype=wp.int32),
                 hidden: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32),
-                opacity_logits: wp.array(dtype=float), min_contrib: float, frozen_bit: int, transparent_bit: int,
+                opacity_logits: wp.array(dtype=float), window_iterations: int, frozen_bit: int, transparent_bit: int,
                 min_opacity: float, mark: wp.array(dtype=wp.int32)):
     """What the pruning rules (Mapper._prune) make of each surfel over the window iterations of a frame; frozen
-    surfels are kept. min_contrib: the pixels a transparent surfel must have contributed to (one per window
-    iteration, times the share of the image the iterations rendered)."""
+    surfels are kept."""
     i = wp.tid()
     f = flags[i]
     m = int(PRUNE_KEEP)
     if (f & frozen_bit) == 0:
         if (f & transparent_bit) != 0:
             opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
-            if float(contrib[i]) < min_contrib or opacity < min_opacity:
+            if contrib[i] < window_iterations or opacity < min_opacity:
                 m = PRUNE_TRANSPARENT
         elif contrib[i] > 0 and depth_wins[i] == 0 and hidden[i] == 0:
             m = PRUNE_OPAQUE

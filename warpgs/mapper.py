@@ -225,9 +225,9 @@ class Mapper:
         if count > new.capacity:
             new.match(2 * count, 0)
         wp.launch(mapping.init_surfels, dim=n_pix, device=self.device, inputs=[
-            self.width, self.height, *density, depth, valid, self.cfg.add_depth_threshold, self._offsets, self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals,
-            self._kind, pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors,
-            new.transparent])
+            self.width, self.height, *density, depth, valid, self.cfg.add_depth_threshold, self._offsets,
+            self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals, self._kind,
+            pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors, new.transparent])
         # eq. 1 over all new points: where a footprint is subdivided, the scale follows the sub-pixel spacing
         _, dist = knn(new.points[:count], k=self.cfg.knn, radius=self.cfg.knn_radius)
         _, largest = knn_distance_stats(dist)
@@ -385,7 +385,7 @@ class Mapper:
         s, st, cfg = self.surfels, self.state, self.cfg
         loss = self._past_loss if past else self._loss  # the terms reported are a window frame's
         loss.zero_()
-        sampled = self.raster.sampled_share < 1.0  # (then the pruning counts come from whole renders)
+        sampled = self.raster.sampled_share < 1.0  # (then the pruning counts come from whole renders after)
         out = self.raster.forward(s, with_counts=not sampled, target_depth=self._target_depth)
         pixels, pass_inputs = self.raster.pixel_pass()
         # the image terms are means over the whole image, estimated from the tiles rendered
@@ -424,7 +424,7 @@ class Mapper:
         mark, keep, drop = (scratch.get(name, n, wp.int32) for name in ("prune_mark", "prune_keep", "prune_drop"))
         wp.launch(mapping.prune_marks, n, device=dev, inputs=[
             st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
-            float(self._window_iterations), FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
+            self._window_iterations, FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
         radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
         self._prune_grid.build(s.means[:n], radius)
         wp.launch(mapping.prune_kept, n, device=dev, inputs=[
