@@ -42,8 +42,13 @@ def test_overlapped_updates_make_the_same_mesh_one_step_later(device, frames):
     assert overlapped.flush() == expected[-1]
     assert overlapped.flush() == MeshDelta()  # nothing waits any more
     assert overlapped.counts()["triangles"] == alone.counts()["triangles"] != trailing
-    for a, b in zip(_mesh(alone), _mesh(overlapped)):
-        np.testing.assert_array_equal(a, b)
+    (vertices_a, faces_a, *shading_a), (vertices_b, faces_b, *shading_b) = _mesh(alone), _mesh(overlapped)
+    np.testing.assert_array_equal(faces_a, faces_b)
+    # CUDA's float atomics add in no fixed order, so two CUDA runs agree to float rounding (vertices 5.9e-9 m
+    # apart on an H200); the CPU's runs are bit-identical
+    tolerance = 0.0 if device == "cpu" else 1e-5
+    for a, b in zip((vertices_a, *shading_a), (vertices_b, *shading_b)):  # metres; unit normals; RGB in [0, 1]
+        np.testing.assert_allclose(a, b, rtol=0, atol=tolerance)
 
 
 def test_views_and_checkpoints_bring_the_mesh_up_to_date_and_report_it_later(frames):
