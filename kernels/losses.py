@@ -12,7 +12,7 @@ optimizer's gradient arrays. Frozen surfels get neither.
 
 import warp as wp
 
-from .splat import tile_pixel
+from .splat import listed_pixel
 
 __all__ = ["image_loss_grad", "surfel_loss_grad", "quat_third_column", "LOSS_COLOR", "LOSS_DEPTH",
            "LOSS_PLANE", "LOSS_NORMAL", "LOSS_SPARSE"]
@@ -53,10 +53,9 @@ def image_loss_grad(
 ):
     """L1 colour and depth residuals of one render on the pixels of the listed tiles (those the render wrote),
     each weighted by inv_pixels; depth only where both the render and the sensor have it."""
-    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
-    if tp[1] >= width or tp[2] >= height:
+    i = listed_pixel(wp.tid(), tile_ids, tiles_x, tile, width, height)[3]
+    if i < 0:
         return
-    i = tp[2] * width + tp[1]
     r = color[i] - target_color[i]
     wc = lambda_color * inv_pixels / 3.0
     grad_color[i] = wp.vec3(sign(r[0]), sign(r[1]), sign(r[2])) * wc

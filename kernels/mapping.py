@@ -20,6 +20,13 @@ def pixel_block(depth: float, focal: float, stride: int, spacing: float):
 
 
 @wp.func
+def whole_block(depth: float, fx: float, fy: float, stride: int, spacing: float):
+    """`pixel_block` along u and v rounded to whole pixels: the neighbourhood a candidate stands for."""
+    return wp.vec2i(int(wp.round(pixel_block(depth, fx, stride, spacing))),
+                    int(wp.round(pixel_block(depth, fy, stride, spacing))))
+
+
+@wp.func
 def starts_block(u: int, block: float):
     """Whether pixel u is the first of a run of `block` pixels (block may be fractional: runs of floor or ceil
     pixels, `block` on average; for an integer block, every block-th pixel)."""
@@ -215,11 +222,10 @@ def footprint_subdivisions(
     if k == ADD_OPAQUE:
         u = i % width
         v = i / width
-        du = int(wp.round(pixel_block(depth[i], fx, stride, add_spacing)))
-        dv = int(wp.round(pixel_block(depth[i], fy, stride, add_spacing)))
-        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, du, 0,
+        block = whole_block(depth[i], fx, fy, stride, add_spacing)
+        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, block[0], 0,
                         rel_depth, min_cos, steps, step_normals, 0)
-        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, dv,
+        footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, block[1],
                         rel_depth, min_cos, steps, step_normals, 2)
         sample_turn = 0.5 * wp.acos(min_cos)
         m = wp.vec2i(
@@ -317,10 +323,9 @@ def init_surfels(
     n = pixel_normals[i]
     color = rgb[i]
     if additions[i] > 0:
-        block_u = int(wp.round(pixel_block(depth[i], fx, stride, add_spacing)))
-        block_v = int(wp.round(pixel_block(depth[i], fy, stride, add_spacing)))
-        if block_u > 1 or block_v > 1:
-            color = block_color(rgb, depth, pixel_valid, width, height, i, block_u, block_v, rel_depth)
+        block = whole_block(depth[i], fx, fy, stride, add_spacing)
+        if block[0] > 1 or block[1] > 1:
+            color = block_color(rgb, depth, pixel_valid, width, height, i, block[0], block[1], rel_depth)
     for s in range(additions[i]):
         j = offsets[i] + s
         du, nu = footprint_offset(s % m[0], m[0], n, steps[i, 0], step_normals[i, 0], steps[i, 1],

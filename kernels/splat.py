@@ -268,15 +268,18 @@ def tile_ranges_from_keys(
 
 
 @wp.func
-def tile_pixel(tid: int, tile_ids: wp.array(dtype=wp.int32), tiles_x: int, size: int):
-    """Thread -> (tile, x, y): consecutive runs of size x size threads cover one tile of the list `tile_ids` row
-    by row (a pass renders the tiles listed, all of them or a sample)."""
+def listed_pixel(tid: int, tile_ids: wp.array(dtype=wp.int32), tiles_x: int, size: int, width: int,
+                 height: int):
+    """Thread -> (tile, x, y, flat pixel index): consecutive runs of size x size threads cover one tile of the
+    list `tile_ids` row by row (a pass renders the tiles listed, all of them or a sample); the index is -1 where
+    the tile overhangs the image."""
     run = tid / (size * size)
     local = tid - run * size * size
     tile = tile_ids[run]
     ty = tile / tiles_x
-    tx = tile - ty * tiles_x
-    return wp.vec3i(tile, tx * size + local % size, ty * size + local / size)
+    x = (tile - ty * tiles_x) * size + local % size
+    y = ty * size + local / size
+    return wp.vec4i(tile, x, y, wp.where(x < width and y < height, y * width + x, -1))
 
 
 @wp.kernel
@@ -311,12 +314,12 @@ def rasterize_tiles(
     hidden_count: wp.array(dtype=wp.int32),
 ):
     """Blend one pixel front to back; images are flat row-major (y * width + x), written on the listed tiles."""
-    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
+    tp = listed_pixel(wp.tid(), tile_ids, tiles_x, tile, width, height)
     x = tp[1]
     y = tp[2]
-    if x >= width or y >= height:
+    pix = tp[3]
+    if pix < 0:
         return
-    pix = y * width + x
     d = pixel_ray(cam, x, y)
     T = float(1.0)
     c = wp.vec3(0.0)

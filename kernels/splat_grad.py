@@ -22,10 +22,10 @@ from warpgs.kernels.splat import (
     Projected,
     camera_rotation,
     inside,
+    listed_pixel,
     pixel_ray,
     rotation_matrix,
     surfel_hit,
-    tile_pixel,
 )
 
 wp.set_module_options({"enable_backward": False})
@@ -79,12 +79,12 @@ def rasterize_tiles_grad(
     grad_rgb: wp.array(dtype=wp.vec3),
 ):
     """Colour and alpha gradients of one pixel, contributors walked back to front."""
-    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
+    tp = listed_pixel(wp.tid(), tile_ids, tiles_x, tile, width, height)
     x = tp[1]
     y = tp[2]
-    if x >= width or y >= height:
+    pix = tp[3]
+    if pix < 0:
         return
-    pix = y * width + x
     gc = grad_color[pix]
     ga = grad_alpha[pix]
     d = pixel_ray(cam, x, y)
@@ -133,12 +133,12 @@ def depth_grad(
 ):
     """Eq. 3 gradient: through the plane hit t of the front opaque surfel, or its centre depth when grazing; on
     the pixels of the listed tiles."""
-    tp = tile_pixel(wp.tid(), tile_ids, tiles_x, tile)
+    tp = listed_pixel(wp.tid(), tile_ids, tiles_x, tile, width, height)
     x = tp[1]
     y = tp[2]
-    if x >= width or y >= height:
+    pix = tp[3]
+    if pix < 0:
         return
-    pix = y * width + x
     sid = front_id[pix]
     g = grad_depth[pix]
     if sid < 0 or g == 0.0:

@@ -186,7 +186,6 @@ def test_adam_skips_unseen_surfels_only_when_asked(device):
                    np.full((2, 3), 0.5))
     grads = SurfelGrads(surfels)
     opt = SurfelAdam(surfels, grads)
-    colors = []
     for skip in (True, False):  # (the second round starts where the first ended)
         grads.colors.assign(np.float32([[1, 1, 1], [1, 1, 1], [0, 0, 0], [0, 0, 0]]))
         opt.step()  # both seen: both step and gather moments
@@ -194,13 +193,13 @@ def test_adam_skips_unseen_surfels_only_when_asked(device):
         moments = opt.state.m_colors.numpy()[:2].copy()
         grads.colors.assign(np.float32([[1, 1, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]))
         opt.step(skip_unseen=skip)
-        colors.append(surfels.colors.numpy()[:2])
-        assert colors[-1][0, 0] < before[0, 0]  # seen: steps
+        after = surfels.colors.numpy()[:2]
+        assert after[0, 0] < before[0, 0]  # seen: steps
         if skip:
-            assert np.array_equal(colors[-1][1], before[1])
+            assert np.array_equal(after[1], before[1])
             assert np.array_equal(opt.state.m_colors.numpy()[1], moments[1])
         else:
-            assert colors[-1][1, 0] < before[1, 0] - 0.25 * opt.lr["colors"]  # its momentum moved it on
+            assert after[1, 0] < before[1, 0] - 0.25 * opt.lr["colors"]  # its momentum moved it on
 
 
 def test_per_surfel_arrays_keep_their_entries_when_the_map_grows_past_them(device):

@@ -160,7 +160,7 @@ class Rasterizer:
 
     def pixel_pass(self) -> tuple[int, tuple]:
         """Launch size and leading inputs (width, height, tile, tiles_x, tile ids) of a per-pixel kernel over the
-        tiles the passes render, for kernels that read `splat.tile_pixel`."""
+        tiles the passes render, for kernels that read `splat.listed_pixel`."""
         return (self.tile_list.shape[0] * self.tile**2,
                 (self.width, self.height, self.tile, self.tiles_x, self.tile_list))
 
