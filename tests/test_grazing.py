@@ -92,6 +92,8 @@ def test_the_mesh_of_a_grazing_floor_has_no_holes(device):
     options = TriangulationOptions.from_config(cfg.meshing, max_radius=cfg.meshing.max_edge)
     vertices, faces, _, _ = triangulate(cloud.positions, cloud.normals(), device=device, options=options).numpy()
     used = vertices[np.unique(faces)]
-    assert np.abs(used[:, 1] - HEIGHT).max() < 1e-3
+    # 2 mm: the farthest vertex sits 0.5 mm off the floor on the CPU and 1.05 mm on an H200, whose atomics
+    # sum the gradients in another order
+    assert np.abs(used[:, 1] - HEIGHT).max() < 2e-3
     distance = distance_to_mesh(_floor_samples(), vertices, faces, device=device)
     assert np.mean(distance < 0.01) > 0.98

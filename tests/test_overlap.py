@@ -26,6 +26,9 @@ def frames():
     return list(itertools.islice(source, FLOOR_FRAMES.start, FLOOR_FRAMES.start + FRAMES))
 
 
+CUDA_TOLERANCES = (1e-5, 1e-3, 1e-3)  # metres; unit normals; RGB in [0, 1]
+
+
 def _mesh(rec: warpgs.Reconstructor):
     return rec.store.finished_mesh().arrays()
 
@@ -44,11 +47,11 @@ def test_overlapped_updates_make_the_same_mesh_one_step_later(device, frames):
     assert overlapped.counts()["triangles"] == alone.counts()["triangles"] != trailing
     (vertices_a, faces_a, *shading_a), (vertices_b, faces_b, *shading_b) = _mesh(alone), _mesh(overlapped)
     np.testing.assert_array_equal(faces_a, faces_b)
-    # CUDA's float atomics add in no fixed order, so two CUDA runs agree to float rounding (vertices 5.9e-9 m
-    # apart on an H200); the CPU's runs are bit-identical
-    tolerance = 0.0 if device == "cpu" else 1e-5
-    for a, b in zip((vertices_a, *shading_a), (vertices_b, *shading_b)):  # metres; unit normals; RGB in [0, 1]
-        np.testing.assert_allclose(a, b, rtol=0, atol=tolerance)
+    # CUDA's float atomics add the gradients in no fixed order, so two CUDA maps differ by rounding that the
+    # optimisation carries on: on an H200 vertices 5.9e-9 m apart and normals up to 9.3e-5; the CPU's runs are
+    # bit-identical
+    for a, b, tolerance in zip((vertices_a, *shading_a), (vertices_b, *shading_b), CUDA_TOLERANCES):
+        np.testing.assert_allclose(a, b, rtol=0, atol=0.0 if device == "cpu" else tolerance)
 
 
 def test_views_and_checkpoints_bring_the_mesh_up_to_date_and_report_it_later(frames):

@@ -80,8 +80,9 @@ def test_gradients_do_not_depend_on_the_tile_size(device, tile):
         expected, _ = analytic_grads(device, surfels, K, T_wc, bg, target, term)
         got, _ = analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=tile)
         assert any(np.abs(expected[f]).max() > 1e-3 for f in FIELDS), term
-        for field in FIELDS:
-            np.testing.assert_allclose(got[field], expected[field], rtol=1e-5, atol=1e-6, err_msg=f"{term}, {field}")
+        for field in FIELDS:  # to float rounding of the field's largest gradient: CUDA's atomics add in any order
+            atol = 1e-5 * np.abs(expected[field]).max()
+            np.testing.assert_allclose(got[field], expected[field], rtol=1e-5, atol=atol, err_msg=f"{term}, {field}")
 
 
 def test_a_sample_of_tiles_renders_and_differentiates_its_pixels_alone(device):
