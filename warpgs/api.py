@@ -27,6 +27,7 @@ from .mesh_store import MeshDelta, MeshStore
 from .pointcloud import PointCloudBuilder
 from .render import Rasterizer
 from .store_feed import StoreChanges, StoreFeed
+from .view_quality import TrainingViewQuality
 
 __all__ = ["Reconstructor", "MeshDelta"]
 
@@ -47,7 +48,7 @@ class Reconstructor:
         self.store = MeshStore(config.meshing, device=self.device)
         self.frames = 0
         self.last_stats: FrameStats | None = None
-        self._quality = _QualityTracker()
+        self._quality = TrainingViewQuality(self.device)
         self._feed = StoreFeed(self.device)
         self._frozen_regions: set = set()
         # meshing.overlap: the last frame's mesh update, waiting to run during the next step (or flush)
@@ -227,7 +228,7 @@ class Reconstructor:
         return np.clip(out.color_image(), 0.0, 1.0), out.depth_image()
 
     def quality(self) -> dict[str, float]:
-        """Rendering quality on the training views seen so far (PSNR, depth error), see _QualityTracker."""
+        """Rendering quality on the training views seen so far (PSNR, depth error), see TrainingViewQuality."""
         return self._quality.summary()
 
     # ---- checkpoints ---------------------------------------------------------------------------------------------
@@ -324,49 +325,3 @@ def _settings_json(config: Config) -> str:
                 flat[f"{name}.{key}"] = value
     flat["mapping.window"], flat["mapping.iterations"] = config.resolved_window(), config.resolved_iterations()
     return json.dumps(flat, sort_keys=True)
-
-
-class _QualityTracker:
-    """Renders each frame after it was mapped and compares it with the input: mean PSNR over the frames,
-    and the absolute depth error over pixels where both the sensor and the map have depth. Constant memory
-    on any scan length: running sums, and a log-spaced histogram of depth errors (1.2 % wide bins from
-    10 um to 10 m) for the median."""
-
-    EDGES = np.logspace(-5, 1, 1201)
-
-    def __init__(self):
-        self.frames = 0
-        self.psnr_sum = 0.0
-        self.error_sum = 0.0
-        self.histogram = np.zeros(len(self.EDGES) + 1, np.int64)
-
-    def add(self, mapper: Mapper, frame: Frame):
-        out = mapper.raster.forward(mapper.surfels, frame.K, frame.T_wc, with_counts=False)
-        rgb = np.clip(out.color_image(), 0.0, 1.0)
-        self.frames += 1
-        self.psnr_sum += 10 * np.log10(1.0 / max(float(np.mean((rgb - frame.rgb) ** 2)), 1e-12))
-        depth = out.depth_image()
-        both = (depth > 0) & (frame.depth > 0)
-        err = np.abs(depth[both] - frame.depth[both]).astype(np.float64)
-        self.error_sum += float(err.sum())
-        self.histogram += np.bincount(np.searchsorted(self.EDGES, err), minlength=len(self.histogram))
-
-    def summary(self) -> dict[str, float]:
-        if not self.frames:
-            return {}
-        out = {"psnr": self.psnr_sum / self.frames}
-        count = int(self.histogram.sum())
-        if count:
-            b = int(np.searchsorted(np.cumsum(self.histogram), (count + 1) / 2))
-            lo, hi = self.EDGES[max(b - 1, 0)], self.EDGES[min(b, len(self.EDGES) - 1)]
-            out["depth_error_median_cm"] = float(np.sqrt(lo * hi) * 100)
-            out["depth_error_mean_cm"] = self.error_sum / count * 100
-        return out
-
-    def state_dict(self) -> dict[str, np.ndarray]:
-        return {"frames": np.array(self.frames), "psnr_sum": np.array(self.psnr_sum),
-                "error_sum": np.array(self.error_sum), "histogram": self.histogram.copy()}
-
-    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
-        self.frames, self.psnr_sum = int(d["frames"]), float(d["psnr_sum"])
-        self.error_sum, self.histogram = float(d["error_sum"]), d["histogram"].astype(np.int64)

@@ -170,8 +170,8 @@ class Mapper:
             self.offload.before_step(self, frame.T_wc)
         self._free_uids = np.concatenate([self._free_uids, self._released_uids])
         self._released_uids = np.zeros(0, np.int32)
-        slot = self.keyframes.push(frame)
-        rgb, depth = self.keyframes.window.rgb[slot], self.keyframes.window.depth[slot]
+        slot = self._latest_slot = self.keyframes.push(frame)
+        rgb, depth = self.frame_images()
         rendered = self.raster.forward(self.surfels, frame.K, frame.T_wc, target_depth=depth)
         self._observe(rendered, rgb, depth)
         added_opaque, added_transparent = self._add(frame, points, rendered, rgb, depth)
@@ -182,6 +182,10 @@ class Mapper:
         if self.offload is not None:
             self.offload.after_step(self, frame.T_wc)
         return FrameStats(added_opaque, added_transparent, pruned, frozen, loss)
+
+    def frame_images(self) -> tuple[wp.array, wp.array]:
+        """The device colour (vec3, [0, 1]) and depth (metres, 0 = none) of the frame mapped last, flat H*W."""
+        return self.keyframes.window.rgb[self._latest_slot], self.keyframes.window.depth[self._latest_slot]
 
     def _sync_capacity(self):
         self.optimizer.sync_capacity()
