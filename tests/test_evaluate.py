@@ -382,3 +382,23 @@ def test_records_name_the_commit_given_for_a_copied_tree(monkeypatch):
     assert scene_args.git_commit() == "0123abc"
     monkeypatch.delenv("WARPGS_COMMIT")
     assert scene_args.git_commit() != "0123abc"
+
+
+def test_tools_override_scene_settings_and_the_config_checks_them():
+    _tools()
+    import argparse
+
+    import scene_args
+
+    from warpgs.errors import ConfigError
+
+    parser = argparse.ArgumentParser()
+    scene_args.add_scene_arguments(parser)
+    args = parser.parse_args(["--scene", "room", "--set", "mapping.pixels_per_iteration=40000",
+                              "--set", "meshing.overlap=true"])
+    cfg = scene_args.load_scene(args)
+    assert cfg.mapping.pixels_per_iteration == 40000 and cfg.meshing.overlap is True
+    with pytest.raises(ConfigError, match="pixels_per_iteration"):
+        scene_args.load_scene(parser.parse_args(["--scene", "room", "--set", "mapping.pixels_per_iteration=-3"]))
+    with pytest.raises(SystemExit):  # argparse's own one-line usage error
+        parser.parse_args(["--scene", "room", "--set", "pixels_per_iteration=3"])

@@ -70,6 +70,23 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance", type=_positive_metres, metavar="M",
                         help="the culling's tolerance in metres (default 0.05 for 'depth', 0.005 for "
                              "'line_of_sight')")
+    parser.add_argument("--set", action="append", default=[], type=_setting, metavar="SECTION.KEY=VALUE",
+                        help="override a scene-file setting (VALUE read as YAML), e.g. "
+                             "--set mapping.pixels_per_iteration=40000; may be repeated")
+
+
+def _setting(text: str) -> tuple[str, str, object]:
+    """'section.key=value' as (section, key, value), the value read as YAML; the config validates it."""
+    import yaml
+
+    name, sep, value = text.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not section or not key or "." in key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not SECTION.KEY=VALUE")
+    try:
+        return section, key, yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not YAML") from None
 
 
 def mesh_edges(faces) -> dict:
@@ -125,6 +142,10 @@ def load_scene(args: argparse.Namespace) -> Config:
         name += "_noisy"
     if args.width is not None and source.get("type") == "synthetic":
         source["intrinsics"] = _scaled_synthetic_camera(source.get("scene", "room"), args.width)
+    for section, key, value in getattr(args, "set", []):
+        if not isinstance(data.setdefault(section, {}), dict):
+            raise ConfigError("command line", "--set", f"{section!r} is no section of the scene file")
+        data[section][key] = value
     cfg = config_from_dict(data, f"{file} (with command-line options)", base, name=name)
     if args.holdout == 1 or args.holdout < 0:
         raise ConfigError("command line", "--holdout", f"got {args.holdout}, expected 0 (none) or at least 2")
