@@ -27,7 +27,7 @@ from .knn import NeighbourGrid, knn, knn_distance_stats
 from .optimizer import SurfelAdam
 from .per_surfel import PerSurfelArrays
 from .pointcloud import OrientedPoints
-from .render import Rasterizer
+from .render import Rasterizer, camera_values
 from .scratch import ScratchBuffers
 from .surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
@@ -293,8 +293,9 @@ class Mapper:
 
         One iteration (render, losses, backward, Adam) is captured once per frame as a graph (one for window
         frames, one for past frames) and replayed: between replays the host only writes the chosen frame's
-        camera and copies its images into the target buffers, so there is no host sync inside the loop and one
-        launch per iteration. The tile-key buffer has a fixed capacity for that (twice what the newest frame
+        camera and copies its images into the target buffers (device copies: the cameras and tile samples of all
+        the iterations are uploaded before the first), so there is no host sync inside the loop and one launch
+        per iteration. The tile-key buffer has a fixed capacity for that (twice what the newest frame
         needs); if an iteration needed more, keys were dropped there and the capacity doubles for the next frame.
         """
         n = self.surfels.count
@@ -322,12 +323,14 @@ class Mapper:
         near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
         picks = self.keyframes.choose(self.iterations, self._rng, near)
         self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
-        for ring, slot in picks:
-            K, T = self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
-            self.raster.set_camera(K, T)
-            if self.raster.sampled_share < 1.0:
-                self.raster.choose_tiles(self._rng.choice(self.raster.num_tiles, self.raster.tile_list.shape[0],
-                                                          replace=False))
+        tiles = None
+        if self.raster.sampled_share < 1.0:
+            sample = self.raster.tile_list.shape[0]
+            tiles = [self._rng.choice(self.raster.num_tiles, sample, replace=False) for _ in picks]
+        self.raster.stage_passes(np.stack([camera_values(*ring.cameras[slot]) for ring, slot in picks]), tiles)
+        for i, (ring, slot) in enumerate(picks):
+            self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
+            self.raster.use_staged_pass(i)
             past = ring is self.keyframes.past
             if not self.use_graphs:
                 self._iteration(past)

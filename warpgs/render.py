@@ -22,7 +22,9 @@ Host syncs: `forward` reads one int (the number of tile keys) to size the sort. 
 syncs: keys beyond N are dropped (counted in `overflow`, read it lazily with `overflow_count()`), the sort runs
 over all N slots. In that mode `forward` + `backward` are capture-safe (wp.ScopedCapture) as long as the
 surfel capacity and count stay the same between capture and replay; write the camera for a replay with
-`set_camera(K, T_wc, background)` (an in-place copy into the device camera buffer) before `wp.capture_launch`.
+`set_camera(K, T_wc, background)` (an in-place copy into the device camera buffer) before `wp.capture_launch`,
+or upload a series of replays' cameras and tiles at once (`stage_passes`) and pick each with `use_staged_pass`,
+which queues device copies only, so the host never waits for the device between replays.
 On CUDA the radix sort takes scratch memory from the stream-ordered mempool (on by default), which capture allows.
 """
 
@@ -37,7 +39,20 @@ from warpgs.errors import DataError
 from warpgs.kernels import splat, splat_grad
 from warpgs.surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
-__all__ = ["Rasterizer", "RenderOutputs"]
+__all__ = ["Rasterizer", "RenderOutputs", "camera_values"]
+
+
+def camera_values(K, T_wc, background=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The floats of the rasterizer's camera buffer (splat.CAMERA_FLOATS): fx, fy, cx, cy, R_cw row by row, the
+    camera centre, background RGB, and a zero."""
+    K = np.asarray(K, np.float64)
+    T_wc = np.asarray(T_wc, np.float64)
+    if K.shape != (3, 3) or T_wc.shape != (4, 4) or not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise DataError(f"camera needs K 3x3 with positive focal lengths and T_wc 4x4, got {K.shape}, {T_wc.shape}")
+    bg = np.asarray(background, np.float64).reshape(3)
+    r_cw = T_wc[:3, :3].T
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], r_cw.reshape(9), T_wc[:3, 3], bg, [0.0]]
+                          ).astype(np.float32)
 
 
 @dataclass
@@ -91,6 +106,7 @@ class Rasterizer:
         n = self.width * self.height
         dev = self.device
         self.camera = wp.zeros(splat.CAMERA_FLOATS, dtype=float, device=dev)
+        self._staged_cameras = None  # a series of passes' cameras (stage_passes)
         self.color = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.alpha = wp.zeros(n, dtype=float, device=dev)
         self.depth = wp.zeros(n, dtype=float, device=dev)
@@ -128,6 +144,7 @@ class Rasterizer:
         self.tile_list, self.tile_on = self._all_tiles, self._all_on
         self._sampled_tiles = None
         self._sampled_on = wp.zeros(self.num_tiles, dtype=wp.int32, device=self.device)
+        self._staged_tiles = self._staged_on = None  # a series of passes' tiles (stage_passes)
 
     # ---- which tiles a pass renders ------------------------------------------------------------------------
 
@@ -214,14 +231,39 @@ class Rasterizer:
     def set_camera(self, K, T_wc, background=(0.0, 0.0, 0.0)):
         """Copy intrinsics K (3x3, pixels), pose T_wc (4x4 camera-to-world, metres) and background RGB into
         the device camera buffer in place."""
-        K = np.asarray(K, np.float64)
-        T_wc = np.asarray(T_wc, np.float64)
-        if K.shape != (3, 3) or T_wc.shape != (4, 4) or not (K[0, 0] > 0 and K[1, 1] > 0):
-            raise DataError(f"camera needs K 3x3 with positive focal lengths and T_wc 4x4, got {K.shape}, {T_wc.shape}")
-        bg = np.asarray(background, np.float64).reshape(3)
-        r_cw = T_wc[:3, :3].T
-        values = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], r_cw.reshape(9), T_wc[:3, 3], bg, [0.0]])
-        self.camera.assign(values.astype(np.float32))
+        self.camera.assign(camera_values(K, T_wc, background))
+
+    def stage_passes(self, cameras: np.ndarray, tile_ids: np.ndarray | None = None):
+        """Upload the cameras (rows of camera_values) and, under a tile sample, the tile ids (rows of
+        `sample_tiles`' count, each all different) of a series of passes at once, for `use_staged_pass`. The
+        host can then queue the whole series without waiting for the device: an upload from pageable host
+        memory first waits for the work queued before it, a copy between device buffers does not."""
+        self._staged_cameras = self._staged(self._staged_cameras, np.asarray(cameras, np.float32))
+        if tile_ids is None:
+            return
+        ids = np.asarray(tile_ids, np.int32)
+        on = np.zeros((len(ids), self.num_tiles), np.int32)
+        np.put_along_axis(on, ids, 1, axis=1)
+        self._staged_tiles = self._staged(self._staged_tiles, ids)
+        self._staged_on = self._staged(self._staged_on, on)
+
+    def use_staged_pass(self, index: int):
+        """Make pass `index` of the series `stage_passes` uploaded the next one: its camera, and its tiles under a
+        tile sample (copies on the device, queued like the passes)."""
+        floats = splat.CAMERA_FLOATS
+        wp.copy(self.camera, self._staged_cameras, src_offset=index * floats, count=floats)
+        if self.tile_list is self._sampled_tiles:
+            count = self.tile_list.shape[0]
+            wp.copy(self.tile_list, self._staged_tiles, src_offset=index * count, count=count)
+            wp.copy(self.tile_on, self._staged_on, src_offset=index * self.num_tiles, count=self.num_tiles)
+
+    def _staged(self, buffer: wp.array | None, values: np.ndarray) -> wp.array:
+        """`values` flattened in a device buffer, reusing `buffer` where it has the size (a series per frame)."""
+        flat = values.reshape(-1)
+        if buffer is None or buffer.shape[0] != flat.shape[0]:
+            return wp.array(flat, device=self.device)
+        buffer.assign(flat)
+        return buffer
 
     # ---- passes --------------------------------------------------------------------------------------------
 
