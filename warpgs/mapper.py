@@ -310,10 +310,10 @@ class Mapper:
             return {}
         window = self.keyframes.window
         K, T = window.cameras[window.newest()]
-        self.raster.forward(self.surfels, K, T, with_counts=False)  # sized: how many tile keys a view needs
+        keys = self.raster.tile_keys_needed(self.surfels, K, T)  # (over every tile: no sample is set yet)
         self.raster.sample_tiles(self._tiles_per_iteration())
         # (a sample of tiles holds about its share of the keys)
-        self._key_capacity = max(self._key_capacity, int(2 * self.raster.num_keys * self.raster.sampled_share))
+        self._key_capacity = max(self._key_capacity, int(2 * keys * self.raster.sampled_share))
         self.raster.use_fixed_keys(self._key_capacity)
         graphs = {}
         self._loss.zero_()

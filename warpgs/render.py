@@ -287,12 +287,7 @@ class Rasterizer:
         self.tile_end.zero_()
         self.overflow.zero_()
         if n > 0:
-            wp.launch(splat.project_surfels, dim=n, device=dev, inputs=[
-                surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
-                surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.opaque_threshold,
-                TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
-                self.pixel_rect])
-            wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
+            self._project(surfels)
             if self.fixed_keys:
                 self.num_keys = self.key_capacity
                 self.keys.fill_(self._sentinel)
@@ -320,6 +315,27 @@ class Rasterizer:
             self.contrib_count, self.depth_win_count, self.hidden_count])
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
                              self.depth_win_count, self.hidden_count, self.width, self.height, surfels)
+
+    def tile_keys_needed(self, surfels: Surfels, K, T_wc) -> int:
+        """How many tile keys a forward from camera (K, T_wc) makes over the tiles it renders: the projection
+        alone, and one host sync (what a fixed key capacity must hold, see `use_fixed_keys`)."""
+        self.set_camera(K, T_wc)
+        self._grow_surfels(surfels.capacity)
+        n = surfels.count
+        if n == 0:
+            return 0
+        self._project(surfels)
+        return int(self.tile_offset[n - 1 : n].numpy()[0])
+
+    def _project(self, surfels: Surfels):
+        """Screen footprints of the surfels and, in tile_offset, the running count of their tile keys."""
+        n = surfels.count
+        wp.launch(splat.project_surfels, dim=n, device=self.device, inputs=[
+            surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
+            surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.opaque_threshold,
+            TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
+            self.pixel_rect])
+        wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
 
     def backward(self, outputs: RenderOutputs, grads: SurfelGrads, grad_color: wp.array | None = None,
                  grad_depth: wp.array | None = None, grad_alpha: wp.array | None = None):
