@@ -402,3 +402,22 @@ def test_tools_override_scene_settings_and_the_config_checks_them():
         scene_args.load_scene(parser.parse_args(["--scene", "room", "--set", "mapping.pixels_per_iteration=-3"]))
     with pytest.raises(SystemExit):  # argparse's own one-line usage error
         parser.parse_args(["--scene", "room", "--set", "pixels_per_iteration=3"])
+
+
+def test_summaries_agree_within_the_tolerances_and_name_what_differs(tmp_path, capsys):
+    _tools()
+    import json
+
+    import summaries_agree
+
+    first = {"surfels": 1000, "triangles": 2000, "psnr": 36.1, "completion_ratio": 0.999}
+    near = {"surfels": 1040, "triangles": 1950, "psnr": 35.9, "completion_ratio": 0.9985}
+    far = {**near, "triangles": 2200}
+    paths = []
+    for name, summary in (("a", first), ("b", near), ("c", far)):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(summary))
+    assert summaries_agree.main([str(paths[0]), str(paths[1])]) == 0
+    assert summaries_agree.main([str(paths[0]), str(paths[2])]) == 1
+    assert "triangles" in [line.split()[0] for line in capsys.readouterr().out.splitlines() if "DIFFER" in line]
+    assert summaries_agree.main([str(paths[0]), str(tmp_path / "missing.json")]) == 2
