@@ -309,23 +309,23 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert (timing["hole_faces"], timing["margin_faces"]) == (record["hole_triangles"], record["margin_triangles"])
     assert set(timing["median_ms"]) == {"open_edges", "holes", "margin", "wp_mesh"} and timing["total_ms"] > 0
     # the mesh file scored again, the culling recomputed from the same frames, gives the same figures
-    import evaluate
+    import score
 
     again = tmp_path / "again.json"
-    assert evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
+    assert score.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
                           "--holdout", "4", "--device", "cpu", "--json", str(again)]) == 0
     rescored = json.loads(again.read_text())
     for key in ("completion_cm", "completion_ratio", "ground_truth_seen_fraction", "measured_ratio"):
         assert rescored[key] == pytest.approx(record[key], rel=1e-6)
     # a stricter culling sees less, and the record names it
-    assert evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
+    assert score.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--frames", "4", "--width", "48",
                           "--holdout", "4", "--device", "cpu", "--front-facing", "--tolerance", "0.02",
                           "--json", str(again)]) == 0
     strict = json.loads(again.read_text())
     assert strict["front_facing"] is True and strict["culling_tolerance_m"] == 0.02
     assert 0 < strict["ground_truth_seen_fraction"] < record["ground_truth_seen_fraction"]
     with pytest.raises(SystemExit) as exit_info:
-        evaluate.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--tolerance", "0"])
+        score.main(["--mesh", str(out / "mesh.ply"), "--scene", "room", "--tolerance", "0"])
     assert exit_info.value.code == 2
 
 

@@ -164,7 +164,7 @@ def test_a_run_with_overlapped_mesh_updates_writes_the_same_files(tmp_path, devi
 def test_pictures_tool_draws_an_output_folder(run, tmp_path):
     pytest.importorskip("pyvista")
     out, _, _ = run
-    spec = importlib.util.spec_from_file_location("pictures_tool", TOOLS / "pictures.py")
+    spec = importlib.util.spec_from_file_location("pictures_tool", TOOLS / "draw_pictures.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     target = tmp_path / "room.png"

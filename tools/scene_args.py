@@ -1,4 +1,4 @@
-"""The scene options shared by the evaluation tools (bench.py, baseline_tsdf.py, evaluate.py).
+"""The scene options shared by the evaluation tools (bench.py, baseline_tsdf.py, score.py).
 
 A scene is a scene file, a built-in scene name, or a Redwood / ICL-NUIM folder (one holding trajectory.log).
 Options narrow it the same way in every tool, so a method and its baseline see the same frames and poses:

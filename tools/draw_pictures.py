@@ -1,8 +1,8 @@
 """Draw the pictures of a finished run from its output folder: the shaded mesh and, with a ground truth,
 the mesh coloured by its distance to it (colour bar in cm), as one PNG.
 
-    python tools/pictures.py out/room --scene room                  # ground truth of a built-in scene
-    python tools/pictures.py out/replica_room0 --ground-truth data/Replica/room0_mesh.ply --out room0.png
+    python tools/draw_pictures.py out/room --scene room             # ground truth of a built-in scene
+    python tools/draw_pictures.py out/replica_room0 --ground-truth data/Replica/room0_mesh.ply --out room0.png
 
 Reads `mesh.ply` in the folder; writes `<folder>/pictures.png` unless --out says otherwise (the run's own
 summary.png, which also shows the last input frame beside its surfel render, stays untouched).

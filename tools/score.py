@@ -1,8 +1,8 @@
 """Score a mesh file against a scene's ground truth, or re-score saved held-out renders.
 
-    python tools/evaluate.py --mesh out/room/mesh.ply --scene scenes/room.yaml
-    python tools/evaluate.py --mesh mesh.ply --scene ../shared/data/livingroom1 --gt gt.ply
-    python tools/evaluate.py --renders out/bench/livingroom1/heldout.npz
+    python tools/score.py --mesh out/room/mesh.ply --scene scenes/room.yaml
+    python tools/score.py --mesh mesh.ply --scene ../shared/data/livingroom1 --gt gt.ply
+    python tools/score.py --renders out/bench/livingroom1/heldout.npz
 
 Mesh mode: the culling of unseen ground truth is recomputed from the scene's frames and poses (the same
 --frames / --stride / --width / --holdout as the run that made the mesh; held-out frames do not count as
