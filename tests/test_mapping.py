@@ -117,6 +117,23 @@ def test_surfel_count_follows_the_scene_not_the_resolution(device):
     assert per_pixel > 8 * fine
 
 
+def test_a_pixel_budget_the_image_does_not_exceed_fits_every_pixel(device):
+    """mapping.pixels_per_iteration at the image's pixel count fits the whole image each iteration, as without a
+    budget, also where the tiles overhang the image (10-pixel tiles: 3500 tile pixels for 3072 image pixels)."""
+    maps = []
+    for budget in (None, W * H):
+        cfg = _config(3, iterations=4, pixels_per_iteration=budget)
+        points = PointCloudBuilder(W, H, device=device)
+        mapper = Mapper(cfg, W, H, device=device)
+        mapper.raster.use_tile(10)
+        for frame in open_source(cfg.source, device=device):
+            mapper.step(frame, points.build(frame))
+        maps.append(mapper.surfels.means.numpy()[: mapper.surfels.count])
+    assert maps[0].shape == maps[1].shape
+    # the CPU maps bit for bit alike; CUDA's atomics add in any order
+    np.testing.assert_allclose(maps[1], maps[0], rtol=0, atol=0 if device == "cpu" else 1e-4)
+
+
 def test_a_surfel_for_a_block_of_pixels_takes_their_mean_colour(device):
     """A wall 2 m ahead with a one-pixel checkerboard: where a new surfel stands for 4 x 4 pixels (0.625 cm
     each, add_spacing 2.5 cm) it is the blocks' grey; one per pixel, the pixels' black or white."""

@@ -373,7 +373,7 @@ class Mapper:
     def _tiles_per_iteration(self) -> int | None:
         """Tiles each iteration renders under mapping.pixels_per_iteration (None: all of them)."""
         budget = self.cfg.pixels_per_iteration
-        if budget is None:
+        if budget is None or budget >= self.width * self.height:  # (not the tiles' pixels: edge tiles overhang)
             return None
         return max(1, -(-budget // self.raster.tile**2))
 
