@@ -9,11 +9,13 @@ import contextlib
 import dataclasses
 import shutil
 import signal
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import yaml
+from scipy.spatial.transform import Rotation
 
 from fixtures import intrinsics_config, write_replica, write_tum
 from warpgs.api import Reconstructor
@@ -189,14 +191,72 @@ def test_corrupt_replica_pose_files_end_in_a_data_error(tmp_path, device):
             assert outcome[0] <= len(frames)
 
 
+TUM_COLUMNS = {"rgb.txt": 2, "depth.txt": 2, "groundtruth.txt": 8}
+TUM_MAX_TIME_DIFFERENCE = 0.02  # seconds, the association window the TUM tools use
+UNIT_QUATERNION_TOLERANCE = 1e-2
+
+
+def _tum_lines(path):
+    """(fields) of each data line of a TUM list, or None if a line is malformed: wrong field count, a timestamp
+    or pose value that is not a finite number, a quaternion that is not of unit length."""
+    rows = []
+    for line in path.read_text().splitlines():
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != TUM_COLUMNS[path.name]:
+            return None
+        numeric = fields if path.name == "groundtruth.txt" else fields[:1]
+        try:
+            values = [float(v) for v in numeric]
+        except ValueError:
+            return None
+        if not np.all(np.isfinite(values)):
+            return None
+        if path.name == "groundtruth.txt" and abs(np.linalg.norm(values[4:]) - 1) > UNIT_QUATERNION_TOLERANCE:
+            return None
+        rows.append(fields)
+    return rows
+
+
+def _tum_expected(root):
+    """What a correct reader gives for the TUM folder `root`: the name of the malformed list, or the frames as
+    (timestamp, colour file, depth file, T_wc): every depth image paired with the colour image and the pose
+    nearest in time, each within TUM_MAX_TIME_DIFFERENCE (a brute-force association, independent of the
+    reader's search)."""
+    lists = {name: _tum_lines(root / name) for name in TUM_COLUMNS}
+    for name, rows in lists.items():
+        if rows is None:
+            return name
+    rgb = sorted((float(t), str(root / p)) for t, p in lists["rgb.txt"])
+    poses = []
+    for t, *v in sorted(lists["groundtruth.txt"], key=lambda f: float(f[0])):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat([float(x) for x in v[3:]]).as_matrix()
+        T[:3, 3] = [float(x) for x in v[:3]]
+        poses.append((float(t), T))
+    frames = []
+    for t, path in sorted((float(t), str(root / p)) for t, p in lists["depth.txt"]):
+        colour = min(rgb, key=lambda r: abs(r[0] - t), default=None)
+        pose = min(poses, key=lambda r: abs(r[0] - t), default=None)
+        if colour is None or pose is None or max(abs(colour[0] - t), abs(pose[0] - t)) > TUM_MAX_TIME_DIFFERENCE:
+            continue
+        frames.append((t, colour[1], path, pose[1]))
+    return frames
+
+
 def test_corrupt_tum_files_end_in_a_data_error(tmp_path, device):
+    """A malformed list ends in a one-line DataError naming it; a list that is still well formed (a line
+    dropped, a number changed to another number) is harmless: the frames read are exactly what it describes,
+    or a FrameError naming the missing image it lists."""
     rng = np.random.default_rng(13)
     pristine = tmp_path / "pristine"
     frames = write_tum(pristine, n=3)
+    errors = 0
     for case in range(CASES):
         root = tmp_path / f"case{case}"
         shutil.copytree(pristine, root)
-        name = str(rng.choice(["groundtruth.txt", "rgb.txt", "depth.txt"]))
+        name = str(rng.choice(list(TUM_COLUMNS)))
         path = root / name
         head, body = [], []
         for line in path.read_text().splitlines():
@@ -204,7 +264,26 @@ def test_corrupt_tum_files_end_in_a_data_error(tmp_path, device):
         path.write_text("\n".join(head + _corrupt_pose_lines(body, rng)) + "\n")
         cfg = config_from_dict({"source": {"type": "tum", "path": str(root)}, "mapping": {"iterations": 1}})
         cfg.source.intrinsics = intrinsics_config(frames[0])
-        _expect_clean_outcome(cfg, device)
+        expected = _tum_expected(root)
+        with _no_hang():
+            try:
+                read = [(f.timestamp, *f.files, f.T_wc) for f in open_source(cfg.source)]
+            except DataError as err:
+                read = err
+        if isinstance(expected, str):
+            assert isinstance(read, DataError) and not isinstance(read, FrameError), (case, expected, read)
+            assert str(path) in str(read) and "\n" not in str(read), read
+            errors += 1
+        elif isinstance(read, FrameError):  # only an image that the list names and that is not there
+            missing = [f for f in expected if not all(Path(p).is_file() for p in f[1:3])]
+            assert missing and read.index == expected.index(missing[0]), (case, read)
+            assert any(p in str(read) for p in missing[0][1:3]) and "\n" not in str(read)
+        else:
+            assert not isinstance(read, Exception), (case, read)
+            assert [r[:3] for r in read] == [e[:3] for e in expected], case
+            for r, e in zip(read, expected):
+                np.testing.assert_allclose(r[3], e[3], atol=1e-9)
+    assert errors > CASES // 3  # most corruptions are malformed lists, or the cases prove little
 
 
 # ---- scene files -----------------------------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 Files read, relative to `source.path`:
 - `rgb.txt`, `depth.txt`: lines `timestamp path` (seconds, path relative to the folder); `#` starts a comment.
 - `groundtruth.txt`: lines `timestamp tx ty tz qx qy qz qw`, the camera-to-world pose of the colour camera's
-  optical frame (OpenCV axes) in metres, quaternion (x, y, z, w).
+  optical frame (OpenCV axes) in metres, quaternion (x, y, z, w) of unit length. A value that is not a finite
+  number, or a quaternion of another length, is a DataError naming the file and line.
 - the PNG images those lists name; depth is uint16 at 5000 units per metre.
 
 The streams are not synchronised: each depth image is paired with the colour image and the pose nearest in
@@ -32,6 +33,8 @@ DEPTH_SCALE = 5000.0
 WIDTH, HEIGHT = 640, 480
 K_DEFAULT = intrinsics_matrix(525.0, 525.0, 319.5, 239.5)
 MAX_TIME_DIFFERENCE = 0.02  # seconds
+# groundtruth.txt prints unit quaternions to 4 decimals; a length further from 1 is a damaged line, not rounding
+UNIT_QUATERNION_TOLERANCE = 1e-2
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -61,9 +64,12 @@ def _data_lines(path: Path, columns: int):
 
 def _number(text: str, path: Path, number: int) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise DataError(f"{path}: line {number}: {text!r} is not a number") from None
+    if not np.isfinite(value):
+        raise DataError(f"{path}: line {number}: {text!r} is not a finite number")
+    return value
 
 
 def _read_image_list(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -77,6 +83,10 @@ def _read_groundtruth(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
     rows = []
     for number, fields in _data_lines(path, 8):
         t, tx, ty, tz, qx, qy, qz, qw = (_number(f, path, number) for f in fields)
+        length = float(np.linalg.norm([qx, qy, qz, qw]))
+        if abs(length - 1) > UNIT_QUATERNION_TOLERANCE:
+            raise DataError(f"{path}: line {number}: the quaternion (qx qy qz qw) has length {length:.6g}, "
+                            "expected 1")
         T = np.eye(4)
         T[:3, :3] = quaternion_to_matrix([qx, qy, qz, qw])
         T[:3, 3] = (tx, ty, tz)
