@@ -195,8 +195,45 @@ def test_resume_without_a_checkpoint_starts_from_the_first_frame(tmp_path, capsy
 
 def test_resume_with_other_settings_exits_2_naming_the_setting(tmp_path, capsys):
     out = tmp_path / "o"
-    assert _main(capsys, _write(tmp_path, {**ROOM, "output": {"progress": False, "layer_every": 1}}),
-                 "--out", out)[0] == 0
-    changed = _write(tmp_path, {**ROOM, "mapping": {"iterations": 3}}, "changed.yaml")
-    code, err = _main(capsys, changed, "--resume", "--out", out)
+    kept = {"progress": False, "layer_every": 1, "keep_checkpoint": True}
+    assert _main(capsys, _write(tmp_path, {**ROOM, "output": kept}), "--out", out)[0] == 0
+    changed = _write(tmp_path, {**ROOM, "mapping": {"iterations": 3}, "output": kept}, "changed.yaml")
+    code, err = _main(capsys, changed, "--resume", "--out", out, "--max-frames", 3)  # longer: not finished yet
     assert code == 2 and "mapping.iterations" in err and "checkpoint" in err
+
+
+def _files_on_disk(folder):
+    return sorted(str(p) for p in folder.rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_finished_run_lists_every_file_it_left_and_keeps_a_checkpoint_only_when_asked(tmp_path, capsys, keep):
+    out = tmp_path / "o"
+    scene = _write(tmp_path, {**ROOM, "output": {"progress": False, "layer_every": 1, "keep_checkpoint": keep}})
+    assert main([str(scene), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["files"] == _files_on_disk(out)  # the folder as a listing of it finds it
+    assert (out / "checkpoint.npz").is_file() == keep
+    assert summary["checkpoint"] == (str(out / "checkpoint.npz") if keep else None)
+    assert str(out / "mesh.ply") in summary["files"] and str(out / "layers" / "update_0000.usdc") in summary["files"]
+    sizes = sum((out / p).stat().st_size for p in summary["files"] if not p.endswith("summary.json"))
+    assert summary["files_mb"] == pytest.approx(sizes / 2**20)
+    line = next(line for line in printed.splitlines() if "left on disk" in line)
+    assert f"{len(summary['files'])} files" in line and ("checkpoint kept" in line) == keep
+
+
+def test_resume_of_a_finished_run_says_so_in_one_line_and_changes_nothing(tmp_path, capsys):
+    out = tmp_path / "o"
+    scene = _write(tmp_path, {**ROOM, "output": {"progress": False, "layer_every": 1}})
+    assert main([str(scene), "--out", str(out)]) == 0
+    capsys.readouterr()
+    before = {p: (out / p).read_bytes() for p in _files_on_disk(out)}
+    assert main([str(scene), "--out", str(out), "--resume"]) == 0
+    printed = capsys.readouterr()
+    assert printed.out == "" and len(printed.err.splitlines()) == 1 and "already finished (2 frames)" in printed.err
+    assert {p: (out / p).read_bytes() for p in _files_on_disk(out)} == before
+    # asked for more frames than it mapped: it says the checkpoint that would continue it is gone
+    assert main([str(scene), "--out", str(out), "--resume", "--max-frames", "3"]) == 0
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "keep_checkpoint" in err

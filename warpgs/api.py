@@ -288,6 +288,17 @@ class Reconstructor:
         if self._mapper is not None and self._mapper.offload is not None:
             self._mapper.offload.drop_stale()
 
+    def spilled_files(self) -> list[Path]:
+        """The files of surfels spilled to disk under memory.host_budget_mb (warpgs.offload), [] without."""
+        offload = None if self._mapper is None else self._mapper.offload
+        return [] if offload is None else offload.spilled_files()
+
+    def remove_spilled(self) -> None:
+        """Delete the spilled files once nothing needs them (the end of a run that keeps no checkpoint): the
+        surfels in them leave the map."""
+        if self._mapper is not None and self._mapper.offload is not None:
+            self._mapper.offload.remove_spilled()
+
     @classmethod
     def load(cls, path, config: Config, *, device=None) -> Reconstructor:
         """A reconstructor that continues from a checkpoint written by `save` (DataError if unreadable,

@@ -181,7 +181,8 @@ class MeshingConfig:
 @dataclass
 class OutputConfig:
     """What a run writes. folder: output folder (default out/<scene file stem>).
-    layer_every: a USD sublayer every this many frames (and one at the end)."""
+    layer_every: a USD sublayer every this many frames (and one at the end).
+    keep_checkpoint: keep checkpoint.npz (and the spilled surfels it names) after a run that finished."""
 
     folder: str | None = None
     usd: bool = True
@@ -190,6 +191,7 @@ class OutputConfig:
     surfels_as_points: bool = False
     flatten: bool = False
     progress: bool = True
+    keep_checkpoint: bool = False
 
 
 @dataclass

@@ -197,6 +197,19 @@ class SurfelOffload:
             path.unlink(missing_ok=True)
         self._stale = []
 
+    def spilled_files(self) -> list[Path]:
+        """Every spilled file on disk: the regions held there and those read back but kept for a checkpoint."""
+        return sorted({*self._disk.values(), *self._stale})
+
+    def remove_spilled(self) -> None:
+        """Delete every spilled file, and the spill folder if nothing else is in it: once no checkpoint names
+        them (a finished run that keeps none). The regions on disk are lost, so only at the end of a run."""
+        for path in self.spilled_files():
+            path.unlink(missing_ok=True)
+        self._disk, self._disk_uids, self._stale = {}, {}, []
+        if self.spill_folder is not None and self.spill_folder.is_dir() and not any(self.spill_folder.iterdir()):
+            self.spill_folder.rmdir()
+
     # ---- checkpoints --------------------------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, np.ndarray]:

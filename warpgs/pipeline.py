@@ -17,7 +17,7 @@ from .errors import WarpgsError
 from .export import write_atomically
 from .sources import open_source
 
-__all__ = ["run_scene", "format_summary", "write_json"]
+__all__ = ["run_scene", "format_summary", "write_json", "SUMMARY_NAME"]
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -52,6 +52,9 @@ class _Progress:
             self.bar.close()
 
 
+SUMMARY_NAME = "summary.json"
+
+
 def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     """Reconstruct the scene of `cfg`, writing into its output folder; returns the summary.
 
@@ -59,7 +62,10 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     with the error), then the error is raised again. Every `output.layer_every` frames, right after the
     USD layer, the whole run state goes into `checkpoint.npz` in the output folder; with `resume` the run
     continues from that checkpoint (from the first frame, with a note, if there is none). A run without
-    `resume` deletes an earlier run's checkpoint first, so it cannot be resumed into the wrong stage.
+    `resume` deletes an earlier run's checkpoint and summary first, so it cannot be resumed into the wrong
+    stage. A run that finishes deletes its checkpoint and spilled surfels unless `output.keep_checkpoint`;
+    its summary lists every file left in the output folder. Resuming a run that finished changes nothing:
+    the summary returned is the one on disk, with `already_finished` set.
     """
     from .api import Reconstructor
 
@@ -70,14 +76,19 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise WarpgsError(f"{out_dir}: cannot create the output folder: {err.strerror or err}") from None
-    checkpoint_path = out_dir / CHECKPOINT_NAME
+    checkpoint_path, summary_path = out_dir / CHECKPOINT_NAME, out_dir / SUMMARY_NAME
     saved = None
-    if resume and checkpoint_path.is_file():
-        saved = read_checkpoint(checkpoint_path)
-    elif resume:
-        print(f"warpgs: no checkpoint in {out_dir}; starting from the first frame", file=sys.stderr)
+    if resume:
+        finished = _finished_run(summary_path, len(source), checkpoint_path.is_file())
+        if finished is not None:
+            return finished
+        if checkpoint_path.is_file():
+            saved = read_checkpoint(checkpoint_path)
+        else:
+            print(f"warpgs: no checkpoint in {out_dir}; starting from the first frame", file=sys.stderr)
     else:
         checkpoint_path.unlink(missing_ok=True)
+        summary_path.unlink(missing_ok=True)
     rec = Reconstructor(cfg, device=device)
     if saved is not None:
         rec.load_state_dict(section(saved, "reconstructor"))
@@ -126,10 +137,42 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     summary.update(outputs.finish())
     if error is not None:
         summary["error"] = str(error)
-    write_json(out_dir / "summary.json", summary)
+    elif not cfg.output.keep_checkpoint:  # nothing is left to resume: what only a resume needs goes
+        checkpoint_path.unlink(missing_ok=True)
+        rec.remove_spilled()
+    summary["outputs"].append(str(summary_path))
+    summary["checkpoint"] = str(checkpoint_path) if checkpoint_path.is_file() else None
+    summary["files"] = _files_left(out_dir, rec.spilled_files(), summary_path)
+    summary["files_mb"] = sum(Path(f).stat().st_size for f in summary["files"] if Path(f) != summary_path) / 2**20
+    write_json(summary_path, summary)
     if error is not None:
         raise error
     return summary
+
+
+def _finished_run(summary_path: Path, frames_asked: int, have_checkpoint: bool) -> dict | None:
+    """The summary of a run in that folder that finished (no error) and either mapped every frame asked for or
+    kept no checkpoint to continue from, after a one-line note; None if there is something to resume."""
+    try:
+        summary = json.loads(summary_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict) or "error" in summary or "frames" not in summary:
+        return None
+    done = int(summary["frames"]) + int(summary.get("frames_skipped", 0))
+    if done < frames_asked and have_checkpoint:
+        return None
+    more = "" if done >= frames_asked else (f"; {frames_asked} frames asked for, but its checkpoint was removed "
+                                             "(output.keep_checkpoint: true keeps it)")
+    print(f"warpgs: {summary_path.parent}: the run already finished ({done} frames); nothing to resume{more}",
+          file=sys.stderr)
+    return {**summary, "already_finished": True}
+
+
+def _files_left(out_dir: Path, spilled: list[Path], summary_path: Path) -> list[str]:
+    """Every file in the output folder once the summary is written, and spilled files outside it."""
+    inside = {p for p in out_dir.rglob("*") if p.is_file()} | {summary_path}
+    return sorted(str(p) for p in inside | set(spilled))
 
 
 def _flush_after(rec, outputs) -> None:
@@ -217,4 +260,8 @@ def format_summary(summary: dict) -> str:
             lines.append(f"  {label}: {fmt.format(summary[key])}")
     if "outputs" in summary:
         lines.append("  wrote: " + ", ".join(summary["outputs"]))
+    if "files" in summary:
+        kept = f"checkpoint kept: {summary['checkpoint']}" if summary.get("checkpoint") else "no checkpoint"
+        lines.append(f"  left on disk: {len(summary['files'])} files, {summary['files_mb']:.1f} MB ({kept}); "
+                     f"listed in {SUMMARY_NAME}")
     return "\n".join(lines)

@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     from .pipeline import format_summary
 
-    print(format_summary(summary))
+    if not summary.get("already_finished"):  # else the one line run_scene printed says it all
+        print(format_summary(summary))
     return 0
 
 
