@@ -213,7 +213,7 @@ def test_reopened_writer_keeps_the_stage_and_continues_it(tmp_path):
     writer.write_update(0, {1: grid_chunk(1, 0.0)}, cameras=[camera(0), camera(1)])
     writer.write_update(1, {2: grid_chunk(2, 0.0)}, cameras=[camera(2)])
     root_before = (tmp_path / "scene.usda").read_bytes()
-    reopened = StageWriter(tmp_path, layers=writer.layers, cameras=writer.cameras)
+    reopened = StageWriter.reopen(tmp_path, writer.layers, writer.cameras)
     assert (tmp_path / "scene.usda").read_bytes() == root_before
     reopened.write_update(2, {3: grid_chunk(1, 1.0)}, cameras=[camera(3)])
     stage = open_stage(tmp_path / "scene.usda")

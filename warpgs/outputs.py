@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -28,15 +29,22 @@ class RunOutputs:
     mesh and its margin) and surfels.ply, scores the mesh
     against the ground truth when the source has one (ground truth no frame saw is culled) and draws
     summary.png (the mesh, its error, the last input frame beside the surfel render of its pose).
+
+    state: what `state_dict()` of the outputs of an earlier run into `folder` returned (a resumed run): the
+    stage on disk is continued, layers and cameras included, instead of started afresh.
     """
 
-    def __init__(self, cfg: Config, folder: Path, reconstructor, ground_truth=None):
+    def __init__(self, cfg: Config, folder: Path, reconstructor, ground_truth=None,
+                 state: dict[str, np.ndarray] | None = None):
         self.cfg, self.folder, self.rec = cfg, Path(folder), reconstructor
         self.writer = None
         if cfg.output.usd:
             from .usd import StageWriter
 
-            self.writer = StageWriter(self.folder, surfels_as_points=cfg.output.surfels_as_points)
+            options = {"surfels_as_points": cfg.output.surfels_as_points}
+            self.writer = (StageWriter(self.folder, **options) if state is None else StageWriter.reopen(
+                self.folder, json.loads(str(state["layers"])), _cameras_from_arrays(state, "stage_cameras"),
+                **options))
         self.changed: set[int] = set()  # chunks to write in the next layer
         self.removed: set[int] = set()  # chunks to hide in the next layer
         self.cameras: list[tuple] = []
@@ -49,6 +57,8 @@ class RunOutputs:
         if ground_truth is not None:
             gt_points = sample_surface(*ground_truth, GT_SAMPLES, seed=0)
             self.visibility = VisibilityTracker(gt_points, device=reconstructor.device)
+        if state is not None:
+            self._load_state_dict(state)
 
     def after_frame(self, frame: Frame, delta: MeshDelta):
         """A frame was mapped and `delta` is what the mesh update during its step changed."""
@@ -93,18 +103,23 @@ class RunOutputs:
         return out
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """What a resumed run needs to go on writing the same stage (cameras of the pending layer excluded)."""
+        """What a resumed run needs to go on writing the same stage: the layers and cameras on it, the cameras and
+        chunks waiting for the next layer, what was written of the surfels, the ground truth seen so far."""
         ids = np.array(sorted(self.written_surfels), np.int64)
         seen = self.visibility.seen.numpy().astype(np.uint8) if self.visibility is not None else np.zeros(0, np.uint8)
+        writer = self.writer
         return {"frames": np.array(self.frames), "updates": np.array(self.updates),
                 "changed": np.array(sorted(self.changed), np.int64),
                 "removed": np.array(sorted(self.removed), np.int64),
                 "written_surfel_chunks": ids,
                 "written_surfel_signatures": np.array([self.written_surfels[i] for i in ids.tolist()],
                                                       np.float64).reshape(-1, 3),
-                "visibility_seen": seen}
+                "visibility_seen": seen,
+                "layers": np.array(json.dumps(writer.layers if writer is not None else {})),
+                **_camera_arrays("pending_cameras", self.cameras),
+                **_camera_arrays("stage_cameras", writer.cameras if writer is not None else [])}
 
-    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+    def _load_state_dict(self, d: dict[str, np.ndarray]) -> None:
         self.frames, self.updates = int(d["frames"]), int(d["updates"])
         self.changed = {int(c) for c in d["changed"]}
         self.removed = {int(c) for c in d["removed"]}
@@ -112,6 +127,7 @@ class RunOutputs:
                                 for c, sig in zip(d["written_surfel_chunks"], d["written_surfel_signatures"])}
         if self.visibility is not None and len(d["visibility_seen"]):
             self.visibility.seen.assign(d["visibility_seen"].astype(np.int32))
+        self.cameras = _cameras_from_arrays(d, "pending_cameras")
 
     def _write_layer(self, margin: MeshChunk | None = None):
         store = self.rec.store
@@ -166,6 +182,21 @@ class RunOutputs:
         except Exception as err:  # noqa: BLE001 - any rendering failure (VTK, OpenGL, fonts) only costs the picture
             print(f"warpgs: warning: could not draw {SUMMARY_PNG}: {type(err).__name__}: {err}", file=sys.stderr)
             return None
+
+
+def _camera_arrays(prefix: str, cameras) -> dict[str, np.ndarray]:
+    """(frame index, T_wc, K, width, height) tuples as arrays under `prefix/` (the inverse of
+    _cameras_from_arrays)."""
+    cameras = list(cameras)
+    return {f"{prefix}/index": np.array([c[0] for c in cameras], np.int64),
+            f"{prefix}/T_wc": np.array([c[1] for c in cameras], np.float64).reshape(-1, 4, 4),
+            f"{prefix}/K": np.array([c[2] for c in cameras], np.float64).reshape(-1, 3, 3),
+            f"{prefix}/size": np.array([(c[3], c[4]) for c in cameras], np.int64).reshape(-1, 2)}
+
+
+def _cameras_from_arrays(d: dict[str, np.ndarray], prefix: str) -> list[tuple]:
+    return [(int(i), T, K, int(w), int(h)) for i, T, K, (w, h) in
+            zip(*(d[f"{prefix}/{name}"] for name in ("index", "T_wc", "K", "size")))]
 
 
 def _faces_from(vertices, faces, normals, colors, first: int) -> MeshChunk:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 import time
@@ -68,6 +67,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     the summary returned is the one on disk, with `already_finished` set.
     """
     from .api import Reconstructor
+    from .outputs import RunOutputs
 
     device = resolve_device(cfg.device, cfg.file)
     source = open_source(cfg.source, device=device)
@@ -92,7 +92,8 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     rec = Reconstructor(cfg, device=device)
     if saved is not None:
         rec.load_state_dict(section(saved, "reconstructor"))
-    outputs = _open_outputs(cfg, out_dir, rec, source, saved)
+    outputs = RunOutputs(cfg, out_dir, rec, source.ground_truth_mesh(),
+                         state=section(saved, "outputs") if saved is not None else None)
     frames = int(saved["run/frames"]) if saved is not None else 0
     done_index = int(saved["run/last_index"]) if saved is not None else -1
     seconds_before = float(saved["run/seconds"]) if saved is not None else 0.0
@@ -184,52 +185,8 @@ def _flush_after(rec, outputs) -> None:
         print(f"warpgs: the last mesh update failed too: {err}", file=sys.stderr)
 
 
-def _open_outputs(cfg: Config, out_dir: Path, rec, source, saved):
-    """The run's outputs, fresh or as the checkpoint left them. A resumed stage writer takes over the layers
-    and cameras already on disk without rewriting the root first (which would briefly list no layers)."""
-    from .outputs import RunOutputs
-
-    if saved is None:
-        return RunOutputs(cfg, out_dir, rec, source.ground_truth_mesh())
-    state = section(saved, "outputs")
-    outputs = RunOutputs(dataclasses.replace(cfg, output=dataclasses.replace(cfg.output, usd=False)), out_dir,
-                         rec, source.ground_truth_mesh())
-    outputs.cfg = cfg
-    if cfg.output.usd:
-        outputs.writer = _reopen_stage_writer(cfg, out_dir, state)
-    outputs.load_state_dict(state)
-    outputs.cameras = _cameras_from_arrays(section(state, "pending_cameras"))
-    return outputs
-
-
-def _reopen_stage_writer(cfg: Config, out_dir: Path, state: dict):
-    from .usd import StageWriter
-
-    return StageWriter(out_dir, surfels_as_points=cfg.output.surfels_as_points,
-                       layers={int(k): v for k, v in json.loads(str(state["layers"])).items()},
-                       cameras=_cameras_from_arrays(section(state, "stage_cameras")))
-
-
-def _camera_arrays(cameras) -> dict[str, np.ndarray]:
-    """(frame index, T_wc, K, width, height) tuples as arrays (the inverse of _cameras_from_arrays)."""
-    cameras = list(cameras)
-    return {"index": np.array([c[0] for c in cameras], np.int64),
-            "T_wc": np.array([c[1] for c in cameras], np.float64).reshape(-1, 4, 4),
-            "K": np.array([c[2] for c in cameras], np.float64).reshape(-1, 3, 3),
-            "size": np.array([(c[3], c[4]) for c in cameras], np.int64).reshape(-1, 2)}
-
-
-def _cameras_from_arrays(d: dict[str, np.ndarray]) -> list[tuple]:
-    return [(int(i), T, K, int(w), int(h)) for i, T, K, (w, h) in zip(d["index"], d["T_wc"], d["K"], d["size"])]
-
-
 def _write_run_checkpoint(path: Path, rec, outputs, frames: int, last_index: int, seconds: float):
-    writer = outputs.writer
-    out = {**outputs.state_dict(),
-           "layers": np.array(json.dumps(writer.layers if writer is not None else {})),
-           **nest("pending_cameras", _camera_arrays(outputs.cameras)),
-           **nest("stage_cameras", _camera_arrays(writer.cameras if writer is not None else []))}
-    write_checkpoint(path, {**nest("reconstructor", rec.state_dict()), **nest("outputs", out),
+    write_checkpoint(path, {**nest("reconstructor", rec.state_dict()), **nest("outputs", outputs.state_dict()),
                             "run/frames": np.array(frames), "run/last_index": np.array(last_index),
                             "run/seconds": np.array(seconds)})
     rec.checkpoint_written()

@@ -248,13 +248,26 @@ class StageWriter:
     folder: output folder (created). up_axis: "Z" or "Y", the world's up axis. surfels_as_points:
     write surfels as UsdGeom.Points instead of UsdVol.ParticleField (for viewers without ParticleField;
     one type only, so no viewer draws them twice). frames_per_second: time codes per second; the camera
-    path uses the frame index as time code. layers, cameras: what `layers` and `cameras` gave for a stage
-    already in `folder` (a resumed run): the writer takes them over and leaves the root as it is until the
-    next update, instead of writing an empty root that would briefly list no layers.
+    path uses the frame index as time code. A new writer writes an empty root at once; `reopen` continues
+    a stage already on disk.
     """
 
     def __init__(self, folder, *, up_axis: str = "Z", surfels_as_points: bool = False,
-                 frames_per_second: float = 30.0, layers: dict[int, str] | None = None, cameras=()):
+                 frames_per_second: float = 30.0):
+        self._open(folder, up_axis, surfels_as_points, frames_per_second, {}, ())
+        self._write_root()
+
+    @classmethod
+    def reopen(cls, folder, layers: dict[int, str], cameras, *, up_axis: str = "Z", surfels_as_points: bool = False,
+               frames_per_second: float = 30.0) -> StageWriter:
+        """A writer that takes over the stage in `folder` (a resumed run), given what `layers` and `cameras` of
+        the writer that wrote it returned. The root stays as it is until the next update, instead of an empty
+        root that would briefly list no layers."""
+        writer = cls.__new__(cls)
+        writer._open(folder, up_axis, surfels_as_points, frames_per_second, layers, cameras)
+        return writer
+
+    def _open(self, folder, up_axis, surfels_as_points, frames_per_second, layers, cameras) -> None:
         if up_axis not in ("Y", "Z"):
             raise ConfigError(str(folder), "up_axis", f"expected 'Y' or 'Z', got {up_axis!r}")
         if not frames_per_second > 0:
@@ -263,14 +276,12 @@ class StageWriter:
         self.up_axis = up_axis
         self.surfels_as_points = surfels_as_points
         self.frames_per_second = float(frames_per_second)
-        self._layers: dict[int, str] = dict(layers or {})  # update index -> sublayer path relative to the root
+        self._layers: dict[int, str] = {int(k): v for k, v in layers.items()}  # update index -> path from the root
         self._cameras: dict[int, tuple] = {c[0]: c for c in cameras}  # frame index -> checked camera
         try:
             (self.folder / LAYER_FOLDER).mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise WarpgsError(f"{self.folder}: cannot create the output folder: {err.strerror or err}") from err
-        if layers is None:
-            self._write_root()
 
     @property
     def layers(self) -> dict[int, str]:
