@@ -92,6 +92,33 @@ def test_past_the_host_budget_regions_go_to_disk_and_come_back(mapped, tmp_path)
         np.testing.assert_array_equal(before[key], after[key], err_msg=key)
 
 
+@pytest.mark.parametrize("where", ["host", "disk"])
+def test_a_region_that_leaves_the_device_twice_keeps_both_parts(mapped, tmp_path, where):
+    """Surfels mapped into a region while it is off the device (seen from beyond keep_radius) leave it later on
+    their own; they join what left before instead of replacing it, in host memory and on disk."""
+    from warpgs.offload import _rows
+
+    mapper, _ = mapped
+    far_away = np.eye(4)
+    far_away[:3, 3] = [100.0, 0.0, 0.0]
+    offload = SurfelOffload(device_budget_mb=1e-6, host_budget_mb=1e-6 if where == "disk" else None,
+                            spill_folder=tmp_path, keep_radius=1.0)
+    first = _rows(mapper, np.ones(mapper.surfels.count, bool))
+    moved = offload.after_step(mapper, far_away)
+    # the same surfels again under new ids, as if mapped anew into the regions now off the device
+    frozen = (first["surfels/flags"] & FROZEN) != 0
+    again = {k: v[frozen] for k, v in first.items()}
+    again["state/uid"] = again["state/uid"] + first["state/uid"].max() + 1
+    SurfelOffload._append(mapper, again)
+    assert offload.after_step(mapper, far_away) == moved == frozen.sum()
+    assert offload.counts()[where] == 2 * moved
+    expected = np.concatenate([first["state/uid"][frozen], again["state/uid"]])
+    np.testing.assert_array_equal(np.sort(offload.uids()), np.sort(expected))
+    assert sorted(tmp_path.glob("region_*.npz")) == offload.spilled_files()  # every file on disk is one it holds
+    offload.keep_radius = 1000.0
+    assert offload.before_step(mapper, far_away) == 2 * moved
+
+
 def test_a_run_with_a_tiny_device_budget_moves_frozen_regions_and_keeps_them_in_the_outputs(tmp_path):
     """End to end: with a device budget far below the map, frozen regions leave the device, the run goes on,
     and the summary's surfel count (device + host + disk) equals what the USD stage holds."""

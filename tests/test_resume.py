@@ -129,6 +129,64 @@ def test_checkpoint_of_another_version_or_garbage_is_a_data_error(tmp_path):
         read_checkpoint(tmp_path / "none.npz")
 
 
+# ---- a whole run, interrupted and resumed ---------------------------------------------------------------------
+
+# memory budgets far below the map: frozen regions go to host memory (and on to disk) within the first frames
+ON_HOST = {"device_budget_mb": 0.01, "keep_radius": 0.5}
+ON_DISK = {**ON_HOST, "host_budget_mb": 0.01}
+# what differs between two runs that made the same thing: timing, memory use, where they resumed, their paths
+_RUN_FIGURES = ("seconds", "fps", "gpu_peak_mb", "host_peak_mb", "resumed_at_frame", "outputs", "files",
+                "files_mb", "checkpoint", "scene_file")
+
+
+def _run_files(out: Path) -> dict[str, bytes]:
+    """Every output file by its path in the folder, but the picture (drawn through VTK) and the summary."""
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name not in ("summary.png", "summary.json")}
+
+
+@pytest.mark.parametrize("memory", [{}, ON_HOST, ON_DISK], ids=["on_device", "on_host", "on_disk"])
+def test_interrupted_and_resumed_run_writes_the_same_files_as_an_uninterrupted_one(tmp_path, monkeypatch, memory):
+    """On the CPU, bit for bit: the USD layers, mesh.ply and surfels.ply and the summary's figures; with memory
+    budgets also while frozen regions are held in host memory or spilled to disk at the checkpoint."""
+    from warpgs.pipeline import run_scene
+
+    data = {**TINY, "mapping": {"iterations": 5, "n_obs": 2}, "memory": memory, "device": "cpu"}
+
+    def config(out):
+        return config_from_dict({**data, "output": {**TINY["output"], "folder": str(out)}})
+
+    whole = run_scene(config(tmp_path / "whole"))
+    step = Reconstructor.step
+
+    def interrupted(rec, frame):  # Ctrl-C as frame 7 is mapped: the checkpoint holds frames 0-5
+        if rec.frames == 6:
+            raise KeyboardInterrupt
+        return step(rec, frame)
+
+    monkeypatch.setattr(Reconstructor, "step", interrupted)
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        run_scene(config(out))
+    monkeypatch.undo()
+    saved = read_checkpoint(out / CHECKPOINT_NAME)
+    assert int(saved["run/frames"]) == 6
+    if memory:  # the checkpoint holds host regions by value, spilled ones by the files, still there
+        held = len(saved["reconstructor/mapper/offload/host_keys"])
+        spilled = [Path(str(p)) for p in saved["reconstructor/mapper/offload/disk_paths"]]
+        assert (held > 0, len(spilled) > 0) == ((False, True) if memory is ON_DISK else (True, False))
+        assert all(p.is_file() for p in spilled)
+    resumed = run_scene(config(out), resume=True)
+    assert resumed["resumed_at_frame"] == 6
+    assert {k: v for k, v in resumed.items() if k not in _RUN_FIGURES} == \
+        {k: v for k, v in whole.items() if k not in _RUN_FIGURES}
+    files = _run_files(out)
+    assert files.keys() == _run_files(tmp_path / "whole").keys() and "mesh.ply" in files
+    for name, content in _run_files(tmp_path / "whole").items():
+        assert files[name] == content, name
+    assert not (out / "spill").exists() and not (out / CHECKPOINT_NAME).exists()  # a finished run keeps neither
+
+
 # ---- the command line, killed and resumed ----------------------------------------------------------------------
 
 def _scene_file(tmp_path: Path) -> Path:

@@ -75,9 +75,11 @@ class SurfelOffload:
         self.spill_folder = None if spill_folder is None else Path(spill_folder)
         self.keep_radius = float(keep_radius)
         self.region_size = float(region_size)
-        self._host: dict[tuple[int, int, int], dict[str, np.ndarray]] = {}
-        self._disk: dict[tuple[int, int, int], Path] = {}
-        self._disk_uids: dict[tuple[int, int, int], np.ndarray] = {}
+        self._host: dict[tuple[int, int, int], dict[str, np.ndarray]] = {}  # region -> its rows
+        # spilled file -> its region, and the ids of its rows. A region may have several files: surfels added
+        # there while it was off the device leave it later on their own.
+        self._disk: dict[Path, tuple[int, int, int]] = {}
+        self._disk_uids: dict[Path, np.ndarray] = {}
         self._spills = 0  # spilled files written so far: each gets a new name
         self._stale: list[Path] = []  # spilled files read back, deleted by drop_stale()
         self.moved_out = 0  # surfels moved off the device so far (a region moved twice counts twice)
@@ -100,7 +102,7 @@ class SurfelOffload:
 
     def cloud(self) -> SurfelCloud:
         """Every surfel off the device in natural units (the spilled ones are read back from disk)."""
-        parts = list(self._host.values()) + [read_checkpoint(p) for p in self._disk.values()]
+        parts = list(self._host.values()) + [read_checkpoint(p) for p in self._disk]
         if not parts:
             return SurfelCloud(*(np.zeros((0, w), np.float32) for w in (3, 4, 3)), np.zeros(0, np.float32),
                                np.zeros((0, 3), np.float32))
@@ -118,11 +120,13 @@ class SurfelOffload:
     def before_step(self, mapper, T_wc: np.ndarray) -> int:
         """Bring the regions within keep_radius of the camera back onto the device; returns surfels restored."""
         camera = np.asarray(T_wc, np.float64)[:3, 3]
-        near = [k for k in (*self._host, *self._disk)
-                if np.linalg.norm(self._centres([k])[0] - camera) <= self.keep_radius]
-        if not near:
+        def is_near(key):
+            return np.linalg.norm(self._centres([key])[0] - camera) <= self.keep_radius
+
+        parts = [self._host.pop(k) for k in [k for k in self._host if is_near(k)]]
+        parts += [self._read_spilled(p) for p in [p for p, k in self._disk.items() if is_near(k)]]
+        if not parts:
             return 0
-        parts = [self._host.pop(k) if k in self._host else self._read_spilled(k) for k in near]
         rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         self._append(mapper, rows)
         return len(rows["state/uid"])
@@ -161,7 +165,10 @@ class SurfelOffload:
         region_of_row = cells[out]
         for r in np.flatnonzero(chosen):
             in_region = np.all(region_of_row == keys[r], axis=1)
-            self._host[tuple(int(v) for v in keys[r])] = {k: v[in_region] for k, v in rows.items()}
+            key = tuple(int(v) for v in keys[r])
+            held = self._host.get(key)  # surfels of this region that left the device before stay with them
+            self._host[key] = {k: v[in_region] if held is None else np.concatenate([held[k], v[in_region]])
+                               for k, v in rows.items()}
         index = mapper.surfels.compact(~out)
         index_wp = wp.array(index.astype(np.int32), dtype=wp.int32, device=mapper.device)
         mapper.optimizer.state.compact(index_wp, len(index))
@@ -182,11 +189,11 @@ class SurfelOffload:
             path = self.spill_folder / ("region_" + "_".join(str(v) for v in key) + f"_{self._spills}.npz")
             self._spills += 1
             write_checkpoint(path, rows)
-            self._disk[key], self._disk_uids[key] = path, rows["state/uid"].copy()
+            self._disk[path], self._disk_uids[path] = key, rows["state/uid"].copy()
 
-    def _read_spilled(self, key) -> dict[str, np.ndarray]:
-        path = self._disk.pop(key)
-        self._disk_uids.pop(key)
+    def _read_spilled(self, path: Path) -> dict[str, np.ndarray]:
+        self._disk.pop(path)
+        self._disk_uids.pop(path)
         rows = {k: v for k, v in read_checkpoint(path).items() if "/" in k}
         self._stale.append(path)
         return rows
@@ -199,7 +206,7 @@ class SurfelOffload:
 
     def spilled_files(self) -> list[Path]:
         """Every spilled file on disk: the regions held there and those read back but kept for a checkpoint."""
-        return sorted({*self._disk.values(), *self._stale})
+        return sorted({*self._disk, *self._stale})
 
     def remove_spilled(self) -> None:
         """Delete every spilled file, and the spill folder if nothing else is in it: once no checkpoint names
@@ -213,16 +220,16 @@ class SurfelOffload:
     # ---- checkpoints --------------------------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """The host store (its rows, region by region) and the spilled regions' files and ids, flat arrays."""
+        """The host store (its rows, region by region) and the spilled files, their regions and ids, flat arrays."""
         host = list(self._host)
-        disk = list(self._disk)
+        disk = list(self._disk)  # paths
         out = {"moved_out": np.array(self.moved_out), "spills": np.array(self._spills),
                "host_keys": np.asarray(host, np.int64).reshape(-1, 3),
                "host_sizes": np.array([len(self._host[k]["state/uid"]) for k in host], np.int64),
-               "disk_keys": np.asarray(disk, np.int64).reshape(-1, 3),
-               "disk_paths": np.array([str(self._disk[k]) for k in disk], dtype=str),
-               "disk_sizes": np.array([len(self._disk_uids[k]) for k in disk], np.int64),
-               "disk_uids": np.concatenate([self._disk_uids[k] for k in disk]) if disk else np.zeros(0, np.int32),
+               "disk_keys": np.asarray([self._disk[p] for p in disk], np.int64).reshape(-1, 3),
+               "disk_paths": np.array([str(p) for p in disk], dtype=str),
+               "disk_sizes": np.array([len(self._disk_uids[p]) for p in disk], np.int64),
+               "disk_uids": np.concatenate([self._disk_uids[p] for p in disk]) if disk else np.zeros(0, np.int32),
                "stale": np.array([str(p) for p in self._stale], dtype=str)}
         if host:
             for name in self._host[host[0]]:
@@ -244,8 +251,8 @@ class SurfelOffload:
             path = Path(str(path))
             if not path.is_file():
                 raise DataError(f"{path}: spilled surfels named by the checkpoint are missing")
-            key = tuple(int(v) for v in key)
-            self._disk[key], self._disk_uids[key] = path, d["disk_uids"][starts[i]:starts[i + 1]].copy()
+            self._disk[path] = tuple(int(v) for v in key)
+            self._disk_uids[path] = d["disk_uids"][starts[i]:starts[i + 1]].copy()
         self._stale = [Path(str(p)) for p in d["stale"]]
 
     @staticmethod
