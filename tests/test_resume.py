@@ -176,8 +176,13 @@ def test_interrupted_and_resumed_run_writes_the_same_files_as_an_uninterrupted_o
         spilled = [Path(str(p)) for p in saved["reconstructor/mapper/offload/disk_paths"]]
         assert (held > 0, len(spilled) > 0) == ((False, True) if memory is ON_DISK else (True, False))
         assert all(p.is_file() for p in spilled)
+    from warpgs.sources.synthetic import SyntheticSource
+
+    loaded, load = [], SyntheticSource._load
+    monkeypatch.setattr(SyntheticSource, "_load", lambda source, i: loaded.append(i) or load(source, i))
     resumed = run_scene(config(out), resume=True)
     assert resumed["resumed_at_frame"] == 6
+    assert loaded == list(range(6, 12))  # the source seeks to the checkpoint's frame
     assert {k: v for k, v in resumed.items() if k not in _RUN_FIGURES} == \
         {k: v for k, v in whole.items() if k not in _RUN_FIGURES}
     files = _run_files(out)

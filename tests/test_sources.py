@@ -403,19 +403,41 @@ def test_tum_real_frame_through_imageio():
     assert valid.size > 0.5 * depth.size and 0.3 < np.median(valid) < 10.0
 
 
-def test_frames_after_reads_only_the_frames_after_the_given_index():
+def _synthetic(tmp_path, **options):
     from warpgs.config import config_from_dict
-    from warpgs.sources import open_source
 
-    cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room", "max_frames": 6, "stride": 2,
-                                       "intrinsics": {"width": 16, "height": 12, "fx": 13, "fy": 13, "cx": 7.5,
-                                                      "cy": 5.5}}})
-    source = open_source(cfg.source, device="cpu")
+    return open_source(config_from_dict({"source": {
+        "type": "synthetic", "scene": "room", "max_frames": 6, **options,
+        "intrinsics": {"width": 16, "height": 12, "fx": 13, "fy": 13, "cx": 7.5, "cy": 5.5}}}).source, device="cpu")
+
+
+SOURCES = {  # a source of each kind, opened on a folder its fixture wrote
+    "synthetic": _synthetic,
+    "replica": lambda root, **o: open_("replica", root, intrinsics=fixtures.intrinsics_config(
+        fixtures.write_replica(root, n=6)[0]), **o),
+    "tum": lambda root, **o: open_("tum", root, intrinsics=fixtures.intrinsics_config(
+        fixtures.write_tum(root, n=6)[0]), **o),
+    "redwood": lambda root, **o: fixtures.write_redwood(root, n=6) and open_("redwood", root, **o),
+    "scannetpp_dslr": lambda root, **o: fixtures.write_scannetpp_dslr(root, n=6) and open_("scannetpp", root, **o),
+    "scannetpp_iphone": lambda root, **o: fixtures.write_scannetpp_iphone(root, n=6) and open_("scannetpp", root, **o),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(SOURCES))
+@pytest.mark.parametrize("stride", [1, 2])
+def test_frames_after_an_index_are_the_rest_of_a_full_read_and_nothing_before_is_loaded(tmp_path, kind, stride):
+    source = SOURCES[kind](tmp_path, stride=stride)
+    full = list(source)
+    assert len(full) >= 3 and [f.index for f in full] == list(range(0, stride * len(full), stride))
     loaded = []
     load = source._load
     source._load = lambda i: loaded.append(i) or load(i)
-    every = [f.index for f in source]
-    loaded.clear()
-    after = list(source.frames_after(every[2]))
-    assert [f.index for f in after] == every[3:] and loaded == every[3:]
-    np.testing.assert_array_equal(after[0].depth, next(iter(source.frames_after(every[2]))).depth)
+    for k in range(len(full) + 1):
+        loaded.clear()
+        after = list(source.frames_after(full[k - 1].index if k else -1))
+        assert loaded == [f.index for f in full[k:]]  # the frames before are not even opened
+        assert len(after) == len(full) - k
+        for got, want in zip(after, full[k:]):
+            assert (got.index, got.timestamp, got.files) == (want.index, want.timestamp, want.files)
+            for name in ("rgb", "depth", "K", "T_wc"):
+                np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import bisect
 import sys
 from collections.abc import Iterator
 
@@ -19,7 +20,7 @@ class FrameSource(abc.ABC):
     """A sequence of posed RGB-D frames read lazily, one at a time.
 
     Subclasses index their dataset in `__init__` (file lists and poses only, never images) and
-    implement `_count()` and `_load(i)` for the i-th raw frame; this class applies stride,
+    implement `_count()` and `_load(i)`, which reads raw frame i alone; this class applies stride,
     max_frames, the intrinsics override, validation and the on_bad_frame policy.
     """
 
@@ -62,11 +63,11 @@ class FrameSource(abc.ABC):
         return self.frames_after(-1)
 
     def frames_after(self, last_index: int) -> Iterator[Frame]:
-        """The frames whose dataset index is above `last_index`, without reading the ones before (a resumed run
-        continues after its last mapped frame)."""
-        for i in self._indices():
-            if i <= last_index:
-                continue
+        """The frames whose dataset index is above `last_index` (a resumed run continues after its last mapped
+        frame). Every reader loads any frame by its index from its file lists, so this seeks straight there:
+        no frame before it is read or decoded."""
+        indices = self._indices()
+        for i in indices[bisect.bisect_right(indices, last_index):]:
             try:
                 yield self._override_intrinsics(self._load(i)).validate(self.config.min_depth, self.config.max_depth)
             except FrameError as err:
