@@ -264,3 +264,68 @@ def test_run_killed_at_random_moments_keeps_a_valid_stage_and_resumes_to_the_sam
     assert len(_stage_layers(out / "scene.usda")) == len(_stage_layers(reference / "scene.usda"))
     resumed, whole = len(read_surfels_ply(out / "surfels.ply")), len(read_surfels_ply(reference / "surfels.ply"))
     assert abs(resumed - whole) <= SURFEL_COUNT_TOLERANCE * whole
+
+
+# ---- faults injected at chosen moments ------------------------------------------------------------------------
+
+# The command line in a process that kills itself with SIGKILL at the n-th rename of a finished file over a name
+# matching a pattern (every file is written under a temporary name and renamed): just before it ("before": the
+# temporary file is complete, the final name still the old file) or just after it.
+_KILLING_RUN = """
+import os, re, signal, sys
+pattern, count, when = os.environ["WARPGS_TEST_KILL_AT"].split("|")
+renames, replace = [], os.replace
+def replace_or_die(src, dst, *args, **kwargs):
+    if re.search(pattern, os.fspath(dst)):
+        renames.append(dst)
+        if len(renames) == int(count):
+            if when == "after":
+                replace(src, dst, *args, **kwargs)
+            os.kill(os.getpid(), signal.SIGKILL)
+    return replace(src, dst, *args, **kwargs)
+os.replace = replace_or_die
+from warpgs.run import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+# (file renamed, when, how many times a run renames it at least): a layer, a spilled region, a checkpoint, the
+# root, the final mesh, the summary
+FAULTS = [(r"layers/update_\d+\.usdc$", "before", 2), (r"spill/region_", "before", 2),
+          (r"checkpoint\.npz$", "before", 2), (r"scene\.usda$", "after", 2), (r"mesh\.ply$", "before", 1),
+          (r"summary\.json$", "after", 1)]
+
+
+def test_runs_killed_while_writing_resume_to_the_same_files(tmp_path):
+    """kill -9 during a layer write, a spill to disk, a checkpoint write, right after the root is rewritten,
+    while the final mesh is written and once the summary is: after each kill the stage opens with every layer it
+    lists and the checkpoint names only files that are there; `--resume` then ends with the files of a run never
+    killed, bit for bit (CPU), and nothing else: no checkpoint, spilled surfel or temporary file is left."""
+    from warpgs.pipeline import run_scene
+
+    data = {**TINY, "source": {**TINY["source"], "max_frames": 8}, "mapping": {"iterations": 5, "n_obs": 2},
+            "memory": ON_DISK, "device": "cpu"}
+    run_scene(config_from_dict({**data, "output": {**TINY["output"], "folder": str(tmp_path / "whole")}}))
+    scene = tmp_path / "faults.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    out = tmp_path / "killed"
+    rng = np.random.default_rng(5)
+    killed = 0
+    for attempt, (pattern, when, most) in enumerate(FAULTS):
+        count = int(rng.integers(1, most + 1))  # which such rename of the process
+        done = subprocess.run([sys.executable, "-c", _KILLING_RUN, str(scene), "--out", str(out),
+                               *(("--resume",) if attempt else ())], capture_output=True, text=True, timeout=120,
+                              env={**os.environ, "WARPGS_TEST_KILL_AT": f"{pattern}|{count}|{when}"})
+        assert done.returncode in (0, -signal.SIGKILL), done.stderr
+        assert "Traceback" not in done.stderr
+        killed += done.returncode == -signal.SIGKILL
+        _stage_layers(out / "scene.usda")
+        if (out / CHECKPOINT_NAME).exists():
+            saved = read_checkpoint(out / CHECKPOINT_NAME)
+            assert all(Path(str(p)).is_file() for p in saved["reconstructor/mapper/offload/disk_paths"])
+    assert killed == len(FAULTS)
+    done = subprocess.run(_command(scene, out, "cpu", "--resume"), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    files, whole = _run_files(out), _run_files(tmp_path / "whole")
+    assert sorted(files) == sorted(whole)
+    for name, content in whole.items():
+        assert files[name] == content, name

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError, WarpgsError
+from .export import temporary_path
 
 __all__ = ["CHECKPOINT_NAME", "CHECKPOINT_VERSION", "write_checkpoint", "read_checkpoint", "nest", "section"]
 
@@ -39,7 +40,7 @@ def section(state: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
 def write_checkpoint(path: str | os.PathLike, state: dict[str, np.ndarray]) -> Path:
     """Write `state` (flat dict of arrays) to `path` atomically; returns the path."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = temporary_path(path)
     arrays = {key: np.asarray(value) for key, value in state.items()}
     arrays["format"] = np.array(_FORMAT)
     arrays["version"] = np.array(CHECKPOINT_VERSION)

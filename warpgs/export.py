@@ -7,6 +7,7 @@ final name, so a reader never sees a half-written file.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,8 @@ __all__ = [
     "rgb_from_sh_dc",
     "sh_dc_from_rgb",
     "write_atomically",
+    "temporary_path",
+    "remove_temporaries",
     "write_mesh",
     "write_surfels_ply",
     "read_surfels_ply",
@@ -53,9 +56,25 @@ def rgb_from_sh_dc(dc: np.ndarray) -> np.ndarray:
     return (np.asarray(dc, np.float64) * SH_C0 + 0.5).astype(np.float32)
 
 
+def temporary_path(path: Path) -> Path:
+    """Where `path` is written before it is renamed over the final name: the same folder and the same extension
+    (USD picks the file format by it), under a hidden name of this process that no reader looks for."""
+    path = Path(path)
+    return path.with_name(f".tmp{os.getpid()}_{path.name}")
+
+
+def remove_temporaries(folder: Path) -> list[Path]:
+    """Delete the temporary files (temporary_path) that a process killed while writing left in `folder` and its
+    subfolders, which no other process may be writing to; returns the files deleted."""
+    left = [p for p in Path(folder).rglob(".tmp*_*") if re.fullmatch(r"\.tmp\d+_.+", p.name) and p.is_file()]
+    for p in left:
+        p.unlink(missing_ok=True)
+    return left
+
+
 def write_atomically(path: Path, data: bytes) -> None:
     """Write bytes to path through a temporary file in the same folder and os.replace."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = temporary_path(path)
     try:
         tmp.write_bytes(data)
         os.replace(tmp, path)

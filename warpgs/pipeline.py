@@ -13,7 +13,7 @@ from .checkpoint import CHECKPOINT_NAME, nest, read_checkpoint, section, write_c
 from .config import Config
 from .device import peak_memory_mb, resolve_device
 from .errors import WarpgsError
-from .export import write_atomically
+from .export import remove_temporaries, write_atomically
 from .sources import open_source
 
 __all__ = ["run_scene", "format_summary", "write_json", "SUMMARY_NAME"]
@@ -77,6 +77,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     except OSError as err:
         raise WarpgsError(f"{out_dir}: cannot create the output folder: {err.strerror or err}") from None
     checkpoint_path, summary_path = out_dir / CHECKPOINT_NAME, out_dir / SUMMARY_NAME
+    remove_temporaries(out_dir)  # what a run killed while writing a file left, none of it ever complete
     saved = None
     if resume:
         finished = _finished_run(summary_path, len(source), checkpoint_path.is_file())

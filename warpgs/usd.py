@@ -31,7 +31,7 @@ import numpy as np
 
 from warpgs.arrays import MeshChunk, SurfelCloud
 from warpgs.errors import ConfigError, DataError, WarpgsError
-from warpgs.export import checked_mesh, checked_surfels, rgb_from_sh_dc, sh_dc_from_rgb
+from warpgs.export import checked_mesh, checked_surfels, rgb_from_sh_dc, sh_dc_from_rgb, temporary_path
 
 __all__ = ["StageWriter", "read_surfels", "usd_quaternions", "quaternions_from_usd",
            "ROOT_NAME", "MESH_SCOPE", "MARGIN_PATH", "SURFEL_SCOPE", "CAMERA_PATH"]
@@ -229,7 +229,7 @@ def _new_layer_stage(suffix: str, up_axis: str, frames_per_second: float):
 def _export_layer(layer, path: Path) -> None:
     """Write a layer to path atomically: export under a temporary name with the same extension (which
     picks the file format), then os.replace."""
-    tmp = path.with_name(f".tmp{os.getpid()}_{path.name}")
+    tmp = temporary_path(path)
     try:
         ok = layer.Export(str(tmp))
     except Exception as err:  # pxr raises Tf.ErrorException with the reason
