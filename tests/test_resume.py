@@ -1,6 +1,7 @@
 """Checkpoints and resuming: a reconstruction saved and loaded continues as if never stopped, and a run killed
 with SIGKILL at random moments leaves a stage that opens and a checkpoint that `--resume` finishes from."""
 
+import errno
 import json
 import os
 import signal
@@ -325,6 +326,43 @@ def test_runs_killed_while_writing_resume_to_the_same_files(tmp_path):
     assert killed == len(FAULTS)
     done = subprocess.run(_command(scene, out, "cpu", "--resume"), capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    files, whole = _run_files(out), _run_files(tmp_path / "whole")
+    assert sorted(files) == sorted(whole)
+    for name, content in whole.items():
+        assert files[name] == content, name
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS], ids=["disk_full", "read_only"])
+def test_a_folder_that_stops_taking_files_mid_run_ends_in_a_named_error_and_resumes_once_it_does(
+        tmp_path, monkeypatch, capsys, code):
+    """From the third layer on every file fails to land (simulated: the rename raises the error a full disk or a
+    folder turned read-only gives). The run ends in one error line naming the layer, with exit code 1 and the two
+    complete layers on the stage; once files land again, `--resume` ends with the files of a run never stopped."""
+    from warpgs.run import main
+
+    data = {**TINY, "source": {**TINY["source"], "max_frames": 8}, "device": "cpu"}
+    scene = tmp_path / "scene.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    assert main([str(scene), "--out", str(tmp_path / "whole")]) == 0
+    out, real, refused = tmp_path / "stopped", os.replace, []
+
+    def replace(src, dst, *args, **kwargs):
+        if refused or os.fspath(dst).endswith("update_0002.usdc"):
+            refused.append(dst)
+            raise OSError(code, os.strerror(code), os.fspath(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    capsys.readouterr()
+    assert main([str(scene), "--out", str(out)]) == 1
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warpgs: error:")]
+    assert len(errors) == 1 and str(out / "layers" / "update_0002.usdc") in errors[0]
+    assert os.strerror(code) in errors[0]
+    monkeypatch.undo()
+    assert [p for p in _stage_layers(out / "scene.usda") if "update_" in p] == [
+        "./layers/update_0001.usdc", "./layers/update_0000.usdc"]
+    assert not list(out.rglob(".tmp*"))
+    assert main([str(scene), "--out", str(out), "--resume"]) == 0
     files, whole = _run_files(out), _run_files(tmp_path / "whole")
     assert sorted(files) == sorted(whole)
     for name, content in whole.items():

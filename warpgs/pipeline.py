@@ -136,7 +136,8 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     }
     if saved is not None:
         summary["resumed_at_frame"] = int(saved["run/frames"])
-    summary.update(outputs.finish())
+    finished = _unless_failed_before(error, outputs.finish, "the final outputs")
+    summary.update(finished or {"outputs": []})
     if error is not None:
         summary["error"] = str(error)
     elif not cfg.output.keep_checkpoint:  # nothing is left to resume: what only a resume needs goes
@@ -146,7 +147,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     summary["checkpoint"] = str(checkpoint_path) if checkpoint_path.is_file() else None
     summary["files"] = _files_left(out_dir, rec.spilled_files(), summary_path)
     summary["files_mb"] = sum(Path(f).stat().st_size for f in summary["files"] if Path(f) != summary_path) / 2**20
-    write_json(summary_path, summary)
+    _unless_failed_before(error, lambda: write_json(summary_path, summary), SUMMARY_NAME)
     if error is not None:
         raise error
     return summary
@@ -175,6 +176,18 @@ def _files_left(out_dir: Path, spilled: list[Path], summary_path: Path) -> list[
     """Every file in the output folder once the summary is written, and spilled files outside it."""
     inside = {p for p in out_dir.rglob("*") if p.is_file()} | {summary_path}
     return sorted(str(p) for p in inside | set(spilled))
+
+
+def _unless_failed_before(error, action, what: str):
+    """action(); where the run failed already (a full disk, say), its failure costs only `what`, with a note: the
+    first error stands."""
+    if error is None:
+        return action()
+    try:
+        return action()
+    except WarpgsError as err:
+        print(f"warpgs: {what} could not be written either: {err}", file=sys.stderr)
+        return None
 
 
 def _flush_after(rec, outputs) -> None:

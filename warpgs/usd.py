@@ -236,10 +236,14 @@ def _export_layer(layer, path: Path) -> None:
         ok, reason = False, str(err)
     else:
         reason = "USD could not export the layer"
-    if not ok:
-        tmp.unlink(missing_ok=True)
-        raise WarpgsError(f"{path}: cannot write: {reason}")
-    os.replace(tmp, path)
+    if ok:
+        try:
+            os.replace(tmp, path)
+            return
+        except OSError as err:
+            reason = err.strerror or str(err)
+    tmp.unlink(missing_ok=True)
+    raise WarpgsError(f"{path}: cannot write: {reason}")
 
 
 class StageWriter:
