@@ -88,8 +88,9 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
         else:
             print(f"warpgs: no checkpoint in {out_dir}; starting from the first frame", file=sys.stderr)
     else:
-        checkpoint_path.unlink(missing_ok=True)
-        summary_path.unlink(missing_ok=True)
+        for path in (checkpoint_path, summary_path):
+            if path.is_file():  # anything else in the way is reported when the run writes there
+                path.unlink()
     rec = Reconstructor(cfg, device=device)
     if saved is not None:
         rec.load_state_dict(section(saved, "reconstructor"))
