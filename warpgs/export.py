@@ -64,9 +64,11 @@ def temporary_path(path: Path) -> Path:
 
 
 def remove_temporaries(folder: Path) -> list[Path]:
-    """Delete the temporary files (temporary_path) that a process killed while writing left in `folder` and its
-    subfolders, which no other process may be writing to; returns the files deleted."""
-    left = [p for p in Path(folder).rglob(".tmp*_*") if re.fullmatch(r"\.tmp\d+_.+", p.name) and p.is_file()]
+    """Delete the temporary files (temporary_path) that a process killed while writing left in `folder` and the
+    folders directly in it (an output folder's layers/ and spill/), which no other process may be writing to;
+    returns the files deleted."""
+    folders = [Path(folder), *(p for p in Path(folder).iterdir() if p.is_dir())] if Path(folder).is_dir() else []
+    left = [p for f in folders for p in f.glob(".tmp*_*") if re.fullmatch(r"\.tmp\d+_.+", p.name) and p.is_file()]
     for p in left:
         p.unlink(missing_ok=True)
     return left

@@ -18,6 +18,8 @@ from .sources import open_source
 
 __all__ = ["run_scene", "format_summary", "write_json", "SUMMARY_NAME"]
 
+SUMMARY_NAME = "summary.json"
+
 
 def write_json(path: Path, data: dict) -> None:
     """Write under a temporary name and rename, so a reader never sees half a file (WarpgsError where it
@@ -51,9 +53,6 @@ class _Progress:
             self.bar.close()
 
 
-SUMMARY_NAME = "summary.json"
-
-
 def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     """Reconstruct the scene of `cfg`, writing into its output folder; returns the summary.
 
@@ -77,7 +76,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     except OSError as err:
         raise WarpgsError(f"{out_dir}: cannot create the output folder: {err.strerror or err}") from None
     checkpoint_path, summary_path = out_dir / CHECKPOINT_NAME, out_dir / SUMMARY_NAME
-    remove_temporaries(out_dir)  # what a run killed while writing a file left, none of it ever complete
+    remove_temporaries(out_dir)  # files a killed run did not get to rename: never part of the outputs
     saved = None
     if resume:
         finished = _finished_run(summary_path, len(source), checkpoint_path.is_file())
