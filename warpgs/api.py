@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +49,7 @@ class Reconstructor:
         self.store = MeshStore(config.meshing, device=self.device)
         self.frames = 0
         self.last_stats: FrameStats | None = None
+        self.last_ms: dict[str, float] = {}
         self._quality = TrainingViewQuality(self.device)
         self._feed = StoreFeed(self.device)
         self._frozen_regions: set = set()
@@ -76,16 +78,18 @@ class Reconstructor:
         """Map one frame (warpgs.Frame: rgb, depth in metres, K in pixels, T_wc camera-to-world in OpenCV
         axes) and update the mesh where it changed. Returns the MeshDelta of chunk ids added, changed and
         removed by this frame (contents: `self.store.chunk(id)`). FrameError if the frame's size differs
-        from the first frame's.
+        from the first frame's. `last_ms` then holds the step's host milliseconds by stage (see _StageClock).
 
         With meshing.overlap the mesh update of a frame runs during the next step, while the device optimises
         that frame's map: the delta returned is then the previous frame's, and `flush()` brings the mesh up to
         date (`mesh()`, `state_dict()` and `save()` do so themselves)."""
         self._ensure_size(frame)
+        clock = _StageClock()
         # The update beside this step waits for what the device stream did before it (store arrays written
         # between steps, such as the frozen-chunk mask that chunk_ids_at may extend), not for this step's work.
         before = None if self._mesh_stream is None else wp.get_stream(self.device).record_event()
         points = self._points.build(frame)
+        clock.lap("points")
         pending, self._pending = self._pending, None
         started, failed = [], []
 
@@ -106,14 +110,19 @@ class Reconstructor:
                 self._pending = pending
             raise
         self.frames += 1
+        clock.lap("map")
         self._quality.add(self._mapper, frame)
+        clock.lap("quality")
         changes = self._mesh_changes()
         if not self.config.meshing.overlap:
-            return self._reported(self._update_mesh(changes))
-        self._pending = changes
+            delta = self._update_mesh(changes)
+        else:
+            self._pending, delta = changes, MeshDelta()
+        clock.lap("mesh")
+        self.last_ms = clock.ms
         if failed:
             raise failed[0]
-        return self._reported(MeshDelta())
+        return self._reported(delta)
 
     def flush(self) -> MeshDelta:
         """Run the mesh update still waiting with meshing.overlap (none without it): the mesh then matches
@@ -194,15 +203,16 @@ class Reconstructor:
                           surfels_on_host=off["host"], surfels_on_disk=off["disk"])
         return counts
 
-    def surfels(self) -> SurfelCloud:
+    def surfels(self, *, on_device_only: bool = False) -> SurfelCloud:
         """Host copy (SurfelCloud of NumPy arrays, world frame, metres) of the whole surfel map; a snapshot,
-        so later steps do not change it. Its length is counts()["surfels"]."""
+        so later steps do not change it. Its length is counts()["surfels"]. on_device_only: only the surfels on
+        the device (memory budgets move others off it), without reading any back from host memory or disk."""
         if self._mapper is None:
             return SurfelCloud(*(np.zeros((0, w), np.float32) for w in (3, 4, 3)), np.zeros(0, np.float32),
                                np.zeros((0, 3), np.float32))
         live = self._mapper.surfels.to_cloud()
         offload = self._mapper.offload
-        return live if offload is None else SurfelCloud.concatenate([live, offload.cloud()])
+        return live if offload is None or on_device_only else SurfelCloud.concatenate([live, offload.cloud()])
 
     def mesh(self, finished: bool = True) -> wp.Mesh:
         """The whole mesh as a wp.Mesh on the reconstructor's device (world frame, metres), for
@@ -308,6 +318,25 @@ class Reconstructor:
         rec = cls(config, device=device)
         rec.load_state_dict(read_checkpoint(path))
         return rec
+
+
+class _StageClock:
+    """Host milliseconds between successive laps, by stage name (Reconstructor.last_ms).
+
+    The stages of a step: "points" (the frame's oriented points), "map" (adding, optimising, pruning and freezing
+    surfels; with meshing.overlap it includes the previous frame's mesh update, which runs beside the
+    optimisation), "quality" (the training-view figures), "mesh" (the mesh update; with overlap only taking the
+    changes from the map). Launches are asynchronous on CUDA: a stage's time there includes the device work of
+    earlier stages that its first read-back waits for."""
+
+    def __init__(self):
+        self.ms: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, name: str):
+        now = time.perf_counter()
+        self.ms[name] = 1e3 * (now - self._last)
+        self._last = now
 
 
 @dataclass

@@ -29,6 +29,7 @@ __all__ = [
     "scene_file",
 ]
 
+VIEWER_MAX_SURFELS = 100_000  # output.viewer_max_surfels: a room at the default spacing; the viewer stays fluid
 SOURCE_TYPES = ("synthetic", "replica", "tum", "redwood", "scannetpp")
 
 
@@ -182,7 +183,12 @@ class MeshingConfig:
 class OutputConfig:
     """What a run writes. folder: output folder (default out/<scene file stem>).
     layer_every: a USD sublayer every this many frames (and one at the end).
-    keep_checkpoint: keep checkpoint.npz (and the spilled surfels it names) after a run that finished."""
+    keep_checkpoint: keep checkpoint.npz (and the spilled surfels it names) after a run that finished.
+    viewer: rerun streams the run to a Rerun viewer (one the run starts, or the one listening at `connect`, a
+    rerun+http://HOST:PORT/proxy address) and records it to <folder>/run.rrd; record: true records it without a
+    viewer (warpgs.viewer; both need the viewer extra, rerun-sdk). viewer_every: log every this many frames
+    (the mesh changes in between come with the next logged frame). viewer_max_surfels: at most this many
+    surfels are logged per logged frame (an even sample of the map beyond it)."""
 
     folder: str | None = None
     usd: bool = True
@@ -192,6 +198,15 @@ class OutputConfig:
     flatten: bool = False
     progress: bool = True
     keep_checkpoint: bool = False
+    viewer: Literal["none", "rerun"] = "none"
+    record: bool = False
+    connect: str | None = None
+    viewer_every: int = field(default=1, metadata=_range(1))
+    viewer_max_surfels: int = field(default=VIEWER_MAX_SURFELS, metadata=_range(0))
+
+    def uses_rerun(self) -> bool:
+        """Whether the run logs to Rerun (a viewer, a recording or both)."""
+        return self.viewer == "rerun" or self.record
 
 
 @dataclass
@@ -368,6 +383,25 @@ def _check_source(src: SourceConfig, file: str, base: Path):
     src.path = str(path)
 
 
+VIEWER_URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+
+
+def _check_output(out: OutputConfig, file: str):
+    """A viewer address Rerun can connect to, only with a viewer; and rerun-sdk installed where it is used (found,
+    not imported: importing it is left to the run)."""
+    import importlib.util
+
+    if out.connect is not None:
+        if out.viewer != "rerun":
+            raise ConfigError(file, "output.connect", "needs output.viewer: rerun")
+        if not out.connect.startswith(VIEWER_URL_SCHEMES):
+            raise ConfigError(file, "output.connect", f"got {out.connect!r}, expected an address starting with "
+                              f"{', '.join(VIEWER_URL_SCHEMES)} (e.g. rerun+http://127.0.0.1:9876/proxy)")
+    if out.uses_rerun() and importlib.util.find_spec("rerun") is None:
+        key = "output.viewer" if out.viewer == "rerun" else "output.record"
+        raise ConfigError(file, key, "needs rerun-sdk, which is not installed: pip install 'warpgs[viewer]'")
+
+
 def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, name: str | None = None) -> Config:
     """Validate a parsed scene file. Relative data paths resolve against `base` (the file's folder)."""
     if data is None:
@@ -380,6 +414,7 @@ def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, 
     cfg = _build(Config, data, file, "")
     cfg.file = file
     _check_device(cfg.device, file)
+    _check_output(cfg.output, file)
     _check_source(cfg.source, file, base or Path.cwd())
     return cfg
 

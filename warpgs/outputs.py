@@ -13,6 +13,7 @@ from .config import Config
 from .evaluate import GT_SAMPLES, VisibilityTracker, mesh_metrics, sample_surface
 from .frame import Frame
 from .mesh_store import MeshDelta
+from .viewer import RECORDING_NAME, open_run_logger
 
 __all__ = ["RunOutputs"]
 
@@ -54,11 +55,17 @@ class RunOutputs:
         self.ground_truth = ground_truth
         self.visibility = None
         self.last_frame: Frame | None = None  # for the picture of the surfel render beside its input
+        self.viewer = open_run_logger(cfg, self.folder, reconstructor, self.up_axis)  # output.viewer/record, or None
         if ground_truth is not None:
             gt_points = sample_surface(*ground_truth, GT_SAMPLES, seed=0)
             self.visibility = VisibilityTracker(gt_points, device=reconstructor.device)
         if state is not None:
             self._load_state_dict(state)
+
+    @property
+    def up_axis(self) -> str:
+        """The world's up axis in the outputs, "Z" or "Y"."""
+        return self.writer.up_axis if self.writer is not None else "Z"
 
     def after_frame(self, frame: Frame, delta: MeshDelta):
         """A frame was mapped and `delta` is what the mesh update during its step changed."""
@@ -70,9 +77,13 @@ class RunOutputs:
             self.visibility.observe(frame.depth, frame.K, frame.T_wc)
         if self.writer is not None and self.frames % self.cfg.output.layer_every == 0:
             self._write_layer()
+        if self.viewer is not None:
+            self.viewer.log_frame(frame)
 
     def after_update(self, delta: MeshDelta):
-        """The chunks `delta` changed go into the next layer."""
+        """The chunks `delta` changed go into the next layer (and to the viewer)."""
+        if self.viewer is not None:
+            self.viewer.mesh_changed(delta)
         for cid in (*delta.added, *delta.changed):
             self.changed.add(cid)
             self.removed.discard(cid)
@@ -152,6 +163,10 @@ class RunOutputs:
         if self.cfg.output.ply:
             written.append(str(write_mesh(self.folder / "mesh.ply", vertices, faces, normals, colors)))
             written.append(str(write_surfels_ply(self.folder / "surfels.ply", self.rec.surfels())))
+        if self.viewer is not None:
+            self.viewer.finish(finished)
+            self.viewer.close()
+            written.append(str(self.folder / RECORDING_NAME))
         summary = {"outputs": written, "usd_layers": self.updates, "hole_triangles": finished.hole_faces,
                    "margin_triangles": finished.margin_faces}
         if self.ground_truth is not None and len(faces):
@@ -175,9 +190,9 @@ class RunOutputs:
             if frame is not None:
                 rgb, _ = self.rec.render(frame.T_wc, frame.K, frame.width, frame.height)
                 views = [(f"input frame {frame.index}", frame.rgb), ("surfel render of its pose", rgb)]
-            up = self.writer.up_axis if self.writer is not None else "Z"
             return write_summary_png(self.folder / SUMMARY_PNG, vertices, faces, ground_truth=self.ground_truth,
-                                     views=views, size=SUMMARY_PANEL_SIZE, up=(0, 0, 1) if up == "Z" else (0, 1, 0),
+                                     views=views, size=SUMMARY_PANEL_SIZE,
+                                     up=(0, 0, 1) if self.up_axis == "Z" else (0, 1, 0),
                                      device=self.rec.device, title=f"{self.cfg.name}: {self.frames} frames")
         except Exception as err:  # noqa: BLE001 - any rendering failure (VTK, OpenGL, fonts) only costs the picture
             print(f"warpgs: warning: could not draw {SUMMARY_PNG}: {type(err).__name__}: {err}", file=sys.stderr)

@@ -1,4 +1,5 @@
 """The command line: `python -m warpgs.run SCENE.yaml [--out DIR] [--max-frames N] [--device cpu|cuda:0] [--resume]`.
+With `--viewer rerun` (or `--connect URL`) the run is shown live in Rerun and recorded to run.rrd.
 
 Every error caused by the input ends in one line on stderr naming the file and what is wrong, and a
 non-zero exit code (2: scene file or options, 3: data); output already written stays valid.
@@ -33,6 +34,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default: device of the scene file)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
+    p.add_argument("--viewer", choices=("none", "rerun"),
+                   help="rerun: watch the run in a Rerun viewer it starts, recorded to run.rrd in the output folder "
+                        "(default: output.viewer of the scene file; needs pip install 'warpgs[viewer]')")
+    p.add_argument("--connect", metavar="URL",
+                   help="stream to the Rerun viewer listening here (e.g. rerun+http://127.0.0.1:9876/proxy) "
+                        "instead of starting one; implies --viewer rerun")
     p.add_argument("--resume", action="store_true",
                    help="continue from the checkpoint in the output folder (written every output.layer_every frames)")
     return p
@@ -52,6 +59,11 @@ def _load(args):
         overrides["output.folder"] = args.out
     if args.no_progress:
         overrides["output.progress"] = False
+    if args.viewer is not None:
+        overrides["output.viewer"] = args.viewer
+    if args.connect is not None:
+        overrides["output.connect"] = args.connect
+        overrides.setdefault("output.viewer", "rerun")
     if not overrides:
         return cfg
     # Re-validate with the overrides applied so a bad option gets the same checks as a bad file entry.
