@@ -30,6 +30,7 @@ if not (Path(__file__).parent / "kernels").is_dir() and (_checkout / "kernels" /
 # public name -> module (relative to this package) that defines it
 _EXPORTS = {
     "Reconstructor": "api",
+    "RerunLogger": "viewer",
     "MeshDelta": "mesh_store",
     "Config": "config",
     "load_config": "config",
