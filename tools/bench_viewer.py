@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     from warpgs.api import Reconstructor
     from warpgs.device import resolve_device
     from warpgs.sources import open_source
-    from warpgs.viewer import RerunLogger
+    from warpgs.viewer import RerunLogger, blueprint
 
     cfg = load_scene(args)
     if args.iterations is not None:
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     plain, logged = Reconstructor(cfg, device=device), Reconstructor(cfg, device=device)
     recording = rr.RecordingStream("warpgs_bench")
-    recording.set_sinks(rr.FileSink(out / "bench.rrd"))
+    recording.set_sinks(rr.FileSink(out / "bench.rrd"), default_blueprint=blueprint())
     logger = RerunLogger(logged, recording=recording, every=args.every, max_surfels=cfg.output.viewer_max_surfels)
     rows = []
     for position, frame in enumerate(open_source(cfg.source, device=device)):

@@ -37,7 +37,7 @@ from .config import VIEWER_MAX_SURFELS
 from .frame import Frame
 from .mesh_store import FinishedMesh, MeshDelta
 
-__all__ = ["RerunLogger", "RECORDING_NAME", "open_run_logger"]
+__all__ = ["RerunLogger", "RECORDING_NAME", "blueprint", "open_run_logger"]
 
 RECORDING_NAME = "run.rrd"  # in the output folder
 
@@ -161,6 +161,25 @@ class RerunLogger:
         self.recording.disconnect()
 
 
+def blueprint():
+    """The viewer layout of a run (a rerun.blueprint.Blueprint): the 3D world large (without the input depth's
+    point cloud, which would hide the mesh), beside the input and the map's render, colour over depth, and the
+    figures over the frames. Send it with `rr.send_blueprint(blueprint())` to a recording a RerunLogger logs into."""
+    import rerun.blueprint as rrb
+
+    def images(name, origin):
+        return rrb.Vertical(rrb.Spatial2DView(name=f"{name} colour", origin=origin, contents="$origin/rgb"),
+                            rrb.Spatial2DView(name=f"{name} depth", origin=origin, contents="$origin/depth"))
+
+    figures = rrb.Vertical(rrb.TimeSeriesView(name="milliseconds per stage", origin="/stats/ms"),
+                           rrb.TimeSeriesView(name="PSNR (dB)", origin="/stats/psnr"),
+                           rrb.TimeSeriesView(name="surfels", origin="/stats/surfels"),
+                           rrb.TimeSeriesView(name="triangles", origin="/stats/triangles"))
+    world = rrb.Spatial3DView(name="world", origin="/world", contents=["+ $origin/**", "- /world/camera/image/depth"])
+    return rrb.Blueprint(rrb.Horizontal(world, images("input", "/world/camera/image"), images("map", "/map"), figures,
+                                        column_shares=[4, 1.5, 1.5, 2]), collapse_panels=True)
+
+
 def open_run_logger(cfg, folder: Path, reconstructor, up_axis: str = "Z") -> RerunLogger | None:
     """The logger of a command-line run (output.viewer / output.record), recording to <folder>/run.rrd and, with a
     viewer, streaming to the one at output.connect or to one it starts; None when both are off."""
@@ -175,7 +194,7 @@ def open_run_logger(cfg, folder: Path, reconstructor, up_axis: str = "Z") -> Rer
         if out.connect is None:
             rr.spawn(connect=False, recording=recording)
         sinks.append(rr.GrpcSink(out.connect))  # the default address is the one spawn starts the viewer at
-    recording.set_sinks(*sinks)
+    recording.set_sinks(*sinks, default_blueprint=blueprint())
     recording.send_recording_name(cfg.name)
     return RerunLogger(reconstructor, recording=recording, every=out.viewer_every, max_surfels=out.viewer_max_surfels,
                        up_axis=up_axis)
