@@ -162,9 +162,9 @@ class RerunLogger:
 
 
 def blueprint():
-    """The viewer layout of a run (a rerun.blueprint.Blueprint): the 3D world large (without the input depth's
-    point cloud, which would hide the mesh), beside the input and the map's render, colour over depth, and the
-    figures over the frames. Send it with `rr.send_blueprint(blueprint())` to a recording a RerunLogger logs into."""
+    """The viewer layout of a run (a rerun.blueprint.Blueprint): the 3D world large, showing the mesh and the
+    camera (the surfels start hidden and the input depth's point cloud is left out: both would hide the mesh),
+    beside the input and the map's render, colour over depth, and the figures over the frames. Send it with `rr.send_blueprint(blueprint())` to a recording a RerunLogger logs into."""
     import rerun.blueprint as rrb
 
     def images(name, origin):
@@ -175,7 +175,8 @@ def blueprint():
                            rrb.TimeSeriesView(name="PSNR (dB)", origin="/stats/psnr"),
                            rrb.TimeSeriesView(name="surfels", origin="/stats/surfels"),
                            rrb.TimeSeriesView(name="triangles", origin="/stats/triangles"))
-    world = rrb.Spatial3DView(name="world", origin="/world", contents=["+ $origin/**", "- /world/camera/image/depth"])
+    world = rrb.Spatial3DView(name="world", origin="/world", contents=["+ $origin/**", "- /world/camera/image/depth"],
+                              overrides={"/world/surfels": rrb.EntityBehavior(visible=False)})
     return rrb.Blueprint(rrb.Horizontal(world, images("input", "/world/camera/image"), images("map", "/map"), figures,
                                         column_shares=[4, 1.5, 1.5, 2]), collapse_panels=True)
 
