@@ -130,11 +130,9 @@ def test_recording_has_the_camera_of_every_frame(recorded):
         assert cols["/world/camera/image:Pinhole:resolution"][i][0] == [f.width, f.height]
 
 
-@needs_rerun
-def test_recorded_mesh_chunks_make_mesh_ply(recorded):
+def _assert_recorded_mesh_is_mesh_ply(out, summary):
     """At the last frame the chunk entities hold the store's triangles and world/mesh/finish the rest of mesh.ply
     (holes closed, the boundary margin)."""
-    out, summary, _ = recorded
     meshes = _last_meshes(out / "run.rrd")
     finish = meshes.pop("/world/mesh/finish")
     assert meshes and all(e.startswith("/world/mesh/chunk_") for e in meshes)
@@ -143,6 +141,22 @@ def test_recorded_mesh_chunks_make_mesh_ply(recorded):
     assert len(finish[1]) == summary["hole_triangles"] + summary["margin_triangles"]
     ply = trimesh.load(out / "mesh.ply", process=False)
     assert chunks | triangle_set(*finish) == triangle_set(ply.vertices, ply.faces)
+
+
+@needs_rerun
+def test_recorded_mesh_chunks_make_mesh_ply(recorded):
+    out, summary, _ = recorded
+    _assert_recorded_mesh_is_mesh_ply(out, summary)
+
+
+@needs_rerun
+def test_a_resumed_run_records_the_whole_mesh_from_where_it_resumed(tmp_path):
+    scene = _write_scene(tmp_path, {**SCENE, "output": {**SCENE["output"], "layer_every": 2}})
+    out = tmp_path / "out"
+    assert main([str(scene), "--out", str(out), "--max-frames", "2"]) == 0  # its checkpoint holds frames 0-1
+    assert main([str(scene), "--out", str(out), "--max-frames", "4", "--resume"]) == 0
+    assert _table(out / "run.rrd", "/world/camera")["frame"] == [2, 3]
+    _assert_recorded_mesh_is_mesh_ply(out, json.loads((out / "summary.json").read_text()))
 
 
 @needs_rerun
