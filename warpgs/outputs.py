@@ -29,7 +29,8 @@ class RunOutputs:
     are never written again. `finish` writes the last layer (with the mesh's boundary margin), mesh.ply (the
     mesh and its margin) and surfels.ply, scores the mesh
     against the ground truth when the source has one (ground truth no frame saw is culled) and draws
-    summary.png (the mesh, its error, the last input frame beside the surfel render of its pose).
+    summary.png (the mesh, its error, the last input frame beside the surfel render of its pose). With
+    output.viewer or output.record every frame also goes to Rerun and run.rrd (warpgs.viewer).
 
     state: what `state_dict()` of the outputs of an earlier run into `folder` returned (a resumed run): the
     stage on disk is continued, layers and cameras included, instead of started afresh.
