@@ -151,9 +151,9 @@ def test_recorded_mesh_chunks_make_mesh_ply(recorded):
 
 @needs_rerun
 def test_a_resumed_run_records_the_whole_mesh_from_where_it_resumed(tmp_path):
-    scene = _write_scene(tmp_path, {**SCENE, "output": {**SCENE["output"], "layer_every": 2}})
+    scene = _write_scene(tmp_path, {**SCENE, "output": {**SCENE["output"], "layer_every": 2, "keep_checkpoint": True}})
     out = tmp_path / "out"
-    assert main([str(scene), "--out", str(out), "--max-frames", "2"]) == 0  # its checkpoint holds frames 0-1
+    assert main([str(scene), "--out", str(out), "--max-frames", "2"]) == 0  # its kept checkpoint holds frames 0-1
     assert main([str(scene), "--out", str(out), "--max-frames", "4", "--resume"]) == 0
     assert _table(out / "run.rrd", "/world/camera")["frame"] == [2, 3]
     _assert_recorded_mesh_is_mesh_ply(out, json.loads((out / "summary.json").read_text()))
