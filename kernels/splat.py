@@ -7,17 +7,24 @@ Model (paper §3.1, eq. 2 and eq. 3):
 - A surfel with camera-frame centre p, unit tangent axes tu, tv, normal n and scales s1, s2 is hit where the
   ray meets its plane: t = (n . p) / (n . d) (exact ray-plane intersection as in 2D Gaussian splatting, so flat
   surfels stay correct at grazing angles). In the tangent frame the hit is u = (t d - p) . tu / s1,
-  v = (t d - p) . tv / s2 and the Gaussian weight is G = exp(-(u^2 + v^2) / 2).
+  v = (t d - p) . tv / s2, and the ray-plane weight is exp(-(u^2 + v^2) / 2).
+- Screen-space low-pass filter (2D Gaussian splatting's object-space filter): the weight G is the larger of the
+  ray-plane weight and exp(-r^2 / (2 sigma^2)), r the pixel's distance (pixels) to the projected centre and sigma
+  the filter's width `lowpass` (0: off). A surfel seen edge-on or smaller than a pixel still covers the pixels
+  around its centre, so it neither falls between pixel centres nor aliases into single bright or dark pixels.
 - alpha = min(opacity * G, ALPHA_MAX); contributions with alpha < ALPHA_MIN are skipped. The screen footprint
-  is bounded exactly by the region where opacity * G >= ALPHA_MIN: the ellipse of radius
-  k = sqrt(2 ln(opacity / ALPHA_MIN)) in (u, v), enclosed by the rectangle +-k s1, +-k s2 whose four projected
-  corners bound it on screen. Surfels whose rectangle reaches behind the near plane are culled.
+  is bounded exactly by the region where opacity * G >= ALPHA_MIN: for the ray-plane weight the ellipse of
+  radius k = sqrt(2 ln(opacity / ALPHA_MIN)) in (u, v), enclosed by the rectangle +-k s1, +-k s2 whose four
+  projected corners bound it on screen; for the filter the disk of radius k sigma about the projected centre.
+  Surfels whose rectangle reaches behind the near plane are culled.
 - Colour: front-to-back blending in the order of the centres' z-depth (eq. 2), background behind.
   Blending stops before a contribution that would bring the transmittance below T_MIN.
 - Depth (eq. 3): the first contributing surfel that is opaque where the ray meets it (alpha = opacity * G >= the
   opaque threshold, and not flagged transparent). Requiring opacity at the hit point rather than only at the
-  centre keeps a foreground surfel's faint Gaussian tail from claiming the depth of background pixels beside it. If the ray meets its plane at |cos| = |n . d| / |d| >= the grazing cosine, the depth is t;
-  at more grazing angles the intersection is ill-conditioned and the depth is the centre's z-depth.
+  centre keeps a foreground surfel's faint Gaussian tail from claiming the depth of background pixels beside it.
+  If the ray meets its plane at |cos| = |n . d| / |d| >= the grazing cosine and the ray-plane weight is the one
+  used, the depth is t; at more grazing angles the intersection is ill-conditioned, and where the filter's weight
+  wins the pixel sees the surfel's centre rather than a point of its plane: the depth is the centre's z-depth.
   Pixels without an opaque surfel get depth 0 (the depth-image convention: 0 = missing) and front id -1.
 
 Camera buffer (float32, CAMERA_FLOATS): fx, fy, cx, cy, R_cw (9, row-major), camera centre in the world (3),
@@ -56,6 +63,18 @@ class Projected:
     opacity: float
     color: wp.vec3
     opaque: int  # 1 if this surfel can give depth
+    xy: wp.vec2  # projected centre (pixels)
+
+
+@wp.struct
+class Hit:
+    """A pixel's ray against one surfel: its plane hit and the weight G the pixel uses."""
+
+    t: float  # ray parameter (z-depth, metres) of the plane hit; <= 0 where it is behind the camera or none
+    u: float  # plane hit in the tangent frame, in scales
+    v: float
+    g: float  # Gaussian weight
+    screen: int  # 1 where the low-pass filter's weight is the larger (G does not depend on u, v then)
 
 
 @wp.func
@@ -90,24 +109,50 @@ def inside(rect: wp.vec4i, x: int, y: int):
 
 
 @wp.func
-def surfel_hit(s: Projected, d: wp.vec3):
-    """(t, u, v, G) of the ray d against surfel s; G = 0 where the ray is parallel or hits behind the camera."""
-    dn = wp.dot(d, s.n)
-    if wp.abs(dn) < 1.0e-12:
-        return wp.vec4(0.0, 0.0, 0.0, 0.0)
-    t = s.pn / dn
-    if t <= 0.0:
-        return wp.vec4(t, 0.0, 0.0, 0.0)
-    u = t * wp.dot(d, s.a) - s.pa
-    v = t * wp.dot(d, s.b) - s.pb
-    return wp.vec4(t, u, v, wp.exp(-0.5 * (u * u + v * v)))
+def lowpass_inv_var(lowpass: float):
+    """1 / sigma^2 (1/pixel^2) of a low-pass filter of width `lowpass` pixels; 0 for none."""
+    if lowpass > 0.0:
+        return 1.0 / (lowpass * lowpass)
+    return 0.0
 
 
 @wp.func
-def plane_depth(s: Projected, d: wp.vec3, t: float, grazing_cos: float):
-    """Eq. 3: the plane hit's depth t, or the centre depth where the ray grazes the plane."""
-    if wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
-        return t
+def surfel_hit(s: Projected, d: wp.vec3, x: int, y: int, inv_var: float):
+    """The ray d of pixel (x, y) against surfel s, with the low-pass filter of 1 / sigma^2 = inv_var (0: off).
+    The ray-plane weight is 0 where the ray is parallel to the plane or hits it behind the camera."""
+    h = Hit()
+    h.t = 0.0
+    h.u = 0.0
+    h.v = 0.0
+    h.g = 0.0
+    h.screen = 0
+    plane_rho = float(1.0e30)  # squared distances (in sigmas) the weights fall off with
+    dn = wp.dot(d, s.n)
+    if wp.abs(dn) >= 1.0e-12:
+        h.t = s.pn / dn
+        if h.t > 0.0:
+            h.u = h.t * wp.dot(d, s.a) - s.pa
+            h.v = h.t * wp.dot(d, s.b) - s.pb
+            plane_rho = h.u * h.u + h.v * h.v
+    rho = plane_rho
+    if inv_var > 0.0:
+        dx = float(x) - s.xy[0]
+        dy = float(y) - s.xy[1]
+        screen_rho = (dx * dx + dy * dy) * inv_var
+        if screen_rho < plane_rho:
+            rho = screen_rho
+            h.screen = 1
+    if rho < 1.0e30:
+        h.g = wp.exp(-0.5 * rho)
+    return h
+
+
+@wp.func
+def plane_depth(s: Projected, d: wp.vec3, h: Hit, grazing_cos: float):
+    """Eq. 3: the plane hit's depth t, or the centre depth where the ray grazes the plane or the low-pass
+    filter's weight is the one used."""
+    if h.screen == 0 and wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
+        return h.t
     return s.p[2]
 
 
@@ -124,6 +169,7 @@ def project_surfels(
     height: int,
     tile: int,
     near: float,
+    lowpass: float,
     opaque_threshold: float,
     transparent_flag: int,
     tiles_x: int,
@@ -169,6 +215,12 @@ def project_surfels(
         xmax = wp.max(xmax, x)
         ymin = wp.min(ymin, y)
         ymax = wp.max(ymax, y)
+    xy = wp.vec2(cam[0] * p[0] / p[2] + cam[2], cam[1] * p[1] / p[2] + cam[3])
+    reach = k * lowpass  # the filter's footprint: a disk about the projected centre
+    xmin = wp.min(xmin, xy[0] - reach)
+    xmax = wp.max(xmax, xy[0] + reach)
+    ymin = wp.min(ymin, xy[1] - reach)
+    ymax = wp.max(ymax, xy[1] + reach)
     # pixels whose integer coordinates lie inside the box, clipped to the image
     px0 = wp.max(int(wp.ceil(wp.max(xmin, -1.0))), 0)
     py0 = wp.max(int(wp.ceil(wp.max(ymin, -1.0))), 0)
@@ -187,6 +239,7 @@ def project_surfels(
     rec.pn = wp.dot(p, n)
     rec.opacity = opacity
     rec.color = colors[i]
+    rec.xy = xy
     rec.opaque = 0
     if opacity >= opaque_threshold and (flags[i] & transparent_flag) == 0:
         rec.opaque = 1
@@ -296,6 +349,7 @@ def rasterize_tiles(
     key_rect: wp.array(dtype=wp.vec4i),
     proj: wp.array(dtype=Projected),
     rotations: wp.array(dtype=wp.quat),
+    lowpass: float,
     grazing_cos: float,
     opaque_threshold: float,
     count_weight: float,
@@ -321,6 +375,7 @@ def rasterize_tiles(
     if pix < 0:
         return
     d = pixel_ray(cam, x, y)
+    inv_var = lowpass_inv_var(lowpass)
     T = float(1.0)
     c = wp.vec3(0.0)
     last = int(0)
@@ -337,8 +392,8 @@ def rasterize_tiles(
             continue
         sid = sorted_ids[k]
         s = proj[sid]
-        hit = surfel_hit(s, d)
-        a = wp.min(s.opacity * hit[3], ALPHA_MAX)
+        hit = surfel_hit(s, d, x, y, inv_var)
+        a = wp.min(s.opacity * hit.g, ALPHA_MAX)
         if a < ALPHA_MIN:
             continue
         t_next = T * (1.0 - a)
@@ -349,11 +404,11 @@ def rasterize_tiles(
             wp.atomic_add(contrib_count, sid, 1)
             # a surface hidden behind the true one (not a copy of it on the same surface)
             if front_true != 0 and s.opaque != 0:
-                if plane_depth(s, d, hit[0], grazing_cos) > z * (1.0 + same_surface):
+                if plane_depth(s, d, hit, grazing_cos) > z * (1.0 + same_surface):
                     wp.atomic_add(hidden_count, sid, 1)
         if front < 0 and s.opaque != 0 and a >= opaque_threshold:
             front = sid
-            z = plane_depth(s, d, hit[0], grazing_cos)
+            z = plane_depth(s, d, hit, grazing_cos)
             if measured > 0.0 and wp.abs(z - measured) <= same_surface * measured:
                 front_true = 1
         T = t_next

@@ -10,8 +10,11 @@ Two stages, as in the forward:
 Derivation of the per-pixel terms, with dn = d . n, t = (p . n) / dn, u = t (d . a) - p . a, v likewise:
   dC/dalpha_i = T_i (c_i - C_behind_i), dA/dalpha_i = T_i (1 - A_behind_i), where T_i is the transmittance in
   front of i and C_behind_i the colour (incl. background) composited behind i, seen from just behind i.
-  alpha = opacity G unless clamped at ALPHA_MAX (then no gradient); dG/du = -u G, dG/dv = -v G.
-  du/da = t d - p, du/dt = d . a, dt/dp = n / dn, dt/dn = (p - t d) / dn, du/dp|t = -a.
+  alpha = opacity G unless clamped at ALPHA_MAX (then no gradient). Where the ray-plane weight is used,
+  dG/du = -u G, dG/dv = -v G, du/da = t d - p, du/dt = d . a, dt/dp = n / dn, dt/dn = (p - t d) / dn,
+  du/dp|t = -a. Where the low-pass filter's weight G = exp(-|q - xy|^2 / (2 sigma^2)) is used (q the pixel, xy the
+  projected centre fx p.x / p.z + cx, fy p.y / p.z + cy), dG/dxy = G (q - xy) / sigma^2 and only p gets a
+  gradient; the depth there is the centre's z-depth, as at grazing angles.
 """
 
 import warp as wp
@@ -23,6 +26,7 @@ from warpgs.kernels.splat import (
     camera_rotation,
     inside,
     listed_pixel,
+    lowpass_inv_var,
     pixel_ray,
     rotation_matrix,
     surfel_hit,
@@ -55,6 +59,25 @@ def add_hit_grad(
     wp.atomic_add(grad_b, sid, gv * rel)
 
 
+@wp.func
+def add_screen_grad(
+    sid: int,
+    s: Projected,
+    cam: wp.array(dtype=float),
+    x: int,
+    y: int,
+    inv_var: float,
+    g_g: float,
+    grad_p: wp.array(dtype=wp.vec3),
+):
+    """Accumulate the gradient given dL/dG * G of the low-pass filter's weight at pixel (x, y): through the
+    projected centre to p."""
+    gx = g_g * inv_var * (float(x) - s.xy[0]) * cam[0]  # dL/d(p.x / p.z), and likewise for y
+    gy = g_g * inv_var * (float(y) - s.xy[1]) * cam[1]
+    iz = 1.0 / s.p[2]
+    wp.atomic_add(grad_p, sid, wp.vec3(gx * iz, gy * iz, -(gx * s.p[0] + gy * s.p[1]) * iz * iz))
+
+
 @wp.kernel
 def rasterize_tiles_grad(
     cam: wp.array(dtype=float),
@@ -67,6 +90,7 @@ def rasterize_tiles_grad(
     sorted_ids: wp.array(dtype=wp.int32),
     key_rect: wp.array(dtype=wp.vec4i),
     proj: wp.array(dtype=Projected),
+    lowpass: float,
     final_t: wp.array(dtype=float),
     n_contrib: wp.array(dtype=wp.int32),
     grad_color: wp.array(dtype=wp.vec3),
@@ -88,6 +112,7 @@ def rasterize_tiles_grad(
     gc = grad_color[pix]
     ga = grad_alpha[pix]
     d = pixel_ray(cam, x, y)
+    inv_var = lowpass_inv_var(lowpass)
     start = tile_start[tp[0]]
     T = final_t[pix]
     behind = wp.vec3(cam[16], cam[17], cam[18])
@@ -98,8 +123,8 @@ def rasterize_tiles_grad(
             continue
         sid = sorted_ids[k]
         s = proj[sid]
-        hit = surfel_hit(s, d)
-        raw = s.opacity * hit[3]
+        hit = surfel_hit(s, d, x, y, inv_var)
+        raw = s.opacity * hit.g
         a = wp.min(raw, ALPHA_MAX)
         if a < ALPHA_MIN:
             continue
@@ -109,9 +134,12 @@ def rasterize_tiles_grad(
         behind = a * s.color + (1.0 - a) * behind
         behind_a = a + (1.0 - a) * behind_a
         if raw < ALPHA_MAX:
-            wp.atomic_add(grad_opacity, sid, g_alpha * hit[3])
-            g_g = g_alpha * s.opacity * hit[3]  # dL/dG * G
-            add_hit_grad(sid, s, d, hit[0], -g_g * hit[1], -g_g * hit[2], 0.0, grad_p, grad_a, grad_b, grad_n)
+            wp.atomic_add(grad_opacity, sid, g_alpha * hit.g)
+            g_g = g_alpha * s.opacity * hit.g  # dL/dG * G
+            if hit.screen != 0:
+                add_screen_grad(sid, s, cam, x, y, inv_var, g_g, grad_p)
+            else:
+                add_hit_grad(sid, s, d, hit.t, -g_g * hit.u, -g_g * hit.v, 0.0, grad_p, grad_a, grad_b, grad_n)
 
 
 @wp.kernel
@@ -124,6 +152,7 @@ def depth_grad(
     tile_ids: wp.array(dtype=wp.int32),
     proj: wp.array(dtype=Projected),
     front_id: wp.array(dtype=wp.int32),
+    lowpass: float,
     grazing_cos: float,
     grad_depth: wp.array(dtype=float),
     grad_p: wp.array(dtype=wp.vec3),
@@ -131,8 +160,8 @@ def depth_grad(
     grad_b: wp.array(dtype=wp.vec3),
     grad_n: wp.array(dtype=wp.vec3),
 ):
-    """Eq. 3 gradient: through the plane hit t of the front opaque surfel, or its centre depth when grazing; on
-    the pixels of the listed tiles."""
+    """Eq. 3 gradient: through the plane hit t of the front opaque surfel, or its centre depth when grazing or
+    where the low-pass filter's weight is the one used; on the pixels of the listed tiles."""
     tp = listed_pixel(wp.tid(), tile_ids, tiles_x, tile, width, height)
     x = tp[1]
     y = tp[2]
@@ -145,8 +174,9 @@ def depth_grad(
         return
     d = pixel_ray(cam, x, y)
     s = proj[sid]
-    if wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
-        add_hit_grad(sid, s, d, s.pn / wp.dot(d, s.n), 0.0, 0.0, g, grad_p, grad_a, grad_b, grad_n)
+    hit = surfel_hit(s, d, x, y, lowpass_inv_var(lowpass))
+    if hit.screen == 0 and wp.abs(wp.dot(d, s.n)) >= grazing_cos * wp.length(d):
+        add_hit_grad(sid, s, d, hit.t, 0.0, 0.0, g, grad_p, grad_a, grad_b, grad_n)
     else:
         wp.atomic_add(grad_p, sid, wp.vec3(0.0, 0.0, g))
 

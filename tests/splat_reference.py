@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from warpgs.config import MappingConfig
+
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
@@ -31,14 +33,18 @@ def _near(x: np.ndarray, cut: float) -> np.ndarray:
 
 
 def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0), *, near=0.01,
-           opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0, same_surface=0.05, target_depth=None) -> dict:
+           lowpass=MappingConfig.lowpass_px, opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0,
+           same_surface=0.05, target_depth=None) -> dict:
     """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int);
-    target_depth: HxW measured depth (0 = none) for hidden_count, which stays 0 without it.
+    target_depth: HxW measured depth (0 = none) for hidden_count, which stays 0 without it; lowpass: sigma
+    (pixels) of the screen-space low-pass filter (0: none).
 
     Returns color HxWx3, alpha HxW, depth HxW (0 = none), normal HxWx3 (world, facing the camera),
-    front_id HxW (-1 = none), contrib_count N, depth_win_count N, hidden_count N, and borderline HxW: pixels
-    where a cut-off (alpha against ALPHA_MIN or the opaque threshold, transmittance against T_MIN) is met
-    within float32 rounding, so the kernel may decide either way there.
+    front_id HxW (-1 = none), contrib_count N, depth_win_count N, hidden_count N, lowpass_count N (the pixels
+    counted in contrib_count where the filter's weight was the larger), and borderline HxW: pixels where a
+    cut-off (alpha against ALPHA_MIN or the opaque threshold, transmittance against T_MIN) is met, or the
+    filter's weight equals the ray-plane one, within float32 rounding, so the kernel may decide either way
+    there.
     """
     K = np.asarray(K, np.float64)
     T_wc = np.asarray(T_wc, np.float64)
@@ -74,6 +80,7 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     contrib = np.zeros(n_surfels, np.int64)
     wins = np.zeros(n_surfels, np.int64)
     hidden = np.zeros(n_surfels, np.int64)
+    screen_wins = np.zeros(n_surfels, np.int64)
     measured = np.zeros((height, width)) if target_depth is None else np.asarray(target_depth, np.float64)
     for i in order:
         dn = d @ nrm[i]
@@ -82,20 +89,30 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
         hit = t[..., None] * d - p[i]
         u = hit @ tu[i] / scales[i, 0]
         v = hit @ tv[i] / scales[i, 1]
-        g = np.where(t > 0, np.exp(-0.5 * (u * u + v * v)), 0.0)
+        plane_rho = np.where(t > 0, u * u + v * v, np.inf)
+        # the low-pass filter: a Gaussian of the pixel's distance to the projected centre
+        centre = K[:2, :2] @ (p[i, :2] / p[i, 2]) + K[:2, 2]
+        screen_rho = np.full_like(plane_rho, np.inf)
+        if lowpass > 0:
+            screen_rho = ((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2) / lowpass**2
+        screen = screen_rho < plane_rho
+        g = np.exp(-0.5 * np.minimum(plane_rho, screen_rho))
         a = np.minimum(opacity[i] * g, ALPHA_MAX)
         use = (a >= ALPHA_MIN) & ~done
         t_next = T * (1.0 - a)
-        borderline |= ~done & (_near(a, ALPHA_MIN) | _near(a, opaque_threshold) | (use & _near(t_next, T_MIN)))
+        tie = np.isfinite(plane_rho) & _near(screen_rho, np.where(np.isfinite(plane_rho), plane_rho, 0.0))
+        borderline |= ~done & (_near(a, ALPHA_MIN) | _near(a, opaque_threshold) | (use & _near(t_next, T_MIN))
+                               | (use & tie))
         stop = use & (t_next < T_MIN)
         done |= stop
         use &= ~stop
         weight = np.where(use, a * T, 0.0)
         color += weight[..., None] * colors[i]
         contrib[i] = np.count_nonzero(use & (weight >= count_weight))
+        screen_wins[i] = np.count_nonzero(use & (weight >= count_weight) & screen)
         if not (int(flags[i]) & TRANSPARENT) and opacity[i] >= opaque_threshold:
             grazing = np.abs(dn) < grazing_cos * np.linalg.norm(d, axis=-1)
-            own_depth = np.where(grazing, p[i, 2], t)
+            own_depth = np.where(grazing | screen, p[i, 2], t)
             true_front = (front >= 0) & (measured > 0) & (np.abs(depth - measured) <= same_surface * measured)
             behind_it = own_depth > depth * (1 + same_surface)
             hidden[i] = np.count_nonzero(use & (weight >= count_weight) & true_front & behind_it)
@@ -112,7 +129,7 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     normal[hit_any] = np.where(facing[:, None], -n_world, n_world)
     return {"color": color, "alpha": 1.0 - T, "depth": depth, "normal": normal, "front_id": front,
             "contrib_count": contrib, "depth_win_count": wins, "hidden_count": hidden,
-            "borderline": borderline}
+            "lowpass_count": screen_wins, "borderline": borderline}
 
 
 def look_rotation(normals: np.ndarray, rng) -> np.ndarray:
@@ -140,9 +157,11 @@ def random_pose(rng) -> np.ndarray:
     return T
 
 
-def random_scene(rng, n: int, width: int, height: int, *, n_grazing: int = 3, n_behind: int = 3):
+def random_scene(rng, n: int, width: int, height: int, *, n_grazing: int = 3, n_behind: int = 3,
+                 scales=(0.1, 0.4)):
     """Random surfels in front of a random camera, with some viewed edge-on and some behind or across the
-    near plane. Returns (params dict, K, T_wc, background). Scales are 0.1-0.4 m at 1.5-4 m depth."""
+    near plane. Returns (params dict, K, T_wc, background). Scales are 0.1-0.4 m (or `scales`) at 1.5-4 m
+    depth, where a pixel spans 0.06-0.15 m (width 32)."""
     f = 0.9 * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
     T_wc = random_pose(rng)
@@ -165,7 +184,7 @@ def random_scene(rng, n: int, width: int, height: int, *, n_grazing: int = 3, n_
     opacity = rng.uniform(0.2, 0.99, n)
     flags = np.where(rng.uniform(size=n) < 0.15, TRANSPARENT, 0)
     params = {
-        "means": means, "rotations": rotations, "log_scales": np.log(rng.uniform(0.1, 0.4, (n, 2))),
+        "means": means, "rotations": rotations, "log_scales": np.log(rng.uniform(*scales, (n, 2))),
         "opacity_logits": np.log(opacity / (1 - opacity)), "colors": rng.uniform(0, 1, (n, 3)), "flags": flags,
     }
     return params, K, T_wc, rng.uniform(0, 1, 3)

@@ -26,8 +26,8 @@ def stored(surfels: Surfels) -> dict:
     return params
 
 
-def render_both(device, seed, n=40, tile=16, **options):
-    params, K, T_wc, bg = random_scene(np.random.default_rng(seed), n, W, H)
+def render_both(device, seed, n=40, tile=16, scene=None, **options):
+    params, K, T_wc, bg = random_scene(np.random.default_rng(seed), n, W, H, **(scene or {}))
     surfels = upload(params, device)
     raster = Rasterizer(device, W, H, tile=tile, **options)
     out = raster.forward(surfels, K, T_wc, bg)
@@ -49,6 +49,21 @@ def test_forward_matches_reference(device, seed, tile):
     np.testing.assert_allclose(out.depth_image()[ok], ref["depth"][ok], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(out.normal.numpy().reshape(H, W, 3)[ok], ref["normal"][ok], atol=1e-4)
     assert (ref["front_id"] >= 0).mean() > 0.1, "scene should cover a good part of the image with depth"
+
+
+@pytest.mark.parametrize("lowpass", [0.0, 0.7, 2.0])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_small_surfels_match_reference(device, seed, lowpass):
+    """Surfels from a sixth of a pixel wide, many edge-on, with the low-pass filter off, at its default and
+    wide: the tile lists hold the filter's whole footprint (tiles of 5 pixels, with edges near most surfels)."""
+    out, ref, _ = render_both(device, seed, tile=5, scene={"scales": (0.02, 0.3), "n_grazing": 8}, lowpass=lowpass)
+    ok = ~ref["borderline"]
+    assert ok.mean() > 0.99
+    assert (ref["lowpass_count"].sum() > 0) == (lowpass > 0)
+    np.testing.assert_allclose(out.color_image()[ok], ref["color"][ok], atol=2e-4)
+    np.testing.assert_allclose(out.alpha.numpy().reshape(H, W)[ok], ref["alpha"][ok], atol=2e-4)
+    np.testing.assert_array_equal(out.front_id.numpy().reshape(H, W)[ok], ref["front_id"][ok])
+    np.testing.assert_allclose(out.depth_image()[ok], ref["depth"][ok], rtol=1e-4, atol=1e-5)
 
 
 def test_switching_the_tile_size_renders_the_same(device):

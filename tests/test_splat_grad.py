@@ -34,21 +34,35 @@ def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16):
     return {f: getattr(grads, f).numpy()[: surfels.count].reshape(surfels.count, -1) for f in FIELDS}, out
 
 
+# scenes (surfel count, options): surfels of 0.1-0.4 m, most wider than a pixel; and "small": 2-30 cm, from a
+# sixth of a pixel wide, and more of them seen edge-on: the low-pass filter's weight wins at most pixels of the
+# smaller ones
+SCENES = {"wide": (25, {}), "small": (40, {"scales": (0.02, 0.3), "n_grazing": 8})}
+
+
 @pytest.mark.parametrize("term", ["color", "depth", "alpha"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_gradients_match_finite_differences(device, term, seed):
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_gradients_match_finite_differences(device, term, seed, scene):
     rng = np.random.default_rng(100 + seed)
-    params, K, T_wc, bg = random_scene(rng, 25, W, H)
+    params, K, T_wc, bg = random_scene(rng, SCENES[scene][0], W, H, **SCENES[scene][1])
     surfels = upload(params, device)
     base = stored(surfels)
-    target = {k: v + 0.3 * rng.normal(size=v.shape) for k, v in render(base, K, T_wc, W, H, bg).items()
-              if k in ("color", "depth", "alpha")}
+    reference = render(base, K, T_wc, W, H, bg)
+    target = {k: v + 0.3 * rng.normal(size=v.shape) for k, v in reference.items() if k in ("color", "depth", "alpha")}
     analytic, out = analytic_grads(device, surfels, K, T_wc, bg, target, term)
-    # check surfels that matter for this term: contributors, or depth winners for the depth loss
+    # check surfels that matter for this term: contributors, or depth winners for the depth loss; in the small
+    # scene two that take the low-pass filter's weight at most of their pixels, and three others
     counts = (out.depth_win_count if term == "depth" else out.contrib_count).numpy()[: surfels.count]
     candidates = np.flatnonzero(counts > 0)
-    assert len(candidates) >= 5
-    chosen = rng.choice(candidates, size=5, replace=False)
+    if scene == "small":
+        filtered = 2 * reference["lowpass_count"][candidates] > reference["contrib_count"][candidates]
+        assert filtered.sum() >= 2 and (~filtered).sum() >= 3
+        chosen = np.concatenate([rng.choice(candidates[filtered], size=2, replace=False),
+                                 rng.choice(candidates[~filtered], size=3, replace=False)])
+    else:
+        assert len(candidates) >= 5
+        chosen = rng.choice(candidates, size=5, replace=False)
     for field in FIELDS:
         if field in INDEPENDENT[term]:
             continue

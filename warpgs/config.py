@@ -115,7 +115,11 @@ class MappingConfig:
     pixels_per_iteration: each iteration renders and fits a uniform random sample of the image's tiles holding
     at least this many pixels (the image terms then estimate the whole image's mean, unbiased), so an
     iteration's cost is bounded whatever the resolution; None, or a budget the image does not exceed: every
-    pixel. seed: the choice of keyframe per iteration and of the tiles sampled."""
+    pixel. seed: the choice of keyframe per iteration and of the tiles sampled.
+    lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
+    rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
+    Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
+    than a pixel still covers the pixels about its centre (0: off)."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -144,6 +148,7 @@ class MappingConfig:
     past_min_move: float = field(default=0.05, metadata=_range(0))
     past_min_turn: float = field(default=5.0, metadata=_range(0))
     seed: int = 0
+    lowpass_px: float = field(default=0.7, metadata=_range(0))
 
 
 @dataclass

@@ -113,7 +113,8 @@ class Mapper:
                                     bounds={"log_scales": (-float("inf"), float(np.log(self.max_scale))),
                                             "colors": (0.0, 1.0)})
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
-        self.raster = Rasterizer(self.device, width, height, same_surface=self.cfg.add_depth_threshold)
+        self.raster = Rasterizer(self.device, width, height, lowpass=self.cfg.lowpass_px,
+                                 same_surface=self.cfg.add_depth_threshold)
         self.keyframes = Keyframes(config.resolved_window(), self.cfg.past_frames, width, height, self.device,
                                    past_share=self.cfg.past_share, min_move=self.cfg.past_min_move,
                                    min_turn=self.cfg.past_min_turn)

@@ -16,7 +16,8 @@ Per surfel (length = surfel capacity, first `count` live), filled when `with_cou
   hidden_count    with a measured depth image (`target_depth`): pixels where it contributed (as above), could give
                   depth itself and lies more than `same_surface` (relative) behind a depth that agrees with the
                   measured one to within `same_surface`: a surface hidden by the true one, not a copy of it
-See kernels/splat.py for the exact model (ray-plane hit, cut-offs, opaque threshold, grazing rule).
+See kernels/splat.py for the exact model (ray-plane hit, low-pass filter, cut-offs, opaque threshold, grazing
+rule).
 
 Host syncs: `forward` reads one int (the number of tile keys) to size the sort. With `max_keys=N` it never
 syncs: keys beyond N are dropped (counted in `overflow`, read it lazily with `overflow_count()`), the sort runs
@@ -35,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from warpgs.config import MappingConfig
 from warpgs.errors import DataError
 from warpgs.kernels import splat, splat_grad
 from warpgs.surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
@@ -81,7 +83,9 @@ class RenderOutputs:
 class Rasterizer:
     """Tile-based surfel rasterizer for W x H images on one device.
 
-    near: metres; surfels whose footprint reaches closer are culled. opaque_threshold: opacity from which a
+    near: metres; surfels whose footprint reaches closer are culled. lowpass: sigma (pixels) of the screen-space
+    low-pass filter, whose weight a surfel uses at a pixel where it is larger than the ray-plane one (0: off;
+    default mapping.lowpass_px's, the model the map is fitted with). opaque_threshold: opacity from which a
     (non-transparent) surfel gives depth. grazing_cos: |cos| between ray and normal below which eq. 3 falls
     back to the centre depth. count_weight: blending weight from which a pixel counts as contributed to.
     same_surface: relative depth difference within which two depths are the same surface (hidden_count).
@@ -90,14 +94,18 @@ class Rasterizer:
     devices, kernels.splat.CPU_TILE on the CPU; every tile size renders the same images).
     """
 
-    def __init__(self, device, width: int, height: int, *, near: float = 0.01, opaque_threshold: float = 0.5,
+    def __init__(self, device, width: int, height: int, *, near: float = 0.01,
+                 lowpass: float = MappingConfig.lowpass_px, opaque_threshold: float = 0.5,
                  grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, same_surface: float = 0.05,
                  max_keys: int | None = None, tile: int | None = None):
         if width <= 0 or height <= 0:
             raise DataError(f"render size must be positive, got {width}x{height}")
         self.device = wp.get_device(device)
         self.width, self.height = int(width), int(height)
+        if not lowpass >= 0.0:
+            raise DataError(f"low-pass filter width must be >= 0 pixels, got {lowpass}")
         self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
+        self.lowpass = float(lowpass)
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
         if tile is None:
             tile = splat.CPU_TILE if self.device.is_cpu else splat.TILE
@@ -308,7 +316,7 @@ class Rasterizer:
         wp.launch(splat.rasterize_tiles, dim=pixels, device=dev, inputs=[
             self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_list, self.tile_start,
             self.tile_end, self.values,
-            self.key_rect, self.proj, surfels.rotations, self.grazing_cos, self.opaque_threshold,
+            self.key_rect, self.proj, surfels.rotations, self.lowpass, self.grazing_cos, self.opaque_threshold,
             self.count_weight, self.same_surface, int(with_counts),
             target_depth if target_depth is not None else self.no_depth,
             self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
@@ -332,8 +340,8 @@ class Rasterizer:
         n = surfels.count
         wp.launch(splat.project_surfels, dim=n, device=self.device, inputs=[
             surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
-            surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.opaque_threshold,
-            TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
+            surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.lowpass,
+            self.opaque_threshold, TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
             self.pixel_rect])
         wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
 
@@ -358,13 +366,13 @@ class Rasterizer:
             wp.launch(splat_grad.rasterize_tiles_grad, dim=pixels, device=dev, inputs=[
                 self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_list, self.tile_start,
                 self.values,
-                self.key_rect, self.proj, self.final_t, self.n_contrib,
+                self.key_rect, self.proj, self.lowpass, self.final_t, self.n_contrib,
                 grad_color if grad_color is not None else self.zero_color_grad,
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                 *acc, self.grad_opacity, self.grad_rgb])
         if grad_depth is not None:
             wp.launch(splat_grad.depth_grad, dim=pixels, device=dev, inputs=[
-                self.camera, *pass_inputs, self.proj, self.front_id, self.grazing_cos,
+                self.camera, *pass_inputs, self.proj, self.front_id, self.lowpass, self.grazing_cos,
                 grad_depth, *acc])
         wp.launch(splat_grad.surfel_param_grad, dim=n, device=dev, inputs=[
             surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.flags, FROZEN, self.camera,
