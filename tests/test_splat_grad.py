@@ -11,6 +11,7 @@ from warpgs.surfels import FROZEN, SurfelGrads
 
 WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3}
 STEP = 1e-6
+LOWPASS = 0.7  # the screen-space low-pass filter (pixels) of these tests, on as in 2D Gaussian splatting
 # parameters an output does not depend on (the plane-hit depth depends on them only through which surfel
 # wins a pixel, a step): their finite differences are exactly zero, so checking them proves nothing
 INDEPENDENT = {"color": (), "depth": ("colors", "opacity_logits", "log_scales"), "alpha": ("colors",)}
@@ -22,7 +23,7 @@ def losses(out: dict, target: dict, term: str) -> float:
 
 
 def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16):
-    raster = Rasterizer(device, W, H, tile=tile)
+    raster = Rasterizer(device, W, H, tile=tile, lowpass=LOWPASS)
     out = raster.forward(surfels, K, T_wc, bg)
     images = {"color": out.color_image(), "depth": out.depth_image(), "alpha": out.alpha.numpy().reshape(H, W)}
     g = 2.0 * (images[term] - target[term])
@@ -48,7 +49,7 @@ def test_gradients_match_finite_differences(device, term, seed, scene):
     params, K, T_wc, bg = random_scene(rng, SCENES[scene][0], W, H, **SCENES[scene][1])
     surfels = upload(params, device)
     base = stored(surfels)
-    reference = render(base, K, T_wc, W, H, bg)
+    reference = render(base, K, T_wc, W, H, bg, lowpass=LOWPASS)
     target = {k: v + 0.3 * rng.normal(size=v.shape) for k, v in reference.items() if k in ("color", "depth", "alpha")}
     analytic, out = analytic_grads(device, surfels, K, T_wc, bg, target, term)
     # check surfels that matter for this term: contributors, or depth winners for the depth loss; in the small
@@ -73,7 +74,7 @@ def test_gradients_match_finite_differences(device, term, seed, scene):
                 for sign in (1.0, -1.0):
                     p = {k: v.copy() for k, v in base.items()}
                     p[field].reshape(len(p[field]), -1)[i, c] += sign * STEP
-                    values.append(losses(render(p, K, T_wc, W, H, bg), target, term))
+                    values.append(losses(render(p, K, T_wc, W, H, bg, lowpass=LOWPASS), target, term))
                 fd.append((values[0] - values[1]) / (2 * STEP))
                 an.append(analytic[field][i, c])
         fd, an = np.array(fd), np.array(an)
@@ -105,7 +106,7 @@ def test_a_sample_of_tiles_renders_and_differentiates_its_pixels_alone(device):
     rng = np.random.default_rng(11)
     params, K, T_wc, bg = random_scene(rng, 25, W, H)
     surfels = upload(params, device)
-    raster = Rasterizer(device, W, H, tile=8)
+    raster = Rasterizer(device, W, H, tile=8, lowpass=LOWPASS)
     full = raster.forward(surfels, K, T_wc, bg)
     full_color, full_depth = full.color_image().copy(), full.depth_image().copy()
     sample = np.array([4, 0, 7])  # of the 4 x 3 tiles

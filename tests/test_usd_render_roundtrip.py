@@ -27,9 +27,10 @@ def mapped(request):
     return request.param, rec.surfels(), frames
 
 
-def render(cloud, frame, device) -> tuple[np.ndarray, np.ndarray]:
-    """(rgb HxWx3, alpha HxW) of the cloud seen from the frame's pose, over a black background."""
-    out = Rasterizer(device, frame.width, frame.height).forward(Surfels.from_cloud(cloud, device=device),
+def render(cloud, frame, device, lowpass) -> tuple[np.ndarray, np.ndarray]:
+    """(rgb HxWx3, alpha HxW) of the cloud seen from the frame's pose, over a black background, with a
+    screen-space low-pass filter of `lowpass` pixels."""
+    out = Rasterizer(device, frame.width, frame.height, lowpass=lowpass).forward(Surfels.from_cloud(cloud, device=device),
                                                                frame.K, frame.T_wc, with_counts=False)
     return out.color_image().copy(), out.alpha.numpy().reshape(frame.height, frame.width).copy()
 
@@ -39,8 +40,9 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
 
 
+@pytest.mark.parametrize("lowpass", [0.0, 0.7])
 @pytest.mark.parametrize("surfels_as_points", [False, True], ids=["particle_field", "points"])
-def test_written_map_renders_like_the_original(mapped, tmp_path, surfels_as_points):
+def test_written_map_renders_like_the_original(mapped, tmp_path, surfels_as_points, lowpass):
     device, cloud, frames = mapped
     # Split the map over two chunks, as a run does, so reading back has to gather prims.
     half = np.arange(len(cloud)) < len(cloud) // 2
@@ -49,7 +51,7 @@ def test_written_map_renders_like_the_original(mapped, tmp_path, surfels_as_poin
     back = read_surfels(tmp_path / "scene.usda")
     assert len(back) == len(cloud)
     for frame in (frames[0], frames[-1]):
-        original, alpha = render(cloud, frame, device)
+        original, alpha = render(cloud, frame, device, lowpass)
         assert alpha.mean() > 0.8  # the map covers the training view: the comparison is not of empty images
-        again, _ = render(back, frame, device)
+        again, _ = render(back, frame, device, lowpass)
         assert psnr(original, again) > MIN_PSNR_DB

@@ -119,7 +119,9 @@ class MappingConfig:
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
-    than a pixel still covers the pixels about its centre (0: off)."""
+    than a pixel still covers the pixels about its centre. 0: off, the default: 2D Gaussian splatting's 0.7 px
+    blurred the built-in studio at 160x120, whose surfels span about a pixel (35 frames: held-out PSNR 31.26
+    against 32.28 dB, training views 39.4 against 41.7 dB; docs/RESULTS.md)."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -148,7 +150,7 @@ class MappingConfig:
     past_min_move: float = field(default=0.05, metadata=_range(0))
     past_min_turn: float = field(default=5.0, metadata=_range(0))
     seed: int = 0
-    lowpass_px: float = field(default=0.7, metadata=_range(0))
+    lowpass_px: float = field(default=0.0, metadata=_range(0))
 
 
 @dataclass
