@@ -1,10 +1,11 @@
-"""PSNR, SSIM and LPIPS against analytic values, a direct windowed SSIM and the reference LPIPS code."""
+"""PSNR, SSIM, LPIPS and speckle share against analytic values, a direct windowed SSIM and the reference LPIPS
+code."""
 
 import numpy as np
 import pytest
 
 from warpgs.errors import DataError
-from warpgs.image_metrics import Lpips, gaussian_window, lpips_available, psnr, ssim
+from warpgs.image_metrics import Lpips, gaussian_window, lpips_available, psnr, speckle_share, ssim
 
 
 def _pair(seed=0, h=20, w=24, noise=0.1):
@@ -25,6 +26,23 @@ def test_psnr_of_a_known_error_over_valid_pixels_only():
     assert psnr(pred, target) < 20.0
     assert psnr(target, target) == float("inf")
     assert np.isnan(psnr(pred, target, np.zeros((8, 10), bool)))
+
+
+def test_speckle_share_counts_isolated_pixels_not_edges_or_gradients():
+    """A smooth ramp with a sharp step (the 3x3 median keeps both) holds no speckle; two isolated pixels of
+    outlier colour, one in a single channel, are two pixels' share, and the mask leaves one of them out."""
+    ys, xs = np.mgrid[0:12, 0:16]
+    image = np.repeat((xs / 15.0)[..., None], 3, axis=-1) * 0.5
+    image[:, 8:] += 0.4  # a step edge
+    assert speckle_share(image) == 0.0
+    image[3, 4] = [0.9, 0.1, 0.9]
+    image[7, 12, 1] += 0.25
+    assert speckle_share(image) == pytest.approx(2 / image[..., 0].size)
+    valid = np.ones((12, 16), bool)
+    valid[3, 4] = False
+    assert speckle_share(image, valid) == pytest.approx(1 / valid.sum())
+    image[7, 12, 1] -= 0.1  # within the threshold of the median now
+    assert speckle_share(image, valid) == 0.0
 
 
 def _direct_ssim(a, b, radius=5, sigma=1.5):
