@@ -2,7 +2,8 @@
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
 # Usage: bash tools/gpu_suite.sh OUT_DIR [STEP ...]   steps: tests run sanitize bench rows compare tiles overlap, or
 # all (the default: tests run sanitize bench rows). docs/GPU.md: how to run it on a machine without a package index.
-# run: the default scene through the command line, overlap off and on (OUT_DIR/room*_summary.json).
+# run: the default scene through the command line, overlap off and on (OUT_DIR/room*_summary.json), each
+# compared with the CPU's run (OUT_DIR/agree.txt).
 # sanitize: compute-sanitizer memcheck and racecheck on SANITIZE_FRAMES (3) frames of the default scene.
 # rows: tools/bench.py on the built-in scenes with exact and with Kinect-like depth at full settings (every
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
@@ -50,6 +51,11 @@ if wants run all; then
   { cat scenes/room.yaml; printf 'meshing:\n  overlap: true\n'; } > "$out/room_overlap.yaml"
   python3 -m warpgs.run "$out/room_overlap.yaml" --device cuda:0 --out "$out/room_overlap" --no-progress 2>&1 | tail -8
   for run in room room_overlap; do cp "$out/$run/summary.json" "$out/${run}_summary.json" 2>/dev/null; done
+  # each against the CPU's run of the default scene (docs/results/cpu/cli/room_summary.json, its commit in
+  # docs/GPU.md), within the tolerances of tools/summaries_agree.py
+  for run in room room_overlap; do
+    python3 tools/summaries_agree.py docs/results/cpu/cli/room_summary.json "$out/$run/summary.json"
+  done 2>&1 | tee "$out/agree.txt"
 fi
 if wants sanitize all; then
   # compute-sanitizer's memcheck and racecheck on a short run (its own output folder each; the reports'
