@@ -9,6 +9,7 @@ import warp as wp
 import surfaces as S
 from warpgs.config import MeshingConfig
 from warpgs.errors import DataError
+from warpgs.half_edges import open_edges, without_edge_clashes
 from warpgs.mesh_store import RETRIANGULATE_SHIFT, MeshStore
 from warpgs.remesh import remesh as isotropic_remesh
 
@@ -158,10 +159,10 @@ def test_remesher_runs_only_where_the_seam_does_not_join(device, monkeypatch, re
     monkeypatch.setattr(mesh_store, "RETRIANGULATE_SHIFT", 0.5)
     store.update(ids, drifted, surface.normals, col)
     monkeypatch.setattr(mesh_store, "RETRIANGULATE_SHIFT", RETRIANGULATE_SHIFT)
-    border = len(mesh_store._open_edges(store.mesh()[1]))
+    border = len(open_edges(store.mesh()[1]))
     store.update(one, drifted[one] + step, surface.normals[one], col[one])
     # stale faces beside the rebuilt ones are rebuilt too, so no gap opens between them
-    assert len(mesh_store._open_edges(store.mesh()[1])) <= border
+    assert len(open_edges(store.mesh()[1])) <= border
     assert len(calls) == 1 and 0 < calls[0] < len(store.surfel_faces()) / 2
     if remesher == "stand-in":
         assert (store.surfel_faces() < 0).any()  # the vertex it adds is a mesh-only vertex
@@ -244,13 +245,11 @@ def test_removed_surfels_leave_the_mesh(device):
 
 
 def test_edge_clash_filter_keeps_the_first_of_clashing_faces():
-    from warpgs.mesh_store import _without_edge_clashes
-
     faces = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4], [2, 1, 5], [6, 7, 8]])
     kept = np.array([[7, 6, 9], [8, 7, 10]])  # only reverse edges of [6, 7, 8]: a shared edge, no clash
     # [0, 1, 4] repeats the directed edge 0->1; [2, 1, 5] holds 2->1, the reverse of 1->2 (no clash)
-    np.testing.assert_array_equal(_without_edge_clashes(faces, kept), faces[[0, 1, 3, 4]])
-    np.testing.assert_array_equal(_without_edge_clashes(faces, np.array([[9, 2, 0]])), faces[[1, 3, 4]])
+    np.testing.assert_array_equal(without_edge_clashes(faces, kept), faces[[0, 1, 3, 4]])
+    np.testing.assert_array_equal(without_edge_clashes(faces, np.array([[9, 2, 0]])), faces[[1, 3, 4]])
 
 
 def test_recycled_ids_get_fresh_slots_and_the_table_stays_bounded(device):

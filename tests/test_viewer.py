@@ -14,7 +14,7 @@ from test_run_outputs import triangle_set
 
 import warpgs
 from warpgs.arrays import MeshChunk, SurfelCloud
-from warpgs.mesh_store import MeshDelta
+from warpgs.mesh_delta import MeshDelta
 from warpgs.run import main
 
 HAVE_READER = all(importlib.util.find_spec(m) is not None for m in ("rerun", "datafusion"))

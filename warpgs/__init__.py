@@ -31,7 +31,7 @@ if not (Path(__file__).parent / "kernels").is_dir() and (_checkout / "kernels" /
 _EXPORTS = {
     "Reconstructor": "api",
     "RerunLogger": "viewer",
-    "MeshDelta": "mesh_store",
+    "MeshDelta": "mesh_delta",
     "Config": "config",
     "load_config": "config",
     "config_from_dict": "config",

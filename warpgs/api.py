@@ -24,7 +24,8 @@ from .config import Config
 from .device import resolve_device
 from .frame import Frame
 from .mapper import FrameStats, Mapper
-from .mesh_store import MeshDelta, MeshStore
+from .mesh_delta import MeshDelta
+from .mesh_store import MeshStore
 from .pointcloud import PointCloudBuilder
 from .render import Rasterizer
 from .store_feed import StoreChanges, StoreFeed

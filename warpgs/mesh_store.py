@@ -44,7 +44,7 @@ is one, goes to the host remesher.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -53,17 +53,19 @@ from .arrays import MeshChunk
 from .cells import pack_cells, unpack_cells
 from .config import MeshingConfig
 from .errors import DataError
+from .half_edges import edge_clashes, open_edges, without_edge_clashes
 from .holes import with_small_holes_filled
 from .kernels import mesh_store as msk
 from .kernels import triangulate as tk
 from .knn import NeighbourGrid
 from .margin import open_halfedges, open_halfedges_after, with_boundary_margin
+from .mesh_delta import FinishedMesh, MeshDelta
 from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
 from .remesh import remesh as isotropic_remesh
 from .scratch import ScratchBuffers
 from .triangulate import Triangulation, TriangulationOptions, Triangulator
 
-__all__ = ["FinishedMesh", "MeshDelta", "MeshStore"]
+__all__ = ["MeshStore"]
 
 CORE_REACH = 3.0  # x max_edge: vertices whose faces may change
 CONTEXT_REACH = 4.0  # x max_edge beyond the core: data the core's faces depend on
@@ -71,111 +73,6 @@ CONTEXT_REACH = 4.0  # x max_edge beyond the core: data the core's faces depend 
 # in, or turned by more than this many degrees; smaller moves leave every fan as it is.
 RETRIANGULATE_SHIFT = 0.05
 RETRIANGULATE_TURN_DEG = 10.0
-
-
-@dataclass
-class FinishedMesh:
-    """The mesh as a run writes it (`MeshStore.finished_mesh`): `faces` holds the stored faces, then
-    `hole_faces` faces closing small holes, then `margin_faces` faces of the boundary margin; the vertices
-    (V, 3), normals and colours are those the faces use, stored ones first."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    normals: np.ndarray
-    colors: np.ndarray
-    hole_faces: int
-    margin_faces: int
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        return self.vertices, self.faces, self.normals, self.colors
-
-    @property
-    def stored_faces(self) -> int:
-        """How many of the faces, the first ones, are the store's own."""
-        return len(self.faces) - self.hole_faces - self.margin_faces
-
-
-@dataclass
-class MeshDelta:
-    """Chunk ids touched by one update: added (became non-empty), changed (faces or vertex positions
-    changed), removed (became empty). Fetch the content with `MeshStore.chunk(id)`."""
-
-    added: list[int] = field(default_factory=list)
-    changed: list[int] = field(default_factory=list)
-    removed: list[int] = field(default_factory=list)
-
-    def __bool__(self) -> bool:
-        return bool(self.added or self.changed or self.removed)
-
-    def then(self, later: MeshDelta) -> MeshDelta:
-        """This delta followed by `later`, as one delta from the state before this one to the state after
-        `later`. A chunk removed last is removed, even one this delta added: what a consumer of the two deltas
-        in turn would have done (RunOutputs hides it in the next layer)."""
-        out, mine, theirs = MeshDelta(), self._ids(), later._ids()
-        for cid in sorted(mine | theirs):
-            first = self if cid in mine else later  # the first delta that knows the chunk ...
-            last = later if cid in theirs else self  # ... and the last
-            before = cid not in first.added  # existed before the first
-            after = cid not in last.removed  # exists after the last
-            if not after:
-                out.removed.append(cid)
-            elif before:
-                out.changed.append(cid)
-            else:
-                out.added.append(cid)
-        return out
-
-    def _ids(self) -> set[int]:
-        return {*self.added, *self.changed, *self.removed}
-
-
-def _edge_keys(faces: np.ndarray) -> np.ndarray:
-    """Directed half-edge keys (u << 32 | v) of (F, 3) int64 faces, shape (F, 3)."""
-    f = faces.astype(np.int64)
-    return np.stack([(f[:, 0] << 32) | f[:, 1], (f[:, 1] << 32) | f[:, 2], (f[:, 2] << 32) | f[:, 0]], axis=1)
-
-
-def _edge_ids(edges: np.ndarray) -> np.ndarray:
-    """Keys (u << 32 | v) of (E, 2) vertex pairs."""
-    return (edges[:, 0].astype(np.int64) << 32) | edges[:, 1]
-
-
-def _undirected_edges(faces: np.ndarray) -> np.ndarray:
-    """The three edges of each (F, 3) face as (3F, 2) vertex pairs, smaller vertex first."""
-    return np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-
-
-def _open_edges(faces: np.ndarray) -> np.ndarray:
-    """Undirected edges (E, 2), smaller vertex first, that only one of the (F, 3) faces has."""
-    edges = _undirected_edges(faces)
-    _, first, count = np.unique(_edge_ids(edges), return_index=True, return_counts=True)
-    return edges[first[count == 1]]
-
-
-def _edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
-    """(F,) bool: the `faces` that share a directed half-edge with a `kept` face or with an earlier face of
-    `faces` (an overlap, a flipped orientation or a repeat); the first of two clashing faces wins."""
-    if len(faces) == 0:
-        return np.zeros(0, bool)
-    if len(kept):
-        # only kept faces with two vertices among those of `faces` can share an edge with them (cheap to find)
-        mine = np.zeros(int(max(faces.max(), kept.max())) + 1, bool)
-        mine[faces.ravel()] = True
-        kept = kept[mine[kept].sum(1) >= 2]
-    # One stable sort of the kept faces' half-edges followed by the new ones': every half-edge that is not the
-    # first of its key repeats a kept or an earlier half-edge.
-    keys = np.concatenate([_edge_keys(kept).ravel(), _edge_keys(faces).ravel()])
-    order = np.argsort(keys, kind="stable")
-    later = order[1:][keys[order[1:]] == keys[order[:-1]]] - 3 * len(kept)
-    clash = np.zeros(len(faces), bool)
-    clash[later[later >= 0] // 3] = True
-    return clash
-
-
-def _without_edge_clashes(faces: np.ndarray, kept: np.ndarray) -> np.ndarray:
-    """`faces` less those `_edge_clashes` finds, so that the union with `kept` stays edge-manifold and
-    consistently oriented."""
-    return faces[~_edge_clashes(faces, kept)]
 
 
 VEC3_TABLES = ("raw", "anchor", "anchor_nrm", "pos", "nrm", "col")
@@ -591,7 +488,7 @@ class MeshStore:
             touching = self._gather_faces(faces, self._buf.flagged([flags], "outside_idx")[0], "outside")
             outside.append(self._buf.read(touching.faces))
         outside = np.concatenate(outside).astype(np.int64)
-        band = _without_edge_clashes(band, outside)
+        band = without_edge_clashes(band, outside)
         self.stats["band_faces"] = len(band)
         if len(band) == 0:
             return _FaceSet(*self._face_arrays(0))
@@ -621,7 +518,7 @@ class MeshStore:
                                   wp.vec3)
         self._launch(msk.write_remeshed, len(slot), ints[0], ints[1], vectors[0], vectors[1], vectors[2], self._flags,
                      t["raw"], t["pos"], t["nrm"], t["col"], moved)
-        keep = ~_edge_clashes(slot[out_f], outside)
+        keep = ~edge_clashes(slot[out_f], outside)
         faces = slot[out_f[keep]]
         cids = self._editable(self._ids_for_keys(self._chunk_keys(out_v[out_f[keep]].mean(1)), create=True))
         self._sync_frozen_mask()
@@ -719,7 +616,7 @@ class MeshStore:
         mark = np.zeros(self._count, bool)
         mark[verts] = True
         incident = self._frozen_faces[mark[self._frozen_faces].any(1)]
-        mark[_open_edges(incident).ravel()] = False
+        mark[open_edges(incident).ravel()] = False
         self._set_flags(verts, msk.LOCKED)
         self._set_flags(np.flatnonzero(mark), msk.INSIDE)
 

@@ -12,7 +12,7 @@ from .arrays import MeshChunk, SurfelCloud
 from .config import Config
 from .evaluate import GT_SAMPLES, VisibilityTracker, mesh_metrics, sample_surface
 from .frame import Frame
-from .mesh_store import MeshDelta
+from .mesh_delta import MeshDelta
 from .viewer import RECORDING_NAME, open_run_logger
 
 __all__ = ["RunOutputs"]

@@ -35,7 +35,7 @@ import numpy as np
 from .arrays import SurfelCloud
 from .config import VIEWER_MAX_SURFELS
 from .frame import Frame
-from .mesh_store import FinishedMesh, MeshDelta
+from .mesh_delta import FinishedMesh, MeshDelta
 
 __all__ = ["RerunLogger", "RECORDING_NAME", "blueprint", "open_run_logger"]
 
