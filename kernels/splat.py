@@ -92,14 +92,50 @@ def rotation_matrix(q: wp.quat):
     )
 
 
+# The camera buffer read by name: the only place that knows its layout (see the module docstring).
+@wp.func
+def camera_focal(cam: wp.array(dtype=float)):
+    """(fx, fy) in pixels."""
+    return wp.vec2(cam[0], cam[1])
+
+
+@wp.func
+def camera_principal(cam: wp.array(dtype=float)):
+    """(cx, cy) in pixels."""
+    return wp.vec2(cam[2], cam[3])
+
+
 @wp.func
 def camera_rotation(cam: wp.array(dtype=float)):
+    """R_cw: world directions into camera axes."""
     return wp.mat33(cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11], cam[12])
 
 
 @wp.func
+def camera_centre(cam: wp.array(dtype=float)):
+    """The camera centre in the world (metres)."""
+    return wp.vec3(cam[13], cam[14], cam[15])
+
+
+@wp.func
+def camera_background(cam: wp.array(dtype=float)):
+    """The RGB behind every surfel."""
+    return wp.vec3(cam[16], cam[17], cam[18])
+
+
+@wp.func
+def project(cam: wp.array(dtype=float), p: wp.vec3):
+    """Pixel coordinates of a point p in camera axes (p.z > 0)."""
+    f = camera_focal(cam)
+    c = camera_principal(cam)
+    return wp.vec2(f[0] * p[0] / p[2] + c[0], f[1] * p[1] / p[2] + c[1])
+
+
+@wp.func
 def pixel_ray(cam: wp.array(dtype=float), x: int, y: int):
-    return wp.vec3((float(x) - cam[2]) / cam[0], (float(y) - cam[3]) / cam[1], 1.0)
+    f = camera_focal(cam)
+    c = camera_principal(cam)
+    return wp.vec3((float(x) - c[0]) / f[0], (float(y) - c[1]) / f[1], 1.0)
 
 
 @wp.func
@@ -194,7 +230,7 @@ def project_surfels(
     tu = r_cw * wp.vec3(r[0, 0], r[1, 0], r[2, 0])
     tv = r_cw * wp.vec3(r[0, 1], r[1, 1], r[2, 1])
     n = r_cw * wp.vec3(r[0, 2], r[1, 2], r[2, 2])
-    p = r_cw * (means[i] - wp.vec3(cam[13], cam[14], cam[15]))
+    p = r_cw * (means[i] - camera_centre(cam))
 
     k = wp.sqrt(2.0 * wp.log(opacity / ALPHA_MIN))
     eu = tu * (k * s[0])
@@ -209,13 +245,12 @@ def project_surfels(
         q = p + su * eu + sv * ev
         if q[2] < near:
             return
-        x = cam[0] * q[0] / q[2] + cam[2]
-        y = cam[1] * q[1] / q[2] + cam[3]
-        xmin = wp.min(xmin, x)
-        xmax = wp.max(xmax, x)
-        ymin = wp.min(ymin, y)
-        ymax = wp.max(ymax, y)
-    xy = wp.vec2(cam[0] * p[0] / p[2] + cam[2], cam[1] * p[1] / p[2] + cam[3])
+        corner = project(cam, q)
+        xmin = wp.min(xmin, corner[0])
+        xmax = wp.max(xmax, corner[0])
+        ymin = wp.min(ymin, corner[1])
+        ymax = wp.max(ymax, corner[1])
+    xy = project(cam, p)
     reach = k * lowpass  # the filter's footprint: a disk about the projected centre
     xmin = wp.min(xmin, xy[0] - reach)
     xmax = wp.max(xmax, xy[0] + reach)
@@ -413,7 +448,7 @@ def rasterize_tiles(
                 front_true = 1
         T = t_next
         last = k - start + 1
-    bg = wp.vec3(cam[16], cam[17], cam[18])
+    bg = camera_background(cam)
     color[pix] = c + T * bg
     alpha[pix] = 1.0 - T
     final_t[pix] = T

@@ -23,6 +23,8 @@ from warpgs.kernels.splat import (
     ALPHA_MAX,
     ALPHA_MIN,
     Projected,
+    camera_background,
+    camera_focal,
     camera_rotation,
     inside,
     listed_pixel,
@@ -72,8 +74,9 @@ def add_screen_grad(
 ):
     """Accumulate the gradient given dL/dG * G of the low-pass filter's weight at pixel (x, y): through the
     projected centre to p."""
-    gx = g_g * inv_var * (float(x) - s.xy[0]) * cam[0]  # dL/d(p.x / p.z), and likewise for y
-    gy = g_g * inv_var * (float(y) - s.xy[1]) * cam[1]
+    f = camera_focal(cam)
+    gx = g_g * inv_var * (float(x) - s.xy[0]) * f[0]  # dL/d(p.x / p.z), and likewise for y
+    gy = g_g * inv_var * (float(y) - s.xy[1]) * f[1]
     iz = 1.0 / s.p[2]
     wp.atomic_add(grad_p, sid, wp.vec3(gx * iz, gy * iz, -(gx * s.p[0] + gy * s.p[1]) * iz * iz))
 
@@ -115,7 +118,7 @@ def rasterize_tiles_grad(
     inv_var = lowpass_inv_var(lowpass)
     start = tile_start[tp[0]]
     T = final_t[pix]
-    behind = wp.vec3(cam[16], cam[17], cam[18])
+    behind = camera_background(cam)
     behind_a = float(0.0)
     for j in range(n_contrib[pix]):
         k = start + n_contrib[pix] - 1 - j
