@@ -108,10 +108,10 @@ class Rect:
 
     def intersect(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         denom = dirs @ self.normal
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the plane: t is inf or nan
             t = ((self.center - origins) @ self.normal) / denom
-        q = origins + t[:, None] * dirs - self.center
-        inside = (np.abs(q @ self.u) <= self.u @ self.u) & (np.abs(q @ self.v) <= self.v @ self.v)
+            q = origins + t[:, None] * dirs - self.center
+            inside = (np.abs(q @ self.u) <= self.u @ self.u) & (np.abs(q @ self.v) <= self.v @ self.v)
         return np.where(inside & (t > 0) & (denom != 0), t, np.inf)
 
     def distance(self, points: np.ndarray) -> np.ndarray:

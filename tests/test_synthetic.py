@@ -28,7 +28,7 @@ def _mesh_samples(scene, n, seed=0):
 
 
 def test_every_scene_ships_a_scene_file():
-    assert scene_names() == ["room", "studio"]
+    assert scene_names() == ["random", "room", "studio"]
     for name in scene_names():
         cfg = load_config(builtin_scene_path(name))
         assert (cfg.source.type, cfg.source.scene) == ("synthetic", name)
@@ -140,7 +140,7 @@ def test_opened_through_the_source_registry(device):
 
 
 def test_unknown_scene_is_a_config_error():
-    with pytest.raises(ConfigError, match="source.scene.*expected one of room, studio"):
+    with pytest.raises(ConfigError, match="source.scene.*expected one of random, room, studio"):
         SyntheticSource(SourceConfig(type="synthetic", scene="attic"))
 
 

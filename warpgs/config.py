@@ -60,7 +60,8 @@ class SourceConfig:
     (the format's default when omitted). intrinsics: override the format's camera.
     on_bad_frame: error (stop with a message) or skip (warn and go on).
     min_depth / max_depth: metres; depth outside is ignored, and a frame with none inside is a bad frame.
-    depth_noise: synthetic only, add realistic sensor noise. seed: synthetic only, for noise and texture.
+    depth_noise: synthetic only, add realistic sensor noise. seed: synthetic only, for noise and texture, and for
+    scene `random` also the room (>= 0: warpgs.scenes.random_room).
     """
 
     type: Literal["synthetic", "replica", "tum", "redwood", "scannetpp"]
@@ -379,6 +380,8 @@ def _check_source(src: SourceConfig, file: str, base: Path):
 
         if src.scene not in scene_names():
             raise ConfigError(file, "source.scene", f"got {src.scene!r}, expected one of {', '.join(scene_names())}")
+        if src.scene == "random" and src.seed < 0:
+            raise ConfigError(file, "source.seed", f"got {src.seed}, expected a value >= 0: the random room's number")
         return
     if src.path is None:
         raise ConfigError(file, "source.path", f"missing: a {src.type} source needs the dataset folder")

@@ -157,7 +157,8 @@ def kinect_depth_noise(depth: np.ndarray, cos_incidence: np.ndarray, rng: np.ran
 
 
 class SyntheticSource(FrameSource):
-    """Frames of the built-in scene `config.scene`, each rendered when it is read (streaming).
+    """Frames of the built-in scene `config.scene` (of `random`, the room `config.seed`), each rendered when it
+    is read (streaming).
 
     device: the Warp device that renders (default: Warp's default device). Same config (seed
     included) -> bit-identical frames on a given device.
@@ -168,7 +169,7 @@ class SyntheticSource(FrameSource):
         if config.scene not in scene_names():
             raise ConfigError("<source>", "source.scene",
                               f"got {config.scene!r}, expected one of {', '.join(scene_names())}")
-        self.scene = get_scene(config.scene)
+        self.scene = get_scene(config.scene, config.seed)
         self.renderer = SceneRenderer(self.scene, config.intrinsics or self.scene.camera, device, config.seed)
 
     def _count(self) -> int:
