@@ -2,6 +2,7 @@
 
     python tools/results.py docs/results/cpu/*.json                        # print the tables
     python tools/results.py docs/results/*/*.json --update docs/RESULTS.md  # rewrite the generated section
+    python tools/results.py out/family/family.json                         # a bench_family.py record
 
 Rows are ordered by scene and image size, then method. Four tables: mesh quality (where the scene has a ground-truth
 mesh), rendering quality on held-out views with speed and size, milliseconds per stage (warpgs rows), and
@@ -129,6 +130,46 @@ def tables(records: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+# bench_family.py figures per method: (key, label, format); the TSDF's measured ratio is warpgs' (same frames)
+FAMILY_COLUMNS = {
+    "warpgs": (("accuracy_cm", "Acc. (cm)", "{:.2f}"), ("completion_ratio_1cm", "Comp. <1 cm", "{:.1%}"),
+               ("completion_ratio", "Comp. <5 cm", "{:.2%}"), ("measured_ratio", "Measured", "{:.2%}"),
+               ("completion_of_measured", "Comp./meas.", "{:.2%}"), ("heldout_psnr", "PSNR", "{:.2f}"),
+               ("heldout_ssim", "SSIM", "{:.3f}"), ("heldout_lpips", "LPIPS", "{:.3f}"),
+               ("triangles", "triangles", "{:,.0f}")),
+    "tsdf": (("accuracy_cm", "TSDF acc. (cm)", "{:.2f}"), ("completion_ratio_1cm", "TSDF <1 cm", "{:.1%}"),
+             ("completion_ratio", "TSDF <5 cm", "{:.2%}"), ("heldout_psnr", "TSDF PSNR", "{:.2f}"),
+             ("heldout_ssim", "TSDF SSIM", "{:.3f}"), ("heldout_lpips", "TSDF LPIPS", "{:.3f}"),
+             ("triangles", "TSDF triangles", "{:,.0f}")),
+}
+
+
+def family_tables(record: dict) -> str:
+    """A bench_family.py record: one row per seed, then the median and the worst over the seeds, then how it
+    was made."""
+    columns = [(m, *c) for m in FAMILY_COLUMNS for c in FAMILY_COLUMNS[m]]
+    head = ["Seed", "Room (m)", "View", "Frames", *(label for _, _, label, _ in columns)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+
+    def row(first, figures):
+        return "| " + " | ".join([*first, *(_cell(figures[m], k, f) for m, k, _, f in columns)]) + " |"
+
+    for r in record["per_seed"]:
+        lines.append(row([str(r["seed"]), " x ".join(f"{x:g}" for x in r["room_m"]), r["view"], str(r["frames"])], r))
+    for stat in ("median", "worst"):
+        lines.append(row([f"**{stat}**", "", "", ""], record[stat]))
+    s = record["settings"]
+    compared = record["seeds_compared"]
+    return "\n".join([
+        f"**Random rooms {', '.join(map(str, record['seeds']))}** at {s['width']}x{s['height']}, stride {s['stride']}"
+        f"{', depth noise' if s.get('depth_noise') else ''} (worst: the lowest ratio, PSNR and SSIM, the highest "
+        "accuracy and LPIPS)", "", *lines, "",
+        f"Accuracy better than the TSDF's in {record['seeds_accuracy_better_than_tsdf']} of {compared} seeds; "
+        f"completion within 5 cm at least the TSDF's in {record['seeds_completion_at_least_tsdf']} of {compared}.",
+        "", f"Device {record['device']} (TSDF: {record['tsdf_device']}), commit {record['commit']}: "
+        f"`{record['command']}`"]) + "\n"
+
+
 def update_document(path: Path, generated: str) -> None:
     text = path.read_text() if path.is_file() else ""
     block = f"{BEGIN}\n{generated}{END}"
@@ -139,12 +180,23 @@ def update_document(path: Path, generated: str) -> None:
     path.write_text(text)
 
 
+def _is_family(path) -> bool:
+    try:
+        return "family" in json.loads(Path(path).read_text())
+    except (OSError, ValueError, TypeError):
+        return False  # load_records names the file
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("records", nargs="+", help="bench.json files (or copies of them)")
+    p.add_argument("records", nargs="+", help="bench.json or family.json files (or copies of them)")
     p.add_argument("--update", help="Markdown file whose generated section to rewrite")
     args = p.parse_args(argv)
-    generated = tables(load_records(args.records))
+    families = [p for p in args.records if _is_family(p)]
+    benches = [p for p in args.records if p not in families]
+    parts = [tables(load_records(benches))] if benches else []
+    parts += [family_tables(json.loads(Path(p).read_text())) for p in families]
+    generated = "\n".join(parts)
     if args.update:
         update_document(Path(args.update), generated)
     else:
