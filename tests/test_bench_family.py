@@ -45,8 +45,9 @@ def test_summary_takes_medians_the_worst_in_the_right_direction_and_counts_seeds
 def test_a_tiny_family_run_writes_both_methods_and_a_table(tmp_path):
     pytest.importorskip("open3d")
     out = tmp_path / "family"
-    assert bench_family.main(["--seeds", "3", "--device", "cpu", "--width", "48", "--frames", "3", "--stride", "8",
-                              "--holdout", "3", "--iterations", "2", "--out", str(out)]) == 0
+    argv = ["--seeds", "3", "--device", "cpu", "--width", "48", "--frames", "3", "--stride", "8", "--holdout", "3",
+            "--iterations", "2", "--out", str(out)]
+    assert bench_family.main(argv) == 0
     record = json.loads((out / "family.json").read_text())
     assert record["seeds"] == [3] and record["settings"]["width"] == 48 and record["settings"]["stride"] == 8
     assert record["commit"] and "bench_family.py" in record["command"] and record["device"].startswith("cpu")
@@ -61,3 +62,9 @@ def test_a_tiny_family_run_writes_both_methods_and_a_table(tmp_path):
     table = results.family_tables(record)
     assert table.count("\n| 3 | ") == 1 and "| **median** |" in table and "| **worst** |" in table
     assert record["command"] in table
+    # --resume takes the records already there: nothing runs again, the summary is the same
+    written = {m: (out / "seed_3" / m / "bench.json").stat().st_mtime_ns for m in ("warpgs", "tsdf")}
+    assert bench_family.main([*argv, "--resume"]) == 0
+    assert {m: (out / "seed_3" / m / "bench.json").stat().st_mtime_ns for m in written} == written
+    again = json.loads((out / "family.json").read_text())
+    assert again["per_seed"] == record["per_seed"] and again["median"] == record["median"]

@@ -12,7 +12,8 @@ family.json holds, for each seed and as median and worst over the seeds: accurac
 the measured ratio (the share of the seen ground truth within 5 cm of a depth sample: what any method can reach)
 and completion over it, held-out PSNR / SSIM / LPIPS and triangles, for both methods; and the acceptance
 figures of the family (completion over the measured ratio, accuracy and completion against the TSDF's).
-`python tools/results.py OUT/family.json` prints it as Markdown tables.
+`python tools/results.py OUT/family.json` prints it as Markdown tables. --resume adds seeds to a family: seeds whose
+records OUT holds already are taken as they are.
 """
 
 from __future__ import annotations
@@ -102,9 +103,11 @@ def _tool_arguments(args: argparse.Namespace) -> list[str]:
 
 
 def run_seed(seed: int, args: argparse.Namespace, out: Path) -> dict:
-    """Both methods on room `seed`; their bench.json records, each method's figures and the room's layout."""
-    from warpgs.scenes import get_scene
+    """Both methods on room `seed` (with --resume, a method whose bench.json is there already is not run again);
+    each method's figures and the room's layout."""
     import yaml
+
+    from warpgs.scenes import get_scene
 
     folder = out / f"seed_{seed}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -114,9 +117,10 @@ def run_seed(seed: int, args: argparse.Namespace, out: Path) -> dict:
     warpgs_argv = [*shared, "--device", args.device, "--out", str(folder / "warpgs")]
     if args.iterations is not None:
         warpgs_argv += ["--iterations", str(args.iterations)]
-    bench.main(warpgs_argv)
-    baseline_tsdf.main([*shared, "--voxel", str(args.voxel), "--depth-max", str(args.depth_max),
-                        "--out", str(folder / "tsdf")])
+    tsdf_argv = [*shared, "--voxel", str(args.voxel), "--depth-max", str(args.depth_max), "--out", str(folder / "tsdf")]
+    for method, tool, argv in (("warpgs", bench, warpgs_argv), ("tsdf", baseline_tsdf, tsdf_argv)):
+        if not (args.resume and (folder / method / "bench.json").is_file()):
+            tool.main(argv)
     records = {m: json.loads((folder / m / "bench.json").read_text()) for m in METHODS}
     scene = get_scene("random", seed)
     size = np.ptp(scene.vertices, axis=0)
@@ -144,6 +148,9 @@ def main(argv=None) -> int:
     p.add_argument("--depth-max", type=float, default=20.0,
                    help="the TSDF ignores depth beyond this (metres; default 20, the synthetic source's max_depth)")
     p.add_argument("--out", required=True, help="output folder (family.json, seed_N/warpgs, seed_N/tsdf)")
+    p.add_argument("--resume", action="store_true",
+                   help="take the records of seeds already run in OUT (same options: not checked) instead of running "
+                        "them again, e.g. to add seeds to a family")
     args = p.parse_args(argv)
     seeds = parse_seeds(args.seeds)
 
