@@ -50,6 +50,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--device-budget-mb", type=float, default=None, help="move frozen regions off the device past this")
     p.add_argument("--host-budget-mb", type=float, default=None, help="spill moved regions to disk past this")
+    p.add_argument("--keep-radius", type=float, default=4.0,
+                   help="with a device budget: frozen regions farther than this (metres) from the camera may move")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (the record is kept)")
     p.add_argument("--out", default="out/long_scan")
     args = p.parse_args(argv)
@@ -76,7 +78,8 @@ def main(argv=None) -> int:
     offload = None
     if args.device_budget_mb is not None:
         offload = SurfelOffload(device_budget_mb=args.device_budget_mb, host_budget_mb=args.host_budget_mb,
-                                spill_folder=out / "spill", region_size=cfg.meshing.chunk_size)
+                                spill_folder=out / "spill", keep_radius=args.keep_radius,
+                                region_size=cfg.meshing.chunk_size)
     # Per-frame figures go into one preallocated array, so the record itself does not grow the memory it
     # measures (a dict per frame would add about 1 kB per frame); memory.json is rewritten every 500 frames.
     table = np.full((args.frames, len(COLUMNS)), np.nan)
