@@ -84,12 +84,26 @@ def test_past_the_host_budget_regions_go_to_disk_and_come_back(mapped, tmp_path)
     offload.keep_radius = 1000.0
     offload.before_step(mapper, far_away)
     assert offload.counts() == {"host": 0, "disk": 0}
-    assert sorted(tmp_path.glob("region_*.npz")) == sorted(files), "read back, kept until a checkpoint is written"
-    offload.drop_stale()
-    assert not list(tmp_path.glob("region_*.npz"))
+    assert not list(tmp_path.glob("region_*.npz")), "read back before any checkpoint named them: deleted at once"
     after = _all_rows(mapper)
     for key in before:
         np.testing.assert_array_equal(before[key], after[key], err_msg=key)
+
+
+def test_spilled_files_a_checkpoint_names_stay_until_the_next_one(mapped, tmp_path):
+    mapper, frames = mapped
+    far_away = np.eye(4)
+    far_away[:3, 3] = [100.0, 0.0, 0.0]
+    offload = SurfelOffload(device_budget_mb=1e-6, host_budget_mb=1e-6, spill_folder=tmp_path, keep_radius=1.0)
+    offload.after_step(mapper, far_away)
+    offload.drop_stale()  # a checkpoint was written: it names the spilled files
+    files = list(tmp_path.glob("region_*.npz"))
+    offload.keep_radius = 1000.0
+    offload.before_step(mapper, far_away)
+    assert files and sorted(tmp_path.glob("region_*.npz")) == sorted(files), "read back, kept for the checkpoint"
+    assert offload.spilled_files() == sorted(files)
+    offload.drop_stale()  # the next checkpoint no longer names them
+    assert not list(tmp_path.glob("region_*.npz"))
 
 
 @pytest.mark.parametrize("where", ["host", "disk"])

@@ -81,7 +81,8 @@ class SurfelOffload:
         self._disk: dict[Path, tuple[int, int, int]] = {}
         self._disk_uids: dict[Path, np.ndarray] = {}
         self._spills = 0  # spilled files written so far: each gets a new name
-        self._stale: list[Path] = []  # spilled files read back, deleted by drop_stale()
+        self._stale: list[Path] = []  # spilled files read back that a checkpoint names, deleted by drop_stale()
+        self._checkpointed = False  # a checkpoint names spilled files (drop_stale ran, or one was loaded)
         self.moved_out = 0  # surfels moved off the device so far (a region moved twice counts twice)
         self.over_budget = False  # the budget could not be met: everything left on the device is active or near
 
@@ -195,14 +196,19 @@ class SurfelOffload:
         self._disk.pop(path)
         self._disk_uids.pop(path)
         rows = {k: v for k, v in read_checkpoint(path).items() if "/" in k}
-        self._stale.append(path)
+        if self._checkpointed:
+            self._stale.append(path)
+        else:  # no checkpoint names it: a scan that never checkpoints keeps no stale files
+            path.unlink(missing_ok=True)
         return rows
 
     def drop_stale(self) -> None:
-        """Delete the spilled files read back since the last call: call it once a checkpoint is written."""
+        """Delete the spilled files read back since the last call: call it once a checkpoint is written. Until
+        the first call (or a loaded checkpoint) files read back are deleted at once, as no checkpoint names them."""
         for path in self._stale:
             path.unlink(missing_ok=True)
         self._stale = []
+        self._checkpointed = True
 
     def spilled_files(self) -> list[Path]:
         """Every spilled file on disk: the regions held there and those read back but kept for a checkpoint."""
@@ -241,6 +247,7 @@ class SurfelOffload:
         from .errors import DataError
 
         self.moved_out, self._spills = int(d["moved_out"]), int(d["spills"])
+        self._checkpointed = True  # the checkpoint being loaded names its spilled files
         starts = np.concatenate([[0], np.cumsum(d["host_sizes"])]).astype(np.int64)
         fields = [k[len("host/"):] for k in d if k.startswith("host/")]
         self._host = {tuple(int(v) for v in key): {f: d[f"host/{f}"][starts[i]:starts[i + 1]].copy() for f in fields}
