@@ -7,16 +7,15 @@ __all__ = ["accumulate_view_errors", "add_frame_psnr", "error_bin"]
 
 
 @wp.func
-def error_bin(err: float, edges: wp.array(dtype=wp.float64)) -> int:
-    """The index numpy.searchsorted(edges, err) gives (side 'left'), for log-spaced `edges`: a guess from the
-    logarithm, corrected against the edges themselves so that rounding never moves a value across one."""
+def error_bin(err: float, edges: wp.array(dtype=wp.float64), log_first: wp.float64, log_step: wp.float64) -> int:
+    """The index numpy.searchsorted(edges, err) gives (side 'left'), for log-spaced `edges` (log10 of the first
+    edge, and of the ratio between neighbours): a guess from the logarithm, corrected against the edges
+    themselves so that rounding never moves a value across one."""
     n = edges.shape[0]
     e = wp.float64(err)
     guess = int(0)
     if e > edges[0]:
-        lo = wp.log10(edges[0])
-        step = (wp.log10(edges[n - 1]) - lo) / wp.float64(n - 1)
-        guess = wp.min(int(wp.ceil((wp.log10(e) - lo) / step)), n)
+        guess = wp.min(int(wp.ceil((wp.log10(e) - log_first) / log_step)), n)
     while guess > 0 and edges[guess - 1] >= e:
         guess -= 1
     while guess < n and edges[guess] < e:
@@ -31,6 +30,8 @@ def accumulate_view_errors(
     rgb: wp.array(dtype=wp.vec3),
     depth: wp.array(dtype=float),
     edges: wp.array(dtype=wp.float64),
+    log_first: wp.float64,
+    log_step: wp.float64,
     squared_error: wp.array(dtype=wp.float64),
     depth_error: wp.array(dtype=wp.float64),
     histogram: wp.array(dtype=wp.int64),
@@ -39,7 +40,7 @@ def accumulate_view_errors(
     """Thread t sums pixels t, t + T, t + 2T, ... (T threads; neighbours read neighbours, and one atomic per
     thread instead of per pixel): the squared error of the rendered colour clamped to [0, 1] into
     squared_error[0]; where both the render and the sensor have depth, the absolute depth error into
-    depth_error[0] and one count into its bin of `histogram` (see error_bin)."""
+    depth_error[0] and one count into its bin of `histogram` (error_bin; log_first and log_step: see there)."""
     t = wp.tid()
     se = wp.float64(0.0)
     de = wp.float64(0.0)
@@ -50,7 +51,7 @@ def accumulate_view_errors(
         if rendered_depth[i] > 0.0 and depth[i] > 0.0:
             err = wp.abs(rendered_depth[i] - depth[i])
             de += wp.float64(err)
-            wp.atomic_add(histogram, error_bin(err, edges), wp.int64(1))
+            wp.atomic_add(histogram, error_bin(err, edges, log_first, log_step), wp.int64(1))
     wp.atomic_add(squared_error, 0, se)
     wp.atomic_add(depth_error, 0, de)
 

@@ -28,6 +28,8 @@ class TrainingViewQuality:
         self.device = device
         self.frames = 0
         self._edges = wp.array(self.EDGES, dtype=wp.float64, device=device)
+        logs = np.log10(self.EDGES)  # the bins' guess from the logarithm, computed once here
+        self._log_first, self._log_step = logs[0], (logs[-1] - logs[0]) / (len(logs) - 1)
         self._squared_error = wp.zeros(1, dtype=wp.float64, device=device)  # of the frame being added
         self._psnr_sum = wp.zeros(1, dtype=wp.float64, device=device)
         self._depth_error_sum = wp.zeros(1, dtype=wp.float64, device=device)
@@ -43,7 +45,7 @@ class TrainingViewQuality:
         clamped to it), depth in metres (0 = none)."""
         threads = min(THREADS, len(depth))
         wp.launch(kernels.accumulate_view_errors, dim=threads, device=self.device,
-                  inputs=[rendered_rgb, rendered_depth, rgb, depth, self._edges],
+                  inputs=[rendered_rgb, rendered_depth, rgb, depth, self._edges, self._log_first, self._log_step],
                   outputs=[self._squared_error, self._depth_error_sum, self._histogram, threads])
         wp.launch(kernels.add_frame_psnr, dim=1, device=self.device, inputs=[self._squared_error, 3 * len(depth)],
                   outputs=[self._psnr_sum])
