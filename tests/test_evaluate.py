@@ -374,6 +374,35 @@ def test_results_table_rows_and_document_update(tmp_path):
     assert text in updated
 
 
+def test_results_labels_name_the_settings_that_tell_rows_apart(tmp_path):
+    _tools()
+    import json
+
+    import results
+
+    settings = {"width": 160, "height": 120, "frames": 79, "held_out": 11, "stride": 1, "iterations": 50, "tile": 8}
+    paths = []
+    for name, record in (("cpu", {"method": "warpgs", "device": "cpu", "settings": settings,
+                                  "note": "scene file: room with mapping.add_spacing 0.015"}),
+                         ("gpu", {"method": "warpgs", "device": "cuda:0 (NVIDIA H200)",
+                                  "settings": {**settings, "tile": 16}}),
+                         ("short", {"method": "warpgs", "device": "cpu",
+                                    "settings": {**settings, "frames": 30, "held_out": 4, "width": 640,
+                                                 "height": 480}}),
+                         ("tsdf", {"method": "open3d_tsdf_1cm", "device": "cpu",
+                                   "settings": {**settings, "voxel_m": 0.01, "tile": None}})):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps({"scene": "room", "accuracy_cm": 0.04, "commit": "abc1234",
+                                         "command": "python tools/bench.py", **record}))
+    rows = [line for line in results.tables(results.load_records(paths)).split("**Held-out")[0].splitlines()
+            if line.startswith("| room")]
+    # the two warpgs rows at 160x120 differ only in their tiles; the 640x480 row and the baseline have no twin
+    assert [row.split(" | ")[0] for row in rows] == ["| room 160x120, 8 px tiles", "| room 160x120, 16 px tiles",
+                                                    "| room 160x120", "| room 640x480"]
+    made = results.tables(results.load_records(paths)).split("**How each row was made**")[1]
+    assert made.count("scene file: room with mapping.add_spacing 0.015") == 1 and made.count("16 px tiles") == 2
+
+
 def test_records_name_the_commit_given_for_a_copied_tree(monkeypatch):
     _tools()
     import scene_args

@@ -61,12 +61,36 @@ def _cell(record: dict, key: str, fmt: str) -> str:
     return "–" if value is None else fmt.format(value)
 
 
-def _scene(record: dict) -> str:
+# settings that change a row's figures beyond its scene, image size and stride, as a label names them; the Scene
+# column shows those in which a row differs from another row of the same scene, size, stride and method
+LABEL_SETTINGS = (("frames", "{} mapped"), ("held_out", "{} held out"), ("iterations", "{} it."),
+                  ("window", "window {}"), ("past_frames", "{} past frames"), ("past_share", "{:.0%} on past frames"),
+                  ("tile", "{} px tiles"))
+
+
+def _base_scene(record: dict) -> str:
     """The scene, its image size and the frames taken: the same scene may have rows at several resolutions and
     strides."""
     s = record.get("settings", {})
     name = f"{record['scene']} {s['width']}x{s['height']}" if s.get("width") else record["scene"]
     return f"{name}, stride {s['stride']}" if (s.get("stride") or 1) > 1 else name
+
+
+def scene_labels(records: list[dict]) -> dict[int, str]:
+    """Each record's Scene label (by id), naming every setting of LABEL_SETTINGS in which it differs from another
+    record of the same scene, size, stride and method, so that no two rows read alike but measure different
+    things."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((_base_scene(r), r["method"]), []).append(r)
+    labels = {}
+    for (base, _), group in groups.items():
+        varying = [(key, fmt) for key, fmt in LABEL_SETTINGS
+                   if len({repr(r.get("settings", {}).get(key)) for r in group}) > 1]
+        for r in group:
+            s = r.get("settings", {})
+            labels[id(r)] = ", ".join([base, *(fmt.format(s[key]) for key, fmt in varying if s.get(key) is not None)])
+    return labels
 
 
 def _settings(record: dict) -> str:
@@ -77,6 +101,8 @@ def _settings(record: dict) -> str:
         parts.append(f"{s['iterations']} it.")
     if s.get("past_frames"):
         parts.append(f"{s['past_frames']} past frames at {100 * s['past_share']:g} %")
+    if s.get("tile"):
+        parts.append(f"{s['tile']} px tiles")
     if "voxel_m" in s:
         parts.append(f"voxel {100 * s['voxel_m']:g} cm")
     if record.get("culling", "depth") != "depth":  # records before the option was added used the depth test
@@ -87,6 +113,8 @@ def _settings(record: dict) -> str:
         parts.append(f"views within {record['max_incidence_deg']:g} deg of the normal")
     if record.get("front_facing"):
         parts.append("views from the front only")
+    if record.get("note"):  # what the command alone does not say, such as the options in a scene file
+        parts.append(record["note"])
     return ", ".join(parts)
 
 
@@ -97,22 +125,23 @@ def _method(record: dict) -> str:
     return f"{record['method']} ({model.group(1) if model else 'gpu' if 'cuda' in device else 'cpu'})"
 
 
-def _table(records, columns, first=("Scene", "Method")) -> list[str]:
+def _table(records, labels, columns, first=("Scene", "Method")) -> list[str]:
     head = [*first, *(label for _, label, _ in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for r in records:
-        lines.append("| " + " | ".join([_scene(r), _method(r), *(_cell(r, k, f) for k, _, f in columns)]) + " |")
+        lines.append("| " + " | ".join([labels[id(r)], _method(r), *(_cell(r, k, f) for k, _, f in columns)]) + " |")
     return lines
 
 
 def tables(records: list[dict]) -> str:
+    labels = scene_labels(records)
     with_gt = [r for r in records if "accuracy_cm" in r]
     out = ["**Mesh quality** against the ground truth (culled to what the mapped frames saw; "
            "200k samples per mesh)", ""]
-    out += _table(with_gt, MESH_COLUMNS) if with_gt else ["(no row with a ground-truth mesh)"]
+    out += _table(with_gt, labels, MESH_COLUMNS) if with_gt else ["(no row with a ground-truth mesh)"]
     out += ["", "**Held-out views, speed, size** (PSNR / SSIM / LPIPS over pixels with sensor depth, means over "
             "the held-out views)", ""]
-    out += _table(records, VIEW_COLUMNS)
+    out += _table(records, labels, VIEW_COLUMNS)
     staged = [r for r in records if r.get("stage_ms_median")]
     if staged:
         stages = [k for k in STAGE_ORDER if any(k in r["stage_ms_median"] for r in staged)]
@@ -121,11 +150,11 @@ def tables(records: list[dict]) -> str:
                 "|" + "|".join("---" for _ in range(len(stages) + 2)) + "|"]
         for r in staged:
             ms = r["stage_ms_median"]
-            out.append(f"| {_scene(r)} | {_method(r)} | " + " | ".join(_cell(ms, k, "{:.1f}") for k in stages) + " |")
+            out.append(f"| {labels[id(r)]} | {_method(r)} | " + " | ".join(_cell(ms, k, "{:.1f}") for k in stages) + " |")
     out += ["", "**How each row was made**", "", "| Scene | Method | Settings | Device | Commit | Command |",
             "|---|---|---|---|---|---|"]
     for r in records:
-        out.append(f"| {_scene(r)} | {_method(r)} | {_settings(r)} | {r.get('device', '?')} | "
+        out.append(f"| {labels[id(r)]} | {_method(r)} | {_settings(r)} | {r.get('device', '?')} | "
                    f"{r.get('commit', '?')} | `{r.get('command', '?')}` |")
     return "\n".join(out) + "\n"
 
