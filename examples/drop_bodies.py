@@ -243,7 +243,6 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    wp.config.quiet = True
     engine = args.engine
     if engine == "auto":
         engine = "newton" if importlib.util.find_spec("newton") is not None else "warp"

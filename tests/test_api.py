@@ -68,6 +68,21 @@ def test_import_is_light():
         warpgs.NoSuchName  # noqa: B018
 
 
+def test_the_library_prints_nothing_of_warp_s_own():
+    """A reconstruction in a fresh process prints neither Warp's banner, its module-load lines nor (without a GPU)
+    its note that no CUDA driver was found, on stdout or stderr."""
+    code = ("import warpgs\n"
+            "cfg = warpgs.load_config('room', {'source.max_frames': 1, 'mapping.iterations': 1, 'source.intrinsics':"
+            " {'width': 32, 'height': 24, 'fx': 26, 'fy': 26, 'cx': 15.5, 'cy': 11.5}})\n"
+            "rec = warpgs.Reconstructor(cfg, device='auto')\n"
+            "for frame in warpgs.open_source(cfg.source, device=rec.device):\n"
+            "    rec.step(frame)\n"
+            "rec.mesh()\n"
+            "print('mapped')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout == "mapped\n" and done.stderr == ""
+
+
 def test_step_returns_mesh_deltas_that_cover_the_mesh(mapped):
     rec, _, deltas, _ = mapped
     assert all(isinstance(d, warpgs.MeshDelta) for d in deltas)

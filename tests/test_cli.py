@@ -102,6 +102,34 @@ def test_version_and_usage_name_the_program(capsys):
     assert code == 2 and err.startswith("usage: python -m warpgs.run")
 
 
+def test_the_console_script_names_itself_in_its_usage(capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["/usr/local/bin/warpgs"])
+    code, err = _main(capsys)
+    assert code == 2 and err.startswith("usage: warpgs ")
+
+
+def test_set_options_are_checked_like_the_scene_file(tmp_path, capsys):
+    scene = _write(tmp_path, ROOM)
+    code, err = _main(capsys, scene, "--set", "mapping.iterations=-1", "--out", tmp_path / "o")
+    assert code == 2 and f"{scene} (with options)" in err and "mapping.iterations" in err and ">= 0" in err
+    code, err = _main(capsys, scene, "--set", "device.name=cpu", "--out", tmp_path / "o")
+    assert code == 2 and "device" in err and "no section" in err
+    code, err = _main(capsys, scene, "--set", "iterations=3")
+    assert code == 2 and "SECTION.KEY=VALUE" in err
+
+
+def test_a_cpu_run_prints_only_its_summary_and_names_its_scene_file(tmp_path):
+    """With --device cpu neither Warp's banner, its module-load lines nor its note that no CUDA driver was found
+    are printed; summary.json's scene_file stays the file's path when options are given."""
+    scene, out = _write(tmp_path, ROOM), tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "warpgs.run", str(scene), "--device", "cpu", "--out", str(out),
+                           "--no-progress", "--set", "mapping.iterations=1"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.startswith("scene: 2 frames") and "Warp" not in done.stdout and "Module" not in done.stdout
+    assert json.loads((out / "summary.json").read_text())["scene_file"] == str(scene)
+
+
 def test_a_missing_cuda_device_is_a_config_error_in_the_api_too():
     import warpgs
     from warpgs.errors import ConfigError

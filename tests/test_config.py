@@ -270,3 +270,21 @@ def test_binary_file_is_not_text(tmp_path):
 def test_python_tags_are_not_executed(tmp_path):
     err = load_error(write(tmp_path, "source: !!python/object/apply:os.system ['true']\n"))
     assert "not valid YAML" in str(err)
+
+
+def test_load_config_takes_overrides_checked_like_the_file(tmp_path):
+    """load_config("room", {...}): the built-in scene by name, with settings by dotted key on top; summary.json's
+    scene_file (cfg.path) stays the file's path."""
+    cfg = load_config("room", {"source.max_frames": 3, "mapping.iterations": 2})
+    assert cfg.source.max_frames == 3 and cfg.mapping.iterations == 2 and cfg.source.scene == "room"
+    assert cfg.path.endswith("room.yaml") and cfg.file == f"{cfg.path} (with options)"
+    assert load_config("room").file == load_config("room").path
+    with pytest.raises(ConfigError, match=r"room\.yaml \(with options\): source\.max_frames: got 0"):
+        load_config("room", {"source.max_frames": 0})
+
+
+def test_overrides_fill_empty_sections_and_refuse_a_value_on_the_way(tmp_path):
+    path = write(tmp_path, "source: {type: synthetic}\nmapping:\n")
+    assert load_config(path, {"mapping.iterations": 4}).mapping.iterations == 4
+    with pytest.raises(ConfigError, match="source.type: is no section"):
+        load_config(path, {"source.type.name": "room"})

@@ -1,6 +1,7 @@
 """Frame readers: each format read back against the frames its fixture wrote, the base policies (stride,
-max_frames, intrinsics override, on_bad_frame) through real readers, index-file errors, and the real data in
-/work/shared/data."""
+max_frames, intrinsics override, on_bad_frame) through real readers, index-file errors, and real frames of
+ICL-NUIM / Redwood and TUM RGB-D (README, Test data: the folder WARPGS_TEST_DATA names, else ../shared/data beside
+the repository; these tests skip without it)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from warpgs.sources import open_source
 from warpgs.sources.imageio import read_depth, read_rgb
 from warpgs.sources.scannetpp import nerfstudio_to_opencv
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(os.environ.get("WARPGS_TEST_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 JPEG_TOLERANCE = 0.03  # largest per-channel error of a smooth image at quality 100, in [0, 1] units
 
 
@@ -65,10 +66,9 @@ def test_tum_round_trip_associates_by_nearest_timestamp(tmp_path):
 
 
 def test_tum_default_camera_on_real_frame(tmp_path):
-    if not (DATA / "tum_frame").is_dir():
-        pytest.skip(f"{DATA / 'tum_frame'} not present")
+    folder = _real("tum_frame")
     for name in ("TUM_color.png", "TUM_depth.png"):
-        os.symlink(DATA / "tum_frame" / name, tmp_path / name)
+        os.symlink(folder / name, tmp_path / name)
     (tmp_path / "rgb.txt").write_text("# color images\n1.000000 TUM_color.png\n")
     (tmp_path / "depth.txt").write_text("1.010000 TUM_depth.png\n")
     (tmp_path / "groundtruth.txt").write_text("0.9950 0.1 0.2 0.3 0 0 0 1\n")
@@ -346,7 +346,7 @@ def test_read_of_empty_file_is_a_frame_error(tmp_path):
 
 def _real(name):
     if not (DATA / name).is_dir():
-        pytest.skip(f"{DATA / name} not present")
+        pytest.skip(f"{DATA / name} not present: set WARPGS_TEST_DATA to the test data folder (README, Test data)")
     return DATA / name
 
 

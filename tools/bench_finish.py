@@ -20,8 +20,6 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-wp.config.quiet = True  # the figures are the output
-wp.config.log_level = wp.LOG_WARNING
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_splat import median_ms  # noqa: E402

@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from warpgs.config import MeshingConfig
+from warpgs.device import init_warp
 from warpgs.mesh_store import MeshStore
 from warpgs.triangulate import TriangulationOptions, Triangulator
 
@@ -127,8 +128,7 @@ def main(argv=None):
                         help="write the GPU's busy time per update by kernel, copy and memset (JSON) here; these "
                              "frames run a second time, after the timed ones (CUDA devices only)")
     args = parser.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
+    init_warp()
     device = wp.get_device(args.device)
     if args.gpu_activity and not device.is_cuda:
         parser.error(f"--gpu-activity needs a CUDA device, not {device}")

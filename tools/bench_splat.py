@@ -17,6 +17,7 @@ import time
 import numpy as np
 import warp as wp
 
+from warpgs.device import init_warp
 from warpgs.render import Rasterizer
 from warpgs.surfels import SurfelGrads, Surfels
 
@@ -183,8 +184,7 @@ def main(argv=None):
     parser.add_argument("--out", default=None, help="JSON file for the results")
     args = parser.parse_args(argv)
 
-    wp.config.quiet = True
-    wp.init()
+    init_warp()
     K = np.array([[args.focal, 0, (args.width - 1) / 2], [0, args.focal, (args.height - 1) / 2], [0, 0, 1.0]])
     rows = []
     for n in args.sizes:

@@ -27,8 +27,6 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-wp.config.quiet = True  # the figures are the output
-wp.config.log_level = wp.LOG_WARNING
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scene_args import add_scene_arguments, command_line, git_commit, load_scene, run_tool, write_result  # noqa: E402

@@ -44,7 +44,7 @@ class Reconstructor:
     def __init__(self, config: Config, *, device=None):
         self.config = config
         # a name goes through the command line's rules: "auto", and a clear error for a CUDA device not there
-        self.device = resolve_device(device, "Reconstructor") if isinstance(device, str) else wp.get_device(device)
+        self.device = resolve_device(device, "Reconstructor")
         self._points: PointCloudBuilder | None = None
         self._mapper: Mapper | None = None
         self.store = MeshStore(config.meshing, device=self.device)

@@ -9,11 +9,13 @@ import math
 import os
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from .errors import ConfigError
+from .overrides import apply_overrides
 
 __all__ = [
     "Intrinsics",
@@ -25,6 +27,7 @@ __all__ = [
     "Config",
     "load_config",
     "config_from_dict",
+    "read_scene_file",
     "builtin_scene_path",
     "scene_file",
 ]
@@ -231,7 +234,8 @@ class MemoryConfig:
 
 @dataclass
 class Config:
-    """A whole scene file. Only `source` is required."""
+    """A whole scene file. Only `source` is required. `file` is what messages name: the scene file, with a note where
+options were applied on top; `path` is the scene file (or folder) as given, whatever the options."""
 
     source: SourceConfig
     mapping: MappingConfig = field(default_factory=MappingConfig)
@@ -241,6 +245,7 @@ class Config:
     device: str = "auto"
     name: str = "scene"
     file: str = field(default="<dict>", metadata={"internal": True})
+    path: str = field(default="<dict>", metadata={"internal": True})
 
     def resolved_window(self) -> int:
         if self.mapping.window is not None:
@@ -412,17 +417,23 @@ def _check_output(out: OutputConfig, file: str):
         raise ConfigError(file, key, "needs rerun-sdk, which is not installed: pip install 'warpgs[viewer]'")
 
 
-def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, name: str | None = None) -> Config:
-    """Validate a parsed scene file. Relative data paths resolve against `base` (the file's folder)."""
+def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, name: str | None = None,
+                     overrides: Mapping[str, Any] | None = None) -> Config:
+    """Validate a parsed scene file. Relative data paths resolve against `base` (the file's folder). overrides:
+    settings by dotted key ({"source.max_frames": 10}) put over the file's and checked like them
+    (warpgs.overrides)."""
     if data is None:
         raise ConfigError(file, "", "the scene file is empty; it needs at least `source: {type: ..., path: ...}`")
     if not isinstance(data, dict):
         raise ConfigError(file, "", f"expected a mapping at the top level, got {type(data).__name__}")
+    path = file
+    if overrides:
+        data, file = apply_overrides(data, overrides, file), f"{file} (with options)"
     data = dict(data)
     if name is not None:
         data.setdefault("name", name)
     cfg = _build(Config, data, file, "")
-    cfg.file = file
+    cfg.file, cfg.path = file, path
     _check_device(cfg.device, file)
     _check_output(cfg.output, file)
     _check_source(cfg.source, file, base or Path.cwd())
@@ -445,12 +456,18 @@ def scene_file(path: str | os.PathLike) -> Path:
     return path
 
 
-def load_config(path: str | os.PathLike) -> Config:
-    """Read and validate a scene file, or the file of a built-in scene given by name ('room', 'studio', ...);
-    every problem raises ConfigError naming the file and key."""
+def load_config(path: str | os.PathLike, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Read and validate a scene file, or the file of a built-in scene given by name ('room', 'studio', ...), with
+    `overrides` by dotted key on top ({"source.max_frames": 10}); every problem raises ConfigError naming the file
+    and key."""
+    path = scene_file(path)
+    return config_from_dict(read_scene_file(path), str(path), path.parent, name=path.stem, overrides=overrides)
+
+
+def read_scene_file(path: Path) -> Any:
+    """The parsed YAML of a scene file, not yet validated (ConfigError where it is missing or no YAML)."""
     import yaml
 
-    path = scene_file(path)
     if not path.is_file():
         raise ConfigError(str(path), "", "scene file does not exist")
     try:
@@ -461,4 +478,4 @@ def load_config(path: str | os.PathLike) -> Config:
         raise ConfigError(str(path), "", f"not valid YAML: {where}{getattr(exc, 'problem', exc)}") from None
     except UnicodeDecodeError:
         raise ConfigError(str(path), "", "not a text file") from None
-    return config_from_dict(data, str(path), path.parent, name=path.stem)
+    return data

@@ -1,22 +1,55 @@
-"""Choosing the Warp device and reading its memory use."""
+"""Initialising Warp, choosing its device and reading its memory use."""
 
 from __future__ import annotations
 
+import os
 import resource
 import sys
+import tempfile
 
 import warp as wp
 
 from .errors import ConfigError
 
-__all__ = ["resolve_device", "peak_memory_mb"]
+__all__ = ["init_warp", "resolve_device", "peak_memory_mb"]
+
+# What Warp's native library prints on stderr when it initialises on a machine without a CUDA driver. warpgs asks
+# for CUDA devices by name, and one that is not there is a ConfigError (resolve_device), so the note tells a run
+# on the CPU nothing; Warp has no setting to leave it out.
+NO_CUDA_DRIVER_NOTE = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver."
 
 
-def resolve_device(name: str, file: str = "command line") -> wp.context.Device:
-    """'auto' is the first CUDA device when there is one, else the CPU. Asking for a CUDA device that
-    does not exist is a ConfigError, not a crash at the first launch."""
-    wp.config.quiet = True
-    wp.init()
+def init_warp() -> None:
+    """Initialise Warp without its chatter: its banner and a line per kernel module loaded (Warp's info level,
+    raised to warnings where the caller left Warp's default), and its note that no CUDA driver was found.
+    Everything else Warp prints while it initialises still reaches stderr."""
+    if wp.config.log_level == wp.LOG_INFO:
+        wp.config.log_level = wp.LOG_WARNING
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to filter
+        wp.init()
+        return
+    with tempfile.TemporaryFile(mode="w+") as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        kept = [line for line in captured if not line.startswith(NO_CUDA_DRIVER_NOTE)]
+    sys.stderr.write("".join(kept))
+
+
+def resolve_device(name, file: str = "command line") -> wp.context.Device:
+    """The Warp device `name` names, Warp initialised by init_warp: 'auto' is the first CUDA device when there is
+    one, else the CPU; asking for a CUDA device that does not exist is a ConfigError naming `file`, not a crash
+    at the first launch. A Warp device, or None for Warp's default, is taken as it is."""
+    init_warp()
+    if not isinstance(name, str):
+        return wp.get_device(name)
     if name == "auto":
         return wp.get_device("cuda:0" if wp.is_cuda_available() else "cpu")
     if name.startswith("cuda"):

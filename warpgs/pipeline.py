@@ -124,7 +124,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     seconds = seconds_before + time.perf_counter() - start
     summary = {
         "scene": cfg.name,
-        "scene_file": cfg.file,
+        "scene_file": cfg.path,
         "device": str(device),
         "frames": frames,
         "frames_skipped": len(source.skipped),

@@ -1,4 +1,5 @@
 """The command line: `python -m warpgs.run SCENE.yaml [--out DIR] [--max-frames N] [--device cpu|cuda:0] [--resume]`.
+`--set SECTION.KEY=VALUE` sets any other setting of the scene file.
 With `--viewer rerun` (or `--connect URL`) the run is shown live in Rerun and recorded to run.rrd.
 
 Every error caused by the input ends in one line on stderr naming the file and what is wrong, and a
@@ -12,6 +13,7 @@ import sys
 from pathlib import Path
 
 from .errors import ConfigError, WarpgsError
+from .overrides import SET_HELP, setting_argument
 
 __all__ = ["main"]
 
@@ -42,45 +44,28 @@ def _parser() -> argparse.ArgumentParser:
                         "instead of starting one; implies --viewer rerun")
     p.add_argument("--resume", action="store_true",
                    help="continue from the checkpoint in the output folder (written every output.layer_every frames)")
+    p.add_argument("--set", action="append", default=[], type=setting_argument, metavar="SECTION.KEY=VALUE",
+                   help=SET_HELP)
     return p
 
 
 def _load(args):
-    from .config import config_from_dict, load_config, scene_file
+    from .config import load_config
 
-    path = scene_file(args.scene)  # a file, or a built-in scene's name: room, studio, room_kinect, ...
-    cfg = load_config(path)
-    overrides = {}
-    if args.max_frames is not None:
-        overrides["source.max_frames"] = args.max_frames
-    if args.device is not None:
-        overrides["device"] = args.device
-    if args.out is not None:
-        overrides["output.folder"] = args.out
-    if args.no_progress:
-        overrides["output.progress"] = False
-    if args.viewer is not None:
-        overrides["output.viewer"] = args.viewer
+    # --set first: the options named for a setting say it last
+    overrides = dict(args.set)
+    for key, value in (("source.max_frames", args.max_frames), ("device", args.device), ("output.folder", args.out),
+                       ("output.progress", False if args.no_progress else None), ("output.viewer", args.viewer),
+                       ("output.connect", args.connect)):
+        if value is not None:
+            overrides[key] = value
     if args.connect is not None:
-        overrides["output.connect"] = args.connect
         overrides.setdefault("output.viewer", "rerun")
-    if not overrides:
-        return cfg
-    # Re-validate with the overrides applied so a bad option gets the same checks as a bad file entry.
-    import yaml
-
-    data = yaml.safe_load(path.read_text())
-    for dotted, value in overrides.items():
-        section, _, key = dotted.rpartition(".")
-        (data.setdefault(section, {}) if section else data)[key] = value
-    return config_from_dict(data, f"{path} (with command-line options)", path.parent, name=path.stem)
+    # a file, or a built-in scene's name: room, studio, room_kinect, ...
+    return load_config(args.scene, overrides)
 
 
 def main(argv: list[str] | None = None) -> int:
-    import warp as wp
-
-    wp.config.quiet = True  # kernel-cache chatter is not output
-    wp.config.log_level = wp.LOG_WARNING
     try:
         args = _parser().parse_args(argv)
         cfg = _load(args)

@@ -18,6 +18,7 @@ import numpy as np
 import warp as wp
 
 from ..config import Intrinsics, SourceConfig
+from ..device import resolve_device
 from ..errors import ConfigError
 from ..frame import Frame, intrinsics_matrix
 from ..raycast import MeshRaycaster
@@ -71,7 +72,7 @@ class SceneRenderer:
         # the camera of the fine grid: pixel (x, y) covers fine pixels s x .. s x + s - 1
         self.K_fine = intrinsics_matrix(s * intrinsics.fx, s * intrinsics.fy, s * (intrinsics.cx + 0.5) - 0.5,
                                         s * (intrinsics.cy + 0.5) - 0.5)
-        self.device = wp.get_device(device)
+        self.device = resolve_device(device, "source")
         self.seed = _warp_seed(seed)
         self.raycaster = MeshRaycaster((scene.vertices, scene.faces), s * self.width, s * self.height, self.device)
         tex = scene.texture_table()
