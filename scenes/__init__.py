@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 
 from .random_room import random_room
-from .rooms import SCENES
+from .rooms import SCENES, fixed_scene
 from .scene import DEFAULT_CAMERA, Scene
 
 __all__ = ["scene_names", "get_scene", "random_room", "Scene", "DEFAULT_CAMERA", "RANDOM"]
@@ -31,12 +31,7 @@ def get_scene(name: str, seed: int = 0) -> Scene:
         return _random_room(seed)
     if name not in SCENES:
         raise KeyError(f"unknown synthetic scene {name!r}; built-in scenes: {', '.join(scene_names())}")
-    return _fixed_scene(name)
-
-
-@functools.cache
-def _fixed_scene(name: str) -> Scene:
-    return SCENES[name]()
+    return fixed_scene(name)
 
 
 @functools.cache

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .primitives import Box, Cylinder, Sphere, Texture
-from .rooms import _picture_frame, _shell
+from .rooms import _picture_frame, _shell, fixed_scene
 from .scene import Scene
 from .trajectory import OrbitTrajectory
 
@@ -50,9 +50,7 @@ class RandomRoom(Scene):
 
 def _palette() -> list[Texture]:
     """The textures of the built-in room and studio, each once, in a fixed order."""
-    from . import get_scene
-
-    textures = [p.texture for name in ("room", "studio") for p in get_scene(name).primitives]
+    textures = [p.texture for name in ("room", "studio") for p in fixed_scene(name).primitives]
     return list(dict.fromkeys(textures))
 
 

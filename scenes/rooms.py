@@ -3,6 +3,7 @@ objects). World frame: Z up, metres, floor at z = 0, room centred on x = y = 0."
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -11,7 +12,7 @@ from .primitives import CHECKER, NOISE, STRIPES, Box, Cylinder, Rect, Sphere, Te
 from .scene import Scene
 from .trajectory import OrbitTrajectory
 
-__all__ = ["room", "studio", "SCENES"]
+__all__ = ["room", "studio", "SCENES", "fixed_scene"]
 
 
 def _shell(size, floor: Texture, ceiling: Texture, walls: list[Texture]) -> list[Rect]:
@@ -155,3 +156,9 @@ def studio() -> Scene:
 
 # name -> builder of each procedural scene; scene files scenes/<name>.yaml ship beside this module.
 SCENES = {"room": room, "studio": studio}
+
+
+@functools.cache
+def fixed_scene(name: str) -> Scene:
+    """The scene SCENES[name] builds, built once per process and shared (treat it as read-only)."""
+    return SCENES[name]()

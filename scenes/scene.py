@@ -6,16 +6,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from warpgs.config import Intrinsics
-
 from .primitives import Box, Cylinder, Sphere, TriangleSoup
 from .trajectory import OrbitTrajectory
 
 __all__ = ["Scene", "DEFAULT_CAMERA"]
 
 # 160x120 with fx = fy = 130 px: about 63 deg horizontal and 49 deg vertical field of view, small
-# enough that a CPU renders and maps the default run quickly.
-DEFAULT_CAMERA = Intrinsics(width=160, height=120, fx=130.0, fy=130.0, cx=79.5, cy=59.5)
+# enough that a CPU renders and maps the default run quickly. In pixels, as a scene file's source.intrinsics
+# gives a camera (the scenes know nothing of the scene-file schema built on top of them).
+DEFAULT_CAMERA = {"width": 160, "height": 120, "fx": 130.0, "fy": 130.0, "cx": 79.5, "cy": 59.5}
 
 
 def _contains(prim, points: np.ndarray, eps: float) -> np.ndarray:
@@ -45,13 +44,13 @@ class Scene:
     inside another solid (wall behind a bookcase, floor under a cabinet) are left out.
     vertices Vx3 float64, faces Fx3 int32 (wound so normals face the free space), vertex_normals Vx3
     (analytic unit normals), face_primitive F int32 (the id of the primitive each face belongs to).
-    camera: the default intrinsics; trajectory: the default camera path; fps: frame rate for timestamps.
+    camera: the default intrinsics (width, height, fx, fy, cx, cy); trajectory: the default camera path; fps: frame rate for timestamps.
     """
 
     name: str
     primitives: list
     trajectory: OrbitTrajectory
-    camera: Intrinsics = field(default_factory=lambda: DEFAULT_CAMERA)
+    camera: dict = field(default_factory=lambda: dict(DEFAULT_CAMERA))
     tolerance: float = 3e-4
     max_edge: float = 0.1
     fps: float = 30.0

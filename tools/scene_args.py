@@ -156,9 +156,9 @@ def _scaled_synthetic_camera(scene: str, width: int) -> dict:
     from warpgs.scenes import get_scene
 
     cam = get_scene(scene).camera
-    s = width / cam.width
-    return {"width": width, "height": max(1, round(cam.height * s)), "fx": cam.fx * s, "fy": cam.fy * s,
-            "cx": (cam.cx + 0.5) * s - 0.5, "cy": (cam.cy + 0.5) * s - 0.5}
+    s = width / cam["width"]
+    return {"width": width, "height": max(1, round(cam["height"] * s)), "fx": cam["fx"] * s, "fy": cam["fy"] * s,
+            "cx": (cam["cx"] + 0.5) * s - 0.5, "cy": (cam["cy"] + 0.5) * s - 0.5}
 
 
 def _resized(frame: Frame, width: int) -> Frame:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from . import scenes
 from .errors import ConfigError
 from .overrides import apply_overrides
 
@@ -381,10 +382,9 @@ def _check_device(device: str, file: str):
 
 def _check_source(src: SourceConfig, file: str, base: Path):
     if src.type == "synthetic":
-        from .scenes import scene_names
-
-        if src.scene not in scene_names():
-            raise ConfigError(file, "source.scene", f"got {src.scene!r}, expected one of {', '.join(scene_names())}")
+        names = scenes.scene_names()
+        if src.scene not in names:
+            raise ConfigError(file, "source.scene", f"got {src.scene!r}, expected one of {', '.join(names)}")
         if src.scene == "random" and src.seed < 0:
             raise ConfigError(file, "source.seed", f"got {src.seed}, expected a value >= 0: the random room's number")
         return
@@ -443,8 +443,6 @@ def config_from_dict(data: Any, file: str = "<dict>", base: Path | None = None, 
 def builtin_scene_path(name: str) -> Path:
     """The scene file shipped with warpgs for a built-in scene name (e.g. 'room', 'room_kinect'); a path that
     does not exist for other names."""
-    from . import scenes
-
     return Path(scenes.__file__).resolve().parent / f"{Path(name).name}.yaml"
 
 

@@ -171,7 +171,8 @@ class SyntheticSource(FrameSource):
             raise ConfigError("<source>", "source.scene",
                               f"got {config.scene!r}, expected one of {', '.join(scene_names())}")
         self.scene = get_scene(config.scene, config.seed)
-        self.renderer = SceneRenderer(self.scene, config.intrinsics or self.scene.camera, device, config.seed)
+        self.renderer = SceneRenderer(self.scene, config.intrinsics or Intrinsics(**self.scene.camera), device,
+                                      config.seed)
 
     def _count(self) -> int:
         # The trajectory is periodic, so max_frames may ask for more than the default length.
