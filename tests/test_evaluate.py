@@ -405,12 +405,12 @@ def test_results_labels_name_the_settings_that_tell_rows_apart(tmp_path):
 
 def test_records_name_the_commit_given_for_a_copied_tree(monkeypatch):
     _tools()
-    import scene_args
+    import tool_runs
 
     monkeypatch.setenv("WARPGS_COMMIT", "0123abc")
-    assert scene_args.git_commit() == "0123abc"
+    assert tool_runs.git_commit() == "0123abc"
     monkeypatch.delenv("WARPGS_COMMIT")
-    assert scene_args.git_commit() != "0123abc"
+    assert tool_runs.git_commit() != "0123abc"
 
 
 def test_tools_override_scene_settings_and_the_config_checks_them():

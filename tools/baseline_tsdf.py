@@ -29,8 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import (add_scene_arguments, command_line, git_commit, load_scene, mesh_edges,  # noqa: E402
-                        run_tool, scene_frames, score_held_out, score_mesh_against, write_result)
+from scene_args import add_scene_arguments, load_scene, scene_frames  # noqa: E402
+from scoring import add_scoring_arguments, mesh_edges, score_held_out, score_mesh_against  # noqa: E402
+from tool_runs import command_line, git_commit, run_tool, write_result  # noqa: E402
 
 from warpgs.errors import ConfigError  # noqa: E402
 
@@ -98,6 +99,7 @@ def render_mesh(vertices, faces, colors, K, T_wc, width: int, height: int, devic
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_arguments(p)
+    add_scoring_arguments(p)
     p.add_argument("--voxel", type=float, default=0.01, help="voxel size in metres (default 0.01)")
     p.add_argument("--trunc", type=float, default=8.0, help="TSDF truncation in voxels (default 8)")
     p.add_argument("--depth-max", type=float, default=5.0, help="ignore depth beyond this many metres (default 5)")

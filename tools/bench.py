@@ -52,9 +52,10 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from frame_record import device_mb, draw_plot, rss_mb  # noqa: E402
-from scene_args import (GpuActivity, add_scene_arguments, command_line, git_commit, load_scene,  # noqa: E402
-                        mesh_edges, run_tool, scene_frames, score_held_out, score_mesh_against, write_profile,
-                        write_result)
+from profiling import GpuActivity, write_profile  # noqa: E402
+from scene_args import add_scene_arguments, load_scene, scene_frames  # noqa: E402
+from scoring import add_scoring_arguments, mesh_edges, score_held_out, score_mesh_against  # noqa: E402
+from tool_runs import command_line, git_commit, run_tool, write_result  # noqa: E402
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -126,6 +127,7 @@ def instrument(rec, timer: StageTimer):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_arguments(p)
+    add_scoring_arguments(p)
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--iterations", type=int, help="mapping iterations per frame (default: the scene's)")
     p.add_argument("--warmup", type=int, default=3, help="frames left out of the per-frame medians")

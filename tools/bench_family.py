@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_tsdf  # noqa: E402
 import bench  # noqa: E402
-from scene_args import command_line, git_commit, run_tool, write_result  # noqa: E402
+from tool_runs import command_line, git_commit, run_tool, write_result  # noqa: E402
 
 from warpgs.errors import ConfigError  # noqa: E402
 

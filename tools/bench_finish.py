@@ -23,7 +23,7 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_splat import median_ms  # noqa: E402
-from scene_args import run_tool, write_result  # noqa: E402
+from tool_runs import run_tool, write_result  # noqa: E402
 
 from warpgs.config import MeshingConfig, builtin_scene_path, load_config  # noqa: E402
 from warpgs.errors import DataError  # noqa: E402

@@ -30,7 +30,7 @@ from warpgs.mesh_store import MeshStore
 from warpgs.triangulate import TriangulationOptions, Triangulator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from scene_args import GpuActivity, write_profile  # noqa: E402
+from profiling import GpuActivity, write_profile  # noqa: E402
 
 
 def room_surfels(count: int, size=(5.0, 4.0, 2.6), jitter=0.3, seed=0):

@@ -29,7 +29,8 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import add_scene_arguments, command_line, git_commit, load_scene, run_tool, write_result  # noqa: E402
+from scene_args import add_scene_arguments, load_scene  # noqa: E402
+from tool_runs import command_line, git_commit, run_tool, write_result  # noqa: E402
 
 
 def _ms(fn, device) -> float:

@@ -23,8 +23,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import (add_scene_arguments, load_scene, run_tool, scene_frames, score_mesh_against,  # noqa: E402
-                        write_result)
+from scene_args import add_scene_arguments, load_scene, scene_frames  # noqa: E402
+from scoring import add_scoring_arguments, score_mesh_against  # noqa: E402
+from tool_runs import run_tool, write_result  # noqa: E402
 
 from warpgs.errors import ConfigError, DataError  # noqa: E402
 
@@ -79,6 +80,7 @@ def main(argv=None) -> int:
     p.add_argument("--renders", help="a heldout.npz to score instead of a mesh")
     p.add_argument("--json", help="also write the figures to this file")
     add_scene_arguments(p)
+    add_scoring_arguments(p)
     # --scene is needed for meshes only
     for action in p._actions:
         if action.dest == "scene":
