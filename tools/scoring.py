@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from warpgs.evaluate import CULLING
+from warpgs.frame import Frame
 
 __all__ = ["add_scoring_arguments", "mesh_edges", "score_mesh_against", "score_held_out"]
 

@@ -16,51 +16,35 @@ radius and so on every edge):
   * context: surfels within 3 R + 4 R of a change. The context is triangulated (one `Triangulator` call)
     so that every core vertex sees its whole neighbourhood; of the result only faces touching a core
     vertex are used, and core surfels take their refined positions from it.
-  * stitch: old faces touching a core vertex are replaced by the new ones, except in frozen chunks. A new
-    face that shares a directed half-edge with a kept face (a seam conflict: overlap or flipped
-    orientation) is dropped, so the union stays edge-manifold and consistently oriented. Where new faces
-    meet kept ones (the seam: vertices both share) and leave a gap (an edge open now that was not before:
-    the kept faces there belong to surfels that moved a little without a rebuild), the first rebuild is
-    committed and a second one runs with the gaps' vertices alone as its sites, which replaces those kept faces
-    too (its context is the gaps' neighbourhood, not the first one's again).
-  * seam remesh: where the stitch made an edge (one the mesh did not have) that the remesher would split or
-    collapse, or a gap is still left, the faces within two rings of those defects (the band) are handed to
-    `remesh(vertices, faces, region=free, target_length=, iterations=, attributes=)` (the contract of
-    `warpgs.remesh.remesh`, used by default) with the band vertices that also belong to faces outside
-    the band, or to frozen faces, locked; its `vertex_map` maps surviving vertices back to their slots
-    and new vertices become mesh-only vertices.
-Faces belong to the chunk (a cube of `chunk_size` metres) holding their centroid; chunk ids are assigned
-once per cube, in order of first use, and never reused. Frozen chunks are never edited again, and their
-vertices never move. Faces that later fill a hole of a frozen chunk (the mapper adds surfels where a frozen
-region shows no surface) go to that cube's patch chunk, a chunk with an id of its own that is not frozen;
-new faces with a vertex inside the frozen surface (not on its border) are dropped, so nothing overlaps it.
+  * stitch and seam repair: old faces touching a core vertex are replaced by the new ones, except in frozen
+    chunks; where new faces meet kept ones, clashes are dropped, gaps get a second rebuild and badly shaped
+    edges a local remesh (warpgs.mesh_seam).
+Faces belong to the chunk (a cube of `chunk_size` metres) holding their centroid (warpgs.chunk_ids).
 
 The vertex table and the faces live on the store's device, and an update is a fixed sequence of kernels
 over them (see `warpgs.kernels.mesh_store`): passes over every slot and every face, which on a GPU cost
 less than keeping indices of the changed region would. The host reads back only counts, the few chunk keys
 the new faces fall in, and the per-chunk tallies the `MeshDelta` comes from; only the seam band, when there
-is one, goes to the host remesher.
+is one, goes to the host remesher. The read-only views (chunks, the whole and the finished mesh, the state as
+arrays) are in warpgs.mesh_views.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import warp as wp
 
-from .arrays import MeshChunk
-from .cells import pack_cells, unpack_cells
+from .chunk_ids import ChunkIds
 from .config import MeshingConfig
 from .errors import DataError
-from .half_edges import edge_clashes, open_edges, without_edge_clashes
-from .holes import with_small_holes_filled
+from .half_edges import open_edges
 from .kernels import mesh_store as msk
 from .kernels import triangulate as tk
 from .knn import NeighbourGrid
-from .margin import open_halfedges, open_halfedges_after, with_boundary_margin
-from .mesh_delta import FinishedMesh, MeshDelta
-from .remesh import COLLAPSE_RATIO, SPLIT_RATIO
+from .mesh_delta import MeshDelta
+from .mesh_seam import SeamRepair
+from .mesh_tables import VEC3_TABLES, FaceSet
+from .mesh_views import MeshViews
 from .remesh import remesh as isotropic_remesh
 from .scratch import ScratchBuffers
 from .triangulate import Triangulation, TriangulationOptions, Triangulator
@@ -75,24 +59,11 @@ RETRIANGULATE_SHIFT = 0.05
 RETRIANGULATE_TURN_DEG = 10.0
 
 
-VEC3_TABLES = ("raw", "anchor", "anchor_nrm", "pos", "nrm", "col")
-
-
-@dataclass
-class _FaceSet:
-    """Faces on the device: (n, 3) slots, their chunk ids and FACE_* states (see warpgs.kernels.mesh_store)."""
-
-    faces: wp.array
-    chunk: wp.array
-    state: wp.array
-
-    def __len__(self) -> int:
-        return int(self.faces.shape[0])
-
-
-class MeshStore:
+class MeshStore(ChunkIds, SeamRepair, MeshViews):
     """Chunked triangle mesh over stored vertices (surfels and mesh-only vertices made by remeshing), kept on
-    the store's device; the host keeps the surfel-id-to-slot map, the free slots and the chunk bookkeeping."""
+    the store's device; the host keeps the surfel-id-to-slot map, the free slots and the chunk bookkeeping.
+    Its chunk ids, its seam repair and its read-only views are the base classes' (each module says which of
+    the store's tables it reads and writes)."""
 
     def __init__(self, meshing: MeshingConfig | None = None, *, device=None, max_edge: float | None = None,
                  remesh=None, options: TriangulationOptions | None = None):
@@ -128,7 +99,7 @@ class MeshStore:
         self._flags = wp.zeros(0, dtype=wp.int32, device=self.device)
         self._refs = wp.zeros(0, dtype=wp.int32, device=self.device)  # faces using each slot
         # Faces, each with its chunk id, and the chunks.
-        self._faces = _FaceSet(*self._face_arrays(0))
+        self._faces = FaceSet(*self._face_arrays(0))
         self._stored_buffer = 0  # which of the two scratch face buffers the next commit does not write
         self._chunk_id: dict[tuple[int, int, int], int] = {}
         self._chunk_key: list[tuple[int, int, int]] = []
@@ -157,33 +128,19 @@ class MeshStore:
         a.zero_()
         return a
 
-    def _gather_faces(self, faces: _FaceSet, index: wp.array, name: str) -> _FaceSet:
+    def _gather_faces(self, faces: FaceSet, index: wp.array, name: str) -> FaceSet:
         n = index.shape[0]
-        out = _FaceSet(self._buf.get(name + "_faces", (n, 3), wp.int32), self._buf.get(name + "_chunk", n, wp.int32),
+        out = FaceSet(self._buf.get(name + "_faces", (n, 3), wp.int32), self._buf.get(name + "_chunk", n, wp.int32),
                        self._buf.get(name + "_state", n, wp.int32))
         self._launch(msk.gather_faces, n, faces.faces, faces.chunk, faces.state, index, 0, out.faces, out.chunk,
                      out.state)
         return out
 
-    def _select(self, faces: _FaceSet, state: int, name: str) -> _FaceSet:
+    def _select(self, faces: FaceSet, state: int, name: str) -> FaceSet:
         """The faces in the given state, in order."""
         flags = self._buf.get(name + "_sel", len(faces), wp.int32)
         self._launch(tk.flag_state, len(faces), faces.state, int(state), flags)
         return self._gather_faces(faces, self._buf.flagged([flags], name + "_idx")[0], name)
-
-    def _vertex_data(self, slots: np.ndarray):
-        """(positions, normals, colours, flags) of the given slots, read back."""
-        n = len(slots)
-        if n == 0:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), \
-                np.zeros(0, np.int32)
-        index = self._buf.write("vertex_index", slots.astype(np.int32), wp.int32)
-        vectors = self._buf.get("vertex_vectors", (3, n), wp.vec3)
-        flags = self._buf.get("vertex_flags", n, wp.int32)
-        t = self._table
-        self._launch(msk.gather_vertices, n, index, t["pos"], t["nrm"], t["col"], self._flags, vectors, flags)
-        pos, nrm, col = self._buf.read(vectors)
-        return pos, nrm, col, self._buf.read(flags)
 
     # ----------------------------------------------------------------------------------- vertex table
     def _grow(self, need: int):
@@ -221,71 +178,6 @@ class MeshStore:
         slots = np.concatenate([free, np.arange(self._count, self._count + extra)])
         self._count += extra
         return slots
-
-    # ----------------------------------------------------------------------------------------- chunks
-    def _chunk_keys(self, points: np.ndarray) -> np.ndarray:
-        return np.floor(points / self.meshing.chunk_size).astype(np.int64)
-
-    def _new_chunk(self, key: tuple[int, int, int]) -> int:
-        cid = len(self._chunk_key)
-        self._chunk_key.append(key)
-        self._chunk_faces = np.append(self._chunk_faces, 0)
-        return cid
-
-    def _ids_for_packed(self, packed: np.ndarray, create: bool) -> np.ndarray:
-        """Chunk ids of unique packed cube keys (`warpgs.cells`), -1 for cubes without one unless `create`."""
-        ids = []
-        for k in map(tuple, unpack_cells(packed).tolist()):
-            cid = self._chunk_id.get(k, -1)
-            if cid < 0 and create:
-                cid = self._chunk_id[k] = self._new_chunk(k)
-            ids.append(cid)
-        return np.asarray(ids, np.int64)
-
-    def _ids_for_keys(self, keys: np.ndarray, create: bool) -> np.ndarray:
-        packed, inverse = np.unique(pack_cells(keys), return_inverse=True)
-        return self._ids_for_packed(packed, create)[inverse.reshape(-1)]
-
-    def _editable(self, cids: np.ndarray) -> np.ndarray:
-        """The chunk ids with each frozen one replaced by its patch chunk: a chunk of the same cube, made on
-        first use and never frozen by the mapper, that takes the faces filling the frozen chunk's holes."""
-        out = cids.copy()
-        for cid in np.unique(cids).tolist():
-            patch = cid
-            while patch in self._frozen:
-                if patch not in self._patch:
-                    self._patch[patch] = self._new_chunk(self._chunk_key[patch])
-                patch = self._patch[patch]
-            out[cids == cid] = patch
-        return out
-
-    def _sync_frozen_mask(self):
-        """The device copy of the frozen flags per chunk id, brought up to date when chunks were made or frozen."""
-        if self._frozen_mask.shape[0] == max(len(self._chunk_key), 1) and self._frozen_synced:
-            return
-        mask = np.zeros(max(len(self._chunk_key), 1), np.int32)
-        mask[list(self._frozen)] = 1
-        self._frozen_mask = self._buf.write("frozen_mask", mask, wp.int32)  # in place: no free mid-update
-        self._frozen_synced = True
-
-    def _assign_chunks(self, new: _FaceSet) -> None:
-        """Chunk ids of the live new faces (the cube holding the centroid, made on first use), the patch chunk
-        where the cube's chunk is frozen; faces there with a vertex inside the frozen surface are dropped."""
-        n = len(new)
-        keys = self._buf.get("cell_keys", n, wp.int64)
-        self._launch(msk.face_cells, n, new.faces, new.state, self._table["pos"], 1.0 / self.meshing.chunk_size,
-                     keys)
-        packed = np.sort(self._buf.read(keys))
-        packed = packed[np.r_[True, packed[1:] != packed[:-1]]]
-        packed = packed[packed != int(msk.NO_EDGE)]
-        if len(packed) == 0:
-            return
-        cids = self._ids_for_packed(packed, create=True)
-        in_frozen = np.isin(cids, list(self._frozen))
-        table = np.stack([packed, self._editable(cids), in_frozen]).T.astype(np.int64)
-        self._launch(msk.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64), len(table),
-                     new.faces, self._flags, new.chunk, new.state)
-        self._sync_frozen_mask()
 
     # ----------------------------------------------------------------------------------------- update
     def update(self, ids, positions, normals, colors, changed=None, removed=None) -> MeshDelta:
@@ -355,7 +247,7 @@ class MeshStore:
         """Free what the last update kept of its temporaries (see `_held`); the next update does it anyway."""
         self._held = []
 
-    def _retriangulate(self, sites: wp.array, moved: wp.array, widen: bool) -> tuple[list[_FaceSet], wp.array | None]:
+    def _retriangulate(self, sites: wp.array, moved: wp.array, widen: bool) -> tuple[list[FaceSet], wp.array | None]:
         """Rebuild the faces around `sites` (positions where surfels appeared, moved or left); `moved` flags the
         slots whose vertices moved this update. Marks the stored faces it replaces FACE_GONE and returns the
         new face sets, and with `widen` the positions of the gaps the new faces leave against kept ones (kept
@@ -380,7 +272,7 @@ class MeshStore:
         self._held.append(tri)
         self.stats["context" if widen else "widened_context"] = m
         nf = tri.faces.shape[0]
-        new = _FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
+        new = FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
                        self._buf.get("new_state", nf, wp.int32))
         in_new = self._zeros("in_new", count)  # (before the clash filter)
         self._launch(msk.core_faces, nf, tri.faces, context, zone, new.faces, new.state, in_new)
@@ -420,113 +312,7 @@ class MeshStore:
             self._launch(msk.gather_vec3, m, self._table[name], context, ctx[name])
         return self._triangulator.run(ctx["raw"], ctx["nrm"])
 
-    def _drop_clashes(self, local: _FaceSet, new: _FaceSet) -> None:
-        """Mark FACE_GONE the new faces that share a directed half-edge with a kept face near them (the live
-        faces of `local`) or with an earlier new face (an overlap, a flipped orientation or a repeat), so that
-        the union stays edge-manifold and consistently oriented; the first of two clashing faces wins."""
-        total = 3 * (len(local) + len(new))
-        if len(new) == 0:
-            return
-        keys = self._buf.get("clash_keys", 2 * total, wp.int64)
-        values = self._buf.get("clash_values", 2 * total, wp.int32)
-        self._launch(msk.halfedge_keys, len(local), local.faces, local.state, 0, keys, values)
-        self._launch(msk.halfedge_keys, len(new), new.faces, new.state, len(local), keys, values)
-        wp.utils.radix_sort_pairs(keys, values, total)  # stable: kept faces first, then new ones in order
-        self._launch(msk.mark_clashes, total, keys, values, len(local), new.state)
-
-    def _seam_tests(self, local: _FaceSet, new: _FaceSet):
-        """Where the stitch fails at the seam (the vertices the surviving new faces share with kept ones):
-        (defect flags (slots,), gap slots, defect count). A gap: an edge open after the stitch that was not
-        open before (the new faces do not reach a kept face they should). A defect: a gap, or an edge the
-        stitch made that the remesher would split or collapse (outside [COLLAPSE_RATIO, SPLIT_RATIO] x the
-        mean edge length at the seam). Only faces with a seam vertex can hold such an edge; kept faces count
-        both after and before the stitch, new ones after, replaced ones before."""
-        count = self._count
-        marks = self._zeros("seam_marks", (4, count))  # one memset for the four flag rows
-        in_new, in_near, gaps, defects = marks[0], marks[1], marks[2], marks[3]
-        listed = self._buf.get("seam_listed", (2, count), wp.int32)
-        counts = self._zeros("seam_counts", 2)
-        self._launch(msk.mark_vertices, len(new), new.faces, new.state, in_new)
-        self._launch(msk.mark_vertices, len(local), local.faces, local.state, in_near)
-        total = 3 * (len(local) + len(new))
-        if len(new):
-            keys = self._buf.get("seam_keys", 2 * total, wp.int64)
-            values = self._buf.get("seam_values", 2 * total, wp.int32)
-            offset = 0
-            # tags by face state: bit 1 there after the stitch, bit 2 there before
-            for faces, tags in ((local, wp.vec4i(0, 3, 2, 0)), (new, wp.vec4i(1, 1, 0, 0))):
-                self._launch(msk.seam_edge_keys, len(faces), faces.faces, faces.state, tags, in_new, in_near, offset,
-                             keys, values)
-                offset += len(faces)
-            wp.utils.radix_sort_pairs(keys, values, total)
-            lengths = self._zeros("seam_lengths", 2, wp.float32)
-            self._launch(msk.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
-            self._launch(msk.seam_runs, total, keys, values, total, self._table["pos"], lengths, SPLIT_RATIO,
-                         COLLAPSE_RATIO, in_new, in_near, gaps, defects, listed[0], listed[1], counts)
-        gap_count, defect_count = self._buf.read(counts).tolist()
-        return defects, listed[0][:gap_count], defect_count
-
-    def _remesh_seam(self, new: _FaceSet, defects: wp.array, moved: wp.array) -> _FaceSet:
-        """Hand the seam band (faces within two rings of the seam's defect vertices, see `_seam_tests`) to the
-        remesher: those faces become FACE_BAND, and the returned face set replaces them. The band is small
-        (the faces along one seam) and each remeshing pass reads back its counts: on a GPU the launches and
-        round trips cost more than the work, so it is read back and remeshed on the CPU."""
-        stored, count = self._faces, self._count
-        near = self._zeros("band_near", count)  # the defects and their one-ring
-        in_band = self._zeros("in_band", count)
-        for marked, take, ring in ((defects, 0, near), (near, 1, in_band)):
-            for faces in (stored, new):
-                self._launch(msk.mark_around, len(faces), faces.faces, faces.chunk, self._frozen_mask, marked, take,
-                             faces.state, ring)
-        # read() copies: on a CPU numpy() is a view of the scratch array, which the next part would overwrite
-        band = np.concatenate([self._buf.read(self._select(f, msk.FACE_BAND, "band").faces) for f in
-                               (stored, new)]).astype(np.int64)
-        outside = []  # live faces with a band vertex: only they can clash with the band or lock its vertices
-        for faces in (stored, new):
-            flags = self._buf.get("outside_flags", len(faces), wp.int32)
-            self._launch(msk.touching_flags, len(faces), faces.faces, faces.state, in_band, flags)
-            touching = self._gather_faces(faces, self._buf.flagged([flags], "outside_idx")[0], "outside")
-            outside.append(self._buf.read(touching.faces))
-        outside = np.concatenate(outside).astype(np.int64)
-        band = without_edge_clashes(band, outside)
-        self.stats["band_faces"] = len(band)
-        if len(band) == 0:
-            return _FaceSet(*self._face_arrays(0))
-        verts, local = np.unique(band, return_inverse=True)
-        local = local.reshape(-1, 3)
-        in_outside = np.zeros(count, bool)
-        in_outside[outside.ravel()] = True
-        p, nrm, col, flags = self._vertex_data(verts)
-        locked = in_outside[verts] | (flags & int(msk.LOCKED) != 0)
-        target = float(np.mean(np.linalg.norm(p[local] - p[np.roll(local, 1, axis=1)], axis=2)))
-        result = self.remesh(p.copy(), local.astype(np.int32), region=~locked, target_length=target,
-                             iterations=self.meshing.remesh_iterations, attributes={"normals": nrm, "colors": col},
-                             device="cpu")
-        out_v = np.asarray(result.vertices, np.float32).reshape(-1, 3)
-        out_f = np.asarray(result.faces, np.int64).reshape(-1, 3)
-        # Surviving input vertices keep their slots (free ones may have moved); new ones get slots.
-        slot = np.full(len(out_v), -1, np.int64)
-        survived = result.vertex_map >= 0
-        slot[result.vertex_map[survived]] = verts[survived]
-        fresh = slot < 0
-        if fresh.any():
-            slot[fresh] = self._new_slots(int(fresh.sum()))
-        t = self._table
-        ints = self._buf.write("remeshed_ints", np.stack([slot, fresh]).astype(np.int32), wp.int32)
-        vectors = self._buf.write("remeshed_vectors", np.stack([out_v, result.attributes["normals"],
-                                                                 result.attributes["colors"]]).astype(np.float32),
-                                  wp.vec3)
-        self._launch(msk.write_remeshed, len(slot), ints[0], ints[1], vectors[0], vectors[1], vectors[2], self._flags,
-                     t["raw"], t["pos"], t["nrm"], t["col"], moved)
-        keep = ~edge_clashes(slot[out_f], outside)
-        faces = slot[out_f[keep]]
-        cids = self._editable(self._ids_for_keys(self._chunk_keys(out_v[out_f[keep]].mean(1)), create=True))
-        self._sync_frozen_mask()
-        return _FaceSet(self._buf.write("remeshed_faces", faces.astype(np.int32), wp.int32),
-                        self._buf.write("remeshed_chunks", cids.astype(np.int32), wp.int32),
-                        self._zeros("remeshed_state", len(faces)))
-
-    def _commit(self, new_sets: list[_FaceSet], moved: wp.array) -> MeshDelta:
+    def _commit(self, new_sets: list[FaceSet], moved: wp.array) -> MeshDelta:
         """Replace the stored faces marked FACE_GONE or FACE_BAND by the live faces of `new_sets`, free the slots
         nothing uses any more, and report the chunks whose faces or vertex positions changed."""
         stored, dev = self._faces, self.device
@@ -552,7 +338,7 @@ class MeshStore:
             # two buffers in turn: the new faces are gathered from the ones in the other
             self._stored_buffer ^= 1
             total, name = sum(index.shape[0] for index in indices), f"stored{self._stored_buffer}"
-            out = _FaceSet(self._buf.get(name + "_faces", (total, 3), wp.int32),
+            out = FaceSet(self._buf.get(name + "_faces", (total, 3), wp.int32),
                            self._buf.get(name + "_chunk", total, wp.int32),
                            self._buf.get(name + "_state", total, wp.int32))
             offset = 0
@@ -584,7 +370,7 @@ class MeshStore:
         self._wp_meshes = {}
         return delta
 
-    # ---------------------------------------------------------------------------------------- queries
+    # ------------------------------------------------------------------------------------- freezing
     @property
     def edit_reach(self) -> float:
         """How far (metres) from a surfel that changes an update may replace faces: the core's reach, and the
@@ -624,132 +410,7 @@ class MeshStore:
         slots = self._buf.write("flag_slots", slots.astype(np.int32), wp.int32)
         self._launch(msk.set_flags, len(slots), slots, int(bits), self._flags)
 
-    def _faces_of(self, cids) -> np.ndarray:
-        """(F, 3) int64 slots of the faces of the given chunks, in store order."""
-        return self._faces_and_chunks(cids)[0]
-
-    def _faces_and_chunks(self, cids=None) -> tuple[np.ndarray, np.ndarray]:
-        """Faces (slots) and their chunk ids, of the given chunks (default all), ordered by chunk id."""
-        faces = self._faces
-        if cids is not None:
-            selected = np.zeros(max(len(self._chunk_key), 1), np.int32)
-            selected[np.asarray(list(cids), np.int64)] = 1
-            flags = self._buf.get("chunk_sel", len(faces), wp.int32)
-            selected = self._buf.write("chunk_selected", selected, wp.int32)
-            self._launch(msk.chunk_flags, len(faces), faces.chunk, selected, flags)
-            faces = self._gather_faces(faces, self._buf.flagged([flags], "chunk_idx")[0], "chunk")
-        f = self._buf.read(faces.faces).astype(np.int64).reshape(-1, 3)
-        c = self._buf.read(faces.chunk).astype(np.int64)
-        order = np.argsort(c, kind="stable")
-        return f[order], c[order]
-
-    def chunk_ids_at(self, points: np.ndarray, create: bool = True) -> np.ndarray:
-        """Chunk id of the cube holding each point (metres), so other per-chunk data (surfels, freezing) uses
-        the mesh's ids; create=False gives -1 for cubes that have no id yet."""
-        points = np.asarray(points, np.float64).reshape(-1, 3)
-        if len(points) == 0:
-            return np.zeros(0, np.int64)
-        ids = self._ids_for_keys(self._chunk_keys(points), create)
-        self._sync_frozen_mask()
-        return ids
-
-    @property
-    def frozen(self) -> frozenset[int]:
-        return frozenset(self._frozen)
-
-    def chunk_ids(self) -> list[int]:
-        """Ids of the non-empty chunks."""
-        return np.flatnonzero(self._chunk_faces).tolist()
-
-    def triangle_count(self) -> int:
-        return len(self._faces)
-
-    def chunk_bounds(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
-        """(min corner, max corner) of chunk `cid` in metres."""
-        lo = np.asarray(self._chunk_key[cid], np.float64) * self.meshing.chunk_size
-        return lo, lo + self.meshing.chunk_size
-
-    def chunk(self, cid: int) -> MeshChunk:
-        """The mesh of one chunk with its own compact vertex arrays (vertices on chunk borders repeat)."""
-        return self.chunks([cid])[cid]
-
-    def chunks(self, cids) -> dict[int, MeshChunk]:
-        """`chunk(cid)` for several chunks, read back together."""
-        cids = [int(c) for c in cids]
-        for cid in cids:
-            if not 0 <= cid < len(self._chunk_key):
-                raise KeyError(f"no mesh chunk with id {cid}")
-        faces, chunk = self._faces_and_chunks(cids)
-        verts, local = np.unique(faces, return_inverse=True)
-        pos, nrm, col, _ = self._vertex_data(verts)
-        local = local.reshape(-1, 3)
-        out = {}
-        starts = np.searchsorted(chunk, cids, side="left")
-        ends = np.searchsorted(chunk, cids, side="right")
-        for cid, lo, hi in zip(cids, starts, ends):
-            used, index = np.unique(local[lo:hi], return_inverse=True)
-            out[cid] = MeshChunk(pos[used], index.reshape(-1, 3).astype(np.int32), nrm[used], col[used])
-        return out
-
-    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The whole map as stored: (vertices (V, 3), faces (F, 3) int32, normals (V, 3), colors (V, 3))."""
-        faces, _ = self._faces_and_chunks()
-        verts, local = np.unique(faces, return_inverse=True)
-        pos, nrm, col, _ = self._vertex_data(verts)
-        return pos, local.reshape(-1, 3).astype(np.int32), nrm, col
-
-    def finished_mesh(self) -> FinishedMesh:
-        """The whole map as a run writes it: the stored faces, then faces closing its small holes
-        (meshing.max_hole_edges, warpgs.holes), then the boundary margin of what stays open
-        (meshing.boundary_margin, warpgs.margin)."""
-        stored = self.mesh()
-        open_edges = open_halfedges(stored[1])  # found once: the hole faces only close some of them
-        filled = with_small_holes_filled(*stored, self.max_edge, self.meshing.normal_consistency,
-                                         self.meshing.max_hole_edges, open_edges=open_edges[0])
-        final = with_boundary_margin(*filled, self.meshing.boundary_margin, device=self.device,
-                                     open_edges=open_halfedges_after(*open_edges, filled[1][len(stored[1]):]))
-        return FinishedMesh(*final, hole_faces=len(filled[1]) - len(stored[1]),
-                            margin_faces=len(final[1]) - len(filled[1]))
-
-    def surfel_faces(self) -> np.ndarray:
-        """All faces as (F, 3) surfel ids (-1 for mesh-only vertices), for tests and diagnostics."""
-        faces, _ = self._faces_and_chunks()
-        id_of_slot = np.full(self._count, -1, np.int64)
-        valid = self._slot_of_id >= 0
-        id_of_slot[self._slot_of_id[valid]] = np.nonzero(valid)[0]
-        return id_of_slot[faces]
-
-    def wp_mesh(self, device=None, finished: bool = True) -> wp.Mesh:
-        """The whole map as a run writes it (`finished_mesh`), or with finished=False the triangulation alone
-        (`mesh`: no hole faces or margin, and none of their host work), as a `wp.Mesh` (for ray casts and
-        collision queries); each kept until the next update changes the mesh."""
-        device = wp.get_device(device or self.device)
-        key = (device.alias, bool(finished))
-        if key not in self._wp_meshes:
-            v, f, _, _ = self.finished_mesh().arrays() if finished else self.mesh()
-            points = wp.array(v, dtype=wp.vec3, device=device)
-            indices = wp.array(np.asarray(f, np.int32).ravel(), dtype=wp.int32, device=device)
-            self._wp_meshes[key] = (wp.Mesh(points=points, indices=indices), points, indices)
-        return self._wp_meshes[key][0]
-
     # ------------------------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict[str, np.ndarray]:
-        """The whole store as a flat dict of NumPy arrays: vertex table, chunk keys in id order, faces per chunk
-        (concatenated, with their chunk ids) and the frozen chunk ids. `load_state_dict` restores it exactly."""
-        n = self._count
-        faces, face_chunks = self._faces_and_chunks()
-        flags = self._flags.numpy()[:n]
-        return {
-            "count": np.array(n), "slot_of_id": self._slot_of_id.copy(),
-            **{name: self._table[name].numpy()[:n] for name in VEC3_TABLES},
-            "surfel": flags & int(msk.SURFEL) != 0, "used": flags & int(msk.USED) != 0,
-            "locked": flags & int(msk.LOCKED) != 0,
-            "chunk_keys": np.asarray(self._chunk_key, np.int64).reshape(-1, 3),
-            "faces": faces, "face_chunks": face_chunks,
-            "frozen": np.asarray(sorted(self._frozen), np.int64),
-            "patches": np.asarray(sorted(self._patch.items()), np.int64).reshape(-1, 2),
-        }
-
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
         """Restore what `state_dict` returned."""
         n = int(d["count"])
@@ -771,7 +432,7 @@ class MeshStore:
         self._patch = {int(c): int(p) for c, p in d.get("patches", np.zeros((0, 2), np.int64))}
         faces, face_chunks = np.asarray(d["faces"], np.int64).reshape(-1, 3), np.asarray(d["face_chunks"], np.int64)
         self._chunk_faces = np.bincount(face_chunks, minlength=len(self._chunk_key)).astype(np.int64)
-        self._faces = _FaceSet(self._upload(faces.astype(np.int32), wp.int32),
+        self._faces = FaceSet(self._upload(faces.astype(np.int32), wp.int32),
                                self._upload(face_chunks.astype(np.int32), wp.int32),
                                wp.zeros(len(faces), dtype=wp.int32, device=self.device))
         self._launch(msk.count_refs, len(faces), self._faces.faces, self._refs)
