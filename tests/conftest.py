@@ -8,8 +8,9 @@ os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 def _devices():
     import warp as wp
 
-    wp.config.quiet = True
-    wp.init()
+    from warpgs.device import init_warp
+
+    init_warp()
     return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
 
 
