@@ -103,9 +103,8 @@ def main(argv=None) -> int:
     count = 0
     start = time.perf_counter()
 
-    def records() -> list[dict]:
-        return [{k: (None if np.isnan(v) else (float(v) if k in FLOAT_COLUMNS else int(v)))
-                 for k, v in zip(COLUMNS, row)} for row in table[:count]]
+    def record(row) -> dict:
+        return {k: (None if np.isnan(v) else (float(v) if k in FLOAT_COLUMNS else int(v))) for k, v in zip(COLUMNS, row)}
 
     def rss_slope() -> float:
         """kB per frame, least squares over the last SLOPE_FRAMES frames (all of them in a shorter scan)."""
@@ -115,22 +114,28 @@ def main(argv=None) -> int:
         return float(np.polyfit(last[:, 0], last[:, COLUMNS.index("host_rss_mb")], 1)[0] * 1024)
 
     def save():
-        rows = records()
+        last, column = record(table[count - 1]), dict(zip(COLUMNS, table[:count].T))
         summary = {"frames": count, "device": str(device), "width": args.width, "height": args.height,
                    "iterations": args.iterations, "scene": args.scene, "seed": args.seed,
                    "max_depth": args.max_depth, "device_budget_mb": args.device_budget_mb,
                    "host_budget_mb": args.host_budget_mb, "keep_radius": args.keep_radius, "reach_m": float(reach),
                    "seconds": time.perf_counter() - start,
-                   "peak_host_rss_mb": max(r["host_rss_mb"] for r in rows),
-                   "final_host_rss_mb": rows[-1]["host_rss_mb"], "final_surfels": rows[-1]["surfels"],
-                   "final_triangles": rows[-1]["triangles"], "rss_slope_kb_per_frame": rss_slope(),
+                   "peak_host_rss_mb": float(column["host_rss_mb"].max()),
+                   "final_host_rss_mb": last["host_rss_mb"], "final_surfels": last["surfels"],
+                   "final_triangles": last["triangles"], "rss_slope_kb_per_frame": rss_slope(),
                    "spill_files": len(rec.spilled_files()),
                    "spill_mb": sum(p.stat().st_size for p in rec.spilled_files() if p.is_file()) / 2**20}
-        if rows[-1]["device_mb"] is not None:
-            summary["peak_device_mb"] = max(r["device_mb"] for r in rows)
-            summary["final_device_mb"] = rows[-1]["device_mb"]
+        if last["device_mb"] is not None:
+            summary["peak_device_mb"] = float(np.nanmax(column["device_mb"]))
+            summary["final_device_mb"] = last["device_mb"]
+        # Written row by row: the whole record as a list of dicts and one string would take memory in step with
+        # the frames so far, and the allocator keeps it, so RSS would rise at every save (1.5 kB per frame).
         tmp = out / ".memory.json.tmp"
-        tmp.write_text(json.dumps({"summary": summary, "per_frame": rows}, indent=1))
+        with open(tmp, "w") as f:
+            f.write('{"summary": ' + json.dumps(summary, indent=1) + ',\n "per_frame": [')
+            for i, row in enumerate(table[:count]):
+                f.write((",\n  " if i else "\n  ") + json.dumps(record(row)))
+            f.write("\n ]\n}\n")
         os.replace(tmp, out / "memory.json")
         return summary
 
@@ -150,11 +155,11 @@ def main(argv=None) -> int:
         count += 1
         if count % 500 == 0:
             save()
-            print(f"frame {frame.index}: {records()[-1]}", file=sys.stderr, flush=True)
+            print(f"frame {frame.index}: {record(table[count - 1])}", file=sys.stderr, flush=True)
         if args.max_seconds is not None and time.perf_counter() - start > args.max_seconds:
             break
     summary = save()
-    draw_plot(records(), PLOT_SERIES, out / "memory.png")
+    draw_plot([record(row) for row in table[:count]], PLOT_SERIES, out / "memory.png")
     print(json.dumps(summary, indent=1))
     return 0
 
