@@ -267,68 +267,113 @@ def test_run_killed_at_random_moments_keeps_a_valid_stage_and_resumes_to_the_sam
     assert abs(resumed - whole) <= SURFEL_COUNT_TOLERANCE * whole
 
 
-# ---- faults injected at chosen moments ------------------------------------------------------------------------
+# ---- faults injected at random moments ------------------------------------------------------------------------
 
-# The command line in a process that kills itself with SIGKILL at the n-th rename of a finished file over a name
-# matching a pattern (every file is written under a temporary name and renamed): just before it ("before": the
-# temporary file is complete, the final name still the old file) or just after it.
-_KILLING_RUN = """
-import os, re, signal, sys
-pattern, count, when = os.environ["WARPGS_TEST_KILL_AT"].split("|")
-renames, replace = [], os.replace
-def replace_or_die(src, dst, *args, **kwargs):
-    if re.search(pattern, os.fspath(dst)):
-        renames.append(dst)
-        if len(renames) == int(count):
-            if when == "after":
-                replace(src, dst, *args, **kwargs)
-            os.kill(os.getpid(), signal.SIGKILL)
-    return replace(src, dst, *args, **kwargs)
-os.replace = replace_or_die
-from warpgs.run import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-# (file renamed, when, how many times a run renames it at least): a layer, a spilled region, a checkpoint, the
-# root, the final mesh, the summary
-FAULTS = [(r"layers/update_\d+\.usdc$", "before", 2), (r"spill/region_", "before", 2),
-          (r"checkpoint\.npz$", "before", 2), (r"scene\.usda$", "after", 2), (r"mesh\.ply$", "before", 1),
-          (r"summary\.json$", "after", 1)]
+KILLS = 20  # kill moments over one run
+KILL_SEED = 5
+# kinds of file a kill must come during the write of, whatever the draw
+MUST_KILL_DURING = ("layer", "checkpoint", "spill")
 
 
-def test_runs_killed_while_writing_resume_to_the_same_files(tmp_path):
-    """kill -9 during a layer write, a spill to disk, a checkpoint write, right after the root is rewritten,
-    while the final mesh is written and once the summary is: after each kill the stage opens with every layer it
-    lists and the checkpoint names only files that are there; `--resume` then ends with the files of a run never
-    killed, bit for bit (CPU), and nothing else: no checkpoint, spilled surfel or temporary file is left."""
-    from warpgs.pipeline import run_scene
+class _RunServer:
+    """tests/kill_points.py serving runs of the command line, each in a process forked for it."""
 
+    def __init__(self, folder: Path):
+        self.folder, self.runs = folder, 0
+        script = Path(__file__).with_name("kill_points.py")
+        self.proc = subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True, env={**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
+
+    def run(self, argv: list[str], *, moment=None, record=False) -> tuple[int, list[dict], str]:
+        """(exit code, the points its log got, its stdout and stderr)."""
+        self.runs += 1
+        log, output = self.folder / f"points_{self.runs}.jsonl", self.folder / f"output_{self.runs}.txt"
+        self.proc.stdin.write(json.dumps({"argv": argv, "log": str(log), "output": str(output), "moment": moment,
+                                          "record": record}) + "\n")
+        self.proc.stdin.flush()
+        code = json.loads(self.proc.stdout.readline())["returncode"]
+        points = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+        return code, points, output.read_text() if output.exists() else ""
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait(timeout=60)
+        self.proc.stdout.close()
+
+
+def _kill_moments(points: list[dict], rng: np.random.Generator) -> list[dict]:
+    """KILLS moments among the points of a run (tests/kill_points.py) and their phases, in the order of the run:
+    one during the write of a layer, one of a checkpoint and one of a spilled region, each at a random such
+    write, and the rest drawn from every point and phase."""
+    from kill_points import PHASES
+
+    moments = [(i, phase) for i, p in enumerate(points) for phase in ((None,) if p["kind"] == "map" else PHASES)]
+    forced = []
+    for kind in MUST_KILL_DURING:
+        writes = [i for i, p in enumerate(points) if p["kind"] == kind]
+        assert writes, f"the run writes no {kind}"
+        forced.append((writes[rng.integers(len(writes))], "during"))
+    rest = [m for m in moments if m not in forced]
+    drawn = forced + [rest[j] for j in rng.choice(len(rest), KILLS - len(forced), replace=False)]
+    order = {None: 0, **{phase: k for k, phase in enumerate(PHASES)}}
+    drawn.sort(key=lambda m: (m[0], order[m[1]]))
+    return [{**points[i], "phase": phase, "share": float(rng.uniform())} for i, phase in drawn]
+
+
+def _done_before(points: list[dict], moment: dict, kind: str) -> bool:
+    """Whether a rename of that kind finished in the run before the kill at moment."""
+    key = (moment["frame"], moment["ordinal"])
+    return any(p["kind"] == kind and ((p["frame"], p["ordinal"]) < key or
+                                      ((p["frame"], p["ordinal"]) == key and moment["phase"] == "after"))
+               for p in points)
+
+
+def test_run_killed_at_random_moments_of_every_kind_resumes_to_the_same_files(tmp_path):
+    """kill -9 at KILLS moments of one run drawn at random (seeded) among every file's write and every frame's
+    start: during a write (the temporary file cut short), before or after its rename; one during a layer's,
+    one during a checkpoint's and one during a spilled region's write always among them. Each kill's run is
+    the `--resume` of the kill before, and each dies exactly at its moment (the resumed runs meet the points of
+    the run never killed). After each kill the stage opens with every layer it lists, every layer on disk is
+    byte for byte that of the run never killed, and a checkpoint is there, readable and naming only spilled
+    files that exist, from the first one written on (or the run has finished). The last `--resume` ends with
+    the files of the run never killed, bit for bit (CPU), and nothing else: no checkpoint, spilled surfel or
+    temporary file."""
     data = {**TINY, "source": {**TINY["source"], "max_frames": 8}, "mapping": {"iterations": 5, "n_obs": 2},
             "memory": ON_DISK, "device": "cpu"}
-    run_scene(config_from_dict({**data, "output": {**TINY["output"], "folder": str(tmp_path / "whole")}}))
     scene = tmp_path / "faults.yaml"
     scene.write_text(yaml.safe_dump(data))
-    out = tmp_path / "killed"
-    rng = np.random.default_rng(5)
-    killed = 0
-    for attempt, (pattern, when, most) in enumerate(FAULTS):
-        count = int(rng.integers(1, most + 1))  # which such rename of the process
-        done = subprocess.run([sys.executable, "-c", _KILLING_RUN, str(scene), "--out", str(out),
-                               *(("--resume",) if attempt else ())], capture_output=True, text=True, timeout=120,
-                              env={**os.environ, "WARPGS_TEST_KILL_AT": f"{pattern}|{count}|{when}"})
-        assert done.returncode in (0, -signal.SIGKILL), done.stderr
-        assert "Traceback" not in done.stderr
-        killed += done.returncode == -signal.SIGKILL
-        _stage_layers(out / "scene.usda")
-        if (out / CHECKPOINT_NAME).exists():
-            saved = read_checkpoint(out / CHECKPOINT_NAME)
-            assert all(Path(str(p)).is_file() for p in saved["reconstructor/mapper/offload/disk_paths"])
-    assert killed == len(FAULTS)
-    done = subprocess.run(_command(scene, out, "cpu", "--resume"), capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
-    files, whole = _run_files(out), _run_files(tmp_path / "whole")
-    assert sorted(files) == sorted(whole)
-    for name, content in whole.items():
+    server = _RunServer(tmp_path)
+    try:
+        whole = tmp_path / "whole"
+        code, points, output = server.run([str(scene), "--out", str(whole)], record=True)
+        assert code == 0, output
+        reference = _run_files(whole)
+        out = tmp_path / "killed"
+        moments = _kill_moments(points, np.random.default_rng(KILL_SEED))
+        hit = []
+        for moment in moments:
+            code, logged, output = server.run([str(scene), "--out", str(out), *(("--resume",) if hit else ())],
+                                              moment=moment)
+            assert code == -signal.SIGKILL and "Traceback" not in output, output
+            assert logged[-1] == {k: moment[k] for k in ("frame", "ordinal", "kind", "file", "phase")}
+            hit.append(logged[-1])
+            if _done_before(points, moment, "root"):
+                layers_on_stage = [p for p in _stage_layers(out / "scene.usda") if "update_" in p]
+            for layer in (out / "layers").glob("update_*.usdc"):
+                assert layer.read_bytes() == reference[f"layers/{layer.name}"], layer.name
+            if _done_before(points, moment, "checkpoint") and not _done_before(points, moment, "summary"):
+                saved = read_checkpoint(out / CHECKPOINT_NAME)
+                assert all(Path(str(p)).is_file() for p in saved["reconstructor/mapper/offload/disk_paths"])
+                assert len(layers_on_stage) >= int(saved["outputs/updates"])
+        code, _, output = server.run([str(scene), "--out", str(out), "--resume"])
+        assert code == 0 and "Traceback" not in output, output
+    finally:
+        server.close()
+    for kind in MUST_KILL_DURING:
+        assert any(h["kind"] == kind and h["phase"] == "during" for h in hit), kind
+    files = _run_files(out)
+    assert sorted(files) == sorted(reference)
+    for name, content in reference.items():
         assert files[name] == content, name
 
 
