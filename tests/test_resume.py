@@ -271,8 +271,11 @@ def test_run_killed_at_random_moments_keeps_a_valid_stage_and_resumes_to_the_sam
 
 KILLS = 20  # kill moments over one run
 KILL_SEED = 5
-# kinds of file a kill must come during the write of, whatever the draw
-MUST_KILL_DURING = ("layer", "checkpoint", "spill")
+# (kind of file, phase) that a kill must come at, whatever the draw: during the write of a layer, a checkpoint
+# and a spilled region; during the summary's, the last moment a finished run still needs its checkpoint, and
+# right after it, before the checkpoint and spilled surfels are deleted
+MUST_KILL = (("layer", "during"), ("checkpoint", "during"), ("spill", "during"), ("summary", "during"),
+             ("summary", "after"))
 
 
 class _RunServer:
@@ -303,16 +306,16 @@ class _RunServer:
 
 def _kill_moments(points: list[dict], rng: np.random.Generator) -> list[dict]:
     """KILLS moments among the points of a run (tests/kill_points.py) and their phases, in the order of the run:
-    one during the write of a layer, one of a checkpoint and one of a spilled region, each at a random such
-    write, and the rest drawn from every point and phase."""
+    one at each (kind, phase) of MUST_KILL, at a random write of that kind, and the rest drawn from every point
+    and phase."""
     from kill_points import PHASES
 
     moments = [(i, phase) for i, p in enumerate(points) for phase in ((None,) if p["kind"] == "map" else PHASES)]
     forced = []
-    for kind in MUST_KILL_DURING:
+    for kind, phase in MUST_KILL:
         writes = [i for i, p in enumerate(points) if p["kind"] == kind]
         assert writes, f"the run writes no {kind}"
-        forced.append((writes[rng.integers(len(writes))], "during"))
+        forced.append((writes[rng.integers(len(writes))], phase))
     rest = [m for m in moments if m not in forced]
     drawn = forced + [rest[j] for j in rng.choice(len(rest), KILLS - len(forced), replace=False)]
     order = {None: 0, **{phase: k for k, phase in enumerate(PHASES)}}
@@ -330,14 +333,14 @@ def _done_before(points: list[dict], moment: dict, kind: str) -> bool:
 
 def test_run_killed_at_random_moments_of_every_kind_resumes_to_the_same_files(tmp_path):
     """kill -9 at KILLS moments of one run drawn at random (seeded) among every file's write and every frame's
-    start: during a write (the temporary file cut short), before or after its rename; one during a layer's,
-    one during a checkpoint's and one during a spilled region's write always among them. Each kill's run is
-    the `--resume` of the kill before, and each dies exactly at its moment (the resumed runs meet the points of
-    the run never killed). After each kill the stage opens with every layer it lists, every layer on disk is
-    byte for byte that of the run never killed, and a checkpoint is there, readable and naming only spilled
-    files that exist, from the first one written on (or the run has finished). The last `--resume` ends with
-    the files of the run never killed, bit for bit (CPU), and nothing else: no checkpoint, spilled surfel or
-    temporary file."""
+    start: during a write (the temporary file cut short), before or after its rename; those of MUST_KILL always
+    among them (during a layer's, a checkpoint's, a spilled region's and the summary's write, right after the
+    summary's). Each kill's run is the `--resume` of the kill before, and each dies exactly at its moment (the
+    resumed runs meet the points of the run never killed). After each kill the stage opens with every layer
+    it lists, every layer on disk is byte for byte that of the run never killed, and from the first checkpoint
+    on there is one, readable and naming only spilled files that exist, until the summary says the run
+    finished. The last `--resume` ends with the files of the run never killed, bit for bit (CPU), and nothing
+    else: no checkpoint, spilled surfel or temporary file."""
     data = {**TINY, "source": {**TINY["source"], "max_frames": 8}, "mapping": {"iterations": 5, "n_obs": 2},
             "memory": ON_DISK, "device": "cpu"}
     scene = tmp_path / "faults.yaml"
@@ -361,7 +364,9 @@ def test_run_killed_at_random_moments_of_every_kind_resumes_to_the_same_files(tm
                 layers_on_stage = [p for p in _stage_layers(out / "scene.usda") if "update_" in p]
             for layer in (out / "layers").glob("update_*.usdc"):
                 assert layer.read_bytes() == reference[f"layers/{layer.name}"], layer.name
-            if _done_before(points, moment, "checkpoint") and not _done_before(points, moment, "summary"):
+            if _done_before(points, moment, "summary"):  # finished: --resume only deletes what is left
+                assert "error" not in json.loads((out / "summary.json").read_text())
+            elif _done_before(points, moment, "checkpoint"):
                 saved = read_checkpoint(out / CHECKPOINT_NAME)
                 assert all(Path(str(p)).is_file() for p in saved["reconstructor/mapper/offload/disk_paths"])
                 assert len(layers_on_stage) >= int(saved["outputs/updates"])
@@ -369,8 +374,8 @@ def test_run_killed_at_random_moments_of_every_kind_resumes_to_the_same_files(tm
         assert code == 0 and "Traceback" not in output, output
     finally:
         server.close()
-    for kind in MUST_KILL_DURING:
-        assert any(h["kind"] == kind and h["phase"] == "during" for h in hit), kind
+    for kind, phase in MUST_KILL:
+        assert any(h["kind"] == kind and h["phase"] == phase for h in hit), (kind, phase)
     files = _run_files(out)
     assert sorted(files) == sorted(reference)
     for name, content in reference.items():

@@ -79,7 +79,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     remove_temporaries(out_dir)  # files a killed run did not get to rename: never part of the outputs
     saved = None
     if resume:
-        finished = _finished_run(summary_path, len(source), checkpoint_path.is_file())
+        finished = _finished_run(cfg, summary_path, len(source), checkpoint_path)
         if finished is not None:
             return finished
         if checkpoint_path.is_file():
@@ -140,20 +140,25 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     summary.update(finished or {"outputs": []})
     if error is not None:
         summary["error"] = str(error)
-    elif not cfg.output.keep_checkpoint:  # nothing is left to resume: what only a resume needs goes
-        checkpoint_path.unlink(missing_ok=True)
-        rec.remove_spilled()
+    # Nothing is left to resume: what only a resume needs goes, but only once the summary saying the run
+    # finished is written, so that a run killed before has its checkpoint still and one killed after leaves
+    # the rest to the next --resume (_finished_run).
+    clean_up = error is None and not cfg.output.keep_checkpoint
+    going = {checkpoint_path, *rec.spilled_files()} if clean_up else set()
     summary["outputs"].append(str(summary_path))
-    summary["checkpoint"] = str(checkpoint_path) if checkpoint_path.is_file() else None
-    summary["files"] = _files_left(out_dir, rec.spilled_files(), summary_path)
+    summary["checkpoint"] = str(checkpoint_path) if checkpoint_path.is_file() and not clean_up else None
+    summary["files"] = _files_left(out_dir, rec.spilled_files(), summary_path, going)
     summary["files_mb"] = sum(Path(f).stat().st_size for f in summary["files"] if Path(f) != summary_path) / 2**20
     _unless_failed_before(error, lambda: write_json(summary_path, summary), SUMMARY_NAME)
+    if clean_up:
+        checkpoint_path.unlink(missing_ok=True)
+        rec.remove_spilled()
     if error is not None:
         raise error
     return summary
 
 
-def _finished_run(summary_path: Path, frames_asked: int, have_checkpoint: bool) -> dict | None:
+def _finished_run(cfg: Config, summary_path: Path, frames_asked: int, checkpoint_path: Path) -> dict | None:
     """The summary of a run in that folder that finished (no error) and either mapped every frame asked for or
     kept no checkpoint to continue from, after a one-line note; None if there is something to resume."""
     try:
@@ -162,8 +167,10 @@ def _finished_run(summary_path: Path, frames_asked: int, have_checkpoint: bool) 
         return None
     if not isinstance(summary, dict) or "error" in summary or "frames" not in summary:
         return None
+    if summary.get("checkpoint") is None:
+        _remove_leftovers(cfg, summary, checkpoint_path)
     done = int(summary["frames"]) + int(summary.get("frames_skipped", 0))
-    if done < frames_asked and have_checkpoint:
+    if done < frames_asked and checkpoint_path.is_file():
         return None
     more = "" if done >= frames_asked else (f"; {frames_asked} frames asked for, but its checkpoint was removed "
                                              "(output.keep_checkpoint: true keeps it)")
@@ -172,10 +179,23 @@ def _finished_run(summary_path: Path, frames_asked: int, have_checkpoint: bool) 
     return {**summary, "already_finished": True}
 
 
-def _files_left(out_dir: Path, spilled: list[Path], summary_path: Path) -> list[str]:
-    """Every file in the output folder once the summary is written, and spilled files outside it."""
+def _remove_leftovers(cfg: Config, summary: dict, checkpoint_path: Path) -> None:
+    """Delete the checkpoint and spilled surfels that a run killed between writing the summary that says it
+    finished (and keeps no checkpoint) and deleting them left behind: what that summary does not list."""
+    listed = set(summary.get("files", []))
+    spill = Path(cfg.memory.spill_folder or cfg.output_folder() / "spill")  # as warpgs.mapper places it
+    for path in [checkpoint_path, *spill.glob("region_*.npz")]:  # the names warpgs.offload gives them
+        if str(path) not in listed:
+            path.unlink(missing_ok=True)
+    if spill.is_dir() and not any(spill.iterdir()):
+        spill.rmdir()
+
+
+def _files_left(out_dir: Path, spilled: list[Path], summary_path: Path, going: set[Path]) -> list[str]:
+    """Every file in the output folder once the summary is written and those in `going` are deleted, and
+    spilled files outside it."""
     inside = {p for p in out_dir.rglob("*") if p.is_file()} | {summary_path}
-    return sorted(str(p) for p in inside | set(spilled))
+    return sorted(str(p) for p in (inside | set(spilled)) - going)
 
 
 def _unless_failed_before(error, action, what: str):
