@@ -15,9 +15,9 @@ temporary name) or "after" it.
 
 reads one JSON request a line on stdin, {"argv": [...], "log": PATH, "output": PATH, "moment": M or null,
 "record": bool}, and runs the command line (`warpgs.run.main(argv)`) in a child forked for it, stdout and stderr
-to `output`: with a moment {"frame", "ordinal", "phase", "share"} the child kills itself with SIGKILL at the first
-point at or after the moment's key, having appended that point to `log`; with `record` it appends every point
-to `log`. It answers each request with one JSON line, {"returncode": ...} (-9 for a SIGKILL). Forking from a
+to `output`: with a moment {"frame", "ordinal", "phase", "share"} the child appends every point to `log` and kills
+itself with SIGKILL at the first point at or after the moment's key (appended with the phase); with `record` it
+appends every point to `log` and runs to its end. It answers each request with one JSON line, {"returncode": ...} (-9 for a SIGKILL). Forking from a
 process that has imported and started everything a run needs once keeps each killed run to the work it does
 (a fresh interpreter takes seconds to start on a small machine).
 """
@@ -78,10 +78,8 @@ class KillPoints:
 
 
 def _append(log: Path, entry: dict) -> None:
-    with open(log, "a") as f:
+    with open(log, "a") as f:  # once written, a SIGKILL does not lose it (the kernel holds it)
         f.write(json.dumps(entry) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def recorder(log: Path) -> KillPoints:
@@ -94,9 +92,11 @@ def recorder(log: Path) -> KillPoints:
 
 
 def killer(moment: dict, log: Path) -> KillPoints:
-    """Hooks that SIGKILL this process at the first point at or after moment's (frame, ordinal)."""
+    """Hooks that append every point to log and SIGKILL this process at the first at or after moment's
+    (frame, ordinal), that one appended with the phase it died in."""
     def at(point, rename, src):
         if (point["frame"], point["ordinal"]) < (moment["frame"], moment["ordinal"]):
+            _append(log, point)
             if rename is not None:
                 rename()
             return

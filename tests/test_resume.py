@@ -306,8 +306,9 @@ class _RunServer:
 
 def _kill_moments(points: list[dict], rng: np.random.Generator) -> list[dict]:
     """KILLS moments among the points of a run (tests/kill_points.py) and their phases, in the order of the run:
-    one at each (kind, phase) of MUST_KILL, at a random write of that kind, and the rest drawn from every point
-    and phase."""
+    one at each (kind, phase) of MUST_KILL, at a random write of that kind, and the rest each of a kind drawn
+    first (a frame's start, a spilled region, a layer, the root, a checkpoint, a final output...: spills are
+    most of the points), then a point of that kind and a phase."""
     from kill_points import PHASES
 
     moments = [(i, phase) for i, p in enumerate(points) for phase in ((None,) if p["kind"] == "map" else PHASES)]
@@ -316,8 +317,14 @@ def _kill_moments(points: list[dict], rng: np.random.Generator) -> list[dict]:
         writes = [i for i, p in enumerate(points) if p["kind"] == kind]
         assert writes, f"the run writes no {kind}"
         forced.append((writes[rng.integers(len(writes))], phase))
-    rest = [m for m in moments if m not in forced]
-    drawn = forced + [rest[j] for j in rng.choice(len(rest), KILLS - len(forced), replace=False)]
+    by_kind: dict[str, list] = {}
+    for m in moments:
+        by_kind.setdefault(points[m[0]]["kind"], []).append(m)
+    drawn = forced
+    while len(drawn) < KILLS:
+        kinds = [k for k, ms in by_kind.items() if any(m not in drawn for m in ms)]
+        left = [m for m in by_kind[kinds[rng.integers(len(kinds))]] if m not in drawn]
+        drawn.append(left[rng.integers(len(left))])
     order = {None: 0, **{phase: k for k, phase in enumerate(PHASES)}}
     drawn.sort(key=lambda m: (m[0], order[m[1]]))
     return [{**points[i], "phase": phase, "share": float(rng.uniform())} for i, phase in drawn]
@@ -359,6 +366,11 @@ def test_run_killed_at_random_moments_of_every_kind_resumes_to_the_same_files(tm
                                               moment=moment)
             assert code == -signal.SIGKILL and "Traceback" not in output, output
             assert logged[-1] == {k: moment[k] for k in ("frame", "ordinal", "kind", "file", "phase")}
+            # from its first frame on, the run wrote what the run never killed wrote there, in the same order
+            mapped = [p for p in logged[:-1] if p["frame"] >= 0]
+            if mapped:
+                start, stop = points.index(mapped[0]), points.index({k: moment[k] for k in mapped[0]})
+                assert mapped == points[start:stop]
             hit.append(logged[-1])
             if _done_before(points, moment, "root"):
                 layers_on_stage = [p for p in _stage_layers(out / "scene.usda") if "update_" in p]
