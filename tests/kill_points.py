@@ -3,7 +3,7 @@
 Every file a run writes is written under a temporary name and renamed over its final name with os.replace
 (warpgs.export.temporary_path), so the renames and the start of each frame's mapping are the points where what
 is on disk changes or a frame's work begins. A point is keyed by (frame, ordinal): the index of the frame being
-mapped (-1 before the first, END once the final outputs are written) and its place among that frame's points, so
+mapped (-1 before the first, END while the final outputs are written) and its place among that frame's points, so
 a resumed run, which maps the frames after its checkpoint exactly as an uninterrupted run does, meets the same
 points under the same keys.
 
@@ -17,9 +17,9 @@ reads one JSON request a line on stdin, {"argv": [...], "log": PATH, "output": P
 "record": bool}, and runs the command line (`warpgs.run.main(argv)`) in a child forked for it, stdout and stderr
 to `output`: with a moment {"frame", "ordinal", "phase", "share"} the child appends every point to `log` and kills
 itself with SIGKILL at the first point at or after the moment's key (appended with the phase); with `record` it
-appends every point to `log` and runs to its end. It answers each request with one JSON line, {"returncode": ...} (-9 for a SIGKILL). Forking from a
-process that has imported and started everything a run needs once keeps each killed run to the work it does
-(a fresh interpreter takes seconds to start on a small machine).
+appends every point to `log` and runs to its end. It answers each request with one JSON line, {"returncode": ...}
+(-9 for a SIGKILL). Forking from a process that has imported and started everything a run needs once keeps each
+killed run to the work it does (a fresh interpreter takes seconds to start on a small machine).
 """
 
 from __future__ import annotations
@@ -46,9 +46,9 @@ def kind_of(path) -> str:
 
 
 class KillPoints:
-    """Hooks for os.replace, Reconstructor.step and RunOutputs.finish that call `at(point, rename)` at every point, `point` a dict
-    (frame, ordinal, kind: "map" or the renamed file's kind, file), `rename` the rename still to do (None at a
-    frame's start). `at` does the rename, or not, and returns."""
+    """Hooks for os.replace, Reconstructor.step and RunOutputs.finish that call `at(point, rename, src)` at every
+    point: `point` a dict (frame, ordinal, kind: "map" or the renamed file's kind, file), `rename` the rename still
+    to do and `src` the temporary file (None at a frame's start). `at` does the rename, or not, and returns."""
 
     def __init__(self, at):
         self.at, self.frame, self.ordinal = at, -1, 0

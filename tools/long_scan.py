@@ -1,8 +1,8 @@
 """A long synthetic scan with its memory recorded per frame: does memory stay bounded as the scan goes on?
 
     python tools/long_scan.py --frames 3000 --width 24 --height 18 --iterations 2 --device cpu --out out/long_scan
-    python tools/long_scan.py --frames 3000 --scene random --seed 37 --max-depth 2.4 --device-budget-mb 0.05 \
-        --host-budget-mb 0.02 --max-edge 0.2 --device cpu --out out/long_scan_offload
+    python tools/long_scan.py --frames 3000 --scene random --seed 37 --max-depth 3.0 --keep-radius 5.0 \
+        --device-budget-mb 0.05 --host-budget-mb 0.02 --max-edge 0.2 --device cpu --out out/long_scan_offload
 
 The camera laps its scene again and again (`source.max_frames` past one lap keeps lapping), so a long scan
 revisits the same surfaces: a map whose memory keeps growing there is not bounded.
@@ -104,7 +104,8 @@ def main(argv=None) -> int:
     start = time.perf_counter()
 
     def record(row) -> dict:
-        return {k: (None if np.isnan(v) else (float(v) if k in FLOAT_COLUMNS else int(v))) for k, v in zip(COLUMNS, row)}
+        return {k: (None if np.isnan(v) else (float(v) if k in FLOAT_COLUMNS else int(v)))
+                for k, v in zip(COLUMNS, row)}
 
     def rss_slope() -> float:
         """kB per frame, least squares over the last SLOPE_FRAMES frames (all of them in a shorter scan)."""
