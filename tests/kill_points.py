@@ -120,8 +120,12 @@ def install(points: KillPoints) -> None:
     RunOutputs.finish = points.finish(RunOutputs.finish)
 
 
+CHILD_SECONDS = 120  # a run that hangs ends by SIGALRM (exit status -14) instead of holding the test
+
+
 def _child(request: dict) -> int:
     """In the forked child: the command line of `request`, hooked; returns its exit code."""
+    signal.alarm(CHILD_SECONDS)
     out = os.open(request["output"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(out, 1)
     os.dup2(out, 2)
@@ -148,15 +152,14 @@ def serve() -> None:
     os.dup2(2, 1)
     import pyvista  # noqa: F401 - summary.png; with everything else a run imports, once for every child
     import trimesh  # noqa: F401
-    import warp as wp
 
     import warpgs.outputs  # noqa: F401
     import warpgs.pictures  # noqa: F401
     import warpgs.pipeline  # noqa: F401
     import warpgs.run  # noqa: F401
+    from warpgs.device import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    init_warp()
     for line in sys.stdin:
         request = json.loads(line)
         pid = os.fork()

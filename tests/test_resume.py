@@ -365,13 +365,14 @@ def test_run_killed_at_random_moments_of_every_kind_resumes_to_the_same_files(tm
             code, logged, output = server.run([str(scene), "--out", str(out), *(("--resume",) if hit else ())],
                                               moment=moment)
             assert code == -signal.SIGKILL and "Traceback" not in output, output
-            assert logged[-1] == {k: moment[k] for k in ("frame", "ordinal", "kind", "file", "phase")}
+            point = {k: moment[k] for k in ("frame", "ordinal", "kind", "file")}
+            assert logged[-1] == {**point, "phase": moment["phase"]}
             # from its first frame on, the run wrote what the run never killed wrote there, in the same order
             mapped = [p for p in logged[:-1] if p["frame"] >= 0]
             if mapped:
-                start, stop = points.index(mapped[0]), points.index({k: moment[k] for k in mapped[0]})
-                assert mapped == points[start:stop]
+                assert mapped == points[points.index(mapped[0]):points.index(point)]
             hit.append(logged[-1])
+            layers_on_stage = []
             if _done_before(points, moment, "root"):
                 layers_on_stage = [p for p in _stage_layers(out / "scene.usda") if "update_" in p]
             for layer in (out / "layers").glob("update_*.usdc"):

@@ -66,9 +66,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="out/long_scan")
     args = p.parse_args(argv)
 
-    import warp as wp
-
-    wp.config.quiet = True
     from warpgs.api import Reconstructor
     from warpgs.config import config_from_dict
     from warpgs.device import resolve_device
