@@ -120,7 +120,10 @@ class MappingConfig:
     pixels_per_iteration: each iteration renders and fits a uniform random sample of the image's tiles holding
     at least this many pixels (the image terms then estimate the whole image's mean, unbiased), so an
     iteration's cost is bounded whatever the resolution; None, or a budget the image does not exceed: every
-    pixel. seed: the choice of keyframe per iteration and of the tiles sampled.
+    pixel. coarse_share: the share of the iterations that, where the image exceeds that budget, fit the frame's
+    images downsampled by the smallest integer factor that brings them within it (block means), rendering the
+    whole frame, so that every surfel in view takes a step (warpgs.coarse_fit); the others fit full-resolution
+    tiles. seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
@@ -145,6 +148,7 @@ class MappingConfig:
     add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
     add_spacing: float = field(default=0.015, metadata=_range(0))
     pixels_per_iteration: int | None = field(default=20000, metadata=_range(1))
+    coarse_share: float = field(default=0.8, metadata=_range(0, 1))
     add_stride: int = field(default=1, metadata=_range(1))
     knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
     max_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))

@@ -19,6 +19,7 @@ import warp as wp
 
 from .cells import pack_cells, unpack_cells
 from .checkpoint import nest, section
+from .coarse_fit import CoarseFit, coarse_factor
 from .config import Config
 from .frame import Frame
 from .kernels import losses, mapping, splat
@@ -115,6 +116,9 @@ class Mapper:
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
         self.raster = Rasterizer(self.device, width, height, lowpass=self.cfg.lowpass_px,
                                  same_surface=self.cfg.add_depth_threshold)
+        factor = coarse_factor(width, height, self.cfg.pixels_per_iteration)
+        self.coarse = None if factor == 1 or self.cfg.coarse_share == 0 else CoarseFit(
+            self.device, width, height, factor, lowpass=self.cfg.lowpass_px, same_surface=self.cfg.add_depth_threshold)
         self.keyframes = Keyframes(config.resolved_window(), self.cfg.past_frames, width, height, self.device,
                                    past_share=self.cfg.past_share, min_move=self.cfg.past_min_move,
                                    min_turn=self.cfg.past_min_turn)
@@ -145,6 +149,7 @@ class Mapper:
         self._target_rgb = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
+        self._coarse_key_capacity = 0
         self._window_iterations = 0  # of the last frame's iterations, those on window frames
         # graphs replay an iteration for the cost of one launch; CPU graphs run the same kernels in order
         self.use_graphs = True
@@ -316,6 +321,10 @@ class Mapper:
         # (a sample of tiles holds about its share of the keys)
         self._key_capacity = max(self._key_capacity, int(2 * keys * self.raster.sampled_share))
         self.raster.use_fixed_keys(self._key_capacity)
+        if self.coarse is not None:
+            keys = self.coarse.raster.tile_keys_needed(self.surfels, self.coarse.intrinsics(K), T)
+            self._coarse_key_capacity = max(self._coarse_key_capacity, 2 * keys)
+            self.coarse.raster.use_fixed_keys(self._coarse_key_capacity)
         graphs = {}
         self._loss.zero_()
         # With memory budgets, regions beyond offload.keep_radius of the camera may be off the device, and a
@@ -329,24 +338,34 @@ class Mapper:
             sample = self.raster.tile_list.shape[0]
             tiles = [self._rng.choice(self.raster.num_tiles, sample, replace=False) for _ in picks]
         self.raster.stage_passes(np.stack([camera_values(*ring.cameras[slot]) for ring, slot in picks]), tiles)
+        coarse = np.zeros(len(picks), bool)
+        if self.coarse is not None:
+            coarse = self._rng.random(len(picks)) < self.cfg.coarse_share
+            self.coarse.raster.stage_passes(np.stack([
+                camera_values(self.coarse.intrinsics(ring.cameras[slot][0]), ring.cameras[slot][1])
+                for ring, slot in picks]))
         for i, (ring, slot) in enumerate(picks):
             self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
-            self.raster.use_staged_pass(i)
-            past = ring is self.keyframes.past
+            (self.coarse.raster if coarse[i] else self.raster).use_staged_pass(i)
+            kind = (ring is self.keyframes.past, bool(coarse[i]))
             if not self.use_graphs:
-                self._iteration(past)
+                self._iteration(*kind)
                 continue
-            if past not in graphs:
-                graphs[past] = self._capture(lambda: self._iteration(past))
-            wp.capture_launch(graphs[past])
+            if kind not in graphs:
+                graphs[kind] = self._capture(lambda: self._iteration(*kind))
+            wp.capture_launch(graphs[kind])
         if beside is not None:
             beside()
         if self.raster.overflow_count() > 0:
             self._key_capacity *= 2
         self.raster.use_sized_keys()
+        if self.coarse is not None:
+            if self.coarse.raster.overflow_count() > 0:
+                self._coarse_key_capacity *= 2
+            self.coarse.raster.use_sized_keys()
         sampled = self.raster.sampled_share < 1.0
         self.raster.sample_tiles(None)
-        if sampled:
+        if sampled or coarse.any():
             self._count_window_views()
         terms = self._loss.numpy()
         return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
@@ -383,8 +402,9 @@ class Mapper:
             body()
         return capture.graph
 
-    def _iteration(self, past: bool = False):
-        """One optimisation step against the camera and target images already in place. past (a past frame):
+    def _iteration(self, past: bool = False, coarse: bool = False):
+        """One optimisation step against the camera and target images already in place, at full resolution or
+        with `coarse` on the block means of the targets (warpgs.coarse_fit). past (a past frame):
         every parameter but the positions takes the step, and the view does not count for pruning: the
         window's views place and keep surfels, as in the paper's mapping, and surfels out of their view do
         not move (a surfel that moves is re-meshed; moving them there grew the mesh store's rebuilt region by
@@ -393,15 +413,24 @@ class Mapper:
         s, st, cfg = self.surfels, self.state, self.cfg
         loss = self._past_loss if past else self._loss  # the terms reported are a window frame's
         loss.zero_()
-        sampled = self.raster.sampled_share < 1.0  # (then the pruning counts come from whole renders after)
-        out = self.raster.forward(s, with_counts=not sampled, target_depth=self._target_depth)
-        pixels, pass_inputs = self.raster.pixel_pass()
+        raster, rgb, depth, grad_color, grad_depth = (self.raster, self._target_rgb, self._target_depth,
+                                                      self._grad_color, self._grad_depth)
+        if coarse:
+            c = self.coarse
+            c.load_targets(rgb, depth)
+            raster, rgb, depth = c.raster, c.target_rgb, c.target_depth
+            grad_color, grad_depth = c.grad_color, c.grad_depth
+        sampled = raster.sampled_share < 1.0
+        # (then, and after coarse iterations, the pruning counts come from whole renders after the iterations)
+        counting = not (sampled or coarse)
+        out = raster.forward(s, with_counts=counting, target_depth=depth)
+        pixels, pass_inputs = raster.pixel_pass()
         # the image terms are means over the whole image, estimated from the tiles rendered
-        inv_pixels = 1.0 / (self.width * self.height * self.raster.sampled_share)
+        inv_pixels = 1.0 / (raster.width * raster.height * raster.sampled_share)
         wp.launch(losses.image_loss_grad, dim=pixels, device=self.device, inputs=[
-            *pass_inputs, out.color, out.depth, self._target_rgb, self._target_depth, cfg.lambda_color,
-            cfg.lambda_depth, inv_pixels, loss, self._grad_color, self._grad_depth])
-        self.raster.backward(out, self.grads, grad_color=self._grad_color, grad_depth=self._grad_depth)
+            *pass_inputs, out.color, out.depth, rgb, depth, cfg.lambda_color,
+            cfg.lambda_depth, inv_pixels, loss, grad_color, grad_depth])
+        raster.backward(out, self.grads, grad_color=grad_color, grad_depth=grad_depth)
         wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
             cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, loss,
@@ -410,7 +439,7 @@ class Mapper:
             self.optimizer.step(keep=("means",), skip_unseen=sampled)
             return
         self.optimizer.step(skip_unseen=sampled)
-        if not sampled:
+        if counting:
             self._accumulate_counts(out)
 
     def _prune(self) -> int:
