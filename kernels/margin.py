@@ -1,4 +1,4 @@
-"""Kernel of the boundary margin (warpgs.margin): whether a boundary vertex's way out is free of the mesh."""
+"""Kernel of the boundary margin (warpgs.meshing.margin): whether a boundary vertex's way out is free of the mesh."""
 
 import warp as wp
 

@@ -1,4 +1,4 @@
-"""Kernels of the device-resident incremental mesh store (host side: `warpgs.mesh_store`).
+"""Kernels of the device-resident incremental mesh store (host side: `warpgs.meshing.mesh_store`).
 
 The store keeps its vertex table (one slot per surfel or mesh-only vertex) and its faces (slot triples,
 each with the id of the chunk it belongs to) on the device. An update rescans these tables whole: one

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from warpgs.config import Intrinsics
-from warpgs.frame import Frame, intrinsics_matrix
+from warpgs.sources.frame import Frame, intrinsics_matrix
 
 __all__ = [
     "smooth_rgb", "quantised_depth", "random_pose", "pinhole", "intrinsics_config",

@@ -1,7 +1,7 @@
 """The moments at which the fault-injection tests (tests/test_resume.py) kill the command line with SIGKILL.
 
 Every file a run writes is written under a temporary name and renamed over its final name with os.replace
-(warpgs.export.temporary_path), so the renames and the start of each frame's mapping are the points where what
+(warpgs.io.export.temporary_path), so the renames and the start of each frame's mapping are the points where what
 is on disk changes or a frame's work begins. A point is keyed by (frame, ordinal): the index of the frame being
 mapped (-1 before the first, END while the final outputs are written) and its place among that frame's points, so
 a resumed run, which maps the frames after its checkpoint exactly as an uninterrupted run does, meets the same
@@ -113,7 +113,7 @@ def killer(moment: dict, log: Path) -> KillPoints:
 
 def install(points: KillPoints) -> None:
     from warpgs.api import Reconstructor
-    from warpgs.outputs import RunOutputs
+    from warpgs.io.outputs import RunOutputs
 
     os.replace = points.replace(os.replace)
     Reconstructor.step = points.step(Reconstructor.step)
@@ -153,8 +153,8 @@ def serve() -> None:
     import pyvista  # noqa: F401 - summary.png; with everything else a run imports, once for every child
     import trimesh  # noqa: F401
 
-    import warpgs.outputs  # noqa: F401
-    import warpgs.pictures  # noqa: F401
+    import warpgs.io.outputs  # noqa: F401
+    import warpgs.io.pictures  # noqa: F401
     import warpgs.pipeline  # noqa: F401
     import warpgs.run  # noqa: F401
     from warpgs.device import init_warp

@@ -12,7 +12,7 @@ from typing import Callable
 
 import numpy as np
 
-from warpgs.evaluate import edge_face_counts, edge_topology
+from warpgs.eval.evaluate import edge_face_counts, edge_topology
 
 
 @dataclass

@@ -11,7 +11,7 @@ import warp as wp
 from conftest import DEVICES
 
 import warpgs
-from warpgs.evaluate import warp_mesh
+from warpgs.eval.evaluate import warp_mesh
 
 FLOOR_FRAMES = range(12, 16)  # frames of the room's trajectory that look down at the floor
 

@@ -1,15 +1,15 @@
-"""Coarse iterations (warpgs.coarse_fit): the block-mean targets against NumPy, the intrinsics of the downsampled
-image against projecting with the full-resolution ones, the factor the pixel budget sets, and the mapper using
-them only where the budget asks."""
+"""Coarse iterations (warpgs.mapping.coarse_fit): the block-mean targets against NumPy, the intrinsics of the
+downsampled image against projecting with the full-resolution ones, the factor the pixel budget sets, and the mapper
+using them only where the budget asks."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from warpgs.coarse_fit import CoarseFit, coarse_factor, coarse_intrinsics
 from warpgs.config import ConfigError, config_from_dict
-from warpgs.frame import intrinsics_matrix
-from warpgs.mapper import Mapper
+from warpgs.mapping.coarse_fit import CoarseFit, coarse_factor, coarse_intrinsics
+from warpgs.mapping.mapper import Mapper
+from warpgs.sources.frame import intrinsics_matrix
 
 
 def _block_means_reference(rgb, depth, factor, same_surface):
@@ -86,7 +86,7 @@ def test_a_coarse_share_outside_0_1_is_a_named_error(share):
 def _training_view_psnrs(device, coarse_share):
     """Four frames of the room at 128 x 96, under a budget of a sixteenth of the image (a factor of 4), with
     surfels 3 cm apart (2-6 pixels at the room's depths): each frame's render right after it was mapped."""
-    from warpgs.pointcloud import PointCloudBuilder
+    from warpgs.points.pointcloud import PointCloudBuilder
     from warpgs.sources import open_source
 
     w, h = 128, 96

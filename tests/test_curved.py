@@ -5,11 +5,11 @@ enough in angle for the triangulation, and on it, yet not round off a corner."""
 import numpy as np
 
 from warpgs.config import config_from_dict
-from warpgs.evaluate import distance_to_mesh
-from warpgs.frame import Frame, intrinsics_matrix
-from warpgs.mapper import Mapper
-from warpgs.pointcloud import PointCloudBuilder
-from warpgs.triangulate import TriangulationOptions, triangulate
+from warpgs.eval.evaluate import distance_to_mesh
+from warpgs.mapping.mapper import Mapper
+from warpgs.meshing.triangulate import TriangulationOptions, triangulate
+from warpgs.points.pointcloud import PointCloudBuilder
+from warpgs.sources.frame import Frame, intrinsics_matrix
 
 W, H, FOCAL = 160, 120, 130.0
 RADIUS, DISTANCE = 0.04, 3.0  # a pipe along the camera's x axis, 3 m in front of it

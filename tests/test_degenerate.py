@@ -9,7 +9,7 @@ from fixtures import intrinsics_config, pinhole, smooth_rgb, write_replica
 from warpgs.api import Reconstructor
 from warpgs.config import MappingConfig, config_from_dict
 from warpgs.errors import FrameError
-from warpgs.frame import Frame
+from warpgs.sources.frame import Frame
 from warpgs.pipeline import run_scene
 from warpgs.sources import open_source
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpgs.evaluate import (VisibilityTracker, depth_sample_distances, edge_topology, measured_ratios, mesh_metrics,
-                             sample_surface, seen_ground_truth)
-from warpgs.frame import intrinsics_matrix
+from warpgs.eval.evaluate import (VisibilityTracker, depth_sample_distances, edge_topology, measured_ratios,
+                                  mesh_metrics, sample_surface, seen_ground_truth)
+from warpgs.sources.frame import intrinsics_matrix
 
 SAMPLES = 20_000
 

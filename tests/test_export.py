@@ -6,7 +6,7 @@ import trimesh
 
 from warpgs.arrays import SurfelCloud
 from warpgs.errors import ConfigError, DataError
-from warpgs.export import SH_C0, read_surfels_ply, write_mesh, write_surfels_ply
+from warpgs.io.export import SH_C0, read_surfels_ply, write_mesh, write_surfels_ply
 
 
 def _tetrahedron():

@@ -6,11 +6,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from warpgs.config import config_from_dict
-from warpgs.evaluate import distance_to_mesh
-from warpgs.frame import Frame, intrinsics_matrix
-from warpgs.mapper import Mapper
-from warpgs.pointcloud import PointCloudBuilder
-from warpgs.triangulate import TriangulationOptions, triangulate
+from warpgs.eval.evaluate import distance_to_mesh
+from warpgs.mapping.mapper import Mapper
+from warpgs.meshing.triangulate import TriangulationOptions, triangulate
+from warpgs.points.pointcloud import PointCloudBuilder
+from warpgs.sources.frame import Frame, intrinsics_matrix
 
 W, H, FOCAL = 160, 120, 130.0  # the built-in scenes' camera
 HEIGHT = 1.0  # metres from the camera down to the floor (camera y points down)

@@ -4,9 +4,9 @@ import warnings
 
 import numpy as np
 
-from warpgs.evaluate import edge_topology
-from warpgs.holes import _cut_all, _Cubes, _rounds, _simple_and_counter_clockwise, with_small_holes_filled
-from warpgs.margin import open_halfedges, open_halfedges_after
+from warpgs.eval.evaluate import edge_topology
+from warpgs.meshing.holes import _cut_all, _Cubes, _rounds, _simple_and_counter_clockwise, with_small_holes_filled
+from warpgs.meshing.margin import open_halfedges, open_halfedges_after
 
 SPACING = 0.02  # metres between grid vertices
 MAX_EDGE = 0.05

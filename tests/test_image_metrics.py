@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from warpgs.errors import DataError
-from warpgs.image_metrics import Lpips, gaussian_window, lpips_available, psnr, speckle_share, ssim
+from warpgs.eval.image_metrics import Lpips, gaussian_window, lpips_available, psnr, speckle_share, ssim
 
 
 def _pair(seed=0, h=20, w=24, noise=0.1):

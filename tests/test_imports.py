@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import graphlib
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,3 +48,12 @@ def test_no_import_cycle():
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as err:
         raise AssertionError(f"import cycle: {' -> '.join(err.args[1])}") from None
+
+
+def test_every_subpackage_is_installed():
+    """pyproject.toml lists the packages one by one (kernels/ and scenes/ install under other names), so a new
+    subpackage of warpgs/ that is not listed would be left out of an installed copy."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {".".join(["warpgs", *init.parent.relative_to(ROOT / "warpgs").parts])
+               for init in (ROOT / "warpgs").rglob("__init__.py")}
+    assert folders | {"warpgs.kernels", "warpgs.scenes"} == listed

@@ -5,8 +5,8 @@ import pytest
 import warp as wp
 
 from warpgs.errors import DataError
-from warpgs.frame import Frame
-from warpgs.keyframes import Keyframes
+from warpgs.mapping.keyframes import Keyframes
+from warpgs.sources.frame import Frame
 
 W, H = 4, 3
 K = np.array([[3.0, 0, 1.5], [0, 3.0, 1.0], [0, 0, 1]])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpgs.knn import knn, knn_distance_stats
+from warpgs.points.knn import knn, knn_distance_stats
 
 
 def brute_knn(points, queries, k, radius, exclude_self):

@@ -6,8 +6,8 @@ import pytest
 import warp as wp
 
 from warpgs.kernels import adam, losses
-from warpgs.optimizer import SurfelAdam
-from warpgs.surfels import FROZEN, SurfelGrads, Surfels
+from warpgs.mapping.optimizer import SurfelAdam
+from warpgs.mapping.surfels import FROZEN, SurfelGrads, Surfels
 
 N = 7
 
@@ -119,7 +119,7 @@ def test_image_loss_gradient_is_sign_of_residual(device, tiles):
 def test_image_loss_over_a_sample_of_tiles_estimates_the_whole_images(device):
     """Scaled by the sampled share as the mapper scales it, the loss and gradients of samples that partition the
     tiles average to the whole image's: a uniform sample of tiles is an unbiased estimate."""
-    from warpgs.render import Rasterizer
+    from warpgs.mapping.render import Rasterizer
 
     rng = np.random.default_rng(5)
     width, height = 24, 16
@@ -204,7 +204,7 @@ def test_adam_skips_unseen_surfels_only_when_asked(device):
 
 def test_per_surfel_arrays_keep_their_entries_when_the_map_grows_past_them(device):
     """Growing to a capacity while the surfel count already exceeds the old capacity copies what exists."""
-    from warpgs.per_surfel import PerSurfelArrays
+    from warpgs.mapping.per_surfel import PerSurfelArrays
 
     arrays = PerSurfelArrays(device, {"value": wp.int32})
     arrays.match(4, 0)

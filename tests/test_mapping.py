@@ -6,11 +6,11 @@ import pytest
 import warp as wp
 
 from warpgs.config import config_from_dict
-from warpgs.frame import Frame
-from warpgs.mapper import Mapper
-from warpgs.pointcloud import PointCloudBuilder
+from warpgs.mapping.mapper import Mapper
+from warpgs.mapping.surfels import FROZEN, TRANSPARENT
+from warpgs.points.pointcloud import PointCloudBuilder
 from warpgs.sources import open_source
-from warpgs.surfels import FROZEN, TRANSPARENT
+from warpgs.sources.frame import Frame
 
 W, H = 64, 48
 CAMERA = {"width": W, "height": H, "fx": 52.0, "fy": 52.0, "cx": 31.5, "cy": 23.5}
@@ -137,7 +137,7 @@ def test_a_pixel_budget_the_image_does_not_exceed_fits_every_pixel(device):
 def test_a_surfel_for_a_block_of_pixels_takes_their_mean_colour(device):
     """A wall 2 m ahead with a one-pixel checkerboard: where a new surfel stands for 4 x 4 pixels (0.625 cm
     each, add_spacing 2.5 cm) it is the blocks' grey; one per pixel, the pixels' black or white."""
-    from warpgs.frame import intrinsics_matrix
+    from warpgs.sources.frame import intrinsics_matrix
 
     w, h = 64, 48
     checker = ((np.arange(h)[:, None] + np.arange(w)[None, :]) % 2).astype(np.float32)
@@ -287,7 +287,7 @@ def test_frozen_regions_stay_closed_on_revisits(device):
     another's), and the surfels inside the regions frozen after the first lap stay within 10 % of their number
     then. (At this size pruning alone keeps that bound; the growth that the closed frozen regions stop shows on
     long low-resolution scans, tools/long_scan.py.)"""
-    from warpgs.surfels import TRANSPARENT
+    from warpgs.mapping.surfels import TRANSPARENT
 
     cfg = _config(12, iterations=10, n_obs=3, eps_gs=10.0)
     frames = list(open_source(cfg.source, device=device))

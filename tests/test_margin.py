@@ -1,11 +1,11 @@
-"""The boundary margin (warpgs.margin) on meshes built by hand, so the expected strip is known exactly."""
+"""The boundary margin (warpgs.meshing.margin) on meshes built by hand, so the expected strip is known exactly."""
 
 import numpy as np
 import pytest
 import trimesh
 
 from conftest import DEVICES
-from warpgs.margin import with_boundary_margin
+from warpgs.meshing.margin import with_boundary_margin
 
 
 def grid(n: int, h: float, to_world=lambda u, v: np.stack([u, v, np.zeros_like(u)], axis=1)):

@@ -9,9 +9,9 @@ import warp as wp
 import surfaces as S
 from warpgs.config import MeshingConfig
 from warpgs.errors import DataError
-from warpgs.half_edges import open_edges, without_edge_clashes
-from warpgs.mesh_store import RETRIANGULATE_SHIFT, MeshStore
-from warpgs.remesh import remesh as isotropic_remesh
+from warpgs.meshing.half_edges import open_edges, without_edge_clashes
+from warpgs.meshing.mesh_store import RETRIANGULATE_SHIFT, MeshStore
+from warpgs.meshing.remesh import remesh as isotropic_remesh
 
 MAX_EDGE = 0.03  # metres: about 2.5 spacings of 1 cm surfels
 
@@ -131,12 +131,12 @@ def test_moves_along_the_normal_only_move_vertices(device):
     check_mesh(surface, store)
 
 
-@pytest.mark.parametrize("remesher", ["stand-in", "warpgs.remesh"])
+@pytest.mark.parametrize("remesher", ["stand-in", "warpgs.meshing.remesh"])
 def test_remesher_runs_only_where_the_seam_does_not_join(device, monkeypatch, remesher):
     """Re-triangulating a region whose new faces continue the kept ones edge to edge leaves nothing to
     stitch: the remesher is not called. Where the kept faces are stale (their surfels drifted without a
     rebuild), the new faces cannot join them edge to edge, and the remesher gets the faces around the seam."""
-    import warpgs.mesh_store as mesh_store
+    import warpgs.meshing.mesh_store as mesh_store
 
     surface = S.plane(size=0.3)
     n = len(surface.positions)
@@ -282,7 +282,7 @@ def test_recycled_ids_get_fresh_slots_and_the_table_stays_bounded(device):
 
 
 def smooth_unlocked(vertices, faces, *, region, target_length, iterations, attributes, device):
-    """Stand-in remesher with the `warpgs.remesh.remesh` contract: one Laplacian step of the free
+    """Stand-in remesher with the `warpgs.meshing.remesh.remesh` contract: one Laplacian step of the free
     vertices, same faces, plus one new vertex splitting the first face."""
     v = vertices.copy()
     nbr_sum = np.zeros_like(v)

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from warpgs.config import config_from_dict
-from warpgs.mapper import Mapper
-from warpgs.offload import LOW_WATER, SurfelOffload, device_bytes_per_surfel
-from warpgs.pointcloud import PointCloudBuilder
+from warpgs.mapping.mapper import Mapper
+from warpgs.mapping.offload import LOW_WATER, SurfelOffload, device_bytes_per_surfel
+from warpgs.mapping.surfels import FROZEN
+from warpgs.points.pointcloud import PointCloudBuilder
 from warpgs.sources import open_source
-from warpgs.surfels import FROZEN
 
 # Freezes regions after one observation, so a few frames give frozen regions to move.
 SCENE = {"source": {"type": "synthetic", "scene": "room", "max_frames": 4,
@@ -30,7 +30,7 @@ def mapped(device):
 
 def _all_rows(mapper) -> dict[str, np.ndarray]:
     """Every per-surfel array of the live surfels, sorted by stable id."""
-    from warpgs.offload import _rows
+    from warpgs.mapping.offload import _rows
 
     rows = _rows(mapper, np.ones(mapper.surfels.count, bool))
     order = np.argsort(rows["state/uid"])
@@ -110,7 +110,7 @@ def test_spilled_files_a_checkpoint_names_stay_until_the_next_one(mapped, tmp_pa
 def test_a_region_that_leaves_the_device_twice_keeps_both_parts(mapped, tmp_path, where):
     """Surfels mapped into a region while it is off the device (seen from beyond keep_radius) leave it later on
     their own; they join what left before instead of replacing it, in host memory and on disk."""
-    from warpgs.offload import _rows
+    from warpgs.mapping.offload import _rows
 
     mapper, _ = mapped
     far_away = np.eye(4)
@@ -149,7 +149,7 @@ def test_a_run_with_a_tiny_device_budget_moves_frozen_regions_and_keeps_them_in_
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["surfels_on_host"] > 0
     assert summary["surfels"] == summary["surfels_on_device"] + summary["surfels_on_host"] + summary["surfels_on_disk"]
-    from warpgs.usd import read_surfels
+    from warpgs.io.usd import read_surfels
 
     assert len(read_surfels(tmp_path / "out" / "scene.usda")) == summary["surfels"]
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from warpgs.frame import Frame, intrinsics_matrix
-from warpgs.pointcloud import PointCloudBuilder
+from warpgs.points.pointcloud import PointCloudBuilder
+from warpgs.sources.frame import Frame, intrinsics_matrix
 
 W, H = 40, 30
 K = intrinsics_matrix(35.0, 35.0, 19.5, 14.5)

@@ -1,11 +1,11 @@
-"""Mesh ray casting (kernels/raycast.py through warpgs.raycast) against analytic geometry."""
+"""Mesh ray casting (kernels/raycast.py through warpgs.sources.raycast) against analytic geometry."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from warpgs.frame import intrinsics_matrix
-from warpgs.raycast import MeshRaycaster, render_depth
+from warpgs.sources.frame import intrinsics_matrix
+from warpgs.sources.raycast import MeshRaycaster, render_depth
 from warpgs.scenes import get_scene
 from warpgs.scenes.primitives import Box, Cylinder, Rect, Sphere
 from warpgs.scenes.trajectory import look_along

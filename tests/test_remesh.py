@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial import Delaunay
 
 from warpgs.errors import DataError
-from warpgs.remesh import SeamRemesher, remesh
+from warpgs.meshing.remesh import SeamRemesher, remesh
 
 L = 0.1  # target edge length, metres
 RADIUS = 1.0

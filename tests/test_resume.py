@@ -15,10 +15,10 @@ import pytest
 import yaml
 
 from warpgs.api import Reconstructor
-from warpgs.checkpoint import CHECKPOINT_NAME, read_checkpoint, write_checkpoint
 from warpgs.config import config_from_dict
 from warpgs.errors import ConfigError, DataError
-from warpgs.export import read_surfels_ply
+from warpgs.io.checkpoint import CHECKPOINT_NAME, read_checkpoint, write_checkpoint
+from warpgs.io.export import read_surfels_ply
 from warpgs.sources import open_source
 
 # A tiny scene (CPU CI): 48x36 pixels, 5 iterations, edges up to 20 cm so even 12 frames give ~1000 triangles.

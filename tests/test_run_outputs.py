@@ -15,9 +15,9 @@ from test_api import tiny_config
 from test_usd import open_stage, validation_errors
 
 import warpgs
-from warpgs.outputs import RunOutputs
+from warpgs.io.outputs import RunOutputs
+from warpgs.io.usd import CAMERA_PATH, MARGIN_PATH, read_surfels
 from warpgs.run import main
-from warpgs.usd import CAMERA_PATH, MARGIN_PATH, read_surfels
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 FRAMES = 4
@@ -178,7 +178,7 @@ def test_error_picture_colours_follow_the_scale():
     """A level square seen from above: zero error draws the bottom colour of the map, the scale's top the top."""
     import matplotlib
 
-    from warpgs.pictures import MAX_ERROR_CM, mesh_image
+    from warpgs.io.pictures import MAX_ERROR_CM, mesh_image
 
     vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
     faces = np.array([[0, 1, 2], [0, 2, 3]])

@@ -1,5 +1,5 @@
 """No colour speckle between the training views: a held-out view of a built-in scene, rendered from the map, holds
-few pixels whose colour stands out from their 3x3 neighbourhood (warpgs.image_metrics.speckle_share)."""
+few pixels whose colour stands out from their 3x3 neighbourhood (warpgs.eval.image_metrics.speckle_share)."""
 
 import itertools
 
@@ -8,7 +8,7 @@ from conftest import DEVICES
 from test_api import tiny_config
 
 import warpgs
-from warpgs.image_metrics import speckle_share
+from warpgs.eval.image_metrics import speckle_share
 
 MAPPED = range(8, 20)  # frames of the room's trajectory: the floor, the sofa and a wall
 HELD_OUT = (11, 15)  # not mapped

@@ -6,8 +6,8 @@ import warp as wp
 from splat_reference import quat_to_matrix, random_scene, render
 
 from warpgs.errors import DataError
-from warpgs.render import Rasterizer
-from warpgs.surfels import FROZEN, Surfels
+from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.surfels import FROZEN, Surfels
 
 W, H = 32, 24
 FIELDS = ("means", "rotations", "log_scales", "opacity_logits", "colors")

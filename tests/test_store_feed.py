@@ -1,4 +1,4 @@
-"""The hand-over from the map to the mesh store (warpgs.store_feed) against a NumPy reference of its rules:
+"""The hand-over from the map to the mesh store (warpgs.meshing.store_feed) against a NumPy reference of its rules:
 eq. 8's geometric set, frozen surfels keeping their membership, transparent ones never members, moved ones
 re-sent, ids that left reported once."""
 
@@ -7,8 +7,8 @@ import warp as wp
 
 from warpgs.arrays import SurfelCloud
 from warpgs.config import MeshingConfig
-from warpgs.store_feed import StoreFeed
-from warpgs.surfels import FROZEN, TRANSPARENT, Surfels
+from warpgs.mapping.surfels import FROZEN, TRANSPARENT, Surfels
+from warpgs.meshing.store_feed import StoreFeed
 
 MESHING = MeshingConfig()  # opacity_min 0.9, tau 1 mm
 N = 400

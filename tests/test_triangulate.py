@@ -6,7 +6,7 @@ import warp as wp
 
 import surfaces as S
 from warpgs.config import MeshingConfig
-from warpgs.triangulate import Triangulator, TriangulationOptions, geometric_set, triangulate
+from warpgs.meshing.triangulate import Triangulator, TriangulationOptions, geometric_set, triangulate
 
 SURFACES = {"plane": lambda: S.plane(noise=0.0005), "sphere": S.sphere, "cylinder": S.cylinder,
             "box_corner": S.box_corner}

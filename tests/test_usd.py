@@ -10,8 +10,8 @@ from test_export import random_surfels
 
 from warpgs.arrays import MeshChunk
 from warpgs.errors import ConfigError, DataError
-from warpgs.export import SH_C0
-from warpgs.usd import CAMERA_PATH, StageWriter, read_surfels
+from warpgs.io.export import SH_C0
+from warpgs.io.usd import CAMERA_PATH, StageWriter, read_surfels
 
 SURFEL_FIELDS = ("positions", "rotations", "scales", "opacities", "colors")
 
@@ -294,6 +294,6 @@ def test_read_surfels_refuses_transformed_prims(tmp_path):
 
 
 def test_importing_the_writers_loads_neither_usd_nor_trimesh():
-    code = "import sys, warpgs.usd, warpgs.export; print(sorted({'pxr', 'trimesh'} & set(sys.modules)))"
+    code = "import sys, warpgs.io.usd, warpgs.io.export; print(sorted({'pxr', 'trimesh'} & set(sys.modules)))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"

@@ -9,9 +9,9 @@ from conftest import DEVICES
 from test_api import FLOOR_FRAMES, tiny_config
 
 import warpgs
-from warpgs.render import Rasterizer
-from warpgs.surfels import Surfels
-from warpgs.usd import StageWriter, read_surfels
+from warpgs.io.usd import StageWriter, read_surfels
+from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.surfels import Surfels
 
 MIN_PSNR_DB = 40.0
 

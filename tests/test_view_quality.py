@@ -3,7 +3,7 @@
 import numpy as np
 import warp as wp
 
-from warpgs.view_quality import TrainingViewQuality
+from warpgs.eval.view_quality import TrainingViewQuality
 
 W, H = 37, 23  # fewer pixels than threads per launch in one case, more in the other (see test below)
 

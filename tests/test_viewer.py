@@ -1,4 +1,4 @@
-"""Rerun logging (warpgs.viewer): a command-line run's run.rrd read back with Rerun's own reader against the run's
+"""Rerun logging (warpgs.io.viewer): a command-line run's run.rrd read back with Rerun's own reader against the run's
 other outputs and its source, the logger on hand-made mesh deltas, and the one-line errors without rerun-sdk."""
 
 import importlib.util
@@ -14,7 +14,7 @@ from test_run_outputs import triangle_set
 
 import warpgs
 from warpgs.arrays import MeshChunk, SurfelCloud
-from warpgs.mesh_delta import MeshDelta
+from warpgs.meshing.mesh_delta import MeshDelta
 from warpgs.run import main
 
 HAVE_READER = all(importlib.util.find_spec(m) is not None for m in ("rerun", "datafusion"))
@@ -224,7 +224,7 @@ def _log(tmp_path, deltas, **options):
     """Log one frame per (store's chunk ids after it, delta) pair into a file; returns its path."""
     import rerun as rr
 
-    from warpgs.viewer import RerunLogger
+    from warpgs.io.viewer import RerunLogger
 
     path = tmp_path / "log.rrd"
     recording = rr.RecordingStream("warpgs_test")

@@ -9,8 +9,8 @@ blocks; truncation `--trunc` voxels, 8 by default; depth beyond `--depth-max` me
 is extracted with marching cubes over the voxels whose weight (frames integrated) exceeds `--weight-threshold`
 (0.5 by default: every voxel some frame observed; Open3D's own default of 3 drops surface that fewer than four
 frames saw), written to mesh.ply, and scored against the ground truth where the source
-has one, culled by the mapped frames exactly as for warpgs (warpgs.evaluate). Held-out frames are rendered
-by ray casting the extracted mesh (warpgs.raycast, vertex colours interpolated at the hit) and scored with
+has one, culled by the mapped frames exactly as for warpgs (warpgs.eval.evaluate). Held-out frames are rendered
+by ray casting the extracted mesh (warpgs.sources.raycast, vertex colours interpolated at the hit) and scored with
 PSNR / SSIM / LPIPS over the pixels with sensor depth, as bench.py scores warpgs' renders; pixels the mesh
 does not cover stay black. (Open3D 0.19's own VoxelBlockGrid.ray_cast is not used: on this data it leaves
 large parts of the image empty whenever it has to grow its range-map buffers, and hangs on image sizes its
@@ -85,7 +85,7 @@ class TsdfFusion:
 
 def render_mesh(vertices, faces, colors, K, T_wc, width: int, height: int, device) -> np.ndarray:
     """HxWx3 float32 colour of a vertex-coloured mesh seen from T_wc, black where no triangle is hit."""
-    from warpgs.raycast import MeshRaycaster
+    from warpgs.sources.raycast import MeshRaycaster
 
     hits = MeshRaycaster((vertices, faces), width, height, device).cast(K, T_wc)
     face, bary = hits.face.numpy(), hits.bary.numpy()
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         raise ConfigError("command line", "--voxel", f"got {args.voxel}, expected a positive size in metres")
 
     from warpgs.device import peak_memory_mb, resolve_device
-    from warpgs.export import write_mesh
+    from warpgs.io.export import write_mesh
     from warpgs.sources import open_source
 
     commit = git_commit()  # of the code this run loads, before anything can change the tree

@@ -25,9 +25,9 @@ widened_sites and widened_context), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
 Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RSS. Afterwards mesh.ply and
 surfels.ply are written (their sizes reported, and the mesh's open, non-manifold and flipped edges:
-warpgs.evaluate.edge_topology), the mesh is scored against the ground truth where the source
-has one (warpgs.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
-the final map and scored with PSNR / SSIM / LPIPS (warpgs.image_metrics) over the pixels with sensor depth;
+warpgs.eval.evaluate.edge_topology), the mesh is scored against the ground truth where the source
+has one (warpgs.eval.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
+the final map and scored with PSNR / SSIM / LPIPS (warpgs.eval.image_metrics) over the pixels with sensor depth;
 the renders are kept in heldout.npz. Per mapped frame, frames.json records the frame's milliseconds and FPS,
 host RSS and device pool in use (MiB, after the frame), surfels and triangles, and frames.png plots them
 against the frame index. --profile adds profile.txt, the Python profile of the frames after
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
 
     from warpgs.api import Reconstructor
     from warpgs.device import peak_memory_mb, resolve_device
-    from warpgs.export import write_mesh, write_surfels_ply
+    from warpgs.io.export import write_mesh, write_surfels_ply
     from warpgs.sources import open_source
 
     commit = git_commit()  # of the code this run loads, before anything can change the tree

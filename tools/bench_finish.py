@@ -27,8 +27,8 @@ from tool_runs import run_tool, write_result  # noqa: E402
 
 from warpgs.config import MeshingConfig, builtin_scene_path, load_config  # noqa: E402
 from warpgs.errors import DataError  # noqa: E402
-from warpgs.holes import with_small_holes_filled  # noqa: E402
-from warpgs.margin import open_halfedges, open_halfedges_after, with_boundary_margin  # noqa: E402
+from warpgs.meshing.holes import with_small_holes_filled  # noqa: E402
+from warpgs.meshing.margin import open_halfedges, open_halfedges_after, with_boundary_margin  # noqa: E402
 
 
 def read_run(folder: Path) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -26,8 +26,8 @@ import warp as wp
 
 from warpgs.config import MeshingConfig
 from warpgs.device import init_warp
-from warpgs.mesh_store import MeshStore
-from warpgs.triangulate import TriangulationOptions, Triangulator
+from warpgs.meshing.mesh_store import MeshStore
+from warpgs.meshing.triangulate import TriangulationOptions, Triangulator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from profiling import GpuActivity, write_profile  # noqa: E402

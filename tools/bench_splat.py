@@ -18,8 +18,8 @@ import numpy as np
 import warp as wp
 
 from warpgs.device import init_warp
-from warpgs.render import Rasterizer
-from warpgs.surfels import SurfelGrads, Surfels
+from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.surfels import SurfelGrads, Surfels
 
 ROOM = (np.array([-3.0, -1.5, -1.0]), np.array([3.0, 1.5, 5.0]))  # camera axes: x right, y down, z forward
 BOXES = [(np.array([-1.8, 0.4, 2.0]), np.array([-0.6, 1.5, 3.0])),

@@ -1,4 +1,4 @@
-"""What logging to Rerun (warpgs.viewer) adds to the mapping loop: the same frames through two reconstructors, one
+"""What logging to Rerun (warpgs.io.viewer) adds to the mapping loop: the same frames through two reconstructors, one
 of them logged, per-frame medians after the warm-up.
 
     python tools/bench_viewer.py --scene room --frames 12 --device cpu --out out/bench/viewer
@@ -55,8 +55,8 @@ def main(argv=None) -> int:
 
     from warpgs.api import Reconstructor
     from warpgs.device import resolve_device
+    from warpgs.io.viewer import RerunLogger, blueprint
     from warpgs.sources import open_source
-    from warpgs.viewer import RerunLogger, blueprint
 
     cfg = load_scene(args)
     if args.iterations is not None:

@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu", help="Warp device for the distance queries")
     args = p.parse_args(argv)
     try:
-        from warpgs.pictures import write_summary_png
+        from warpgs.io.pictures import write_summary_png
 
         folder = Path(args.folder)
         vertices, faces = load_mesh(folder / "mesh.ply")

@@ -8,7 +8,7 @@ The camera laps its scene again and again (`source.max_frames` past one lap keep
 revisits the same surfaces: a map whose memory keeps growing there is not bounded.
 Per frame it records host RSS (MiB, current, from /proc), the device memory pool in use (MiB, CUDA only),
 surfels on the device and, with --device-budget-mb, surfels held in host memory / on disk by
-`warpgs.offload.SurfelOffload` (the scene file's `memory:` section, as a run sets it), how many it has moved off
+`warpgs.mapping.offload.SurfelOffload` (the scene file's `memory:` section, as a run sets it), how many it has moved off
 the device and brought back so far, and the spilled files on disk; triangles and seconds per frame. It writes
 `memory.json` (rewritten every 500 frames, so a long run killed midway still leaves its record; its summary
 has the slope of host RSS over the last 2000 frames) and `memory.png` (drawn with OpenCV).

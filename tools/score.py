@@ -7,7 +7,7 @@
 Mesh mode: the culling of unseen ground truth is recomputed from the scene's frames and poses (the same
 --frames / --stride / --width / --holdout as the run that made the mesh; held-out frames do not count as
 seen). The ground truth is the source's own mesh for synthetic scenes, else --gt. Metrics as in
-warpgs.evaluate: accuracy / completion in cm, their ratios at 1, 3 and 5 cm, F-scores. Renders mode: PSNR,
+warpgs.eval.evaluate: accuracy / completion in cm, their ratios at 1, 3 and 5 cm, F-scores. Renders mode: PSNR,
 SSIM and LPIPS of the views in a heldout.npz written by bench.py or baseline_tsdf.py.
 Prints the figures as JSON (and writes them to --json when given).
 """
@@ -61,7 +61,7 @@ def score_mesh(args) -> dict:
 
 
 def score_saved_renders(path: str) -> dict:
-    from warpgs.image_metrics import mean_view_metrics
+    from warpgs.eval.image_metrics import mean_view_metrics
 
     try:
         data = np.load(path)

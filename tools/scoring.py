@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from warpgs.evaluate import CULLING
-from warpgs.frame import Frame
+from warpgs.eval.evaluate import CULLING
+from warpgs.sources.frame import Frame
 
 __all__ = ["add_scoring_arguments", "mesh_edges", "score_mesh_against", "score_held_out"]
 
@@ -51,7 +51,7 @@ def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
 
 def mesh_edges(faces) -> dict:
     """The mesh's open, non-manifold and flipped edge counts as record fields (mesh_open_edges, ...)."""
-    from warpgs.evaluate import edge_topology
+    from warpgs.eval.evaluate import edge_topology
 
     return {f"mesh_{k}": v for k, v in edge_topology(faces).items()}
 
@@ -60,7 +60,7 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
     """Mesh metrics of (vertices, faces) against the ground truth (vertices, faces) culled to what the mapped
     frames saw (args.culling), with the culling, the fraction of ground-truth samples seen and how much of the
     seen ground truth the mapped frames' depth samples came near (measured ratios: the same for every method)."""
-    from warpgs.evaluate import GT_SAMPLES, measured_ratios, mesh_metrics, seen_ground_truth
+    from warpgs.eval.evaluate import GT_SAMPLES, measured_ratios, mesh_metrics, seen_ground_truth
 
     samples = getattr(args, "samples", GT_SAMPLES)
     options = {"max_incidence_deg": getattr(args, "max_incidence", None),
@@ -76,11 +76,11 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
 
 
 def score_held_out(out_dir: Path, frames: list[Frame], renders: list) -> dict:
-    """Rendering metrics of the held-out frames (warpgs.image_metrics, over the pixels with sensor depth),
+    """Rendering metrics of the held-out frames (warpgs.eval.image_metrics, over the pixels with sensor depth),
     keyed heldout_*; the renders and targets are kept in out_dir/heldout.npz for re-scoring."""
     import numpy as np
 
-    from warpgs.image_metrics import mean_view_metrics
+    from warpgs.eval.image_metrics import mean_view_metrics
 
     if not frames:
         return {}

@@ -4,7 +4,7 @@
 
 It needs a Vulkan adapter: a GPU's, or Mesa's software one (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers`),
 which renders slowly, so the screenshot is tried a few times. The layout is the one the recording carries
-(warpgs.viewer.blueprint for a run's). --frame: the frame timeline's time shown (default: the last).
+(warpgs.io.viewer.blueprint for a run's). --frame: the frame timeline's time shown (default: the last).
 """
 
 from __future__ import annotations

@@ -30,12 +30,12 @@ if not (Path(__file__).parent / "kernels").is_dir() and (_checkout / "kernels" /
 # public name -> module (relative to this package) that defines it
 _EXPORTS = {
     "Reconstructor": "api",
-    "RerunLogger": "viewer",
-    "MeshDelta": "mesh_delta",
+    "RerunLogger": "io.viewer",
+    "MeshDelta": "meshing.mesh_delta",
     "Config": "config",
     "load_config": "config",
     "config_from_dict": "config",
-    "Frame": "frame",
+    "Frame": "sources.frame",
     "open_source": "sources",
     "SurfelCloud": "arrays",
     "MeshChunk": "arrays",

@@ -22,14 +22,14 @@ import warp as wp
 from .arrays import SurfelCloud
 from .config import Config
 from .device import resolve_device
-from .frame import Frame
-from .mapper import FrameStats, Mapper
-from .mesh_delta import MeshDelta
-from .mesh_store import MeshStore
-from .pointcloud import PointCloudBuilder
-from .render import Rasterizer
-from .store_feed import StoreChanges, StoreFeed
-from .view_quality import TrainingViewQuality
+from .eval.view_quality import TrainingViewQuality
+from .mapping.mapper import FrameStats, Mapper
+from .mapping.render import Rasterizer
+from .meshing.mesh_delta import MeshDelta
+from .meshing.mesh_store import MeshStore
+from .meshing.store_feed import StoreChanges, StoreFeed
+from .points.pointcloud import PointCloudBuilder
+from .sources.frame import Frame
 
 __all__ = ["Reconstructor", "MeshDelta"]
 
@@ -137,9 +137,9 @@ class Reconstructor:
 
     def _mesh_changes(self) -> _PendingUpdate:
         """What the store needs to bring the mesh up to date with the map as it is now: the geometric set (eq. 8)
-        where it changed (warpgs.store_feed: surfels that joined it or moved by more than tau since the mesh last
-        saw them, and the ids that left it, pruned or no longer accurate; frozen surfels keep their membership),
-        and the regions the mapper froze. Host copies: the map may change before the update runs."""
+        where it changed (warpgs.meshing.store_feed: surfels that joined it or moved by more than tau since the mesh
+        last saw them, and the ids that left it, pruned or no longer accurate; frozen surfels keep their
+        membership), and the regions the mapper froze. Host copies: the map may change before the update runs."""
         m = self._mapper
         held = None if m.offload is None else m.offload.uids()  # moved off the device, still part of the mesh
         sent = self._feed.changes(m.surfels, m.state.uid, m.state.geo_residual, m.next_uid, self.config.meshing,
@@ -219,7 +219,7 @@ class Reconstructor:
         """The whole mesh as a wp.Mesh on the reconstructor's device (world frame, metres), for
         wp.mesh_query_point / wp.mesh_query_ray in user kernels (pass `mesh.id`). Built once per mesh
         change and cached: call again after `step` for the current mesh; keep a reference while a kernel
-        uses it. It includes the boundary margin (warpgs.margin): `mesh.indices` holds the vertex indices of
+        uses it. It includes the boundary margin (warpgs.meshing.margin): `mesh.indices` holds the vertex indices of
         the counts()["triangles"] triangles of the chunks, then those closing small holes, then the margin's.
         finished=False: the chunks' triangles alone, without the host work of finishing (which grows with
         the mesh's open boundary), for queries made while the scan goes on."""
@@ -247,7 +247,7 @@ class Reconstructor:
     def state_dict(self) -> dict[str, np.ndarray]:
         """The whole reconstruction (map, optimiser, mesh store, bookkeeping) as a flat dict of NumPy arrays,
         with the settings it depends on, so `load_state_dict` can refuse a config that would not continue it."""
-        from .checkpoint import nest
+        from .io.checkpoint import nest
 
         self._flush_internally()
         out = {"frames": np.array(self.frames), "settings": np.array(_settings_json(self.config)),
@@ -261,8 +261,8 @@ class Reconstructor:
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
         """Continue from `state_dict()` output. ConfigError if this reconstructor's mapping, meshing or source
         settings differ from the ones the state was made with (source.max_frames may differ)."""
-        from .checkpoint import section
         from .errors import ConfigError
+        from .io.checkpoint import section
 
         saved, mine = json.loads(str(d["settings"])), json.loads(_settings_json(self.config))
         differ = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
@@ -282,7 +282,7 @@ class Reconstructor:
 
     def save(self, path) -> Path:
         """Write the reconstruction to `path` (a .npz checkpoint, written atomically); returns the path."""
-        from .checkpoint import write_checkpoint
+        from .io.checkpoint import write_checkpoint
 
         path = write_checkpoint(path, self.state_dict())
         self.checkpoint_written()
@@ -295,12 +295,12 @@ class Reconstructor:
 
     def checkpoint_written(self) -> None:
         """Tell the reconstructor that its `state_dict()` is safely on disk: surfels spilled to disk and read
-        back since the last checkpoint no longer need their files (see warpgs.offload)."""
+        back since the last checkpoint no longer need their files (see warpgs.mapping.offload)."""
         if self._mapper is not None and self._mapper.offload is not None:
             self._mapper.offload.drop_stale()
 
     def spilled_files(self) -> list[Path]:
-        """The files of surfels spilled to disk under memory.host_budget_mb (warpgs.offload), [] without."""
+        """The files of surfels spilled to disk under memory.host_budget_mb (warpgs.mapping.offload), [] without."""
         offload = None if self._mapper is None else self._mapper.offload
         return [] if offload is None else offload.spilled_files()
 
@@ -314,7 +314,7 @@ class Reconstructor:
     def load(cls, path, config: Config, *, device=None) -> Reconstructor:
         """A reconstructor that continues from a checkpoint written by `save` (DataError if unreadable,
         ConfigError if `config` maps or meshes differently)."""
-        from .checkpoint import read_checkpoint
+        from .io.checkpoint import read_checkpoint
 
         rec = cls(config, device=device)
         rec.load_state_dict(read_checkpoint(path))

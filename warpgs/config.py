@@ -113,7 +113,7 @@ class MappingConfig:
     past_frames / past_share: earlier frames that left the window, kept in host memory (at most past_frames),
     and the share of the iterations that fit one of them instead of a window frame (every parameter but the
     positions: the window places surfels); 0 frames: the window alone, as the paper optimises. Without them
-    the map forgets what view-dependent surfaces looked like from before (warpgs.keyframes; docs/RESULTS.md).
+    the map forgets what view-dependent surfaces looked like from before (warpgs.mapping.keyframes; docs/RESULTS.md).
     A frame joins them where the camera moved past_min_move metres or turned past_min_turn degrees since the
     last one that joined. With memory budgets (memory.*) only past frames taken near the
     camera count, as regions farther than memory.keep_radius may be off the device.
@@ -122,7 +122,7 @@ class MappingConfig:
     iteration's cost is bounded whatever the resolution; None, or a budget the image does not exceed: every
     pixel. coarse_share: the share of the iterations that, where the image exceeds that budget, fit the frame's
     images downsampled by the smallest integer factor that brings them within it (block means), rendering the
-    whole frame, so that every surfel in view takes a step (warpgs.coarse_fit); the others fit full-resolution
+    whole frame, so that every surfel in view takes a step (warpgs.mapping.coarse_fit); the others fit full-resolution
     tiles. seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
@@ -173,10 +173,10 @@ class MeshingConfig:
     triangulation (a bilateral filter that steadies noisy normals; 0: off, the paper). chunk_size: the mesh
     chunks (and freezing regions). max_edge: no triangle edge is longer, so gaps wider than this stay open.
     max_hole_edges: the exported mesh's holes of up to this many edges are closed where faces no longer than
-    max_edge and agreeing with their vertices' normals (normal_consistency) can fill them (warpgs.holes; the
+    max_edge and agreeing with their vertices' normals (normal_consistency) can fill them (warpgs.meshing.holes; the
     pinholes where neighbouring fans disagree; 0: left open, the paper). boundary_margin: the exported mesh's
     open boundary is carried outward by this many local edge lengths, the reach of the boundary surfels' cover
-    beyond their centres (warpgs.margin; 0: the mesh ends at the centres, the paper). overlap: each frame's
+    beyond their centres (warpgs.meshing.margin; 0: the mesh ends at the centres, the paper). overlap: each frame's
     mesh update runs while the device optimises the next frame (on CUDA its kernels on a stream of their own),
     so the mesh trails the map by one frame until `Reconstructor.flush()`; the mesh is the same, only later."""
 
@@ -202,7 +202,7 @@ class OutputConfig:
     keep_checkpoint: keep checkpoint.npz (and the spilled surfels it names) after a run that finished.
     viewer: rerun streams the run to a Rerun viewer (one the run starts, or the one listening at `connect`, a
     rerun+http://HOST:PORT/proxy address) and records it to <folder>/run.rrd; record: true records it without a
-    viewer (warpgs.viewer; both need the viewer extra, rerun-sdk). viewer_every: log every this many frames
+    viewer (warpgs.io.viewer; both need the viewer extra, rerun-sdk). viewer_every: log every this many frames
     (the mesh changes in between come with the next logged frame). viewer_max_surfels: at most this many
     surfels are logged per logged frame (an even sample of the map beyond it)."""
 

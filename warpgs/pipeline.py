@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .checkpoint import CHECKPOINT_NAME, nest, read_checkpoint, section, write_checkpoint
 from .config import Config
 from .device import peak_memory_mb, resolve_device
 from .errors import WarpgsError
-from .export import remove_temporaries, write_atomically
+from .io.checkpoint import CHECKPOINT_NAME, nest, read_checkpoint, section, write_checkpoint
+from .io.export import remove_temporaries, write_atomically
 from .sources import open_source
 
 __all__ = ["run_scene", "format_summary", "write_json", "SUMMARY_NAME"]
@@ -66,7 +66,7 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     the summary returned is the one on disk, with `already_finished` set.
     """
     from .api import Reconstructor
-    from .outputs import RunOutputs
+    from .io.outputs import RunOutputs
 
     device = resolve_device(cfg.device, cfg.file)
     source = open_source(cfg.source, device=device)
@@ -183,8 +183,8 @@ def _remove_leftovers(cfg: Config, summary: dict, checkpoint_path: Path) -> None
     """Delete the checkpoint and spilled surfels that a run killed between writing the summary that says it
     finished (and keeps no checkpoint) and deleting them left behind: what that summary does not list."""
     listed = set(summary.get("files", []))
-    spill = Path(cfg.memory.spill_folder or cfg.output_folder() / "spill")  # as warpgs.mapper places it
-    for path in [checkpoint_path, *spill.glob("region_*.npz")]:  # the names warpgs.offload gives them
+    spill = Path(cfg.memory.spill_folder or cfg.output_folder() / "spill")  # as warpgs.mapping.mapper places it
+    for path in [checkpoint_path, *spill.glob("region_*.npz")]:  # the names warpgs.mapping.offload gives them
         if str(path) not in listed:
             path.unlink(missing_ok=True)
     if spill.is_dir() and not any(spill.iterdir()):

@@ -1,4 +1,5 @@
-"""Frame readers behind one `Frame` type. `open_source(config)` picks the reader for `config.type`."""
+"""Frames: the `Frame` type, the readers of recorded sequences behind it, and synthetic frames ray cast from a
+scene's mesh. `open_source(config)` picks the reader for `config.type`."""
 
 from __future__ import annotations
 

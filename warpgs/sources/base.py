@@ -11,7 +11,7 @@ import numpy as np
 
 from ..config import SourceConfig
 from ..errors import FrameError
-from ..frame import Frame, intrinsics_matrix
+from .frame import Frame, intrinsics_matrix
 
 __all__ = ["FrameSource"]
 

@@ -21,8 +21,8 @@ import numpy as np
 
 from ..config import SourceConfig
 from ..errors import DataError
-from ..frame import Frame, intrinsics_matrix
 from .base import FrameSource
+from .frame import Frame, intrinsics_matrix
 from .imageio import check_image_size, read_depth, read_rgb
 
 __all__ = ["RedwoodSource", "read_trajectory_log", "read_open3d_intrinsics"]

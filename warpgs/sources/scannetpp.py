@@ -35,8 +35,8 @@ import numpy as np
 
 from ..config import SourceConfig
 from ..errors import DataError, FrameError
-from ..frame import Frame, intrinsics_matrix
 from .base import FrameSource
+from .frame import Frame, intrinsics_matrix
 from .imageio import check_image_size, read_depth, read_rgb
 
 __all__ = ["ScannetppSource", "scale_intrinsics", "nerfstudio_to_opencv"]

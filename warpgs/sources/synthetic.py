@@ -20,10 +20,10 @@ import warp as wp
 from ..config import Intrinsics, SourceConfig
 from ..device import resolve_device
 from ..errors import ConfigError
-from ..frame import Frame, intrinsics_matrix
-from ..raycast import MeshRaycaster
 from ..scenes import Scene, get_scene, scene_names
 from .base import FrameSource
+from .frame import Frame, intrinsics_matrix
+from .raycast import MeshRaycaster
 
 __all__ = ["SyntheticSource", "SceneRenderer", "RenderedView", "kinect_depth_noise", "depth_noise_sigma"]
 

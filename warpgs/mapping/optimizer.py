@@ -1,0 +1,89 @@
+"""Adam over the surfel parameters, one fused launch per parameter kind, moments kept per surfel slot.
+
+Learning rates (per step, in the parameter's own units):
+  means           1e-5 m        surfels start on the measured surface; a faster walk would take them
+                                off it by more than the 1 mm of the geometric set (eq. 8)
+  rotations       2e-3          on the stored (unnormalized) quaternion
+  log_scales      2e-2          about 2 % of the size per step: eq. 1 starts surfels at 1.5x the point
+                                spacing, and 50 iterations must be able to sharpen them
+  opacity_logits  5e-2
+  colors          5e-3          linear RGB. New surfels start at the colour measured over their footprint, and
+                                Adam steps each channel by about the learning rate whatever the gradient's size:
+                                at 2e-2 overlapping surfels drifted apart in colour, fitting the window's views
+                                by contrasts that show as speckle from every other view (held-out PSNR on the
+                                built-in room 30.6 dB at 2e-2, 35.0 dB at 5e-3; studio 32.0 and 36.4 dB)
+The others follow the usual 3D Gaussian splatting choices, scaled for surfels that start on the measured surface.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ..kernels import adam
+from .per_surfel import PerSurfelArrays
+from .surfels import FROZEN, SurfelGrads, Surfels
+
+__all__ = ["SurfelAdam", "DEFAULT_LEARNING_RATES"]
+
+DEFAULT_LEARNING_RATES = {"means": 1e-5, "rotations": 2e-3, "log_scales": 2e-2, "opacity_logits": 5e-2,
+                          "colors": 5e-3}
+_PARAMS = {"means": wp.vec3, "rotations": wp.quat, "log_scales": wp.vec2, "opacity_logits": wp.float32,
+           "colors": wp.vec3}
+
+
+def _flat(a: wp.array) -> wp.array:
+    """The same memory seen as floats, so one scalar kernel serves every parameter kind."""
+    width = wp.types.type_size(a.dtype)
+    return wp.array(ptr=a.ptr, dtype=wp.float32, shape=(a.shape[0] * width,), device=a.device, copy=False)
+
+
+class SurfelAdam:
+    """Adam for `Surfels` using the gradients in `SurfelGrads`; the gradients are zeroed by each step."""
+
+    def __init__(self, surfels: Surfels, grads: SurfelGrads, *, learning_rates: dict | None = None,
+                 beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15, bounds: dict | None = None):
+        """bounds: {parameter name: (lower, upper)} that every step keeps each of its floats within."""
+        self.surfels, self.grads = surfels, grads
+        self.lr = {**DEFAULT_LEARNING_RATES, **(learning_rates or {})}
+        self.bounds = {name: (-float("inf"), float("inf")) for name in _PARAMS}
+        self.bounds.update({name: (float(lo), float(hi)) for name, (lo, hi) in (bounds or {}).items()})
+        self.beta1, self.beta2, self.eps = beta1, beta2, eps
+        specs = {"steps": wp.int32}
+        for name, dtype in _PARAMS.items():
+            specs[f"m_{name}"] = dtype
+            specs[f"v_{name}"] = dtype
+        self.state = PerSurfelArrays(surfels.device, specs)
+        self._views_for = None
+        self.sync_capacity()
+
+    def sync_capacity(self):
+        """Follow a grown surfel capacity (gradients and moments), keeping the live moments."""
+        s = self.surfels
+        self.grads.resize(s.capacity)
+        self.state.match(s.capacity, s.count)
+        key = (s.capacity, self.surfels.means.ptr, self.grads.means.ptr, self.state.steps.ptr)
+        if key != self._views_for:
+            self._views = {
+                name: (_flat(getattr(s, name)), _flat(getattr(self.grads, name)),
+                       _flat(getattr(self.state, f"m_{name}")), _flat(getattr(self.state, f"v_{name}")),
+                       wp.types.type_size(dtype))
+                for name, dtype in _PARAMS.items()
+            }
+            self._views_for = key
+
+    def step(self, keep: tuple[str, ...] = (), skip_unseen: bool = False):
+        """One step of every parameter kind but those named in `keep`: their gradients are dropped, their
+        values and moments stay. skip_unseen: surfels with a zero gradient in a parameter keep its value and
+        moments (for steps over a sample of the image, see kernels.adam)."""
+        s = self.surfels
+        n = s.count
+        if n == 0:
+            return
+        for name, (p, g, m, v, width) in self._views.items():
+            if name in keep:
+                g.zero_()
+                continue
+            wp.launch(adam.adam_step, dim=n, device=s.device, inputs=[
+                n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
+                self.beta1, self.beta2, self.eps, *self.bounds[name], int(skip_unseen)])
+        wp.launch(adam.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])
