@@ -3,8 +3,8 @@ with surfels hidden by a nearer surface, and surfels out of view, left as they w
 
 import numpy as np
 import warp as wp
-
-from warpgs.kernels import mapping, pointcloud
+from warpgs.kernels import mapping as mapping_kernels
+from warpgs.kernels import pointcloud as pointcloud_kernels
 
 W, H, F = 16, 12, 10.0
 
@@ -28,9 +28,9 @@ def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_
         image = wp.array(np.broadcast_to(np.asarray(d, np.float32), (H, W)).copy(), dtype=float, device=device)
         points, normals, colors = (wp.zeros((H, W), dtype=wp.vec3, device=device) for _ in range(3))
         valid = wp.zeros((H, W), dtype=wp.int32, device=device)
-        wp.launch(pointcloud.oriented_points, dim=(H, W), device=device, inputs=[
+        wp.launch(pointcloud_kernels.oriented_points, dim=(H, W), device=device, inputs=[
             image, colors, F, F, cx, cy, eye, zero, 0.1, 20.0, 0.05], outputs=[points, normals, colors, valid])
-        wp.launch(mapping.geometric_residual, dim=n, device=device, inputs=[
+        wp.launch(mapping_kernels.geometric_residual, dim=n, device=device, inputs=[
             n, means, rotations, image, points, normals, valid, F, F, cx, cy, eye, zero, window, occluded, 0.9,
             min_facing, clamp, depth_exponent, residual, count])
     return residual.numpy(), count.numpy()

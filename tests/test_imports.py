@@ -57,3 +57,22 @@ def test_every_subpackage_is_installed():
     folders = {".".join(["warpgs", *init.parent.relative_to(ROOT / "warpgs").parts])
                for init in (ROOT / "warpgs").rglob("__init__.py")}
     assert folders | {"warpgs.kernels", "warpgs.scenes"} == listed
+
+
+def test_kernel_modules_are_imported_under_one_alias():
+    """Host code (the package, tests, tools, examples) imports a kernel module as `NAME as NAME_kernels` (see
+    kernels/__init__.py), never its names one by one nor under another alias."""
+    bad = []
+    for folder in ("warpgs", "tests", "tools", "examples"):
+        for path in (ROOT / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ImportFrom):
+                    module = node.module or ""
+                    if module in ("kernels", "warpgs.kernels"):
+                        bad += [f"{path.name}: {a.name} as {a.asname}" for a in node.names
+                                if a.asname != f"{a.name}_kernels"]
+                    elif module.startswith(("kernels.", "warpgs.kernels.")):
+                        bad.append(f"{path.name}: from {module} import ...")
+                elif isinstance(node, ast.Import):
+                    bad += [f"{path.name}: import {a.name}" for a in node.names if a.name.startswith("warpgs.kernels.")]
+    assert not bad, bad

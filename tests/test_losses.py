@@ -4,8 +4,8 @@ and the Adam step against a NumPy reference."""
 import numpy as np
 import pytest
 import warp as wp
+from warpgs.kernels import losses as losses_kernels
 
-from warpgs.kernels import adam, losses
 from warpgs.mapping.optimizer import SurfelAdam
 from warpgs.mapping.surfels import FROZEN, SurfelGrads, Surfels
 
@@ -34,7 +34,7 @@ def _surfel_loss(state, device, flags=None, weights=(0.05, 0.2, 0.001)):
     g_rot = wp.zeros(N, dtype=wp.quat, device=device)
     g_logit = wp.zeros(N, dtype=float, device=device)
     flags = np.zeros(N, np.int32) if flags is None else flags
-    wp.launch(losses.surfel_loss_grad, dim=N, device=device, inputs=[
+    wp.launch(losses_kernels.surfel_loss_grad, dim=N, device=device, inputs=[
         N, arr(state["means"], wp.vec3), arr(state["rotations"], wp.quat), arr(state["logits"], float),
         arr(flags, wp.int32), FROZEN, arr(state["anchors"], wp.vec3), arr(state["anchor_normals"], wp.vec3),
         *weights, 1.0 / N, loss, g_means, g_rot, g_logit])
@@ -103,7 +103,7 @@ def test_image_loss_gradient_is_sign_of_residual(device, tiles):
     arr = lambda a, t: wp.array(a, dtype=t, device=device)
     loss = wp.zeros(5, dtype=float, device=device)
     gc, gd = arr(np.full((n, 3), 7.0), wp.vec3), arr(np.full(n, 7.0), float)
-    wp.launch(losses.image_loss_grad, dim=len(tiles) * tile**2, device=device, inputs=[
+    wp.launch(losses_kernels.image_loss_grad, dim=len(tiles) * tile**2, device=device, inputs=[
         width, height, tile, 2, arr(np.int32(tiles), wp.int32),
         arr(color, wp.vec3), arr(depth, float), arr(target, wp.vec3), arr(target_depth, float), 0.8, 1.0, 1.0 / n,
         loss, gc, gd])
@@ -119,7 +119,7 @@ def test_image_loss_gradient_is_sign_of_residual(device, tiles):
 def test_image_loss_over_a_sample_of_tiles_estimates_the_whole_images(device):
     """Scaled by the sampled share as the mapper scales it, the loss and gradients of samples that partition the
     tiles average to the whole image's: a uniform sample of tiles is an unbiased estimate."""
-    from warpgs.mapping.render import Rasterizer
+    from warpgs.mapping.splat import Rasterizer
 
     rng = np.random.default_rng(5)
     width, height = 24, 16
@@ -133,7 +133,7 @@ def test_image_loss_over_a_sample_of_tiles_estimates_the_whole_images(device):
         loss = wp.zeros(5, dtype=float, device=device)
         gc, gd = wp.zeros(n, dtype=wp.vec3, device=device), wp.zeros(n, dtype=float, device=device)
         pixels, pass_inputs = raster.pixel_pass()
-        wp.launch(losses.image_loss_grad, dim=pixels, device=device, inputs=[
+        wp.launch(losses_kernels.image_loss_grad, dim=pixels, device=device, inputs=[
             *pass_inputs, color, depth, target, target_depth, 0.8, 1.0, 1.0 / (n * raster.sampled_share), loss,
             gc, gd])
         return loss.numpy()[:2].sum(), gc.numpy(), gd.numpy()

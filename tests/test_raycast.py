@@ -119,6 +119,6 @@ def test_bad_mesh_and_pose_raise():
 
 def test_kernels_compile_for_cuda(tmp_path):
     # CUDA-only compile errors show up on machines without a GPU too.
-    import warpgs.kernels.raycast as module
+    from warpgs.kernels import raycast as raycast_kernels
 
-    assert wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path))
+    assert wp.compile_aot_module(raycast_kernels, arch=90, module_dir=str(tmp_path))

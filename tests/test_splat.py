@@ -6,7 +6,7 @@ import warp as wp
 from splat_reference import quat_to_matrix, random_scene, render
 
 from warpgs.errors import DataError
-from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import FROZEN, Surfels
 
 W, H = 32, 24
@@ -253,8 +253,9 @@ def test_surfels_reject_bad_input(device):
 
 def test_kernels_compile_for_cuda(tmp_path):
     """CUDA-only compile errors show up here even on machines without a GPU (sm_90 cubins)."""
-    from warpgs.kernels import splat, splat_grad
+    from warpgs.kernels import splat as splat_kernels
+    from warpgs.kernels import splat_grad as splat_grad_kernels
 
-    for module in (splat, splat_grad):
+    for module in (splat_kernels, splat_grad_kernels):
         files = wp.compile_aot_module(module, arch=90, module_dir=tmp_path)
         assert files and all(f.exists() for f in files)

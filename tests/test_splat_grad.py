@@ -6,7 +6,7 @@ import warp as wp
 from splat_reference import random_scene, render
 from test_splat import FIELDS, H, W, stored, upload
 
-from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import FROZEN, SurfelGrads
 
 WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3}

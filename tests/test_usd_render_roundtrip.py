@@ -10,7 +10,7 @@ from test_api import FLOOR_FRAMES, tiny_config
 
 import warpgs
 from warpgs.io.usd import StageWriter, read_surfels
-from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import Surfels
 
 MIN_PSNR_DB = 40.0

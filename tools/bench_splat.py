@@ -18,7 +18,7 @@ import numpy as np
 import warp as wp
 
 from warpgs.device import init_warp
-from warpgs.mapping.render import Rasterizer
+from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import SurfelGrads, Surfels
 
 ROOM = (np.array([-3.0, -1.5, -1.0]), np.array([3.0, 1.5, 5.0]))  # camera axes: x right, y down, z forward

@@ -24,7 +24,7 @@ from .config import Config
 from .device import resolve_device
 from .eval.view_quality import TrainingViewQuality
 from .mapping.mapper import FrameStats, Mapper
-from .mapping.render import Rasterizer
+from .mapping.splat import Rasterizer
 from .meshing.mesh_delta import MeshDelta
 from .meshing.mesh_store import MeshStore
 from .meshing.store_feed import StoreChanges, StoreFeed

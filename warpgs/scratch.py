@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels import compaction
+from .kernels import scratch as scratch_kernels
 
 __all__ = ["ScratchBuffers"]
 
@@ -92,11 +92,11 @@ class ScratchBuffers:
             scan = self.get(f"{name}{i}_scan", flags.shape[0], wp.int32)
             if flags.shape[0]:
                 wp.utils.array_scan(flags, scan, inclusive=True)
-            wp.launch(compaction.scan_total, dim=1, device=self.device, inputs=[scan, flags.shape[0], totals, i])
+            wp.launch(scratch_kernels.scan_total, dim=1, device=self.device, inputs=[scan, flags.shape[0], totals, i])
             scans.append(scan)
         out = []
         for i, (flags, scan, count) in enumerate(zip(flag_arrays, scans, self.read(totals).tolist())):
             index = self.get(f"{name}{i}", count, wp.int32)
-            wp.launch(compaction.flagged_indices, flags.shape[0], device=self.device, inputs=[flags, scan, index])
+            wp.launch(scratch_kernels.flagged_indices, flags.shape[0], device=self.device, inputs=[flags, scan, index])
             out.append(index)
         return out

@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..kernels import evaluate as kernels
+from ..kernels import evaluate as evaluate_kernels
 
 __all__ = ["sample_surface", "distance_to_mesh", "warp_mesh", "VisibilityTracker", "seen_ground_truth", "mesh_metrics",
            "measured_ratios", "edge_face_counts", "edge_topology", "THRESHOLDS_CM", "GT_SAMPLES", "CULLING"]
@@ -106,7 +106,7 @@ def distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     mesh = warp_mesh(vertices, faces, device)
     out = wp.zeros(len(points), dtype=float, device=mesh.device)
     if len(points):
-        wp.launch(kernels.distance_to_mesh, dim=len(points), device=mesh.device,
+        wp.launch(evaluate_kernels.distance_to_mesh, dim=len(points), device=mesh.device,
                   inputs=[mesh.id, wp.array(points, dtype=wp.vec3, device=mesh.device), max_distance, out])
     return out.numpy()
 
@@ -150,7 +150,7 @@ class VisibilityTracker:
         R_cw = T_wc[:3, :3].T
         t_cw = -R_cw @ T_wc[:3, 3]
         occluders = wp.uint64(0) if self._occluders is None else self._occluders.id
-        wp.launch(kernels.mark_visible, dim=self.points.shape[0], device=self.device, inputs=[
+        wp.launch(evaluate_kernels.mark_visible, dim=self.points.shape[0], device=self.device, inputs=[
             self.points, wp.array(np.asarray(depth, np.float32), dtype=float, device=self.device),
             float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)),
             wp.vec3(t_cw.astype(np.float32)), occluders, self.tolerance, self._normals, self._min_cos,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..kernels import view_quality as kernels
+from ..kernels import view_quality as view_quality_kernels
 from ..mapping.mapper import Mapper
 from ..sources.frame import Frame
 
@@ -44,11 +44,11 @@ class TrainingViewQuality:
         """One frame's render against its input: flat H*W device arrays, colour vec3 in [0, 1] (the render's
         clamped to it), depth in metres (0 = none)."""
         threads = min(THREADS, len(depth))
-        wp.launch(kernels.accumulate_view_errors, dim=threads, device=self.device,
+        wp.launch(view_quality_kernels.accumulate_view_errors, dim=threads, device=self.device,
                   inputs=[rendered_rgb, rendered_depth, rgb, depth, self._edges, self._log_first, self._log_step],
                   outputs=[self._squared_error, self._depth_error_sum, self._histogram, threads])
-        wp.launch(kernels.add_frame_psnr, dim=1, device=self.device, inputs=[self._squared_error, 3 * len(depth)],
-                  outputs=[self._psnr_sum])
+        wp.launch(view_quality_kernels.add_frame_psnr, dim=1, device=self.device,
+                  inputs=[self._squared_error, 3 * len(depth)], outputs=[self._psnr_sum])
         self.frames += 1
 
     def summary(self) -> dict[str, float]:

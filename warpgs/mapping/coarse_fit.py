@@ -18,8 +18,8 @@ import math
 import numpy as np
 import warp as wp
 
-from ..kernels import coarse_fit
-from .render import Rasterizer
+from ..kernels import coarse_fit as coarse_fit_kernels
+from .splat import Rasterizer
 
 __all__ = ["CoarseFit", "coarse_factor", "coarse_intrinsics"]
 
@@ -64,6 +64,6 @@ class CoarseFit:
 
     def load_targets(self, rgb: wp.array, depth: wp.array):
         """The block means of full-resolution colour and depth (flat H*W device arrays) into the targets."""
-        wp.launch(coarse_fit.box_downsample, dim=self.width * self.height, device=self.raster.device, inputs=[
+        wp.launch(coarse_fit_kernels.box_downsample, dim=self.width * self.height, device=self.raster.device, inputs=[
             rgb, depth, self.fine_width, self.factor, self.width, self.same_surface,
             self.target_rgb, self.target_depth])

@@ -19,7 +19,7 @@ import warp as wp
 
 from ..errors import DataError
 from ..io.checkpoint import nest, section
-from ..kernels import keyframes as kernels
+from ..kernels import keyframes as keyframes_kernels
 from ..sources.frame import Frame
 
 __all__ = ["FrameRing", "Keyframes"]
@@ -108,7 +108,7 @@ class Keyframes:
             last = self.past.cameras[self.past.newest()]
             if last is None or _moved(leaving[1], last[1], self.min_move, self.min_turn):
                 slot = self.window.next
-                wp.launch(kernels.pack_rgb8, dim=self.window.pixels, device=self.device,
+                wp.launch(keyframes_kernels.pack_rgb8, dim=self.window.pixels, device=self.device,
                           inputs=[self.window.rgb[slot]], outputs=[self._packed])
                 self.past.push(self._packed, self.window.depth[slot], *leaving)
         rgb = np.ascontiguousarray(frame.rgb, np.float32).reshape(-1, 3)
@@ -133,7 +133,8 @@ class Keyframes:
         wp.copy(depth, ring.depth[slot])
         if ring is self.past:
             wp.copy(self._packed, ring.rgb[slot])
-            wp.launch(kernels.unpack_rgb8, dim=ring.pixels, device=self.device, inputs=[self._packed], outputs=[rgb])
+            wp.launch(keyframes_kernels.unpack_rgb8, dim=ring.pixels, device=self.device, inputs=[self._packed],
+                      outputs=[rgb])
         else:
             wp.copy(rgb, ring.rgb[slot])
         return ring.cameras[slot]

@@ -20,7 +20,9 @@ import warp as wp
 from ..cells import pack_cells, unpack_cells
 from ..config import Config
 from ..io.checkpoint import nest, section
-from ..kernels import losses, mapping, splat
+from ..kernels import losses as losses_kernels
+from ..kernels import mapping as mapping_kernels
+from ..kernels import splat as splat_kernels
 from ..points.knn import NeighbourGrid, knn, knn_distance_stats
 from ..points.pointcloud import OrientedPoints
 from ..scratch import ScratchBuffers
@@ -29,7 +31,7 @@ from .coarse_fit import CoarseFit, coarse_factor
 from .keyframes import Keyframes
 from .optimizer import SurfelAdam
 from .per_surfel import PerSurfelArrays
-from .render import Rasterizer, camera_values
+from .splat import Rasterizer, camera_values
 from .surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
 __all__ = ["Mapper", "FrameStats", "RESIDUAL_WINDOW"]
@@ -206,10 +208,10 @@ class Mapper:
         st = self.state
         st.loss_hits.zero_()
         st.loss_sum.zero_()
-        wp.launch(mapping.observe_surfels, dim=self.width * self.height, device=self.device, inputs=[
+        wp.launch(mapping_kernels.observe_surfels, dim=self.width * self.height, device=self.device, inputs=[
             rendered.front_id, rendered.depth, rendered.color, depth, rgb, self.cfg.lambda_color,
             self.cfg.lambda_depth, st.loss_hits, st.loss_sum])
-        wp.launch(mapping.count_observations, dim=n, device=self.device, inputs=[
+        wp.launch(mapping_kernels.count_observations, dim=n, device=self.device, inputs=[
             st.loss_hits, rendered.contrib_count, rendered.hidden_count, st.observations])
 
     def _add(self, frame: Frame, points: OrientedPoints, rendered, rgb, depth) -> tuple[int, int]:
@@ -218,11 +220,11 @@ class Mapper:
         n_pix = self.width * self.height
         valid = points.pixel_valid.flatten()
         density = (self.cfg.add_stride, self.cfg.add_spacing, float(frame.K[0, 0]), float(frame.K[1, 1]))
-        wp.launch(mapping.mark_additions, dim=n_pix, device=self.device, inputs=[
+        wp.launch(mapping_kernels.mark_additions, dim=n_pix, device=self.device, inputs=[
             self.width, *density, valid, depth, rgb, rendered.depth, rendered.alpha, rendered.color,
             self.cfg.add_depth_threshold, self.cfg.add_color_threshold, self._kind])
         pixel_points, pixel_normals = points.pixel_points.flatten(), points.pixel_normals.flatten()
-        wp.launch(mapping.footprint_subdivisions, dim=n_pix, device=self.device, inputs=[
+        wp.launch(mapping_kernels.footprint_subdivisions, dim=n_pix, device=self.device, inputs=[
             self.width, self.height, *density, self._kind, depth, pixel_points, pixel_normals, valid,
             self.cfg.add_depth_threshold, float(self.normal_consistency), self.surfel_spacing,
             self.cfg.max_subdivisions, self._footprint_steps, self._footprint_step_normals, self._footprint_grid,
@@ -234,7 +236,7 @@ class Mapper:
         new = self._new
         if count > new.capacity:
             new.match(2 * count, 0)
-        wp.launch(mapping.init_surfels, dim=n_pix, device=self.device, inputs=[
+        wp.launch(mapping_kernels.init_surfels, dim=n_pix, device=self.device, inputs=[
             self.width, self.height, *density, depth, valid, self.cfg.add_depth_threshold, self._offsets,
             self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals, self._kind,
             pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors, new.transparent])
@@ -386,7 +388,7 @@ class Mapper:
 
     def _accumulate_counts(self, out):
         st, n = self.state, self.surfels.count
-        wp.launch(mapping.accumulate_counts, dim=n, device=self.device, inputs=[
+        wp.launch(mapping_kernels.accumulate_counts, dim=n, device=self.device, inputs=[
             n, out.contrib_count, out.depth_win_count, out.hidden_count, st.total_contrib, st.total_depth_win,
             st.total_hidden])
 
@@ -427,11 +429,11 @@ class Mapper:
         pixels, pass_inputs = raster.pixel_pass()
         # the image terms are means over the whole image, estimated from the tiles rendered
         inv_pixels = 1.0 / (raster.width * raster.height * raster.sampled_share)
-        wp.launch(losses.image_loss_grad, dim=pixels, device=self.device, inputs=[
+        wp.launch(losses_kernels.image_loss_grad, dim=pixels, device=self.device, inputs=[
             *pass_inputs, out.color, out.depth, rgb, depth, cfg.lambda_color,
             cfg.lambda_depth, inv_pixels, loss, grad_color, grad_depth])
         raster.backward(out, self.grads, grad_color=grad_color, grad_depth=grad_depth)
-        wp.launch(losses.surfel_loss_grad, dim=n, device=self.device, inputs=[
+        wp.launch(losses_kernels.surfel_loss_grad, dim=n, device=self.device, inputs=[
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
             cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, loss,
             self.grads.means, self.grads.rotations, self.grads.opacity_logits])
@@ -459,18 +461,18 @@ class Mapper:
             return 0
         s, st, dev, scratch = self.surfels, self.state, self.device, self._scratch
         mark, keep, drop = (scratch.get(name, n, wp.int32) for name in ("prune_mark", "prune_keep", "prune_drop"))
-        wp.launch(mapping.prune_marks, n, device=dev, inputs=[
+        wp.launch(mapping_kernels.prune_marks, n, device=dev, inputs=[
             st.total_contrib, st.total_depth_win, st.total_hidden, s.flags, s.opacity_logits,
             self._window_iterations, FROZEN, TRANSPARENT, MIN_TRANSPARENT_OPACITY, mark])
         radius = 0.5 * self.surfel_spacing  # one neighbour is enough: cells of the radius, searched at once
         self._prune_grid.build(s.means[:n], radius)
-        wp.launch(mapping.prune_kept, n, device=dev, inputs=[
+        wp.launch(mapping_kernels.prune_kept, n, device=dev, inputs=[
             self._prune_grid.grid.id, s.means, s.flags, mark, TRANSPARENT, radius, keep, drop])
         index, dropped = scratch.flagged([keep, drop], "prune")
         if dropped.shape[0] == 0:
             return 0
         dropped_uids = scratch.get("prune_uids", dropped.shape[0], wp.int32)
-        wp.launch(splat.gather, dropped.shape[0], device=dev, inputs=[st.uid, dropped, dropped_uids])
+        wp.launch(splat_kernels.gather, dropped.shape[0], device=dev, inputs=[st.uid, dropped, dropped_uids])
         self._released_uids = np.concatenate([self._released_uids, scratch.read(dropped_uids)])
         kept = index.shape[0]
         s.keep(index, kept)
@@ -487,7 +489,7 @@ class Mapper:
         K, T = frame.K, frame.T_wc
         R_cw = T[:3, :3].T
         t_cw = -R_cw @ T[:3, 3]
-        wp.launch(mapping.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
+        wp.launch(mapping_kernels.geometric_residual, dim=self.surfels.capacity, device=self.device, inputs=[
             n, self.surfels.means, self.surfels.rotations, self.keyframes.window.depth2d[slot], points.pixel_points,
             points.pixel_normals, points.pixel_valid, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
             float(K[1, 2]), wp.mat33(R_cw.astype(np.float32)), wp.vec3(t_cw.astype(np.float32)),
@@ -509,24 +511,24 @@ class Mapper:
         # the surfels sorted by region (stable: by index within one), the regions numbered in key order
         keys = scratch.get("region_keys", 2 * n, wp.int64)  # (the sort's room)
         order = scratch.get("region_order", 2 * n, wp.int32)
-        wp.launch(mapping.region_keys, n, device=dev, inputs=[s.means, float(self.region_size), keys, order])
+        wp.launch(mapping_kernels.region_keys, n, device=dev, inputs=[s.means, float(self.region_size), keys, order])
         wp.utils.radix_sort_pairs(keys, order, n)
         starts, scan = (scratch.get(name, n, wp.int32) for name in ("region_starts", "region_scan"))
-        wp.launch(mapping.region_starts, n, device=dev, inputs=[keys, starts])
+        wp.launch(mapping_kernels.region_starts, n, device=dev, inputs=[keys, starts])
         wp.utils.array_scan(starts, scan, inclusive=True)
         regions = int(scratch.read(scan[n - 1:])[0])
         first = scratch.get("region_first", regions, wp.int32)
         region_key = scratch.get("region_key", regions, wp.int64)
-        wp.launch(mapping.region_first, n, device=dev, inputs=[keys, starts, scan, first, region_key])
+        wp.launch(mapping_kernels.region_first, n, device=dev, inputs=[keys, starts, scan, first, region_key])
         # the median, not the mean: surfels just added to fill a hole must not hold a well-seen region back
         # (counts clipped at twice n_obs decide it the same way: a middle pair (a, b) with a < n_obs reaches
         # it only if b >= 2 n_obs - a, which the clipping keeps)
         histogram = scratch.get("region_histogram", (regions, 2 * cfg.n_obs + 1), wp.int32)
         histogram.zero_()
-        wp.launch(mapping.region_histogram, n, device=dev, inputs=[
+        wp.launch(mapping_kernels.region_histogram, n, device=dev, inputs=[
             scan, order, s.flags, st.observations, TRANSPARENT, histogram])
         ready = scratch.get("region_ready", regions, wp.int32)
-        wp.launch(mapping.region_ready, regions, device=dev, inputs=[
+        wp.launch(mapping_kernels.region_ready, regions, device=dev, inputs=[
             first, n, order, st.loss_sum, st.loss_hits, histogram, cfg.n_obs, float(cfg.eps_gs), ready])
         # only the region's well-observed opaque surfels: one just added to fill a hole must stay prunable, and
         # transparent ones (view-dependent colour, never the front surface) stay prunable for good, or each
@@ -535,7 +537,7 @@ class Mapper:
         frozen_count.zero_()
         live = scratch.get("region_live", regions, wp.int32)
         live.zero_()
-        wp.launch(mapping.freeze_ready, n, device=dev, inputs=[
+        wp.launch(mapping_kernels.freeze_ready, n, device=dev, inputs=[
             scan, order, ready, st.observations, cfg.n_obs, FROZEN, TRANSPARENT, s.flags, frozen_count, live])
         keys = scratch.read(region_key)
         self.live_regions = {tuple(k) for k in unpack_cells(keys[scratch.read(live).astype(bool)]).tolist()}

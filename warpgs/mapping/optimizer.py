@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from ..kernels import adam
+from ..kernels import optimizer as optimizer_kernels
 from .per_surfel import PerSurfelArrays
 from .surfels import FROZEN, SurfelGrads, Surfels
 
@@ -74,7 +74,7 @@ class SurfelAdam:
     def step(self, keep: tuple[str, ...] = (), skip_unseen: bool = False):
         """One step of every parameter kind but those named in `keep`: their gradients are dropped, their
         values and moments stay. skip_unseen: surfels with a zero gradient in a parameter keep its value and
-        moments (for steps over a sample of the image, see kernels.adam)."""
+        moments (for steps over a sample of the image, see kernels.optimizer)."""
         s = self.surfels
         n = s.count
         if n == 0:
@@ -83,7 +83,7 @@ class SurfelAdam:
             if name in keep:
                 g.zero_()
                 continue
-            wp.launch(adam.adam_step, dim=n, device=s.device, inputs=[
+            wp.launch(optimizer_kernels.adam_step, dim=n, device=s.device, inputs=[
                 n, width, p, g, m, v, self.state.steps, s.flags, FROZEN, self.lr[name],
                 self.beta1, self.beta2, self.eps, *self.bounds[name], int(skip_unseen)])
-        wp.launch(adam.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])
+        wp.launch(optimizer_kernels.count_steps, dim=n, device=s.device, inputs=[n, self.state.steps, s.flags, FROZEN])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from ..kernels import splat
+from ..kernels import splat as splat_kernels
 
 __all__ = ["PerSurfelArrays"]
 
@@ -40,6 +40,6 @@ class PerSurfelArrays:
         for name, dtype in self.specs.items():
             arr = getattr(self, name)
             kept = wp.empty(count, dtype=dtype, device=self.device)
-            wp.launch(splat.gather, dim=count, inputs=[arr, index, kept], device=self.device)
+            wp.launch(splat_kernels.gather, dim=count, inputs=[arr, index, kept], device=self.device)
             arr.zero_()
             wp.copy(arr, kept, count=count)

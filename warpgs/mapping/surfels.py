@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
-from warpgs.kernels import splat
 
 from warpgs.arrays import SurfelCloud
 from warpgs.errors import DataError
+from warpgs.kernels import splat as splat_kernels
 
 __all__ = ["FLAT_SCALE", "FROZEN", "TRANSPARENT", "Surfels", "SurfelGrads"]
 
@@ -137,7 +137,7 @@ class Surfels:
             src = getattr(self, name)
             kept = wp.empty(max(count, 1), dtype=src.dtype, device=self.device)
             if count:
-                wp.launch(splat.gather, dim=count, inputs=[src, index, kept], device=self.device)
+                wp.launch(splat_kernels.gather, dim=count, inputs=[src, index, kept], device=self.device)
                 wp.copy(src, kept, count=count)
         self.count = count
 

@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from ..cells import pack_cells, unpack_cells
-from ..kernels import mesh_store as msk
+from ..kernels import mesh_store as mesh_store_kernels
 from .mesh_tables import FaceSet
 
 __all__ = ["ChunkIds"]
@@ -76,18 +76,18 @@ class ChunkIds:
         where the cube's chunk is frozen; faces there with a vertex inside the frozen surface are dropped."""
         n = len(new)
         keys = self._buf.get("cell_keys", n, wp.int64)
-        self._launch(msk.face_cells, n, new.faces, new.state, self._table["pos"], 1.0 / self.meshing.chunk_size,
-                     keys)
+        self._launch(mesh_store_kernels.face_cells, n, new.faces, new.state, self._table["pos"],
+                     1.0 / self.meshing.chunk_size, keys)
         packed = np.sort(self._buf.read(keys))
         packed = packed[np.r_[True, packed[1:] != packed[:-1]]]
-        packed = packed[packed != int(msk.NO_EDGE)]
+        packed = packed[packed != int(mesh_store_kernels.NO_EDGE)]
         if len(packed) == 0:
             return
         cids = self._ids_for_packed(packed, create=True)
         in_frozen = np.isin(cids, list(self._frozen))
         table = np.stack([packed, self._editable(cids), in_frozen]).T.astype(np.int64)
-        self._launch(msk.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64), len(table),
-                     new.faces, self._flags, new.chunk, new.state)
+        self._launch(mesh_store_kernels.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64),
+                     len(table), new.faces, self._flags, new.chunk, new.state)
         self._sync_frozen_mask()
 
     def chunk_ids_at(self, points: np.ndarray, create: bool = True) -> np.ndarray:

@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from ..eval.evaluate import warp_mesh
-from ..kernels import margin as kernels
+from ..kernels import margin as margin_kernels
 
 __all__ = ["with_boundary_margin", "open_halfedges", "open_halfedges_after"]
 
@@ -82,7 +82,7 @@ def _clear_ways(vertices, faces, sources, directions, reach, device) -> np.ndarr
     mesh = warp_mesh(vertices, faces, device)
     device = mesh.device
     clear = wp.empty(len(sources), dtype=wp.int32, device=device)
-    wp.launch(kernels.way_out_is_clear, dim=len(sources), device=device, inputs=[
+    wp.launch(margin_kernels.way_out_is_clear, dim=len(sources), device=device, inputs=[
         mesh.id, wp.array(sources.astype(np.float32), dtype=wp.vec3, device=device),
         wp.array(directions.astype(np.float32), dtype=wp.vec3, device=device),
         wp.array(reach.astype(np.float32), dtype=float, device=device), RAY_START, CLOSED_GAP, clear])

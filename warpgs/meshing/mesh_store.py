@@ -36,8 +36,8 @@ import warp as wp
 
 from ..config import MeshingConfig
 from ..errors import DataError
-from ..kernels import mesh_store as msk
-from ..kernels import triangulate as tk
+from ..kernels import mesh_store as mesh_store_kernels
+from ..kernels import triangulate as triangulate_kernels
 from ..points.knn import NeighbourGrid
 from ..scratch import ScratchBuffers
 from .chunk_ids import ChunkIds
@@ -132,14 +132,14 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         n = index.shape[0]
         out = FaceSet(self._buf.get(name + "_faces", (n, 3), wp.int32), self._buf.get(name + "_chunk", n, wp.int32),
                        self._buf.get(name + "_state", n, wp.int32))
-        self._launch(msk.gather_faces, n, faces.faces, faces.chunk, faces.state, index, 0, out.faces, out.chunk,
-                     out.state)
+        self._launch(mesh_store_kernels.gather_faces, n, faces.faces, faces.chunk, faces.state, index, 0, out.faces,
+                     out.chunk, out.state)
         return out
 
     def _select(self, faces: FaceSet, state: int, name: str) -> FaceSet:
         """The faces in the given state, in order."""
         flags = self._buf.get(name + "_sel", len(faces), wp.int32)
-        self._launch(tk.flag_state, len(faces), faces.state, int(state), flags)
+        self._launch(triangulate_kernels.flag_state, len(faces), faces.state, int(state), flags)
         return self._gather_faces(faces, self._buf.flagged([flags], name + "_idx")[0], name)
 
     # ----------------------------------------------------------------------------------- vertex table
@@ -223,12 +223,13 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         site_count = self._zeros("site_count", 1)
         t = self._table
         if len(gone):
-            self._launch(msk.remove_surfels, len(gone), self._buf.write("gone", gone.astype(np.int32), wp.int32),
-                         self._flags, t["raw"], sites, site_count)
+            self._launch(mesh_store_kernels.remove_surfels, len(gone),
+                         self._buf.write("gone", gone.astype(np.int32), wp.int32), self._flags, t["raw"], sites,
+                         site_count)
         if n:
             vectors = self._buf.write("surfel_vectors", np.stack([positions, normals, colors]), wp.vec3)
             ints = self._buf.write("surfel_ints", np.stack([slots, changed]).astype(np.int32), wp.int32)
-            self._launch(msk.apply_update, n, ints[0], vectors[0], vectors[1], vectors[2], ints[1],
+            self._launch(mesh_store_kernels.apply_update, n, ints[0], vectors[0], vectors[1], vectors[2], ints[1],
                          RETRIANGULATE_SHIFT * self.max_edge,
                          float(np.cos(np.radians(RETRIANGULATE_TURN_DEG))), self._flags, t["raw"], t["anchor"],
                          t["anchor_nrm"], t["pos"], t["nrm"], t["col"], moved, sites, site_count)
@@ -261,11 +262,11 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         bounds = self._buf.get("site_bounds", 6, wp.float32)
         bounds[:3].fill_(np.inf)
         bounds[3:].fill_(-np.inf)
-        self._launch(msk.site_bounds, sites.shape[0], sites, bounds)
+        self._launch(mesh_store_kernels.site_bounds, sites.shape[0], sites, bounds)
         zone = self._buf.get("zone", count, wp.int32)
         in_context = self._buf.get("in_context", count, wp.int32)
-        self._launch(msk.site_zones, count, self._grid.grid.id, sites, bounds, self._flags, t["pos"], t["raw"],
-                     CORE_REACH * R, reach, zone, in_context)
+        self._launch(mesh_store_kernels.site_zones, count, self._grid.grid.id, sites, bounds, self._flags, t["pos"],
+                     t["raw"], CORE_REACH * R, reach, zone, in_context)
         context = self._buf.flagged([in_context], "context")[0]
         m = context.shape[0]
         tri = self._triangulate_context(context)
@@ -275,16 +276,16 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         new = FaceSet(self._buf.get("new_faces", (nf, 3), wp.int32), self._buf.get("new_chunk", nf, wp.int32),
                        self._buf.get("new_state", nf, wp.int32))
         in_new = self._zeros("in_new", count)  # (before the clash filter)
-        self._launch(msk.core_faces, nf, tri.faces, context, zone, new.faces, new.state, in_new)
-        self._launch(msk.take_refined, m, context, tri.vertices, zone, self._flags, t["raw"], t["nrm"], t["anchor"],
-                     t["anchor_nrm"], t["pos"], moved)
+        self._launch(mesh_store_kernels.core_faces, nf, tri.faces, context, zone, new.faces, new.state, in_new)
+        self._launch(mesh_store_kernels.take_refined, m, context, tri.vertices, zone, self._flags, t["raw"], t["nrm"],
+                     t["anchor"], t["anchor_nrm"], t["pos"], moved)
 
         # Stored faces touching the core are replaced (outside frozen chunks); kept ones with a vertex among
         # the new faces' may clash with them or share the seam.
         stored = self._faces
         in_local = self._buf.get("in_local", len(stored), wp.int32)
-        self._launch(msk.classify_stored, len(stored), stored.faces, stored.chunk, self._frozen_mask, zone, in_new,
-                     stored.state, in_local)
+        self._launch(mesh_store_kernels.classify_stored, len(stored), stored.faces, stored.chunk, self._frozen_mask,
+                     zone, in_new, stored.state, in_local)
         # near new ones, replaced
         local = self._gather_faces(stored, self._buf.flagged([in_local], "local_index")[0], "local")
         # New faces: drop seam conflicts with kept faces (and among themselves) and faces over a frozen surface;
@@ -296,7 +297,7 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         defects, gap_slots, defect_count = self._seam_tests(local, new)
         if widen and gap_slots.shape[0]:
             gaps = self._buf.get("gap_sites", gap_slots.shape[0], wp.vec3)
-            self._launch(msk.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, gaps)
+            self._launch(mesh_store_kernels.gather_vec3, gap_slots.shape[0], t["pos"], gap_slots, gaps)
             return [new], gaps
         sets = [new]
         if self.remesh is not None and defect_count:
@@ -309,7 +310,7 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         ctx = {}
         for name in ("raw", "nrm"):
             ctx[name] = self._buf.get("ctx_" + name, m, wp.vec3)
-            self._launch(msk.gather_vec3, m, self._table[name], context, ctx[name])
+            self._launch(mesh_store_kernels.gather_vec3, m, self._table[name], context, ctx[name])
         return self._triangulator.run(ctx["raw"], ctx["nrm"])
 
     def _commit(self, new_sets: list[FaceSet], moved: wp.array) -> MeshDelta:
@@ -332,8 +333,8 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
             for i, faces in enumerate(parts):
                 flags.append(self._buf.get(f"live{i}", len(faces), wp.int32))
                 columns = (-1, 0) if i == 0 else (2, -1)  # stored faces that go, new faces that come
-                self._launch(msk.tally_faces, len(faces), faces.faces, faces.chunk, faces.state, *columns, tally,
-                             self._refs, flags[-1])
+                self._launch(mesh_store_kernels.tally_faces, len(faces), faces.faces, faces.chunk, faces.state,
+                             *columns, tally, self._refs, flags[-1])
             indices = self._buf.flagged(flags, "live_index")
             # two buffers in turn: the new faces are gathered from the ones in the other
             self._stored_buffer ^= 1
@@ -343,15 +344,15 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
                            self._buf.get(name + "_state", total, wp.int32))
             offset = 0
             for faces, index in zip(parts, indices):
-                self._launch(msk.gather_faces, index.shape[0], faces.faces, faces.chunk, faces.state, index, offset,
-                             out.faces, out.chunk, out.state)
+                self._launch(mesh_store_kernels.gather_faces, index.shape[0], faces.faces, faces.chunk, faces.state,
+                             index, offset, out.faces, out.chunk, out.state)
                 offset += index.shape[0]
             self._faces = stored = out
             # Slots that no face uses and no surfel holds are freed, so the vertex table stays as large as the
             # mesh and the geometric set are, however many surfel ids a long scan goes through.
             freed = self._buf.get("freed", self._count, wp.int32)
-            self._launch(msk.release_slots, self._count, self._refs, self._flags, tally, chunks, freed)
-        self._launch(msk.flag_moved_chunks, len(stored), stored.faces, stored.chunk, moved, 4, tally)
+            self._launch(mesh_store_kernels.release_slots, self._count, self._refs, self._flags, tally, chunks, freed)
+        self._launch(mesh_store_kernels.flag_moved_chunks, len(stored), stored.faces, stored.chunk, moved, 4, tally)
         rows = self._buf.read(tally)
         if freed is not None and rows[chunks, 0]:
             self._free = np.union1d(self._free, self._buf.read(freed[: rows[chunks, 0]]).astype(np.int64))
@@ -403,12 +404,12 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         mark[verts] = True
         incident = self._frozen_faces[mark[self._frozen_faces].any(1)]
         mark[open_edges(incident).ravel()] = False
-        self._set_flags(verts, msk.LOCKED)
-        self._set_flags(np.flatnonzero(mark), msk.INSIDE)
+        self._set_flags(verts, mesh_store_kernels.LOCKED)
+        self._set_flags(np.flatnonzero(mark), mesh_store_kernels.INSIDE)
 
     def _set_flags(self, slots: np.ndarray, bits: int) -> None:
         slots = self._buf.write("flag_slots", slots.astype(np.int32), wp.int32)
-        self._launch(msk.set_flags, len(slots), slots, int(bits), self._flags)
+        self._launch(mesh_store_kernels.set_flags, len(slots), slots, int(bits), self._flags)
 
     # ------------------------------------------------------------------------------------ checkpoints
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -421,10 +422,11 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
             self._table[name].assign(np.concatenate([np.asarray(d[name], np.float32).reshape(-1, 3),
                                                      np.zeros((self._capacity - n, 3), np.float32)]))
         flags = np.zeros(self._capacity, np.int32)
-        for name, bit in (("surfel", msk.SURFEL), ("used", msk.USED), ("locked", msk.LOCKED)):
+        for name, bit in (("surfel", mesh_store_kernels.SURFEL), ("used", mesh_store_kernels.USED),
+                          ("locked", mesh_store_kernels.LOCKED)):
             flags[:n] |= np.where(np.asarray(d[name], bool), int(bit), 0).astype(np.int32)
         self._flags.assign(flags)
-        self._free = np.flatnonzero(flags[:n] & int(msk.USED) == 0).astype(np.int64)
+        self._free = np.flatnonzero(flags[:n] & int(mesh_store_kernels.USED) == 0).astype(np.int64)
         self._slot_of_id = np.asarray(d["slot_of_id"], np.int64).copy()
         self._chunk_key = [tuple(int(v) for v in k) for k in d["chunk_keys"]]
         for i, k in enumerate(self._chunk_key):
@@ -435,7 +437,7 @@ class MeshStore(ChunkIds, SeamRepair, MeshViews):
         self._faces = FaceSet(self._upload(faces.astype(np.int32), wp.int32),
                                self._upload(face_chunks.astype(np.int32), wp.int32),
                                wp.zeros(len(faces), dtype=wp.int32, device=self.device))
-        self._launch(msk.count_refs, len(faces), self._faces.faces, self._refs)
+        self._launch(mesh_store_kernels.count_refs, len(faces), self._faces.faces, self._refs)
         frozen = {int(c) for c in d["frozen"]}
         self._sync_frozen_mask()
         self.freeze(frozen)

@@ -11,7 +11,7 @@ import numpy as np
 import warp as wp
 
 from ..arrays import MeshChunk
-from ..kernels import mesh_store as msk
+from ..kernels import mesh_store as mesh_store_kernels
 from .holes import with_small_holes_filled
 from .margin import open_halfedges, open_halfedges_after, with_boundary_margin
 from .mesh_delta import FinishedMesh
@@ -33,7 +33,8 @@ class MeshViews:
         vectors = self._buf.get("vertex_vectors", (3, n), wp.vec3)
         flags = self._buf.get("vertex_flags", n, wp.int32)
         t = self._table
-        self._launch(msk.gather_vertices, n, index, t["pos"], t["nrm"], t["col"], self._flags, vectors, flags)
+        self._launch(mesh_store_kernels.gather_vertices, n, index, t["pos"], t["nrm"], t["col"], self._flags, vectors,
+                     flags)
         pos, nrm, col = self._buf.read(vectors)
         return pos, nrm, col, self._buf.read(flags)
 
@@ -49,7 +50,7 @@ class MeshViews:
             selected[np.asarray(list(cids), np.int64)] = 1
             flags = self._buf.get("chunk_sel", len(faces), wp.int32)
             selected = self._buf.write("chunk_selected", selected, wp.int32)
-            self._launch(msk.chunk_flags, len(faces), faces.chunk, selected, flags)
+            self._launch(mesh_store_kernels.chunk_flags, len(faces), faces.chunk, selected, flags)
             faces = self._gather_faces(faces, self._buf.flagged([flags], "chunk_idx")[0], "chunk")
         f = self._buf.read(faces.faces).astype(np.int64).reshape(-1, 3)
         c = self._buf.read(faces.chunk).astype(np.int64)
@@ -144,8 +145,8 @@ class MeshViews:
         return {
             "count": np.array(n), "slot_of_id": self._slot_of_id.copy(),
             **{name: self._table[name].numpy()[:n] for name in VEC3_TABLES},
-            "surfel": flags & int(msk.SURFEL) != 0, "used": flags & int(msk.USED) != 0,
-            "locked": flags & int(msk.LOCKED) != 0,
+            "surfel": flags & int(mesh_store_kernels.SURFEL) != 0, "used": flags & int(mesh_store_kernels.USED) != 0,
+            "locked": flags & int(mesh_store_kernels.LOCKED) != 0,
             "chunk_keys": np.asarray(self._chunk_key, np.int64).reshape(-1, 3),
             "faces": faces, "face_chunks": face_chunks,
             "frozen": np.asarray(sorted(self._frozen), np.int64),

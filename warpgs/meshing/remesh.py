@@ -55,9 +55,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
-from warpgs.kernels import remesh as kernels
 
 from warpgs.errors import DataError
+from warpgs.kernels import remesh as remesh_kernels
 
 __all__ = ["RemeshResult", "SeamRemesher", "remesh"]
 
@@ -190,7 +190,7 @@ class SeamRemesher:
             if n_edges == 0 or self.target_length == 0.0:
                 break
             split = wp.empty(n_edges, dtype=wp.int32, device=self.device)
-            wp.launch(kernels.mark_splits, dim=n_edges, device=self.device,
+            wp.launch(remesh_kernels.mark_splits, dim=n_edges, device=self.device,
                       inputs=[positions, self._array(self.faces, wp.int32), self._array(topology.edges, wp.int32),
                               self._array(topology.edge_faces, wp.int32), self._array(self.free, wp.int32),
                               SPLIT_RATIO * self.target_length, split])
@@ -218,7 +218,7 @@ class SeamRemesher:
             keep_position = wp.empty(n_edges, dtype=wp.int32, device=self.device)
             vertex_claim = wp.zeros(len(self.positions), dtype=wp.uint32, device=self.device)
             won = wp.empty(n_edges, dtype=wp.int32, device=self.device)
-            wp.launch(kernels.claim_collapses, dim=n_edges, device=self.device,
+            wp.launch(remesh_kernels.claim_collapses, dim=n_edges, device=self.device,
                       inputs=[positions, self._array(self.faces, wp.int32), edges,
                               self._array(topology.edge_faces, wp.int32), self._lengths(positions, edges),
                               nbr_offsets, nbrs, self._array(topology.vf_offsets, wp.int32),
@@ -226,7 +226,7 @@ class SeamRemesher:
                               self._array(topology.boundary, wp.int32), COLLAPSE_RATIO * self.target_length,
                               SPLIT_RATIO * self.target_length, MIN_NORMAL_COS, self._area_eps,
                               removed, keep_position, vertex_claim])
-            wp.launch(kernels.resolve_collapses, dim=n_edges, device=self.device,
+            wp.launch(remesh_kernels.resolve_collapses, dim=n_edges, device=self.device,
                       inputs=[edges, nbr_offsets, nbrs, removed, vertex_claim, won])
             chosen = np.flatnonzero(won.numpy())
             if len(chosen) == 0:
@@ -254,12 +254,12 @@ class SeamRemesher:
             candidate = wp.empty(n_edges, dtype=wp.int32, device=self.device)
             vertex_claim = wp.zeros(len(self.positions), dtype=wp.uint32, device=self.device)
             flip_count = wp.zeros(1, dtype=wp.int32, device=self.device)
-            wp.launch(kernels.claim_flips, dim=n_edges, device=self.device,
+            wp.launch(remesh_kernels.claim_flips, dim=n_edges, device=self.device,
                       inputs=[positions, faces, edges, edge_faces, self._array(topology.nbr_offsets, wp.int32),
                               self._array(topology.nbrs, wp.int32), self._array(self.free, wp.int32),
                               self._array(topology.boundary, wp.int32), MIN_NORMAL_COS, self._area_eps,
                               candidate, vertex_claim])
-            wp.launch(kernels.apply_won_flips, dim=n_edges, device=self.device,
+            wp.launch(remesh_kernels.apply_won_flips, dim=n_edges, device=self.device,
                       inputs=[edges, edge_faces, candidate, vertex_claim, faces, flip_count])
             flips = int(flip_count.numpy()[0])
             if flips == 0:
@@ -284,8 +284,9 @@ class SeamRemesher:
         movable = self._array(interior, wp.int32)
         normals = wp.zeros(n, dtype=wp.vec3, device=self.device)
         smoothed = wp.empty(n, dtype=wp.vec3, device=self.device)
-        wp.launch(kernels.face_normal_sums, dim=len(self.faces), inputs=[positions, faces, normals], device=self.device)
-        wp.launch(kernels.tangential_smooth, dim=n, device=self.device,
+        wp.launch(remesh_kernels.face_normal_sums, dim=len(self.faces), inputs=[positions, faces, normals],
+                  device=self.device)
+        wp.launch(remesh_kernels.tangential_smooth, dim=n, device=self.device,
                   inputs=[positions, normals, self._array(topology.nbr_offsets, wp.int32),
                           self._array(topology.nbrs, wp.int32), movable, SMOOTHING_STEP, smoothed])
         self._undo_folds(positions, smoothed, faces, movable)
@@ -296,7 +297,7 @@ class SeamRemesher:
         projected = wp.empty(n, dtype=wp.vec3, device=self.device)
         face = wp.empty(n, dtype=wp.int32, device=self.device)
         barycentric = wp.zeros(n, dtype=wp.vec3, device=self.device)
-        wp.launch(kernels.project_to_surface, dim=n, device=self.device,
+        wp.launch(remesh_kernels.project_to_surface, dim=n, device=self.device,
                   inputs=[self._reference.id, smoothed, on_surface, 2.0 * self.target_length,
                           projected, face, barycentric])
         self._undo_folds(positions, projected, faces, on_surface)
@@ -307,7 +308,7 @@ class SeamRemesher:
         face = self._array(np.where(resampled, face.numpy(), -1), wp.int32)
         for name, reference in self._reference_attributes.items():
             values = wp.zeros((n, reference.shape[1]), dtype=float, device=self.device)
-            wp.launch(kernels.interpolate_attributes, dim=values.shape, device=self.device,
+            wp.launch(remesh_kernels.interpolate_attributes, dim=values.shape, device=self.device,
                       inputs=[reference, self._reference_faces, face, barycentric, values])
             self.attributes[name][resampled] = values.numpy()[resampled]
 
@@ -350,7 +351,8 @@ class SeamRemesher:
 
     def _lengths(self, positions: wp.array, edges: wp.array) -> wp.array:
         lengths = wp.empty(edges.shape[0], dtype=float, device=self.device)
-        wp.launch(kernels.edge_lengths, dim=edges.shape[0], inputs=[positions, edges, lengths], device=self.device)
+        wp.launch(remesh_kernels.edge_lengths, dim=edges.shape[0], inputs=[positions, edges, lengths],
+                  device=self.device)
         return lengths
 
     def _undo_folds(self, before: wp.array, after: wp.array, faces: wp.array, movable: wp.array) -> None:
@@ -359,12 +361,12 @@ class SeamRemesher:
         revert = wp.zeros(len(self.positions), dtype=wp.int32, device=self.device)
         for _ in range(len(self.positions) + 1):
             revert.zero_()
-            wp.launch(kernels.mark_folded_faces, dim=len(self.faces), device=self.device,
+            wp.launch(remesh_kernels.mark_folded_faces, dim=len(self.faces), device=self.device,
                       inputs=[before, after, faces, MIN_NORMAL_COS, self._area_eps, revert])
             flagged = revert.numpy().astype(bool) & movable.numpy().astype(bool)
             if not flagged.any():
                 return
-            wp.launch(kernels.revert_marked, dim=len(self.positions), inputs=[before, revert, after, movable],
+            wp.launch(remesh_kernels.revert_marked, dim=len(self.positions), inputs=[before, revert, after, movable],
                       device=self.device)
 
     def _apply_splits(self, edges: np.ndarray, edge_faces: np.ndarray) -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import warp as wp
 
 from ..config import MeshingConfig
-from ..kernels import store_feed as kernels
+from ..kernels import store_feed as store_feed_kernels
 from ..mapping.surfels import FROZEN, TRANSPARENT, Surfels
 from ..scratch import ScratchBuffers
 
@@ -64,18 +64,18 @@ class StoreFeed:
         alive = self._buf.get("alive", size, wp.int32)
         alive.zero_()
         send = self._buf.get("send", n, wp.int32)
-        wp.launch(kernels.mark_members, n, device=dev, inputs=[
+        wp.launch(store_feed_kernels.mark_members, n, device=dev, inputs=[
             surfels.means, surfels.opacity_logits, geo_residual, surfels.flags, uid, float(meshing.opacity_min),
             float(meshing.tau), FROZEN, TRANSPARENT, self._in_store, self._store_pos, alive, send])
         if held_elsewhere is not None and len(held_elsewhere):
             ids = self._buf.write("held", np.asarray(held_elsewhere, np.int32), wp.int32)
-            wp.launch(kernels.mark_alive, len(held_elsewhere), device=dev, inputs=[ids, alive])
+            wp.launch(store_feed_kernels.mark_alive, len(held_elsewhere), device=dev, inputs=[ids, alive])
         left = self._buf.get("left", size, wp.int32)
-        wp.launch(kernels.mark_left, size, device=dev, inputs=[self._in_store, alive, left])
+        wp.launch(store_feed_kernels.mark_left, size, device=dev, inputs=[self._in_store, alive, left])
         sent, removed = self._buf.flagged([send, left], "feed")  # surfel slots; ids (the tables' index)
         ids = self._buf.get("sent_ids", sent.shape[0], wp.int32)
         vectors = self._buf.get("sent_vectors", (sent.shape[0], 3), wp.vec3)
-        wp.launch(kernels.gather_sent, sent.shape[0], device=dev, inputs=[
+        wp.launch(store_feed_kernels.gather_sent, sent.shape[0], device=dev, inputs=[
             sent, uid, surfels.means, surfels.rotations, surfels.colors, ids, vectors])
         self._pending = (ids, vectors, removed)
         columns = self._buf.read(vectors)
@@ -86,8 +86,10 @@ class StoreFeed:
         """The store took the last `changes`: it holds the sent ids at their positions, and not the removed."""
         ids, vectors, removed = self._pending
         self._pending = None
-        wp.launch(kernels.forget_left, removed.shape[0], device=self.device, inputs=[removed, self._in_store])
-        wp.launch(kernels.record_sent, ids.shape[0], device=self.device, inputs=[ids, vectors, self._in_store,
+        wp.launch(store_feed_kernels.forget_left, removed.shape[0], device=self.device,
+                  inputs=[removed, self._in_store])
+        wp.launch(store_feed_kernels.record_sent, ids.shape[0], device=self.device,
+                                                                                 inputs=[ids, vectors, self._in_store,
                                                                                  self._store_pos])
 
     def state_dict(self) -> dict[str, np.ndarray]:

@@ -20,7 +20,7 @@ import warp as wp
 
 from ..config import MeshingConfig
 from ..kernels import knn as knn_kernels
-from ..kernels import triangulate as tk
+from ..kernels import triangulate as triangulate_kernels
 from ..points.knn import NeighbourGrid
 from ..scratch import ScratchBuffers
 
@@ -30,7 +30,7 @@ __all__ = ["Triangulation", "TriangulationOptions", "Triangulator", "geometric_s
 #: stats). The rounds stop early once none is left undecided, checked every RESOLVE_CHECK rounds.
 RESOLVE_ROUNDS = 24
 RESOLVE_CHECK = 4
-MAX_SURFELS_PER_CALL = 1 << tk.KEY_BITS
+MAX_SURFELS_PER_CALL = 1 << triangulate_kernels.KEY_BITS
 
 
 @dataclass
@@ -69,8 +69,8 @@ class TriangulationOptions:
                                     normal_filter_passes=meshing.normal_filter_passes, **overrides)
 
     def check(self):
-        if not 1 <= self.k <= tk.MAX_CANDIDATES:
-            raise ValueError(f"k must be in [1, {tk.MAX_CANDIDATES}], got {self.k}")
+        if not 1 <= self.k <= triangulate_kernels.MAX_CANDIDATES:
+            raise ValueError(f"k must be in [1, {triangulate_kernels.MAX_CANDIDATES}], got {self.k}")
         if not (self.radius_factor > 0 and self.max_radius > 0):
             raise ValueError("radius_factor and max_radius must be positive")
         if not 0 <= self.min_angle_deg < self.max_angle_deg <= 180:
@@ -114,7 +114,7 @@ def geometric_set(opacity: wp.array, depth_residual: wp.array, meshing: MeshingC
         raise ValueError(f"opacity {opacity.shape} and depth_residual {depth_residual.shape} differ in shape")
     mask = wp.empty(opacity.shape[0], dtype=wp.int32, device=opacity.device)
     if opacity.shape[0]:
-        wp.launch(tk.select_geometric, dim=opacity.shape[0], device=opacity.device,
+        wp.launch(triangulate_kernels.select_geometric, dim=opacity.shape[0], device=opacity.device,
                   inputs=[opacity, depth_residual, float(opacity_min), float(tau)], outputs=[mask])
     return mask
 
@@ -182,8 +182,8 @@ class Triangulator:
         pos = self._buf.get("pos", m, wp.vec3)
         nrm = self._buf.get("nrm", m, wp.vec3)
         active = self._buf.get("active", m, wp.int32)
-        wp.launch(tk.gather_active, dim=n, device=dev, inputs=[mask, scan, int(all_active), positions, normals],
-                  outputs=[pos, nrm, active])
+        wp.launch(triangulate_kernels.gather_active, dim=n, device=dev,
+                  inputs=[mask, scan, int(all_active), positions, normals], outputs=[pos, nrm, active])
         out_normals = wp.clone(normals)
         faces = self._faces(pos, nrm, active, m, vertices, stats)
         return Triangulation(vertices, out_normals, out_colors, faces, stats)
@@ -191,7 +191,7 @@ class Triangulator:
     def _faces(self, pos, nrm, active, m, vertices, stats) -> wp.array:
         o = self.options
         dev = self.device
-        K = tk.MAX_CANDIDATES
+        K = triangulate_kernels.MAX_CANDIDATES
         if m < 3:
             stats["faces"] = 0
             return wp.empty((0, 3), dtype=wp.int32, device=dev)
@@ -204,7 +204,7 @@ class Triangulator:
         keep = self._buf.get("keep", m, wp.int32)
         spacing = self._buf.get("spacing", m, wp.float32)
         radius = self._buf.get("radius", m, wp.float32)
-        wp.launch(tk.neighbourhood_scale, dim=m, device=dev,
+        wp.launch(triangulate_kernels.neighbourhood_scale, dim=m, device=dev,
                   inputs=[dist4, idx4, o.k, o.duplicate_distance, o.radius_factor, o.max_radius],
                   outputs=[keep, spacing, radius])
         su = self._buf.get("su", (m, K), wp.float32)
@@ -218,25 +218,26 @@ class Triangulator:
         cand, _ = self._neighbours(pos, radius, K, start, "cand", rebuild=False)
         for step in range(o.normal_filter_passes):
             filtered = self._buf.get(f"filtered_normals{step % 2}", m, wp.vec3)
-            wp.launch(tk.filter_normals, dim=m, device=dev,
+            wp.launch(triangulate_kernels.filter_normals, dim=m, device=dev,
                       inputs=[pos, nrm, keep, cand, K, spacing, float(o.normal_filter_cos)], outputs=[filtered])
             nrm = filtered
         refined = self._buf.get("refined", m, wp.vec3)
-        wp.launch(tk.refine_positions, dim=m, device=dev,
+        wp.launch(triangulate_kernels.refine_positions, dim=m, device=dev,
                   inputs=[pos, nrm, keep, cand, K, nc, spacing, *scratch], outputs=[refined])
-        wp.launch(tk.scatter_positions, dim=m, device=dev, inputs=[active, refined], outputs=[vertices])
+        wp.launch(triangulate_kernels.scatter_positions, dim=m, device=dev, inputs=[active, refined],
+                  outputs=[vertices])
         # (d)-(e) second search on the refined means, angular sort, fans.
         cand, _ = self._neighbours(refined, radius, K, start, "cand")
         slots = m * K
         keys = self._buf.get("fan_keys", 2 * slots, wp.int64)
         values = self._buf.get("fan_values", 2 * slots, wp.int32)
-        wp.launch(tk.fan_triangles, dim=m, device=dev,
+        wp.launch(triangulate_kernels.fan_triangles, dim=m, device=dev,
                   inputs=[refined, nrm, keep, cand, K, nc, math.radians(o.min_angle_deg),
                           math.radians(o.max_angle_deg), *scratch], outputs=[keys])
         values.fill_(0)
         wp.utils.radix_sort_pairs(keys, values, slots)
         heads = self._buf.get("heads", slots, wp.int32)
-        wp.launch(tk.mark_run_heads, dim=slots, device=dev, inputs=[keys], outputs=[heads])
+        wp.launch(triangulate_kernels.mark_run_heads, dim=slots, device=dev, inputs=[keys], outputs=[heads])
         head_scan, nf = self._scan_count(heads, "head_scan")
         stats["candidate_faces"] = nf
         if nf == 0:
@@ -247,7 +248,7 @@ class Triangulator:
         priority = self._buf.get("priority", nf, wp.float32)
         state = self._buf.get("state", nf, wp.int32)
         state2 = self._buf.get("state2", nf, wp.int32)
-        wp.launch(tk.gather_faces, dim=slots, device=dev,
+        wp.launch(triangulate_kernels.gather_faces, dim=slots, device=dev,
                   inputs=[keys, heads, head_scan, slots, refined, nrm, int(o.min_votes)],
                   outputs=[cf, votes, priority, state])
         # Conflicts: faces sharing a directed half-edge.
@@ -255,24 +256,26 @@ class Triangulator:
         he_keys = self._buf.get("he_keys", 2 * he, wp.int64)
         he_values = self._buf.get("he_values", 2 * he, wp.int32)
         he_slot = self._buf.get("he_slot", he, wp.int32)
-        wp.launch(tk.halfedge_keys, dim=nf, device=dev, inputs=[cf], outputs=[he_keys, he_values])
+        wp.launch(triangulate_kernels.halfedge_keys, dim=nf, device=dev, inputs=[cf], outputs=[he_keys, he_values])
         wp.utils.radix_sort_pairs(he_keys, he_values, he)
-        wp.launch(tk.halfedge_slots, dim=he, device=dev, inputs=[he_values], outputs=[he_slot])
+        wp.launch(triangulate_kernels.halfedge_slots, dim=he, device=dev, inputs=[he_values], outputs=[he_slot])
         undecided = self._buf.get("undecided", RESOLVE_ROUNDS, wp.int32)
         undecided.zero_()
         for r in range(0, RESOLVE_ROUNDS, 2):
-            wp.launch(tk.resolve_round, dim=nf, device=dev,
+            wp.launch(triangulate_kernels.resolve_round, dim=nf, device=dev,
                       inputs=[priority, state, he_keys, he_values, he_slot, he, r], outputs=[state2, undecided])
-            wp.launch(tk.resolve_round, dim=nf, device=dev,
+            wp.launch(triangulate_kernels.resolve_round, dim=nf, device=dev,
                       inputs=[priority, state2, he_keys, he_values, he_slot, he, r + 1], outputs=[state, undecided])
             if (r + 2) % RESOLVE_CHECK == 0 and int(self._buf.read(undecided[r + 1:r + 2])[0]) == 0:
                 break
         flags = self._buf.get("accepted", nf, wp.int32)
-        wp.launch(tk.flag_state, dim=nf, device=dev, inputs=[state, int(tk.FACE_ACCEPTED)], outputs=[flags])
+        wp.launch(triangulate_kernels.flag_state, dim=nf, device=dev,
+                  inputs=[state, int(triangulate_kernels.FACE_ACCEPTED)], outputs=[flags])
         acc_scan, count = self._scan_count(flags, "acc_scan")
         faces = wp.empty((count, 3), dtype=wp.int32, device=dev)
         if count:
-            wp.launch(tk.write_accepted, dim=nf, device=dev, inputs=[cf, flags, acc_scan, active], outputs=[faces])
+            wp.launch(triangulate_kernels.write_accepted, dim=nf, device=dev, inputs=[cf, flags, acc_scan, active],
+                      outputs=[faces])
         stats["faces"] = count
         self._last = (votes, state)
         return faces

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ..kernels import pointcloud as kernels
+from ..kernels import pointcloud as pointcloud_kernels
 from ..sources.frame import Frame
 
 __all__ = ["OrientedPoints", "PointCloudBuilder"]
@@ -71,7 +71,7 @@ class PointCloudBuilder:
         self._rgb.assign(np.ascontiguousarray(frame.rgb, dtype=np.float32))
         K, T = frame.K, frame.T_wc
         wp.launch(
-            kernels.oriented_points,
+            pointcloud_kernels.oriented_points,
             dim=(self.height, self.width),
             inputs=[self._depth, self._rgb, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
                     wp.mat33(T[:3, :3].astype(np.float32)), wp.vec3(T[:3, 3].astype(np.float32)),
@@ -82,7 +82,7 @@ class PointCloudBuilder:
         flat_valid = self._valid.flatten()
         wp.utils.array_scan(flat_valid, self._offsets, inclusive=False)
         wp.launch(
-            kernels.compact_points,
+            pointcloud_kernels.compact_points,
             dim=self.width * self.height,
             inputs=[flat_valid, self._offsets, self._pixel_points.flatten(), self._pixel_normals.flatten(),
                     self._pixel_colors.flatten()],

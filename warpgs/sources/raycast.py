@@ -68,7 +68,7 @@ class MeshRaycaster:
 
     def cast(self, K: np.ndarray, T_wc: np.ndarray) -> RaycastHits:
         """Cast for intrinsics K (3x3, pixels) and camera-to-world pose T_wc (4x4, OpenCV axes)."""
-        from ..kernels.raycast import raycast_pinhole
+        from ..kernels import raycast as raycast_kernels
 
         K = np.asarray(K, dtype=np.float64)
         T_wc = np.asarray(T_wc, dtype=np.float64)
@@ -76,7 +76,7 @@ class MeshRaycaster:
             raise ValueError(f"K must be 3x3 and T_wc 4x4, got {K.shape} and {T_wc.shape}")
         h = self.hits
         wp.launch(
-            raycast_pinhole,
+            raycast_kernels.raycast_pinhole,
             dim=(self.height, self.width),
             inputs=[self.mesh.id, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
                     wp.mat33(*T_wc[:3, :3].ravel()), wp.vec3(*T_wc[:3, 3]), self.max_distance],

@@ -92,12 +92,12 @@ class SceneRenderer:
 
     def render(self, T_wc: np.ndarray) -> RenderedView:
         """Render the view of camera-to-world pose T_wc (4x4, OpenCV axes)."""
-        from ..kernels.raycast import shade_hits
+        from ..kernels import raycast as raycast_kernels
 
         s, c = self.supersample, self.supersample // 2
         hits = self.raycaster.cast(self.K_fine, T_wc)
         wp.launch(
-            shade_hits,
+            raycast_kernels.shade_hits,
             dim=(s * self.height, s * self.width),
             inputs=[hits.face, hits.bary, hits.point, hits.normal, self.indices, self.vertex_normals,
                     self.face_primitive, self.tex_kind, self.tex_colors, self.tex_scale, self.tex_axis,
@@ -119,12 +119,12 @@ class SceneRenderer:
     def albedo(self, points: np.ndarray, normals: np.ndarray, primitive: np.ndarray) -> np.ndarray:
         """Procedural albedo (Nx3 float32 in [0, 1]) of world points (Nx3, metres) with unit normals on
         the given primitive ids (N): the scene's texture function, e.g. to colour its mesh vertices."""
-        from ..kernels.raycast import albedo_at_points
+        from ..kernels import raycast as raycast_kernels
 
         n = len(points)
         with wp.ScopedDevice(self.device):
             out = wp.zeros(n, dtype=wp.vec3)
-            wp.launch(albedo_at_points, dim=n,
+            wp.launch(raycast_kernels.albedo_at_points, dim=n,
                       inputs=[wp.array(np.asarray(points, np.float32), dtype=wp.vec3),
                               wp.array(np.asarray(normals, np.float32), dtype=wp.vec3),
                               wp.array(np.asarray(primitive, np.int32), dtype=wp.int32),

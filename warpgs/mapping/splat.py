@@ -35,17 +35,18 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
-from warpgs.kernels import splat, splat_grad
 
 from warpgs.config import MappingConfig
 from warpgs.errors import DataError
+from warpgs.kernels import splat as splat_kernels
+from warpgs.kernels import splat_grad as splat_grad_kernels
 from warpgs.mapping.surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
 __all__ = ["Rasterizer", "RenderOutputs", "camera_values"]
 
 
 def camera_values(K, T_wc, background=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """The floats of the rasterizer's camera buffer (splat.CAMERA_FLOATS): fx, fy, cx, cy, R_cw row by row, the
+    """The floats of the rasterizer's camera buffer (splat_kernels.CAMERA_FLOATS): fx, fy, cx, cy, R_cw row by row, the
     camera centre, background RGB, and a zero."""
     K = np.asarray(K, np.float64)
     T_wc = np.asarray(T_wc, np.float64)
@@ -108,12 +109,12 @@ class Rasterizer:
         self.lowpass = float(lowpass)
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
         if tile is None:
-            tile = splat.CPU_TILE if self.device.is_cpu else splat.TILE
+            tile = splat_kernels.CPU_TILE if self.device.is_cpu else splat_kernels.TILE
         self.use_tile(tile)
         self.fixed_keys = max_keys is not None
         n = self.width * self.height
         dev = self.device
-        self.camera = wp.zeros(splat.CAMERA_FLOATS, dtype=float, device=dev)
+        self.camera = wp.zeros(splat_kernels.CAMERA_FLOATS, dtype=float, device=dev)
         self._staged_cameras = None  # a series of passes' cameras (stage_passes)
         self.color = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.alpha = wp.zeros(n, dtype=float, device=dev)
@@ -185,7 +186,7 @@ class Rasterizer:
 
     def pixel_pass(self) -> tuple[int, tuple]:
         """Launch size and leading inputs (width, height, tile, tiles_x, tile ids) of a per-pixel kernel over the
-        tiles the passes render, for kernels that read `splat.listed_pixel`."""
+        tiles the passes render, for kernels that read `splat_kernels.listed_pixel`."""
         return (self.tile_list.shape[0] * self.tile**2,
                 (self.width, self.height, self.tile, self.tiles_x, self.tile_list))
 
@@ -200,7 +201,7 @@ class Rasterizer:
             return
         dev = self.device
         self.surfel_capacity = capacity
-        self.proj = wp.zeros(capacity, dtype=splat.Projected, device=dev)
+        self.proj = wp.zeros(capacity, dtype=splat_kernels.Projected, device=dev)
         self.tile_rect = wp.zeros(capacity, dtype=wp.vec4i, device=dev)
         self.tile_count = wp.zeros(capacity, dtype=wp.int32, device=dev)
         self.pixel_rect = wp.zeros(capacity, dtype=wp.vec4i, device=dev)
@@ -258,7 +259,7 @@ class Rasterizer:
     def use_staged_pass(self, index: int):
         """Make pass `index` of the series `stage_passes` uploaded the next one: its camera, and its tiles under a
         tile sample (copies on the device, queued like the passes)."""
-        floats = splat.CAMERA_FLOATS
+        floats = splat_kernels.CAMERA_FLOATS
         wp.copy(self.camera, self._staged_cameras, src_offset=index * floats, count=floats)
         if self.tile_list is self._sampled_tiles:
             count = self.tile_list.shape[0]
@@ -303,17 +304,17 @@ class Rasterizer:
                 self.num_keys = int(self.tile_offset[n - 1 : n].numpy()[0])  # the one host sync
                 if self.num_keys > self.key_capacity:
                     self._grow_keys(max(self.num_keys, self.key_capacity * 3 // 2))
-            wp.launch(splat.emit_tile_keys, dim=n, device=dev, inputs=[
+            wp.launch(splat_kernels.emit_tile_keys, dim=n, device=dev, inputs=[
                 self.tile_rect, self.tile_count, self.tile_offset, self.proj, self.tiles_x, self.tile_on,
                 self.key_capacity,
                 self.keys, self.values, self.overflow])
             if self.num_keys > 0:
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
-                wp.launch(splat.tile_ranges_from_keys, dim=self.num_keys, device=dev,
+                wp.launch(splat_kernels.tile_ranges_from_keys, dim=self.num_keys, device=dev,
                           inputs=[self.keys, self.num_keys, self.num_tiles, self.values, self.pixel_rect,
                                   self.tile_start, self.tile_end, self.key_rect])
         pixels, _ = self.pixel_pass()
-        wp.launch(splat.rasterize_tiles, dim=pixels, device=dev, inputs=[
+        wp.launch(splat_kernels.rasterize_tiles, dim=pixels, device=dev, inputs=[
             self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_list, self.tile_start,
             self.tile_end, self.values,
             self.key_rect, self.proj, surfels.rotations, self.lowpass, self.grazing_cos, self.opaque_threshold,
@@ -338,7 +339,7 @@ class Rasterizer:
     def _project(self, surfels: Surfels):
         """Screen footprints of the surfels and, in tile_offset, the running count of their tile keys."""
         n = surfels.count
-        wp.launch(splat.project_surfels, dim=n, device=self.device, inputs=[
+        wp.launch(splat_kernels.project_surfels, dim=n, device=self.device, inputs=[
             surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
             surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.lowpass,
             self.opaque_threshold, TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
@@ -363,7 +364,7 @@ class Rasterizer:
         acc = [self.grad_p, self.grad_a, self.grad_b, self.grad_n]
         pixels, pass_inputs = self.pixel_pass()
         if grad_color is not None or grad_alpha is not None:
-            wp.launch(splat_grad.rasterize_tiles_grad, dim=pixels, device=dev, inputs=[
+            wp.launch(splat_grad_kernels.rasterize_tiles_grad, dim=pixels, device=dev, inputs=[
                 self.camera, self.width, self.height, self.tile, self.tiles_x, self.tile_list, self.tile_start,
                 self.values,
                 self.key_rect, self.proj, self.lowpass, self.final_t, self.n_contrib,
@@ -371,10 +372,10 @@ class Rasterizer:
                 grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                 *acc, self.grad_opacity, self.grad_rgb])
         if grad_depth is not None:
-            wp.launch(splat_grad.depth_grad, dim=pixels, device=dev, inputs=[
+            wp.launch(splat_grad_kernels.depth_grad, dim=pixels, device=dev, inputs=[
                 self.camera, *pass_inputs, self.proj, self.front_id, self.lowpass, self.grazing_cos,
                 grad_depth, *acc])
-        wp.launch(splat_grad.surfel_param_grad, dim=n, device=dev, inputs=[
+        wp.launch(splat_grad_kernels.surfel_param_grad, dim=n, device=dev, inputs=[
             surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.flags, FROZEN, self.camera,
             *acc, self.grad_opacity, self.grad_rgb,
             grads.means, grads.rotations, grads.log_scales, grads.opacity_logits, grads.colors])

@@ -1,4 +1,5 @@
-"""Kernels of stream compaction: the indices of the nonzero entries of a flag array, from its inclusive scan."""
+"""Kernels of stream compaction (host side: `warpgs.scratch`): the indices of the nonzero entries of a flag
+array, from its inclusive scan."""
 
 import warp as wp
 
