@@ -3,7 +3,7 @@ with surfels hidden by a nearer surface, and surfels out of view, left as they w
 
 import numpy as np
 import warp as wp
-from warpgs.kernels import mapping as mapping_kernels
+from warpgs.kernels import residuals as residuals_kernels
 from warpgs.kernels import pointcloud as pointcloud_kernels
 
 W, H, F = 16, 12, 10.0
@@ -30,7 +30,7 @@ def _views(device, means, depths, window=10, occluded=0.05, rotations=None, min_
         valid = wp.zeros((H, W), dtype=wp.int32, device=device)
         wp.launch(pointcloud_kernels.oriented_points, dim=(H, W), device=device, inputs=[
             image, colors, F, F, cx, cy, eye, zero, 0.1, 20.0, 0.05], outputs=[points, normals, colors, valid])
-        wp.launch(mapping_kernels.geometric_residual, dim=n, device=device, inputs=[
+        wp.launch(residuals_kernels.geometric_residual, dim=n, device=device, inputs=[
             n, means, rotations, image, points, normals, valid, F, F, cx, cy, eye, zero, window, occluded, 0.9,
             min_facing, clamp, depth_exponent, residual, count])
     return residual.numpy(), count.numpy()
