@@ -149,7 +149,7 @@ def test_a_run_with_a_tiny_device_budget_moves_frozen_regions_and_keeps_them_in_
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["surfels_on_host"] > 0
     assert summary["surfels"] == summary["surfels_on_device"] + summary["surfels_on_host"] + summary["surfels_on_disk"]
-    from warpgs.io.usd import read_surfels
+    from warpgs.io.usd_read import read_surfels
 
     assert len(read_surfels(tmp_path / "out" / "scene.usda")) == summary["surfels"]
 

@@ -16,7 +16,8 @@ from test_usd import open_stage, validation_errors
 
 import warpgs
 from warpgs.io.outputs import RunOutputs
-from warpgs.io.usd import CAMERA_PATH, MARGIN_PATH, read_surfels
+from warpgs.io.usd import CAMERA_PATH, MARGIN_PATH
+from warpgs.io.usd_read import read_surfels
 from warpgs.run import main
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"

@@ -11,7 +11,8 @@ from test_export import random_surfels
 from warpgs.arrays import MeshChunk
 from warpgs.errors import ConfigError, DataError
 from warpgs.io.export import SH_C0
-from warpgs.io.usd import CAMERA_PATH, StageWriter, read_surfels
+from warpgs.io.usd import CAMERA_PATH, StageWriter
+from warpgs.io.usd_read import read_surfels
 
 SURFEL_FIELDS = ("positions", "rotations", "scales", "opacities", "colors")
 

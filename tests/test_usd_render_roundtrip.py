@@ -9,7 +9,8 @@ from conftest import DEVICES
 from test_api import FLOOR_FRAMES, tiny_config
 
 import warpgs
-from warpgs.io.usd import StageWriter, read_surfels
+from warpgs.io.usd import StageWriter
+from warpgs.io.usd_read import read_surfels
 from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import Surfels
 

@@ -19,22 +19,22 @@ strongest layer with samples for an attribute hides all samples of the weaker on
 Every file is written under a temporary name in its destination folder and renamed over the final
 name, and the root is rewritten last, so a stage opened at any moment composes only complete layers.
 pxr is imported inside the functions that use it, so `import warpgs` does not load USD.
+warpgs.io.usd_read reads the surfels of such a stage back.
 """
 
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 
 import numpy as np
 
 from warpgs.arrays import MeshChunk, SurfelCloud
 from warpgs.errors import ConfigError, DataError, WarpgsError
-from warpgs.io.export import checked_mesh, checked_surfels, rgb_from_sh_dc, sh_dc_from_rgb, temporary_path
+from warpgs.io.export import checked_mesh, checked_surfels, sh_dc_from_rgb, temporary_path
 
-__all__ = ["StageWriter", "read_surfels", "usd_quaternions", "quaternions_from_usd",
-           "ROOT_NAME", "MESH_SCOPE", "MARGIN_PATH", "SURFEL_SCOPE", "CAMERA_PATH"]
+__all__ = ["StageWriter", "usd_quaternions", "quaternions_from_usd", "ROOT_NAME", "MESH_SCOPE", "MARGIN_PATH",
+           "SURFEL_SCOPE", "CAMERA_PATH", "POINTS_ORIENTATIONS", "POINTS_SCALES"]
 
 ROOT_NAME = "scene.usda"
 LAYER_FOLDER = "layers"
@@ -56,8 +56,8 @@ _EXTENT_SIGMAS = 3.0
 # Points fallback: a disk as wide as the Gaussian's full width at half maximum, 2 sqrt(2 ln 2) sigma.
 _FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
 # Points fallback: per-point primvars that carry what Points cannot say, so read_surfels stays exact.
-_POINTS_ORIENTATIONS = "warpgs:orientations"
-_POINTS_SCALES = "warpgs:scales"
+POINTS_ORIENTATIONS = "warpgs:orientations"
+POINTS_SCALES = "warpgs:scales"
 
 
 def usd_quaternions(rotations_xyzw: np.ndarray):
@@ -160,9 +160,9 @@ def _author_points(stage, path: str, cloud: SurfelCloud) -> None:
     points.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set(_vec3f_array(cloud.colors))
     points.CreateDisplayOpacityPrimvar(UsdGeom.Tokens.vertex).Set(Vt.FloatArray.FromNumpy(cloud.opacities))
     primvars = UsdGeom.PrimvarsAPI(points)
-    primvars.CreatePrimvar(_POINTS_ORIENTATIONS, Sdf.ValueTypeNames.QuatfArray,
+    primvars.CreatePrimvar(POINTS_ORIENTATIONS, Sdf.ValueTypeNames.QuatfArray,
                            UsdGeom.Tokens.vertex).Set(usd_quaternions(cloud.rotations))
-    primvars.CreatePrimvar(_POINTS_SCALES, Sdf.ValueTypeNames.Float3Array,
+    primvars.CreatePrimvar(POINTS_SCALES, Sdf.ValueTypeNames.Float3Array,
                            UsdGeom.Tokens.vertex).Set(_vec3f_array(cloud.scales))
     points.CreateExtentAttr(UsdGeom.Points.ComputeExtent(positions, widths))
 
@@ -392,110 +392,3 @@ class StageWriter:
         camera_layer = [f"./{LAYER_FOLDER}/{CAMERA_LAYER_NAME}"] if self._cameras else []
         layer.subLayerPaths = camera_layer + [self._layers[i] for i in sorted(self._layers, reverse=True)]
         _export_layer(layer, self.root_path)
-
-
-def _natural_key(prim) -> list:
-    """Sort key for prim paths with chunk ids in numeric order (chunk_2 before chunk_10)."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", str(prim.GetPath()))]
-
-
-def _first_authored(attributes):
-    """The value of the first attribute holding a non-empty array, or None. The float attribute comes
-    before its half twin, as the ParticleField schema asks readers to prefer it."""
-    for attribute in attributes:
-        values = attribute.Get() if attribute else None
-        if values is not None and len(values):
-            return values
-    return None
-
-
-def _per_particle(values, count: int, width: int, default) -> np.ndarray:
-    """values as a count x width float32 array (width 0: a flat array), following the ParticleField
-    rules: data longer than the particle count is truncated, shorter (or missing) data is ignored
-    and the default used."""
-    if values is not None:
-        array = np.asarray(values, dtype=np.float32)
-        array = array.reshape(-1, width) if width else array.reshape(-1)
-        if len(array) >= count:
-            return array[:count]
-    return np.broadcast_to(np.asarray(default, np.float32), (count, width) if width else (count,)).copy()
-
-
-def _cloud_from_particle_field(prim) -> SurfelCloud:
-    from pxr import UsdVol
-
-    position = UsdVol.ParticleFieldPositionAttributeAPI(prim)
-    positions = _first_authored([position.GetPositionsAttr(), position.GetPositionshAttr()])
-    positions = np.zeros((0, 3), np.float32) if positions is None else np.asarray(positions, np.float32)
-    count = len(positions)
-    orientation = UsdVol.ParticleFieldOrientationAttributeAPI(prim)
-    quaternions = _first_authored([orientation.GetOrientationsAttr(), orientation.GetOrientationshAttr()])
-    scale = UsdVol.ParticleFieldScaleAttributeAPI(prim)
-    opacity = UsdVol.ParticleFieldOpacityAttributeAPI(prim)
-    radiance = UsdVol.ParticleFieldSphericalHarmonicsAttributeAPI(prim)
-    stride = (int(radiance.GetRadianceSphericalHarmonicsDegreeAttr().Get() or 0) + 1) ** 2  # coefficients each
-    coefficients = _per_particle(_first_authored([radiance.GetRadianceSphericalHarmonicsCoefficientsAttr(),
-                                                  radiance.GetRadianceSphericalHarmonicsCoefficientshAttr()]),
-                                 count * stride, 3, 0.0)
-    return SurfelCloud(
-        positions=positions.reshape(-1, 3),
-        rotations=_per_particle(None if quaternions is None else quaternions_from_usd(quaternions),
-                                count, 4, [0.0, 0.0, 0.0, 1.0]),
-        scales=_per_particle(_first_authored([scale.GetScalesAttr(), scale.GetScaleshAttr()]), count, 3, 1.0),
-        opacities=_per_particle(_first_authored([opacity.GetOpacitiesAttr(), opacity.GetOpacitieshAttr()]),
-                                count, 0, 1.0),
-        colors=rgb_from_sh_dc(coefficients[::stride]),  # the DC term leads each particle's block
-    )
-
-
-def _cloud_from_points(prim) -> SurfelCloud:
-    from pxr import UsdGeom
-
-    points = UsdGeom.Points(prim)
-    primvars = UsdGeom.PrimvarsAPI(prim)
-    positions = np.asarray(points.GetPointsAttr().Get(), np.float32).reshape(-1, 3)
-    count = len(positions)
-
-    def primvar(name, width, default, convert=np.asarray):
-        values = _first_authored([primvars.GetPrimvar(name).GetAttr()])
-        return _per_particle(None if values is None else convert(values), count, width, default)
-
-    return SurfelCloud(positions=positions,
-                       rotations=primvar(_POINTS_ORIENTATIONS, 4, [0.0, 0.0, 0.0, 1.0], quaternions_from_usd),
-                       scales=primvar(_POINTS_SCALES, 3, 1.0),
-                       opacities=primvar("displayOpacity", 0, 1.0),
-                       colors=primvar("displayColor", 3, 0.5))
-
-
-def read_surfels(stage_path) -> SurfelCloud:
-    """All surfels of a stage (composed, active prims only) as one SurfelCloud, inverting the
-    conventions of StageWriter: the ParticleField prims, or where the stage has none, the Points
-    prims written by the fallback (Points without the surfel primvars are not surfels and are
-    skipped). Prims come in path order with chunk ids in numeric order. Prims must not carry a
-    transform: surfels are read in the stage's world frame."""
-    from pxr import Gf, Usd, UsdGeom, UsdVol
-
-    path = Path(stage_path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such USD stage")
-    try:
-        stage = Usd.Stage.Open(str(path))
-    except Exception as err:  # pxr raises Tf.ErrorException with the reason
-        raise DataError(f"{path}: USD cannot open this stage: {str(err).strip()}") from err
-    stage.Reload()  # layers this process already holds open may predate the latest files
-    prims = [prim for prim in stage.Traverse() if prim.IsA(UsdVol.ParticleField)]
-    reader = _cloud_from_particle_field
-    if not prims:
-        prims = [prim for prim in stage.Traverse() if prim.IsA(UsdGeom.Points)
-                 and UsdGeom.PrimvarsAPI(prim).HasPrimvar(_POINTS_ORIENTATIONS)]
-        reader = _cloud_from_points
-    clouds = []
-    for prim in sorted(prims, key=_natural_key):
-        transform = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
-        if not Gf.IsClose(transform, Gf.Matrix4d(1.0), 1e-12):
-            raise DataError(f"{path}: {prim.GetPath()} has a transform; surfels must be authored in world space")
-        clouds.append(reader(prim))
-    if not clouds:
-        return SurfelCloud(np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32),
-                           np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32))
-    return SurfelCloud.concatenate(clouds)
