@@ -9,9 +9,9 @@ from fixtures import intrinsics_config, pinhole, smooth_rgb, write_replica
 from warpgs.api import Reconstructor
 from warpgs.config import MappingConfig, config_from_dict
 from warpgs.errors import FrameError
-from warpgs.sources.frame import Frame
 from warpgs.pipeline import run_scene
 from warpgs.sources import open_source
+from warpgs.sources.frame import Frame
 
 
 def _room(width=32, height=24, frames=3, **source):

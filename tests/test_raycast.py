@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpgs.sources.frame import intrinsics_matrix
-from warpgs.sources.raycast import MeshRaycaster, render_depth
 from warpgs.scenes import get_scene
 from warpgs.scenes.primitives import Box, Cylinder, Rect, Sphere
 from warpgs.scenes.trajectory import look_along
+from warpgs.sources.frame import intrinsics_matrix
+from warpgs.sources.raycast import MeshRaycaster, render_depth
 
 W, H = 64, 48
 K = intrinsics_matrix(52.0, 52.0, 31.5, 23.5)  # the default camera's field of view at 64x48

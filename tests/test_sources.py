@@ -16,8 +16,8 @@ import pytest
 import fixtures
 from warpgs.config import Intrinsics, SourceConfig
 from warpgs.errors import DataError, FrameError
-from warpgs.sources.frame import intrinsics_matrix
 from warpgs.sources import open_source
+from warpgs.sources.frame import intrinsics_matrix
 from warpgs.sources.imageio import read_depth, read_rgb
 from warpgs.sources.scannetpp import nerfstudio_to_opencv
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scene_args import run_tool  # noqa: E402
+from tool_runs import run_tool  # noqa: E402
 
 from warpgs.errors import DataError  # noqa: E402
 

@@ -15,10 +15,8 @@ from pathlib import Path
 
 from warpgs.config import Config, builtin_scene_path, config_from_dict, read_scene_file
 from warpgs.errors import ConfigError
-from warpgs.sources.frame import Frame
 from warpgs.overrides import SET_HELP, setting_argument
-
-from tool_runs import run_tool  # noqa: F401 - tools/results.py takes it from here
+from warpgs.sources.frame import Frame
 
 __all__ = ["add_scene_arguments", "load_scene", "scene_frames", "is_held_out"]
 
