@@ -16,7 +16,8 @@ Where a host module launches kernels of another's module, or a kernel module has
   splat, splat_grad  mapping/splat.py (forward and backward); `splat.gather` also compacts the per-surfel
                      arrays of mapping/surfels.py and mapping/per_surfel.py
   losses             mapping/fitting.py, the optimisation loop: the loss terms and their gradients
-  mesh_store         meshing/mesh_store.py and the parts of the store: chunk_ids, mesh_seam, mesh_views
+  mesh_store         meshing/mesh_store.py; its slot flags and face states are read by the kernels and hosts
+                     of the store's parts too (chunk_ids, mesh_seam, mesh_views)
   triangulate        meshing/triangulate.py; meshing/mesh_store.py selects faces by state with `flag_state`
   knn                points/knn.py; meshing/triangulate.py queries the neighbours of its sites directly
   raycast            sources/raycast.py; sources/synthetic.py shades the hits

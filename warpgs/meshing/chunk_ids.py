@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from ..cells import pack_cells, unpack_cells
+from ..kernels import chunk_ids as chunk_ids_kernels
 from ..kernels import mesh_store as mesh_store_kernels
 from .mesh_tables import FaceSet
 
@@ -76,7 +77,7 @@ class ChunkIds:
         where the cube's chunk is frozen; faces there with a vertex inside the frozen surface are dropped."""
         n = len(new)
         keys = self._buf.get("cell_keys", n, wp.int64)
-        self._launch(mesh_store_kernels.face_cells, n, new.faces, new.state, self._table["pos"],
+        self._launch(chunk_ids_kernels.face_cells, n, new.faces, new.state, self._table["pos"],
                      1.0 / self.meshing.chunk_size, keys)
         packed = np.sort(self._buf.read(keys))
         packed = packed[np.r_[True, packed[1:] != packed[:-1]]]
@@ -86,7 +87,7 @@ class ChunkIds:
         cids = self._ids_for_packed(packed, create=True)
         in_frozen = np.isin(cids, list(self._frozen))
         table = np.stack([packed, self._editable(cids), in_frozen]).T.astype(np.int64)
-        self._launch(mesh_store_kernels.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64),
+        self._launch(chunk_ids_kernels.chunks_from_table, n, keys, self._buf.write("chunk_table", table, wp.int64),
                      len(table), new.faces, self._flags, new.chunk, new.state)
         self._sync_frozen_mask()
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..kernels import mesh_seam as mesh_seam_kernels
 from ..kernels import mesh_store as mesh_store_kernels
 from .half_edges import edge_clashes, without_edge_clashes
 from .mesh_tables import FaceSet
@@ -43,10 +44,10 @@ class SeamRepair:
             return
         keys = self._buf.get("clash_keys", 2 * total, wp.int64)
         values = self._buf.get("clash_values", 2 * total, wp.int32)
-        self._launch(mesh_store_kernels.halfedge_keys, len(local), local.faces, local.state, 0, keys, values)
-        self._launch(mesh_store_kernels.halfedge_keys, len(new), new.faces, new.state, len(local), keys, values)
+        self._launch(mesh_seam_kernels.halfedge_keys, len(local), local.faces, local.state, 0, keys, values)
+        self._launch(mesh_seam_kernels.halfedge_keys, len(new), new.faces, new.state, len(local), keys, values)
         wp.utils.radix_sort_pairs(keys, values, total)  # stable: kept faces first, then new ones in order
-        self._launch(mesh_store_kernels.mark_clashes, total, keys, values, len(local), new.state)
+        self._launch(mesh_seam_kernels.mark_clashes, total, keys, values, len(local), new.state)
 
     def _seam_tests(self, local: FaceSet, new: FaceSet):
         """Where the stitch fails at the seam (the vertices the surviving new faces share with kept ones):
@@ -60,8 +61,8 @@ class SeamRepair:
         in_new, in_near, gaps, defects = marks[0], marks[1], marks[2], marks[3]
         listed = self._buf.get("seam_listed", (2, count), wp.int32)
         counts = self._zeros("seam_counts", 2)
-        self._launch(mesh_store_kernels.mark_vertices, len(new), new.faces, new.state, in_new)
-        self._launch(mesh_store_kernels.mark_vertices, len(local), local.faces, local.state, in_near)
+        self._launch(mesh_seam_kernels.mark_vertices, len(new), new.faces, new.state, in_new)
+        self._launch(mesh_seam_kernels.mark_vertices, len(local), local.faces, local.state, in_near)
         total = 3 * (len(local) + len(new))
         if len(new):
             keys = self._buf.get("seam_keys", 2 * total, wp.int64)
@@ -69,13 +70,13 @@ class SeamRepair:
             offset = 0
             # tags by face state: bit 1 there after the stitch, bit 2 there before
             for faces, tags in ((local, wp.vec4i(0, 3, 2, 0)), (new, wp.vec4i(1, 1, 0, 0))):
-                self._launch(mesh_store_kernels.seam_edge_keys, len(faces), faces.faces, faces.state, tags, in_new,
+                self._launch(mesh_seam_kernels.seam_edge_keys, len(faces), faces.faces, faces.state, tags, in_new,
                              in_near, offset, keys, values)
                 offset += len(faces)
             wp.utils.radix_sort_pairs(keys, values, total)
             lengths = self._zeros("seam_lengths", 2, wp.float32)
-            self._launch(mesh_store_kernels.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
-            self._launch(mesh_store_kernels.seam_runs, total, keys, values, total, self._table["pos"], lengths,
+            self._launch(mesh_seam_kernels.sum_edge_lengths, total, keys, values, self._table["pos"], lengths)
+            self._launch(mesh_seam_kernels.seam_runs, total, keys, values, total, self._table["pos"], lengths,
                          SPLIT_RATIO, COLLAPSE_RATIO, in_new, in_near, gaps, defects, listed[0], listed[1], counts)
         gap_count, defect_count = self._buf.read(counts).tolist()
         return defects, listed[0][:gap_count], defect_count
@@ -90,7 +91,7 @@ class SeamRepair:
         in_band = self._zeros("in_band", count)
         for marked, take, ring in ((defects, 0, near), (near, 1, in_band)):
             for faces in (stored, new):
-                self._launch(mesh_store_kernels.mark_around, len(faces), faces.faces, faces.chunk, self._frozen_mask,
+                self._launch(mesh_seam_kernels.mark_around, len(faces), faces.faces, faces.chunk, self._frozen_mask,
                              marked, take, faces.state, ring)
         # read() copies: on a CPU numpy() is a view of the scratch array, which the next part would overwrite
         band = np.concatenate([self._buf.read(self._select(f, mesh_store_kernels.FACE_BAND, "band").faces) for f in
@@ -98,7 +99,7 @@ class SeamRepair:
         outside = []  # live faces with a band vertex: only they can clash with the band or lock its vertices
         for faces in (stored, new):
             flags = self._buf.get("outside_flags", len(faces), wp.int32)
-            self._launch(mesh_store_kernels.touching_flags, len(faces), faces.faces, faces.state, in_band, flags)
+            self._launch(mesh_seam_kernels.touching_flags, len(faces), faces.faces, faces.state, in_band, flags)
             touching = self._gather_faces(faces, self._buf.flagged([flags], "outside_idx")[0], "outside")
             outside.append(self._buf.read(touching.faces))
         outside = np.concatenate(outside).astype(np.int64)
@@ -130,7 +131,7 @@ class SeamRepair:
         vectors = self._buf.write("remeshed_vectors", np.stack([out_v, result.attributes["normals"],
                                                                  result.attributes["colors"]]).astype(np.float32),
                                   wp.vec3)
-        self._launch(mesh_store_kernels.write_remeshed, len(slot), ints[0], ints[1], vectors[0], vectors[1], vectors[2],
+        self._launch(mesh_seam_kernels.write_remeshed, len(slot), ints[0], ints[1], vectors[0], vectors[1], vectors[2],
                      self._flags, t["raw"], t["pos"], t["nrm"], t["col"], moved)
         keep = ~edge_clashes(slot[out_f], outside)
         faces = slot[out_f[keep]]

@@ -12,6 +12,7 @@ import warp as wp
 
 from ..arrays import MeshChunk
 from ..kernels import mesh_store as mesh_store_kernels
+from ..kernels import mesh_views as mesh_views_kernels
 from .holes import with_small_holes_filled
 from .margin import open_halfedges, open_halfedges_after, with_boundary_margin
 from .mesh_delta import FinishedMesh
@@ -33,7 +34,7 @@ class MeshViews:
         vectors = self._buf.get("vertex_vectors", (3, n), wp.vec3)
         flags = self._buf.get("vertex_flags", n, wp.int32)
         t = self._table
-        self._launch(mesh_store_kernels.gather_vertices, n, index, t["pos"], t["nrm"], t["col"], self._flags, vectors,
+        self._launch(mesh_views_kernels.gather_vertices, n, index, t["pos"], t["nrm"], t["col"], self._flags, vectors,
                      flags)
         pos, nrm, col = self._buf.read(vectors)
         return pos, nrm, col, self._buf.read(flags)
@@ -50,7 +51,7 @@ class MeshViews:
             selected[np.asarray(list(cids), np.int64)] = 1
             flags = self._buf.get("chunk_sel", len(faces), wp.int32)
             selected = self._buf.write("chunk_selected", selected, wp.int32)
-            self._launch(mesh_store_kernels.chunk_flags, len(faces), faces.chunk, selected, flags)
+            self._launch(mesh_views_kernels.chunk_flags, len(faces), faces.chunk, selected, flags)
             faces = self._gather_faces(faces, self._buf.flagged([flags], "chunk_idx")[0], "chunk")
         f = self._buf.read(faces.faces).astype(np.int64).reshape(-1, 3)
         c = self._buf.read(faces.chunk).astype(np.int64)
