@@ -21,4 +21,7 @@ Where a host module launches kernels of another's module, or a kernel module has
   triangulate        meshing/triangulate.py; meshing/mesh_store.py selects faces by state with `flag_state`
   knn                points/knn.py; meshing/triangulate.py queries the neighbours of its sites directly
   raycast            sources/raycast.py; sources/synthetic.py shades the hits
+
+kernels/remesh.py is the one module over 500 lines: its kernels are the steps of one remeshing iteration
+(split, collapse, flip, smooth, project, fold check) and share its claim scheme and its topology helpers.
 """
