@@ -7,11 +7,13 @@ Learning rates (per step, in the parameter's own units):
   log_scales      2e-2          about 2 % of the size per step: eq. 1 starts surfels at 1.5x the point
                                 spacing, and 50 iterations must be able to sharpen them
   opacity_logits  5e-2
-  colors          5e-3          linear RGB. New surfels start at the colour measured over their footprint, and
-                                Adam steps each channel by about the learning rate whatever the gradient's size:
-                                at 2e-2 overlapping surfels drifted apart in colour, fitting the window's views
-                                by contrasts that show as speckle from every other view (held-out PSNR on the
-                                built-in room 30.6 dB at 2e-2, 35.0 dB at 5e-3; studio 32.0 and 36.4 dB)
+  colors          1e-3          linear RGB. New surfels start at the colour measured over their footprint, and
+                                Adam steps each channel by about the learning rate whatever the gradient's size,
+                                also where the gradient is only the noise of overlapping surfels' residuals: the
+                                colours then walk apart, fitting the window's views by contrasts that show as
+                                mottle from every other view (held-out PSNR on the built-in room at 160x120:
+                                30.6 dB at 2e-2, 34.8 at 5e-3, 36.3 at 1e-3; LPIPS of studio at 640x480, every
+                                5th frame: 0.290 at 5e-3, 0.153 at 1e-3; docs/RESULTS.md)
 The others follow the usual 3D Gaussian splatting choices, scaled for surfels that start on the measured surface.
 """
 
@@ -26,7 +28,7 @@ from .surfels import FROZEN, SurfelGrads, Surfels
 __all__ = ["SurfelAdam", "DEFAULT_LEARNING_RATES"]
 
 DEFAULT_LEARNING_RATES = {"means": 1e-5, "rotations": 2e-3, "log_scales": 2e-2, "opacity_logits": 5e-2,
-                          "colors": 5e-3}
+                          "colors": 1e-3}
 _PARAMS = {"means": wp.vec3, "rotations": wp.quat, "log_scales": wp.vec2, "opacity_logits": wp.float32,
            "colors": wp.vec3}
 
