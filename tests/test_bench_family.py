@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 
 import bench_family  # noqa: E402
 import results  # noqa: E402
+import tool_runs  # noqa: E402
 
 from warpgs.errors import ConfigError  # noqa: E402
 
@@ -50,7 +51,8 @@ def test_a_tiny_family_run_writes_both_methods_and_a_table(tmp_path):
     assert bench_family.main(argv) == 0
     record = json.loads((out / "family.json").read_text())
     assert record["seeds"] == [3] and record["settings"]["width"] == 48 and record["settings"]["stride"] == 8
-    assert record["commit"] and "bench_family.py" in record["command"] and record["device"].startswith("cpu")
+    # the command of the process that ran it (under pytest-xdist not bench_family.py's own)
+    assert record["commit"] and record["command"] == tool_runs.command_line() and record["device"].startswith("cpu")
     (seed,) = record["per_seed"]
     assert seed["frames"] == 2 and seed["view"] and seed["objects"]
     for method in ("warpgs", "tsdf"):
@@ -62,6 +64,8 @@ def test_a_tiny_family_run_writes_both_methods_and_a_table(tmp_path):
     table = results.family_tables(record)
     assert table.count("\n| 3 | ") == 1 and "| **median** |" in table and "| **worst** |" in table
     assert record["command"] in table
+    noted = results.family_tables({**record, "note": "seed 3 also ran elsewhere"})
+    assert noted.rstrip().endswith("`; seed 3 also ran elsewhere")  # what the command alone does not say
     # --resume takes the records already there: nothing runs again, the summary is the same
     written = {m: (out / "seed_3" / m / "bench.json").stat().st_mtime_ns for m in ("warpgs", "tsdf")}
     assert bench_family.main([*argv, "--resume"]) == 0

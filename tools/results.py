@@ -196,7 +196,7 @@ def family_tables(record: dict) -> str:
         f"Accuracy better than the TSDF's in {record['seeds_accuracy_better_than_tsdf']} of {compared} seeds; "
         f"completion within 5 cm at least the TSDF's in {record['seeds_completion_at_least_tsdf']} of {compared}.",
         "", f"Device {record['device']} (TSDF: {record['tsdf_device']}), commit {record['commit']}: "
-        f"`{record['command']}`"]) + "\n"
+        f"`{record['command']}`" + (f"; {record['note']}" if record.get("note") else "")]) + "\n"
 
 
 def update_document(path: Path, generated: str) -> None:
