@@ -27,8 +27,8 @@ Model (paper §3.1, eq. 2 and eq. 3):
   wins the pixel sees the surfel's centre rather than a point of its plane: the depth is the centre's z-depth.
   Pixels without an opaque surfel get depth 0 (the depth-image convention: 0 = missing) and front id -1.
 
-Camera buffer (float32, CAMERA_FLOATS): fx, fy, cx, cy, R_cw (9, row-major), camera centre in the world (3),
-background RGB (3); it is read on the device so a captured graph can be replayed for another camera.
+The camera (`Camera`: intrinsics, R_cw, centre, background) is read from a device array of one, not passed by
+value, so a captured graph can be replayed for another camera by copying into that array.
 """
 
 from typing import Any
@@ -44,9 +44,21 @@ pixels wide, so smaller tiles mean shorter lists: the room's optimisation stage 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
-CAMERA_FLOATS = 20
 
 wp.set_module_options({"enable_backward": False})
+
+
+@wp.struct
+class Camera:
+    """The camera a pass renders from (kernels read it as element 0 of a wp.array(dtype=Camera))."""
+
+    fx: float  # focal lengths (pixels)
+    fy: float
+    cx: float  # principal point (pixels)
+    cy: float
+    r_cw: wp.mat33  # world directions into camera axes
+    centre: wp.vec3  # camera centre in the world (metres)
+    background: wp.vec3  # RGB behind every surfel
 
 
 @wp.struct
@@ -92,50 +104,17 @@ def rotation_matrix(q: wp.quat):
     )
 
 
-# The camera buffer read by name: the only place that knows its layout (see the module docstring).
 @wp.func
-def camera_focal(cam: wp.array(dtype=float)):
-    """(fx, fy) in pixels."""
-    return wp.vec2(cam[0], cam[1])
-
-
-@wp.func
-def camera_principal(cam: wp.array(dtype=float)):
-    """(cx, cy) in pixels."""
-    return wp.vec2(cam[2], cam[3])
-
-
-@wp.func
-def camera_rotation(cam: wp.array(dtype=float)):
-    """R_cw: world directions into camera axes."""
-    return wp.mat33(cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11], cam[12])
-
-
-@wp.func
-def camera_centre(cam: wp.array(dtype=float)):
-    """The camera centre in the world (metres)."""
-    return wp.vec3(cam[13], cam[14], cam[15])
-
-
-@wp.func
-def camera_background(cam: wp.array(dtype=float)):
-    """The RGB behind every surfel."""
-    return wp.vec3(cam[16], cam[17], cam[18])
-
-
-@wp.func
-def project(cam: wp.array(dtype=float), p: wp.vec3):
+def project(cam: wp.array(dtype=Camera), p: wp.vec3):
     """Pixel coordinates of a point p in camera axes (p.z > 0)."""
-    f = camera_focal(cam)
-    c = camera_principal(cam)
-    return wp.vec2(f[0] * p[0] / p[2] + c[0], f[1] * p[1] / p[2] + c[1])
+    c = cam[0]
+    return wp.vec2(c.fx * p[0] / p[2] + c.cx, c.fy * p[1] / p[2] + c.cy)
 
 
 @wp.func
-def pixel_ray(cam: wp.array(dtype=float), x: int, y: int):
-    f = camera_focal(cam)
-    c = camera_principal(cam)
-    return wp.vec3((float(x) - c[0]) / f[0], (float(y) - c[1]) / f[1], 1.0)
+def pixel_ray(cam: wp.array(dtype=Camera), x: int, y: int):
+    c = cam[0]
+    return wp.vec3((float(x) - c.cx) / c.fx, (float(y) - c.cy) / c.fy, 1.0)
 
 
 @wp.func
@@ -200,7 +179,7 @@ def project_surfels(
     opacity_logits: wp.array(dtype=float),
     colors: wp.array(dtype=wp.vec3),
     flags: wp.array(dtype=wp.int32),
-    cam: wp.array(dtype=float),
+    cam: wp.array(dtype=Camera),
     width: int,
     height: int,
     tile: int,
@@ -223,14 +202,14 @@ def project_surfels(
     opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
     if opacity < ALPHA_MIN:
         return
-    r_cw = camera_rotation(cam)
+    r_cw = cam[0].r_cw
     r = rotation_matrix(rotations[i])
     ls = log_scales[i]
     s = wp.vec2(wp.exp(ls[0]), wp.exp(ls[1]))
     tu = r_cw * wp.vec3(r[0, 0], r[1, 0], r[2, 0])
     tv = r_cw * wp.vec3(r[0, 1], r[1, 1], r[2, 1])
     n = r_cw * wp.vec3(r[0, 2], r[1, 2], r[2, 2])
-    p = r_cw * (means[i] - camera_centre(cam))
+    p = r_cw * (means[i] - cam[0].centre)
 
     k = wp.sqrt(2.0 * wp.log(opacity / ALPHA_MIN))
     eu = tu * (k * s[0])
@@ -372,7 +351,7 @@ def listed_pixel(tid: int, tile_ids: wp.array(dtype=wp.int32), tiles_x: int, siz
 
 @wp.kernel
 def rasterize_tiles(
-    cam: wp.array(dtype=float),
+    cam: wp.array(dtype=Camera),
     width: int,
     height: int,
     tile: int,
@@ -448,7 +427,7 @@ def rasterize_tiles(
                 front_true = 1
         T = t_next
         last = k - start + 1
-    bg = camera_background(cam)
+    bg = cam[0].background
     color[pix] = c + T * bg
     alpha[pix] = 1.0 - T
     final_t[pix] = T

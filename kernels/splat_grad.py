@@ -22,10 +22,8 @@ import warp as wp
 from warpgs.kernels.splat import (
     ALPHA_MAX,
     ALPHA_MIN,
+    Camera,
     Projected,
-    camera_background,
-    camera_focal,
-    camera_rotation,
     inside,
     listed_pixel,
     lowpass_inv_var,
@@ -65,7 +63,7 @@ def add_hit_grad(
 def add_screen_grad(
     sid: int,
     s: Projected,
-    cam: wp.array(dtype=float),
+    cam: wp.array(dtype=Camera),
     x: int,
     y: int,
     inv_var: float,
@@ -74,16 +72,16 @@ def add_screen_grad(
 ):
     """Accumulate the gradient given dL/dG * G of the low-pass filter's weight at pixel (x, y): through the
     projected centre to p."""
-    f = camera_focal(cam)
-    gx = g_g * inv_var * (float(x) - s.xy[0]) * f[0]  # dL/d(p.x / p.z), and likewise for y
-    gy = g_g * inv_var * (float(y) - s.xy[1]) * f[1]
+    c = cam[0]
+    gx = g_g * inv_var * (float(x) - s.xy[0]) * c.fx  # dL/d(p.x / p.z), and likewise for y
+    gy = g_g * inv_var * (float(y) - s.xy[1]) * c.fy
     iz = 1.0 / s.p[2]
     wp.atomic_add(grad_p, sid, wp.vec3(gx * iz, gy * iz, -(gx * s.p[0] + gy * s.p[1]) * iz * iz))
 
 
 @wp.kernel
 def rasterize_tiles_grad(
-    cam: wp.array(dtype=float),
+    cam: wp.array(dtype=Camera),
     width: int,
     height: int,
     tile: int,
@@ -118,7 +116,7 @@ def rasterize_tiles_grad(
     inv_var = lowpass_inv_var(lowpass)
     start = tile_start[tp[0]]
     T = final_t[pix]
-    behind = camera_background(cam)
+    behind = cam[0].background
     behind_a = float(0.0)
     for j in range(n_contrib[pix]):
         k = start + n_contrib[pix] - 1 - j
@@ -147,7 +145,7 @@ def rasterize_tiles_grad(
 
 @wp.kernel
 def depth_grad(
-    cam: wp.array(dtype=float),
+    cam: wp.array(dtype=Camera),
     width: int,
     height: int,
     tile: int,
@@ -211,7 +209,7 @@ def surfel_param_grad(
     opacity_logits: wp.array(dtype=float),
     flags: wp.array(dtype=wp.int32),
     frozen_flag: int,
-    cam: wp.array(dtype=float),
+    cam: wp.array(dtype=Camera),
     grad_p: wp.array(dtype=wp.vec3),
     grad_a: wp.array(dtype=wp.vec3),
     grad_b: wp.array(dtype=wp.vec3),
@@ -228,7 +226,7 @@ def surfel_param_grad(
     i = wp.tid()
     if (flags[i] & frozen_flag) != 0:
         return
-    r_wc = wp.transpose(camera_rotation(cam))
+    r_wc = wp.transpose(cam[0].r_cw)
     r = rotation_matrix(rotations[i])
     ls = log_scales[i]
     s = wp.vec2(wp.exp(ls[0]), wp.exp(ls[1]))

@@ -6,7 +6,7 @@ import warp as wp
 from splat_reference import quat_to_matrix, random_scene, render
 
 from warpgs.errors import DataError
-from warpgs.mapping.splat import Rasterizer
+from warpgs.mapping.splat import Rasterizer, raster_camera
 from warpgs.mapping.surfels import FROZEN, Surfels
 
 W, H = 32, 24
@@ -191,7 +191,9 @@ def test_fixed_key_capacity_holds_what_was_asked_for_and_at_most_an_eighth_more(
         assert raster.keys.shape[0] == 2 * raster.key_capacity and raster.key_rect.shape[0] == raster.key_capacity
 
 
-def test_captured_forward_replays_for_a_new_camera(device):
+@pytest.mark.parametrize("staged", [False, True])
+def test_captured_forward_replays_for_a_new_camera(device, staged):
+    """The camera written in place (set_camera) or copied from a staged series (use_staged_pass) between replays."""
     rng = np.random.default_rng(11)
     params, K, T_wc, bg = random_scene(rng, 30, W, H)
     surfels = upload(params, device)
@@ -202,10 +204,25 @@ def test_captured_forward_replays_for_a_new_camera(device):
         out = raster.forward(surfels)
     T_other = T_wc.copy()
     T_other[:3, 3] += 0.1 * rng.normal(size=3)
-    raster.set_camera(K, T_other, bg)
+    if staged:
+        raster.stage_passes([raster_camera(K, T, bg) for T in (T_wc, T_other, T_wc)])
+        raster.use_staged_pass(1)
+    else:
+        raster.set_camera(K, T_other, bg)
     wp.capture_launch(capture.graph)
     ref = render(stored(surfels), K, T_other, W, H, bg)
     np.testing.assert_allclose(out.color_image(), ref["color"], atol=2e-4)
+
+
+@pytest.mark.parametrize("K, T_wc", [
+    (np.eye(2), np.eye(4)),  # K not 3x3
+    (np.eye(3), np.eye(3)),  # T_wc not 4x4
+    (np.diag([0.0, 1.0, 1.0]), np.eye(4)),  # fx not positive
+    (np.diag([1.0, -1.0, 1.0]), np.eye(4)),  # fy not positive
+])
+def test_camera_rejects_bad_intrinsics_or_pose(K, T_wc):
+    with pytest.raises(DataError, match="camera needs"):
+        raster_camera(K, T_wc)
 
 
 def test_cpu_and_cuda_agree():

@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import losses as losses_kernels
-from .splat import camera_values
+from .splat import raster_camera
 from .surfels import FROZEN
 
 __all__ = ["MapFitting", "PAST_FRAME_REACH"]
@@ -67,13 +67,13 @@ class MapFitting:
         if self.raster.sampled_share < 1.0:
             sample = self.raster.tile_list.shape[0]
             tiles = [self._rng.choice(self.raster.num_tiles, sample, replace=False) for _ in picks]
-        self.raster.stage_passes(np.stack([camera_values(*ring.cameras[slot]) for ring, slot in picks]), tiles)
+        self.raster.stage_passes([raster_camera(*ring.cameras[slot]) for ring, slot in picks], tiles)
         coarse = np.zeros(len(picks), bool)
         if self.coarse is not None:
             coarse = self._rng.random(len(picks)) < self.cfg.coarse_share
-            self.coarse.raster.stage_passes(np.stack([
-                camera_values(self.coarse.intrinsics(ring.cameras[slot][0]), ring.cameras[slot][1])
-                for ring, slot in picks]))
+            self.coarse.raster.stage_passes([
+                raster_camera(self.coarse.intrinsics(ring.cameras[slot][0]), ring.cameras[slot][1])
+                for ring, slot in picks])
         for i, (ring, slot) in enumerate(picks):
             self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             (self.coarse.raster if coarse[i] else self.raster).use_staged_pass(i)

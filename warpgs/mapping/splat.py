@@ -42,20 +42,22 @@ from warpgs.kernels import splat as splat_kernels
 from warpgs.kernels import splat_grad as splat_grad_kernels
 from warpgs.mapping.surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
-__all__ = ["Rasterizer", "RenderOutputs", "camera_values"]
+__all__ = ["Rasterizer", "RenderOutputs", "raster_camera"]
 
 
-def camera_values(K, T_wc, background=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """The floats of the rasterizer's camera buffer (splat_kernels.CAMERA_FLOATS): fx, fy, cx, cy, R_cw row by row, the
-    camera centre, background RGB, and a zero."""
+def raster_camera(K, T_wc, background=(0.0, 0.0, 0.0)) -> splat_kernels.Camera:
+    """The rasterizer's camera for intrinsics K (3x3, pixels), pose T_wc (4x4 camera-to-world, metres) and
+    background RGB."""
     K = np.asarray(K, np.float64)
     T_wc = np.asarray(T_wc, np.float64)
     if K.shape != (3, 3) or T_wc.shape != (4, 4) or not (K[0, 0] > 0 and K[1, 1] > 0):
         raise DataError(f"camera needs K 3x3 with positive focal lengths and T_wc 4x4, got {K.shape}, {T_wc.shape}")
-    bg = np.asarray(background, np.float64).reshape(3)
-    r_cw = T_wc[:3, :3].T
-    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], r_cw.reshape(9), T_wc[:3, 3], bg, [0.0]]
-                          ).astype(np.float32)
+    cam = splat_kernels.Camera()  # float32 fields: each value rounded once from float64
+    cam.fx, cam.fy, cam.cx, cam.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cam.r_cw = wp.mat33(T_wc[:3, :3].T)
+    cam.centre = wp.vec3(T_wc[:3, 3])
+    cam.background = wp.vec3(np.asarray(background, np.float64).reshape(3))
+    return cam
 
 
 @dataclass
@@ -114,7 +116,7 @@ class Rasterizer:
         self.fixed_keys = max_keys is not None
         n = self.width * self.height
         dev = self.device
-        self.camera = wp.zeros(splat_kernels.CAMERA_FLOATS, dtype=float, device=dev)
+        self.camera = wp.zeros(1, dtype=splat_kernels.Camera, device=dev)
         self._staged_cameras = None  # a series of passes' cameras (stage_passes)
         self.color = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.alpha = wp.zeros(n, dtype=float, device=dev)
@@ -240,38 +242,37 @@ class Rasterizer:
     def set_camera(self, K, T_wc, background=(0.0, 0.0, 0.0)):
         """Copy intrinsics K (3x3, pixels), pose T_wc (4x4 camera-to-world, metres) and background RGB into
         the device camera buffer in place."""
-        self.camera.assign(camera_values(K, T_wc, background))
+        self.camera.assign([raster_camera(K, T_wc, background)])
 
-    def stage_passes(self, cameras: np.ndarray, tile_ids: np.ndarray | None = None):
-        """Upload the cameras (rows of camera_values) and, under a tile sample, the tile ids (rows of
+    def stage_passes(self, cameras: list[splat_kernels.Camera], tile_ids: np.ndarray | None = None):
+        """Upload the cameras (of raster_camera) and, under a tile sample, the tile ids (rows of
         `sample_tiles`' count, each all different) of a series of passes at once, for `use_staged_pass`. The
         host can then queue the whole series without waiting for the device: an upload from pageable host
         memory first waits for the work queued before it, a copy between device buffers does not."""
-        self._staged_cameras = self._staged(self._staged_cameras, np.asarray(cameras, np.float32))
+        self._staged_cameras = self._staged(self._staged_cameras, list(cameras), splat_kernels.Camera)
         if tile_ids is None:
             return
         ids = np.asarray(tile_ids, np.int32)
         on = np.zeros((len(ids), self.num_tiles), np.int32)
         np.put_along_axis(on, ids, 1, axis=1)
-        self._staged_tiles = self._staged(self._staged_tiles, ids)
-        self._staged_on = self._staged(self._staged_on, on)
+        self._staged_tiles = self._staged(self._staged_tiles, ids.reshape(-1), wp.int32)
+        self._staged_on = self._staged(self._staged_on, on.reshape(-1), wp.int32)
 
     def use_staged_pass(self, index: int):
         """Make pass `index` of the series `stage_passes` uploaded the next one: its camera, and its tiles under a
         tile sample (copies on the device, queued like the passes)."""
-        floats = splat_kernels.CAMERA_FLOATS
-        wp.copy(self.camera, self._staged_cameras, src_offset=index * floats, count=floats)
+        wp.copy(self.camera, self._staged_cameras, src_offset=index, count=1)
         if self.tile_list is self._sampled_tiles:
             count = self.tile_list.shape[0]
             wp.copy(self.tile_list, self._staged_tiles, src_offset=index * count, count=count)
             wp.copy(self.tile_on, self._staged_on, src_offset=index * self.num_tiles, count=self.num_tiles)
 
-    def _staged(self, buffer: wp.array | None, values: np.ndarray) -> wp.array:
-        """`values` flattened in a device buffer, reusing `buffer` where it has the size (a series per frame)."""
-        flat = values.reshape(-1)
-        if buffer is None or buffer.shape[0] != flat.shape[0]:
-            return wp.array(flat, device=self.device)
-        buffer.assign(flat)
+    def _staged(self, buffer: wp.array | None, values, dtype) -> wp.array:
+        """The sequence `values` in a device buffer of `dtype`, reusing `buffer` where it has the size (a series per
+        frame)."""
+        if buffer is None or buffer.shape[0] != len(values):
+            return wp.array(values, dtype=dtype, device=self.device)
+        buffer.assign(values)
         return buffer
 
     # ---- passes --------------------------------------------------------------------------------------------
