@@ -54,8 +54,9 @@ class OrbitTrajectory:
     def __len__(self) -> int:
         return self.frames
 
-    def pose(self, i: int) -> np.ndarray:
-        """T_wc (4x4 float64) of frame i; any i >= 0, laps repeat."""
+    def pose(self, i: float) -> np.ndarray:
+        """T_wc (4x4 float64) of frame i; any i >= 0, laps repeat, and a fractional i lies on the path between
+        two frames."""
         phi = 2.0 * math.pi * i / self.period
         eye = (self.center[0] + self.radii[0] * math.cos(phi),
                self.center[1] + self.radii[1] * math.sin(phi),

@@ -114,6 +114,26 @@ def test_summary_png_is_written(run):
         assert np.asarray(image.convert("L")).std() > 5  # not a blank canvas
 
 
+def test_summary_pictures_show_a_held_out_view_beside_its_render(tmp_path, device):
+    """Beside the last input frame and its render, summary.png shows the source's held-out view next to that
+    frame and the surfel render of its pose, titled with its PSNR: the render is close to the view (the tiny
+    scene's four frames: above 15 dB) and not the input frame again."""
+    cfg = tiny_config(device, frames=FRAMES, output={"folder": str(tmp_path)})
+    rec = warpgs.Reconstructor(cfg, device=device)
+    source = warpgs.open_source(cfg.source, device=device)
+    outputs = RunOutputs(cfg, tmp_path, rec, held_out_view=source.held_out_view)
+    for frame in source:
+        outputs.after_frame(frame, rec.step(frame))
+    views = outputs.summary_views()
+    titles = [title for title, _ in views]
+    assert titles[:3] == [f"input frame {FRAMES - 1}", "surfel render of its pose",
+                          f"held-out view (frame position {FRAMES - 1.5:g})"]
+    held_out, render = views[2][1], views[3][1]
+    psnr = -10 * np.log10(np.mean((np.clip(render, 0, 1) - held_out) ** 2))
+    assert titles[3] == f"surfel render of it ({psnr:.1f} dB)" and psnr > 15
+    assert not np.array_equal(held_out, views[0][1])
+
+
 def test_stage_opened_between_updates_is_valid_and_complete(tmp_path, device):
     """Reconstructor and RunOutputs driven by hand: after every layer the composed stage is valid and
     holds exactly the map of that moment."""

@@ -165,6 +165,17 @@ def test_stride_and_max_frames(tmp_path, stride, max_frames, expected):
     assert_frames_equal(read, [truth[i] for i in expected])
 
 
+def test_the_held_out_view_is_the_frame_the_stride_skips(tmp_path):
+    """Stride 2 maps frames 0, 2, 4: the view held out beside frame 4 is frame 3, read as the frames are; with
+    every frame mapped, or beside the first, there is none."""
+    truth = fixtures.write_redwood(tmp_path, n=5)
+    title, frame = open_("redwood", tmp_path, stride=2).held_out_view(4)
+    assert title == "held-out frame 3"
+    assert_frames_equal([frame], [truth[3]])
+    assert open_("redwood", tmp_path).held_out_view(4) is None
+    assert open_("redwood", tmp_path, stride=2).held_out_view(0) is None
+
+
 def test_intrinsics_override_replaces_format_camera(tmp_path):
     fixtures.write_redwood(tmp_path, n=2)
     override = Intrinsics(width=32, height=24, fx=20.0, fy=21.0, cx=16.0, cy=11.0)

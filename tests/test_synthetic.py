@@ -133,6 +133,23 @@ def test_max_frames_and_stride_follow_the_lapping_trajectory(device):
     assert len(default) == len(default.scene.trajectory) == 90
 
 
+@pytest.mark.parametrize("stride", [1, 3])
+def test_the_held_out_view_lies_halfway_from_the_frame_before(device, stride):
+    """Beside frame 6 the held-out view is the render of the trajectory's pose at 6 - stride / 2: its camera
+    between frames 6 - stride and 6 (the midpoint of their centres to within the path's curvature), its image
+    neither frame's. Beside the first frame there is none."""
+    src = _source(device, stride=stride)
+    title, view = src.held_out_view(6)
+    assert title == f"held-out view (frame position {6 - stride / 2:g})"
+    np.testing.assert_array_equal(view.T_wc, src.scene.trajectory.pose(6 - stride / 2))
+    a, b = (src._load(i) for i in (6 - stride, 6))
+    midpoint = 0.5 * (a.T_wc[:3, 3] + b.T_wc[:3, 3])
+    assert np.linalg.norm(view.T_wc[:3, 3] - midpoint) < 0.1 * np.linalg.norm(b.T_wc[:3, 3] - a.T_wc[:3, 3])
+    np.testing.assert_array_equal(view.rgb, src.renderer.render(view.T_wc).rgb)
+    assert not np.array_equal(view.rgb, a.rgb) and not np.array_equal(view.rgb, b.rgb)
+    assert src.held_out_view(0) is None
+
+
 def test_opened_through_the_source_registry(device):
     src = open_source(SourceConfig(type="synthetic", scene="studio", intrinsics=SMALL, max_frames=1), device=device)
     assert isinstance(src, SyntheticSource) and src.scene.name == "studio"

@@ -94,7 +94,8 @@ def run_scene(cfg: Config, *, resume: bool = False) -> dict:
     if saved is not None:
         rec.load_state_dict(section(saved, "reconstructor"))
     outputs = RunOutputs(cfg, out_dir, rec, source.ground_truth_mesh(),
-                         state=section(saved, "outputs") if saved is not None else None)
+                         state=section(saved, "outputs") if saved is not None else None,
+                         held_out_view=source.held_out_view)
     frames = int(saved["run/frames"]) if saved is not None else 0
     done_index = int(saved["run/last_index"]) if saved is not None else -1
     seconds_before = float(saved["run/seconds"]) if saved is not None else 0.0

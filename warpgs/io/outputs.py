@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,8 @@ class RunOutputs:
     are never written again. `finish` writes the last layer (with the mesh's boundary margin), mesh.ply (the
     mesh and its margin) and surfels.ply, scores the mesh
     against the ground truth when the source has one (ground truth no frame saw is culled) and draws
-    summary.png (the mesh, its error, the last input frame beside the surfel render of its pose). With
+    summary.png (the mesh, its error, the last input frame beside the surfel render of its pose and, where
+    `held_out_view` (the source's) gives one, a view no frame mapped beside the render of that pose). With
     output.viewer or output.record every frame also goes to Rerun and run.rrd (warpgs.io.viewer).
 
     state: what `state_dict()` of the outputs of an earlier run into `folder` returned (a resumed run): the
@@ -37,7 +39,8 @@ class RunOutputs:
     """
 
     def __init__(self, cfg: Config, folder: Path, reconstructor, ground_truth=None,
-                 state: dict[str, np.ndarray] | None = None):
+                 state: dict[str, np.ndarray] | None = None,
+                 held_out_view: Callable[[int], tuple[str, Frame] | None] | None = None):
         self.cfg, self.folder, self.rec = cfg, Path(folder), reconstructor
         self.writer = None
         if cfg.output.usd:
@@ -56,6 +59,7 @@ class RunOutputs:
         self.ground_truth = ground_truth
         self.visibility = None
         self.last_frame: Frame | None = None  # for the picture of the surfel render beside its input
+        self.held_out_view = held_out_view  # the source's view between two mapped frames (summary_views)
         self.viewer = open_run_logger(cfg, self.folder, reconstructor, self.up_axis)  # output.viewer/record, or None
         if ground_truth is not None:
             gt_points = sample_surface(*ground_truth, GT_SAMPLES, seed=0)
@@ -186,11 +190,7 @@ class RunOutputs:
         try:
             from .pictures import write_summary_png
 
-            views = []
-            frame = self.last_frame
-            if frame is not None:
-                rgb, _ = self.rec.render(frame.T_wc, frame.K, frame.width, frame.height)
-                views = [(f"input frame {frame.index}", frame.rgb), ("surfel render of its pose", rgb)]
+            views = self.summary_views()
             return write_summary_png(self.folder / SUMMARY_PNG, vertices, faces, ground_truth=self.ground_truth,
                                      views=views, size=SUMMARY_PANEL_SIZE,
                                      up=(0, 0, 1) if self.up_axis == "Z" else (0, 1, 0),
@@ -198,6 +198,24 @@ class RunOutputs:
         except Exception as err:  # noqa: BLE001 - any rendering failure (VTK, OpenGL, fonts) only costs the picture
             print(f"warpgs: warning: could not draw {SUMMARY_PNG}: {type(err).__name__}: {err}", file=sys.stderr)
             return None
+
+
+    def summary_views(self) -> list[tuple[str, np.ndarray]]:
+        """The pictures of summary.png beside the mesh: the last input frame and the surfel render of its pose,
+        and where the source has one, a held-out view between that frame and the one mapped before beside the
+        render of its pose (with its PSNR): how the map looks between the views it was fitted to."""
+        frame = self.last_frame
+        if frame is None:
+            return []
+        rgb, _ = self.rec.render(frame.T_wc, frame.K, frame.width, frame.height)
+        views = [(f"input frame {frame.index}", frame.rgb), ("surfel render of its pose", rgb)]
+        held_out = self.held_out_view(frame.index) if self.held_out_view is not None else None
+        if held_out is not None:
+            title, view = held_out
+            rgb, _ = self.rec.render(view.T_wc, view.K, view.width, view.height)
+            psnr = -10.0 * np.log10(max(float(np.mean((np.clip(rgb, 0, 1) - view.rgb) ** 2)), 1e-10))
+            views += [(title, view.rgb), (f"surfel render of it ({psnr:.1f} dB)", rgb)]
+        return views
 
 
 def _camera_arrays(prefix: str, cameras) -> dict[str, np.ndarray]:

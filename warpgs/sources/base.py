@@ -62,6 +62,20 @@ class FrameSource(abc.ABC):
     def __iter__(self) -> Iterator[Frame]:
         return self.frames_after(-1)
 
+    def held_out_view(self, last: int) -> tuple[str, Frame] | None:
+        """A view of the scene that no mapped frame is, between dataset frame `last` and the mapped frame before
+        it, with its title: the raw frame before `last` where the stride skips that one; None where every frame
+        is mapped, `last` is the first, or that frame cannot be read. It shows how the map looks between the
+        views it was fitted to."""
+        if self.config.stride == 1 or last < 1:
+            return None
+        try:
+            frame = self._override_intrinsics(self._load(last - 1)).validate(self.config.min_depth,
+                                                                              self.config.max_depth)
+        except FrameError:
+            return None
+        return f"held-out frame {frame.index}", frame
+
     def frames_after(self, last_index: int) -> Iterator[Frame]:
         """The frames whose dataset index is above `last_index` (a resumed run continues after its last mapped
         frame). Every reader loads any frame by its index from its file lists, so this seeks straight there:

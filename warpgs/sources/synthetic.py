@@ -191,6 +191,19 @@ class SyntheticSource(FrameSource):
         return Frame(index=i, timestamp=i / self.scene.fps, rgb=view.rgb, depth=depth, K=self.renderer.K.copy(),
                      T_wc=T_wc, files=(f"synthetic scene {self.scene.name!r} frame {i}",))
 
+    def held_out_view(self, last: int) -> tuple[str, Frame] | None:
+        """The scene rendered from the trajectory halfway between frame `last` and the mapped one before it (the
+        camera passes there between two frames, whatever the stride), noise-free; None for the first frame."""
+        if last < self.config.stride:
+            return None
+        position = last - 0.5 * self.config.stride
+        T_wc = self.scene.trajectory.pose(position)
+        view = self.renderer.render(T_wc)
+        frame = Frame(index=last, timestamp=position / self.scene.fps, rgb=view.rgb, depth=view.depth,
+                      K=self.renderer.K.copy(), T_wc=T_wc,
+                      files=(f"synthetic scene {self.scene.name!r} at frame position {position:g}",))
+        return f"held-out view (frame position {position:g})", frame
+
     def ground_truth_mesh(self) -> tuple[np.ndarray, np.ndarray]:
         """The scene's triangle mesh: vertices Vx3 float64 (metres, world frame), faces Fx3 int32."""
         return self.scene.vertices.copy(), self.scene.faces.copy()
