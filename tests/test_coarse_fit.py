@@ -1,5 +1,5 @@
-"""Coarse iterations (warpgs.mapping.coarse_fit): the block-mean targets against NumPy, the intrinsics of the
-downsampled image against projecting with the full-resolution ones, the factor the pixel budget sets, and the mapper
+"""Coarse iterations (warpgs.mapping.coarse_fit): the grid's targets against NumPy, its offsets uniform, its
+intrinsics against projecting with the full-resolution ones, the factor the pixel budget sets, and the mapper
 using them only where the budget asks."""
 
 import numpy as np
@@ -12,40 +12,39 @@ from warpgs.mapping.mapper import Mapper
 from warpgs.sources.frame import intrinsics_matrix
 
 
-def _block_means_reference(rgb, depth, factor, same_surface):
-    h, w = depth.shape
-    ch, cw = h // factor, w // factor
-    blocks = depth[: ch * factor, : cw * factor].reshape(ch, factor, cw, factor).transpose(0, 2, 1, 3)
-    blocks = blocks.reshape(ch, cw, -1)
-    colors = rgb[: ch * factor, : cw * factor].reshape(ch, factor, cw, factor, 3).mean(axis=(1, 3))
-    nearest, farthest = blocks.min(axis=2), blocks.max(axis=2)
-    one_surface = (nearest > 0) & (farthest - nearest <= same_surface * nearest)
-    return colors, np.where(one_surface, blocks.mean(axis=2), 0.0)
-
-
-def test_targets_are_block_means_with_depth_only_on_one_surface(device):
-    """Colour: the mean of each block. Depth: the mean where every pixel of the block has depth within 5 % of
-    the nearest, else none. 23 x 17 pixels in blocks of 3: the last 2 columns and 2 rows are left out."""
+@pytest.mark.parametrize("offset", [(0, 0), (2, 1)])
+def test_targets_are_the_pixels_of_the_offset_grid(device, offset):
+    """Colour and depth of full-resolution pixel (3 u + x, 3 v + y) at grid pixel (u, v). 23 x 17 pixels in a grid of
+    every 3rd: 7 x 5, whatever the offset (the last 2 columns and 2 rows are never sampled)."""
     rng = np.random.default_rng(4)
     w, h, factor = 23, 17, 3
     rgb = rng.random((h, w, 3)).astype(np.float32)
-    depth = rng.uniform(2.0, 2.08, (h, w)).astype(np.float32)  # about half the blocks span more than 5 %
-    depth[rng.random((h, w)) < 0.05] = 0.0
+    depth = rng.uniform(2.0, 2.08, (h, w)).astype(np.float32)
     fit = CoarseFit(device, w, h, factor, lowpass=0.0, same_surface=0.05)
     assert (fit.width, fit.height) == (7, 5)
+    fit.stage_offsets(np.array([(1, 1), offset]))
+    fit.use_staged_offset(1)
     fit.load_targets(wp.array(rgb.reshape(-1, 3), dtype=wp.vec3, device=device),
                      wp.array(depth.reshape(-1), dtype=float, device=device))
-    colors, depths = _block_means_reference(rgb, depth, factor, 0.05)
-    np.testing.assert_allclose(fit.target_rgb.numpy().reshape(5, 7, 3), colors, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(fit.target_depth.numpy().reshape(5, 7), depths, rtol=0, atol=1e-6)
-    assert 0 < np.count_nonzero(depths) < depths.size  # both cases occur
+    rows, cols = slice(offset[1], offset[1] + 3 * 5, 3), slice(offset[0], offset[0] + 3 * 7, 3)
+    np.testing.assert_array_equal(fit.target_rgb.numpy().reshape(5, 7, 3), rgb[rows, cols])
+    np.testing.assert_array_equal(fit.target_depth.numpy().reshape(5, 7), depth[rows, cols])
 
 
-@pytest.mark.parametrize("factor", [2, 3, 8])
-def test_coarse_intrinsics_put_a_point_at_its_blocks_position(factor):
-    """A point that projects to full-resolution pixel coordinates (u, v), pixel centres at integers, lands in the
-    downsampled image at ((u - (f - 1) / 2) / f, ...): block j, covering pixels f j .. f j + f - 1, has its centre
-    at integer coordinate j."""
+def test_offsets_are_uniform_over_the_grid_cell():
+    """Every pixel of a factor x factor cell is the sampled one equally often (so the grid's loss estimates the
+    full image's without bias): 9 cells of 3 x 3, 90,000 draws, each within 3 % of a ninth."""
+    fit = CoarseFit("cpu", 12, 9, 3, lowpass=0.0, same_surface=0.05)
+    offsets = fit.draw_offsets(np.random.default_rng(0), 90_000)
+    assert offsets.min() == 0 and offsets.max() == 2
+    counts = np.bincount(offsets[:, 1] * 3 + offsets[:, 0], minlength=9)
+    np.testing.assert_allclose(counts / 10_000, 1.0, atol=0.03)
+
+
+@pytest.mark.parametrize("factor, offset", [(2, (0, 0)), (3, (2, 1)), (8, (5, 7))])
+def test_coarse_intrinsics_put_a_point_at_its_grid_position(factor, offset):
+    """A point that projects to full-resolution pixel coordinates (u, v), pixel centres at integers, lands on the
+    grid of every f-th pixel from offset (x, y) at ((u - x) / f, (v - y) / f): grid pixel j is pixel f j + x."""
     K = intrinsics_matrix(525.0, 520.0, 319.5, 239.5)
     points = np.random.default_rng(1).uniform([-1, -1, 1], [1, 1, 4], (50, 3))
 
@@ -53,8 +52,8 @@ def test_coarse_intrinsics_put_a_point_at_its_blocks_position(factor):
         p = points @ k.T
         return p[:, :2] / p[:, 2:]
 
-    np.testing.assert_allclose(project(coarse_intrinsics(K, factor)), (project(K) - (factor - 1) / 2) / factor,
-                               atol=1e-9)
+    np.testing.assert_allclose(project(coarse_intrinsics(K, factor, offset)),
+                               (project(K) - np.array(offset)) / factor, atol=1e-9)
 
 
 def test_the_factor_is_the_smallest_that_meets_the_budget():

@@ -120,10 +120,11 @@ class MappingConfig:
     pixels_per_iteration: each iteration renders and fits a uniform random sample of the image's tiles holding
     at least this many pixels (the image terms then estimate the whole image's mean, unbiased), so an
     iteration's cost is bounded whatever the resolution; None, or a budget the image does not exceed: every
-    pixel. coarse_share: the share of the iterations that, where the image exceeds that budget, fit the frame's
-    images downsampled by the smallest integer factor that brings them within it (block means), rendering the
-    whole frame, so that every surfel in view takes a step (warpgs.mapping.coarse_fit); the others fit full-resolution
-    tiles. seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
+    pixel. coarse_share: the share of the iterations that, where the image exceeds that budget, fit every f-th pixel
+    of the frame along both axes, for the smallest integer f that brings them within it, on a grid whose offset
+    each iteration draws anew (so every pixel is sampled equally often, the estimate unbiased as the tiles'),
+    rendering the whole frame so that every surfel in view takes a step (warpgs.mapping.coarse_fit); the others
+    fit full-resolution tiles. seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller

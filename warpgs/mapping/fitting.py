@@ -71,12 +71,16 @@ class MapFitting:
         coarse = np.zeros(len(picks), bool)
         if self.coarse is not None:
             coarse = self._rng.random(len(picks)) < self.cfg.coarse_share
+            offsets = self.coarse.draw_offsets(self._rng, len(picks))
             self.coarse.raster.stage_passes([
-                raster_camera(self.coarse.intrinsics(ring.cameras[slot][0]), ring.cameras[slot][1])
-                for ring, slot in picks])
+                raster_camera(self.coarse.intrinsics(ring.cameras[slot][0], offset), ring.cameras[slot][1])
+                for (ring, slot), offset in zip(picks, offsets)])
+            self.coarse.stage_offsets(offsets)
         for i, (ring, slot) in enumerate(picks):
             self.keyframes.load(ring, slot, self._target_rgb, self._target_depth)
             (self.coarse.raster if coarse[i] else self.raster).use_staged_pass(i)
+            if coarse[i]:
+                self.coarse.use_staged_offset(i)
             kind = (ring is self.keyframes.past, bool(coarse[i]))
             if not self.use_graphs:
                 self._iteration(*kind)
@@ -114,7 +118,7 @@ class MapFitting:
 
     def _iteration(self, past: bool = False, coarse: bool = False):
         """One optimisation step against the camera and target images already in place, at full resolution or
-        with `coarse` on the block means of the targets (warpgs.mapping.coarse_fit). past (a past frame):
+        with `coarse` on a grid of every factor-th pixel of the targets (warpgs.mapping.coarse_fit). past (a past frame):
         every parameter but the positions takes the step, and the view does not count for pruning: the
         window's views place and keep surfels, as in the paper's mapping, and surfels out of their view do
         not move (a surfel that moves is re-meshed; moving them there grew the mesh store's rebuilt region by
