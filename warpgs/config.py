@@ -124,7 +124,8 @@ class MappingConfig:
     of the frame along both axes, for the smallest integer f that brings them within it, on a grid whose offset
     each iteration draws anew (so every pixel is sampled equally often, the estimate unbiased as the tiles'),
     rendering the whole frame so that every surfel in view takes a step (warpgs.mapping.coarse_fit); the others
-    fit full-resolution tiles. seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
+    fit full-resolution tiles. Default 1.0: on studio at 640x480 every iteration on the grid fitted the views
+    between the mapped ones better than 0.8 (docs/RESULTS.md). seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
@@ -149,7 +150,7 @@ class MappingConfig:
     add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
     add_spacing: float = field(default=0.015, metadata=_range(0))
     pixels_per_iteration: int | None = field(default=20000, metadata=_range(1))
-    coarse_share: float = field(default=0.8, metadata=_range(0, 1))
+    coarse_share: float = field(default=1.0, metadata=_range(0, 1))
     add_stride: int = field(default=1, metadata=_range(1))
     knn_radius: float = field(default=0.25, metadata=_range(0, lo_open=True))
     max_scale: float | None = field(default=None, metadata=_range(0, lo_open=True))
