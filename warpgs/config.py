@@ -125,7 +125,8 @@ class MappingConfig:
     each iteration draws anew (so every pixel is sampled equally often, the estimate unbiased as the tiles'),
     rendering the whole frame so that every surfel in view takes a step (warpgs.mapping.coarse_fit); the others
     fit full-resolution tiles. Default 1.0: on studio at 640x480 every iteration on the grid fitted the views
-    between the mapped ones better than 0.8 (docs/RESULTS.md). seed: the choice of keyframe per iteration, of the tiles sampled and of the coarse iterations.
+    between the mapped ones better than 0.8 (docs/RESULTS.md). seed: the choice of keyframe per iteration, of
+    the tiles sampled and of the coarse iterations.
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller

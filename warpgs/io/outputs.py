@@ -12,6 +12,7 @@ import numpy as np
 from ..arrays import MeshChunk, SurfelCloud
 from ..config import Config
 from ..eval.evaluate import GT_SAMPLES, VisibilityTracker, mesh_metrics, sample_surface
+from ..eval.image_metrics import psnr
 from ..meshing.mesh_delta import MeshDelta
 from ..sources.frame import Frame
 from .viewer import RECORDING_NAME, open_run_logger
@@ -199,7 +200,6 @@ class RunOutputs:
             print(f"warpgs: warning: could not draw {SUMMARY_PNG}: {type(err).__name__}: {err}", file=sys.stderr)
             return None
 
-
     def summary_views(self) -> list[tuple[str, np.ndarray]]:
         """The pictures of summary.png beside the mesh: the last input frame and the surfel render of its pose,
         and where the source has one, a held-out view between that frame and the one mapped before beside the
@@ -213,8 +213,7 @@ class RunOutputs:
         if held_out is not None:
             title, view = held_out
             rgb, _ = self.rec.render(view.T_wc, view.K, view.width, view.height)
-            psnr = -10.0 * np.log10(max(float(np.mean((np.clip(rgb, 0, 1) - view.rgb) ** 2)), 1e-10))
-            views += [(title, view.rgb), (f"surfel render of it ({psnr:.1f} dB)", rgb)]
+            views += [(title, view.rgb), (f"surfel render of it ({psnr(np.clip(rgb, 0, 1), view.rgb):.1f} dB)", rgb)]
         return views
 
 

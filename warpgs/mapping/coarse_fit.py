@@ -21,7 +21,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import coarse_fit as coarse_fit_kernels
-from .splat import Rasterizer
+from .splat import Rasterizer, staged_sequence
 
 __all__ = ["CoarseFit", "coarse_factor", "coarse_intrinsics"]
 
@@ -72,11 +72,8 @@ class CoarseFit:
     def stage_offsets(self, offsets: np.ndarray):
         """Upload the offsets of a series of iterations at once, for `use_staged_offset` (as the rasterizer's
         stage_passes does with their cameras)."""
-        values = np.asarray(offsets, np.int32).reshape(-1, 2)
-        if self._staged_offsets is None or self._staged_offsets.shape[0] != len(values):
-            self._staged_offsets = wp.array(values, dtype=wp.vec2i, device=self.raster.device)
-        else:
-            self._staged_offsets.assign(values)
+        self._staged_offsets = staged_sequence(self._staged_offsets, np.asarray(offsets, np.int32).reshape(-1, 2),
+                                               wp.vec2i, self.raster.device)
 
     def use_staged_offset(self, index: int):
         """Make offset `index` of the staged series the next iteration's (a copy on the device)."""

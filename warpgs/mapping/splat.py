@@ -42,7 +42,7 @@ from warpgs.kernels import splat as splat_kernels
 from warpgs.kernels import splat_grad as splat_grad_kernels
 from warpgs.mapping.surfels import FROZEN, TRANSPARENT, SurfelGrads, Surfels
 
-__all__ = ["Rasterizer", "RenderOutputs", "raster_camera"]
+__all__ = ["Rasterizer", "RenderOutputs", "raster_camera", "staged_sequence"]
 
 
 def raster_camera(K, T_wc, background=(0.0, 0.0, 0.0)) -> splat_kernels.Camera:
@@ -58,6 +58,15 @@ def raster_camera(K, T_wc, background=(0.0, 0.0, 0.0)) -> splat_kernels.Camera:
     cam.centre = wp.vec3(T_wc[:3, 3])
     cam.background = wp.vec3(np.asarray(background, np.float64).reshape(3))
     return cam
+
+
+def staged_sequence(buffer: wp.array | None, values, dtype, device) -> wp.array:
+    """The sequence `values` in a device buffer of `dtype`, reusing `buffer` where it has the size (a series of
+    passes per frame, uploaded at once)."""
+    if buffer is None or buffer.shape[0] != len(values):
+        return wp.array(values, dtype=dtype, device=device)
+    buffer.assign(values)
+    return buffer
 
 
 @dataclass
@@ -249,14 +258,14 @@ class Rasterizer:
         `sample_tiles`' count, each all different) of a series of passes at once, for `use_staged_pass`. The
         host can then queue the whole series without waiting for the device: an upload from pageable host
         memory first waits for the work queued before it, a copy between device buffers does not."""
-        self._staged_cameras = self._staged(self._staged_cameras, list(cameras), splat_kernels.Camera)
+        self._staged_cameras = staged_sequence(self._staged_cameras, list(cameras), splat_kernels.Camera, self.device)
         if tile_ids is None:
             return
         ids = np.asarray(tile_ids, np.int32)
         on = np.zeros((len(ids), self.num_tiles), np.int32)
         np.put_along_axis(on, ids, 1, axis=1)
-        self._staged_tiles = self._staged(self._staged_tiles, ids.reshape(-1), wp.int32)
-        self._staged_on = self._staged(self._staged_on, on.reshape(-1), wp.int32)
+        self._staged_tiles = staged_sequence(self._staged_tiles, ids.reshape(-1), wp.int32, self.device)
+        self._staged_on = staged_sequence(self._staged_on, on.reshape(-1), wp.int32, self.device)
 
     def use_staged_pass(self, index: int):
         """Make pass `index` of the series `stage_passes` uploaded the next one: its camera, and its tiles under a
@@ -266,14 +275,6 @@ class Rasterizer:
             count = self.tile_list.shape[0]
             wp.copy(self.tile_list, self._staged_tiles, src_offset=index * count, count=count)
             wp.copy(self.tile_on, self._staged_on, src_offset=index * self.num_tiles, count=self.num_tiles)
-
-    def _staged(self, buffer: wp.array | None, values, dtype) -> wp.array:
-        """The sequence `values` in a device buffer of `dtype`, reusing `buffer` where it has the size (a series per
-        frame)."""
-        if buffer is None or buffer.shape[0] != len(values):
-            return wp.array(values, dtype=dtype, device=self.device)
-        buffer.assign(values)
-        return buffer
 
     # ---- passes --------------------------------------------------------------------------------------------
 
