@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The CUDA half of the test suite plus the GPU benchmarks, for a machine with an NVIDIA GPU.
-# Usage: bash tools/gpu_suite.sh OUT_DIR [STEP ...]   steps: tests run sanitize bench rows compare tiles overlap, or
-# all (the default: tests run sanitize bench rows). docs/GPU.md: how to run it on a machine without a package index.
+# Usage: bash tools/gpu_suite.sh OUT_DIR [STEP ...]   steps: tests run sanitize bench rows compare tiles overlap
+# repeat, or all (the default: tests run sanitize bench rows). docs/GPU.md: how to run it on a machine without a
+# package index.
 # run: the default scene through the command line, overlap off and on (OUT_DIR/room*_summary.json), each
 # compared with the CPU's run (OUT_DIR/agree.txt).
 # sanitize: compute-sanitizer memcheck and racecheck on SANITIZE_FRAMES (3) frames of the default scene.
@@ -22,6 +23,9 @@
 # overlap (not in all): tools/bench.py on room with the mesh update in its own step and overlapped with the next
 # frame's optimisation (--overlap), ROUNDS times each, in turn (OUT_DIR/overlap/room_{alone,overlap}<round>.json);
 # BENCH_FLAGS adds options to every run (e.g. "--tile 8").
+# repeat (not in all): tools/bench.py on room at 1200 pixels wide, 20 frames, REPEATS (5) times, the first and
+# third with an empty kernel cache (a fault that comes and goes, e.g. a race between streams, shows only in some
+# runs): each run's exit status in OUT_DIR/repeat.txt, the logs of failed runs beside it.
 # tests: TESTS names the test files to run (default: all of tests/).
 # Without an installed warpgs it stages the package from this checkout (kernels/ and scenes/ as subpackages).
 # Records name the checkout's commit; where the tree is a copy without its .git, set WARPGS_COMMIT to it.
@@ -118,6 +122,18 @@ if wants overlap; then
     done
   done
   rm -rf "$out/overlap/run"
+fi
+if wants repeat; then
+  for i in $(seq 1 "${REPEATS:-5}"); do
+    cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
+    [[ $i == 1 || $i == 3 ]] && cache=$(mktemp -d)
+    WARP_CACHE_PATH=$cache python3 tools/bench.py --scene room --width 1200 --frames 20 --device cuda:0 \
+      --out "$out/repeat_run" > "$out/repeat_$i.log" 2>&1
+    rc=$?
+    echo "run $i: exit $rc" | tee -a "$out/repeat.txt"
+    [[ $rc == 0 ]] && rm "$out/repeat_$i.log"
+  done
+  rm -rf "$out/repeat_run"
 fi
 if wants rows all; then
   width=${ROWS_WIDTH:-}
