@@ -181,6 +181,24 @@ def subdivisions(n: wp.vec3, plus: wp.vec3, n_plus: wp.vec3, minus: wp.vec3, n_m
     return wp.clamp(wp.max(int(wp.ceil(reach / spacing)), by_turn), 1, max_subdivisions)
 
 
+# Neighbouring centres along one image axis at most this many times as far apart as along the other. The mesher
+# joins each surfel to its nearest neighbours: on a surface seen at a grazing angle, rows of centres 1.5 cm apart
+# along the rows and 4 cm across them (every candidate row of pixels, laid on the surface) give each centre its
+# nearest neighbours within its own row, and the mesh leaves the strips between rows open. At 1.5 times, a
+# centre's two nearest across-row neighbours come before its second neighbours along the row.
+ANISOTROPY = wp.constant(1.5)
+
+
+@wp.func
+def isotropic_spacing(spacing: float, reach_u: float, reach_v: float):
+    """The sample spacing along u and v of a footprint whose steps to the neighbouring candidates reach
+    `reach_u` and `reach_v` metres: at most `spacing`, and at most ANISOTROPY times the other axis's reach
+    (where both axes have a neighbour on the same surface)."""
+    if reach_u > 0.0 and reach_v > 0.0:
+        return wp.vec2(wp.min(spacing, ANISOTROPY * reach_v), wp.min(spacing, ANISOTROPY * reach_u))
+    return wp.vec2(spacing, spacing)
+
+
 @wp.kernel(enable_backward=False)
 def footprint_subdivisions(
     width: int,
@@ -209,8 +227,9 @@ def footprint_subdivisions(
     surface its normal can turn across it by more than the mesher's normal consistency: an opaque addition then
     samples its footprint on a grid of sub-pixel positions between its point and its neighbours' on the same
     surface (`grid`: samples along u and v; `steps`: +u, -u, +v, -v surface steps, `step_normals` the normals at
-    their ends), spaced within `spacing` and turning by at most half the angle of min_cos per sample. Transparent
-    additions fix colour, not geometry, and stay one surfel."""
+    their ends), spaced within `spacing` and within ANISOTROPY times the other axis's step (`isotropic_spacing`),
+    and turning by at most half the angle of min_cos per sample. Transparent additions fix colour, not geometry,
+    and stay one surfel."""
     i = wp.tid()
     k = kind[i]
     n = pixel_normals[i]
@@ -227,10 +246,12 @@ def footprint_subdivisions(
         footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, block[1],
                         rel_depth, min_cos, steps, step_normals, 2)
         sample_turn = 0.5 * wp.acos(min_cos)
+        axis_spacing = isotropic_spacing(spacing, wp.max(wp.length(steps[i, 0]), wp.length(steps[i, 1])),
+                                         wp.max(wp.length(steps[i, 2]), wp.length(steps[i, 3])))
         m = wp.vec2i(
-            subdivisions(n, steps[i, 0], step_normals[i, 0], steps[i, 1], step_normals[i, 1], spacing,
+            subdivisions(n, steps[i, 0], step_normals[i, 0], steps[i, 1], step_normals[i, 1], axis_spacing[0],
                          sample_turn, max_subdivisions),
-            subdivisions(n, steps[i, 2], step_normals[i, 2], steps[i, 3], step_normals[i, 3], spacing,
+            subdivisions(n, steps[i, 2], step_normals[i, 2], steps[i, 3], step_normals[i, 3], axis_spacing[1],
                          sample_turn, max_subdivisions))
     grid[i] = m
     additions[i] = m[0] * m[1]

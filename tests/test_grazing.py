@@ -6,6 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from warpgs.config import config_from_dict
+from warpgs.kernels.additions import ANISOTROPY
 from warpgs.eval.evaluate import distance_to_mesh
 from warpgs.mapping.mapper import Mapper
 from warpgs.meshing.triangulate import TriangulationOptions, triangulate
@@ -60,13 +61,25 @@ def test_new_surfels_sample_a_grazing_floor_at_the_surfel_spacing(device):
     # every floor point has a centre within half the diagonal of a spacing x spacing grid cell
     gap, _ = cKDTree(means[:, [0, 2]]).query(_floor_samples()[:, [0, 2]])
     assert gap.max() < spacing / np.sqrt(2)
-    # one surfel per pixel where that is dense enough: the footprint is below the spacing even at the image's
-    # side borders (where the step along the floor also moves sideways), and the sub-pixel samples of the
-    # first subdivided pixels, half a footprint nearer than they are, stay farther
-    near = 2.3
-    assert near**2 / (FOCAL * HEIGHT) * np.hypot(1.0, W / 2 / FOCAL) < spacing
-    pixels = _floor_frame().depth
-    assert np.sum(means[:, 2] < near) == np.sum((pixels > 0) & (pixels < near))
+
+
+def test_grazing_rows_lie_about_as_close_as_the_pixels_across_them(device):
+    """Near the camera the floor's footprint along it (depth^2 / (focal x height)) stays below the surfel
+    spacing, but it is depth / height times the footprint across it (depth / focal): the pixel rows, laid on
+    the floor, would lie 2.2 to 2.5 times as far apart as the centres along them, and the mesher, which joins
+    nearest neighbours, would not join the rows. The samples between rows keep every floor point within half
+    the diagonal of a cell ANISOTROPY times as long as it is wide."""
+    cfg = _config(iterations=0)
+    near, far = 2.2, 2.5
+    assert far**2 / (FOCAL * HEIGHT) < cfg.resolved_surfel_spacing()  # no subdivision for the spacing alone
+    mapper = _map(cfg, device)
+    means = mapper.surfels.means.numpy()[: mapper.surfels.count]
+    rng = np.random.default_rng(1)
+    z = rng.uniform(near, far, 2000)
+    x = rng.uniform(-0.5, 0.5, z.size) * z * W / 2 / FOCAL  # away from the borders, where steps turn sideways
+    gap, _ = cKDTree(means[:, [0, 2]]).query(np.stack([x, z], axis=1))
+    across = z / FOCAL  # the footprint across the floor: one pixel
+    assert np.max(gap / across) < 0.5 * np.hypot(1.0, ANISOTROPY)
 
 
 def test_no_sub_pixel_surfels_hang_between_parallel_planes(device):
