@@ -190,13 +190,13 @@ ANISOTROPY = wp.constant(1.5)
 
 
 @wp.func
-def isotropic_spacing(spacing: float, reach_u: float, reach_v: float):
-    """The sample spacing along u and v of a footprint whose steps to the neighbouring candidates reach
-    `reach_u` and `reach_v` metres: at most `spacing`, and at most ANISOTROPY times the other axis's reach
-    (where both axes have a neighbour on the same surface)."""
-    if reach_u > 0.0 and reach_v > 0.0:
-        return wp.vec2(wp.min(spacing, ANISOTROPY * reach_v), wp.min(spacing, ANISOTROPY * reach_u))
-    return wp.vec2(spacing, spacing)
+def row_subdivisions(reach: float, other_reach: float, block: int):
+    """Samples along one image axis that bring its step (`reach`) within ANISOTROPY times the other axis's,
+    at most one per pixel of the candidate's block: finer than the pixels, the rows would be sampled more
+    finely than the sensor saw them (sub-pixel surfels, fitted to no pixel of their own)."""
+    if reach <= 0.0 or other_reach <= 0.0:
+        return 1
+    return wp.clamp(int(wp.ceil(reach / (ANISOTROPY * other_reach))), 1, wp.max(block, 1))
 
 
 @wp.kernel(enable_backward=False)
@@ -227,9 +227,9 @@ def footprint_subdivisions(
     surface its normal can turn across it by more than the mesher's normal consistency: an opaque addition then
     samples its footprint on a grid of sub-pixel positions between its point and its neighbours' on the same
     surface (`grid`: samples along u and v; `steps`: +u, -u, +v, -v surface steps, `step_normals` the normals at
-    their ends), spaced within `spacing` and within ANISOTROPY times the other axis's step (`isotropic_spacing`),
-    and turning by at most half the angle of min_cos per sample. Transparent additions fix colour, not geometry,
-    and stay one surfel."""
+    their ends), spaced within `spacing`, within ANISOTROPY times the other axis's step down to a sample per pixel
+    of the block (`row_subdivisions`), and turning by at most half the angle of min_cos per sample. Transparent
+    additions fix colour, not geometry, and stay one surfel."""
     i = wp.tid()
     k = kind[i]
     n = pixel_normals[i]
@@ -246,13 +246,14 @@ def footprint_subdivisions(
         footprint_steps(depth, pixel_points, pixel_normals, pixel_valid, width, height, u, v, 0, block[1],
                         rel_depth, min_cos, steps, step_normals, 2)
         sample_turn = 0.5 * wp.acos(min_cos)
-        axis_spacing = isotropic_spacing(spacing, wp.max(wp.length(steps[i, 0]), wp.length(steps[i, 1])),
-                                         wp.max(wp.length(steps[i, 2]), wp.length(steps[i, 3])))
-        m = wp.vec2i(
-            subdivisions(n, steps[i, 0], step_normals[i, 0], steps[i, 1], step_normals[i, 1], axis_spacing[0],
-                         sample_turn, max_subdivisions),
-            subdivisions(n, steps[i, 2], step_normals[i, 2], steps[i, 3], step_normals[i, 3], axis_spacing[1],
-                         sample_turn, max_subdivisions))
+        reach_u = wp.max(wp.length(steps[i, 0]), wp.length(steps[i, 1]))
+        reach_v = wp.max(wp.length(steps[i, 2]), wp.length(steps[i, 3]))
+        along_u = subdivisions(n, steps[i, 0], step_normals[i, 0], steps[i, 1], step_normals[i, 1], spacing,
+                               sample_turn, max_subdivisions)
+        along_v = subdivisions(n, steps[i, 2], step_normals[i, 2], steps[i, 3], step_normals[i, 3], spacing,
+                               sample_turn, max_subdivisions)
+        m = wp.vec2i(wp.min(wp.max(along_u, row_subdivisions(reach_u, reach_v, block[0])), max_subdivisions),
+                     wp.min(wp.max(along_v, row_subdivisions(reach_v, reach_u, block[1])), max_subdivisions))
     grid[i] = m
     additions[i] = m[0] * m[1]
 

@@ -3,10 +3,11 @@ one pixel spans more of the floor than the mesher joins (the footprint along the
 (focal x height)). The map must still sample it densely enough for the triangulation, on the floor."""
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from warpgs.config import config_from_dict
-from warpgs.kernels.additions import ANISOTROPY
+from warpgs.kernels.additions import ADD_OPAQUE, ANISOTROPY
 from warpgs.eval.evaluate import distance_to_mesh
 from warpgs.mapping.mapper import Mapper
 from warpgs.meshing.triangulate import TriangulationOptions, triangulate
@@ -63,23 +64,33 @@ def test_new_surfels_sample_a_grazing_floor_at_the_surfel_spacing(device):
     assert gap.max() < spacing / np.sqrt(2)
 
 
-def test_grazing_rows_lie_about_as_close_as_the_pixels_across_them(device):
-    """Near the camera the floor's footprint along it (depth^2 / (focal x height)) stays below the surfel
-    spacing, but it is depth / height times the footprint across it (depth / focal): the pixel rows, laid on
-    the floor, would lie 2.2 to 2.5 times as far apart as the centres along them, and the mesher, which joins
-    nearest neighbours, would not join the rows. The samples between rows keep every floor point within half
-    the diagonal of a cell ANISOTROPY times as long as it is wide."""
+@pytest.mark.parametrize("width, focal, per_candidate", [(640, 4 * FOCAL, 2), (W, FOCAL, 1)])
+def test_grazing_rows_are_sampled_down_to_the_pixels(device, width, focal, per_candidate):
+    """Between 2.35 and 2.45 m the floor's candidates (blocks of pixels spanning add_spacing across it) lie about
+    depth / height = 2.35 to 2.45 times as far apart along the floor as across it, within the surfel spacing: at
+    640x480 each candidate's footprint takes two samples along the floor (its block holds 3 rows of pixels),
+    which brings the rows within ANISOTROPY times the spacing along them; at 160x120 a candidate is one pixel,
+    and a row of pixels is not split (no sub-pixel surfels for this)."""
+    height = width * 3 // 4
+    K = intrinsics_matrix(focal, focal, (width - 1) / 2, (height - 1) / 2)
+    rows = np.arange(height, dtype=np.float64)[:, None] - K[1, 2]
+    depth = np.where(rows > 0, HEIGHT * focal / np.maximum(rows, 1e-9), 0.0) * np.ones((1, width))
+    frame = Frame(0, 0.0, np.full((height, width, 3), 0.5, np.float32), depth.astype(np.float32), K, np.eye(4))
     cfg = _config(iterations=0)
-    near, far = 2.2, 2.5
-    assert far**2 / (FOCAL * HEIGHT) < cfg.resolved_surfel_spacing()  # no subdivision for the spacing alone
-    mapper = _map(cfg, device)
-    means = mapper.surfels.means.numpy()[: mapper.surfels.count]
-    rng = np.random.default_rng(1)
-    z = rng.uniform(near, far, 2000)
-    x = rng.uniform(-0.5, 0.5, z.size) * z * W / 2 / FOCAL  # away from the borders, where steps turn sideways
-    gap, _ = cKDTree(means[:, [0, 2]]).query(np.stack([x, z], axis=1))
-    across = z / FOCAL  # the footprint across the floor: one pixel
-    assert np.max(gap / across) < 0.5 * np.hypot(1.0, ANISOTROPY)
+    near, far = 2.35, 2.45
+    assert far / HEIGHT / ANISOTROPY <= 2 and near / HEIGHT / ANISOTROPY > 1
+    block = max(1, round(cfg.mapping.add_spacing * focal / near))
+    assert block >= per_candidate
+    # the spacing alone splits nothing (the step to the next candidate beyond is 5 % longer at most)
+    assert 1.05 * block * far**2 / (focal * HEIGHT) < cfg.resolved_surfel_spacing()
+    mapper = Mapper(cfg, width, height, device=device)
+    mapper.step(frame, PointCloudBuilder(width, height, device=device).build(frame))
+    kind = mapper._kind.numpy().reshape(height, width)
+    counts = mapper._additions.numpy().reshape(height, width)
+    centre = np.abs(np.arange(width) - K[0, 2]) < width / 4  # away from the borders, where steps turn sideways
+    band = (kind == ADD_OPAQUE) & (depth > near) & (depth < far) & centre[None, :]
+    assert band.sum() > 20
+    np.testing.assert_array_equal(counts[band], per_candidate)
 
 
 def test_no_sub_pixel_surfels_hang_between_parallel_planes(device):

@@ -108,8 +108,9 @@ class MappingConfig:
     neighbours' on the same surface (within add_depth_threshold in depth, normals agreeing as
     meshing.normal_consistency asks, the step along the tangent plane within that angle), so that the mesher
     joins surfaces seen only at grazing angles; and where it is more than 1.5 times as long along one image axis
-    as along the other, along that axis as well, so that the centres lie about as close across the rows of
-    candidates as along them (kernels.additions.ANISOTROPY: the mesher joins nearest neighbours). Where the surface turns between neighbouring pixels by more
+    as along the other, along that axis as well, down to a sample per pixel of its block, so that the centres
+    lie about as close across the rows of candidates as along them (kernels.additions.ANISOTROPY: the mesher
+    joins nearest neighbours). Where the surface turns between neighbouring pixels by more
     than half that angle (up to 60 deg, along an arc through both oriented points: a thin pipe), the samples
     follow the arc with their normals turned in step, finely enough for the mesher's normal test.
     past_frames / past_share: earlier frames that left the window, kept in host memory (at most past_frames),
