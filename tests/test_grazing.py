@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from warpgs.config import config_from_dict
-from warpgs.kernels.additions import ADD_OPAQUE, ANISOTROPY
+from warpgs.kernels import additions as additions_kernels
 from warpgs.eval.evaluate import distance_to_mesh
 from warpgs.mapping.mapper import Mapper
 from warpgs.meshing.triangulate import TriangulationOptions, triangulate
@@ -78,7 +78,7 @@ def test_grazing_rows_are_sampled_down_to_the_pixels(device, width, focal, per_c
     frame = Frame(0, 0.0, np.full((height, width, 3), 0.5, np.float32), depth.astype(np.float32), K, np.eye(4))
     cfg = _config(iterations=0)
     near, far = 2.35, 2.45
-    assert far / HEIGHT / ANISOTROPY <= 2 and near / HEIGHT / ANISOTROPY > 1
+    assert far / HEIGHT / additions_kernels.ANISOTROPY <= 2 and near / HEIGHT / additions_kernels.ANISOTROPY > 1
     block = max(1, round(cfg.mapping.add_spacing * focal / near))
     assert block >= per_candidate
     # the spacing alone splits nothing (the step to the next candidate beyond is 5 % longer at most)
@@ -88,7 +88,7 @@ def test_grazing_rows_are_sampled_down_to_the_pixels(device, width, focal, per_c
     kind = mapper._kind.numpy().reshape(height, width)
     counts = mapper._additions.numpy().reshape(height, width)
     centre = np.abs(np.arange(width) - K[0, 2]) < width / 4  # away from the borders, where steps turn sideways
-    band = (kind == ADD_OPAQUE) & (depth > near) & (depth < far) & centre[None, :]
+    band = (kind == additions_kernels.ADD_OPAQUE) & (depth > near) & (depth < far) & centre[None, :]
     assert band.sum() > 20
     np.testing.assert_array_equal(counts[band], per_candidate)
 
