@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from warpgs.config import config_from_dict
-from warpgs.kernels import additions as additions_kernels
 from warpgs.eval.evaluate import distance_to_mesh
+from warpgs.kernels import additions as additions_kernels
 from warpgs.mapping.mapper import Mapper
 from warpgs.meshing.triangulate import TriangulationOptions, triangulate
 from warpgs.points.pointcloud import PointCloudBuilder

@@ -125,11 +125,12 @@ if wants overlap; then
 fi
 if wants repeat; then
   for i in $(seq 1 "${REPEATS:-5}"); do
-    cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
-    [[ $i == 1 || $i == 3 ]] && cache=$(mktemp -d)
-    WARP_CACHE_PATH=$cache python3 tools/bench.py --scene room --width 1200 --frames 20 --device cuda:0 \
-      --out "$out/repeat_run" > "$out/repeat_$i.log" 2>&1
+    fresh=""
+    [[ $i == 1 || $i == 3 ]] && fresh=$(mktemp -d)
+    WARP_CACHE_PATH=${fresh:-${WARP_CACHE_PATH:-$HOME/.cache/warp}} python3 tools/bench.py --scene room --width 1200 \
+      --frames 20 --device cuda:0 --out "$out/repeat_run" > "$out/repeat_$i.log" 2>&1
     rc=$?
+    [[ -n $fresh ]] && rm -rf "$fresh"
     echo "run $i: exit $rc" | tee -a "$out/repeat.txt"
     [[ $rc == 0 ]] && rm "$out/repeat_$i.log"
   done
