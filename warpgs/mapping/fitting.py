@@ -12,7 +12,10 @@ from ..kernels import losses as losses_kernels
 from .splat import raster_camera
 from .surfels import FROZEN
 
-__all__ = ["MapFitting", "PAST_FRAME_REACH"]
+__all__ = ["MapFitting", "PAST_FRAME_REACH", "LOSS_TERMS"]
+
+LOSS_TERMS = ("color", "depth", "plane", "normal", "sparse", "ssim")
+"""The slots of the loss buffers (kernels/losses.py LOSS_*, kernels/structure.py LOSS_SSIM)."""
 
 PAST_FRAME_REACH = 0.25
 """With memory budgets, past frames count only where their camera lies within this share of the offload's
@@ -21,7 +24,8 @@ keep_radius of the newest camera (see MapFitting._optimise)."""
 
 class MapFitting:
     """The Mapper's optimisation loop: its rasterizers (full-resolution and coarse), keyframes, optimizer and
-    the target, gradient and loss buffers of one iteration."""
+    the target, gradient and loss buffers of one iteration, and the structural term of each rasterizer whose
+    iterations render the whole image (`structure_terms`)."""
 
     def _optimise(self, beside: Callable[[], None] | None = None) -> dict[str, float]:
         """`iterations` steps, each on one random keyframe (warpgs.mapping.keyframes); returns the loss terms of the
@@ -100,7 +104,7 @@ class MapFitting:
         if sampled or coarse.any():
             self._count_window_views()
         terms = self._loss.numpy()
-        return dict(zip(("color", "depth", "plane", "normal", "sparse"), (float(t) for t in terms)))
+        return dict(zip(LOSS_TERMS, (float(t) for t in terms)))
 
     def _fix_key_capacities(self, K, T):
         """Tile-key buffers of a fixed size for the frame's iterations, so that their passes can be captured:
@@ -155,6 +159,9 @@ class MapFitting:
         wp.launch(losses_kernels.image_loss_grad, dim=pixels, device=self.device, inputs=[
             *pass_inputs, out.color, out.depth, rgb, depth, cfg.lambda_color,
             cfg.lambda_depth, inv_pixels, loss, grad_color, grad_depth])
+        structure = self.structure_terms.get(raster)
+        if structure is not None and not sampled:
+            structure.add(out.color, rgb, loss, grad_color)
         raster.backward(out, self.grads, grad_color=grad_color, grad_depth=grad_depth)
         wp.launch(losses_kernels.surfel_loss_grad, dim=n, device=self.device, inputs=[
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,

@@ -29,7 +29,7 @@ from ..scratch import ScratchBuffers
 from ..sources.frame import Frame
 from .additions import SurfelAdditions
 from .coarse_fit import CoarseFit, coarse_factor
-from .fitting import MapFitting
+from .fitting import LOSS_TERMS, MapFitting
 from .freezing import Freezing
 from .keyframes import Keyframes
 from .optimizer import SurfelAdam
@@ -37,6 +37,7 @@ from .per_surfel import PerSurfelArrays
 from .pruning import Pruning
 from .residuals import RESIDUAL_CLAMP, GeometricResiduals
 from .splat import Rasterizer
+from .structure import StructureTerm
 from .surfels import SurfelGrads, Surfels
 
 __all__ = ["Mapper", "FrameStats"]
@@ -96,6 +97,11 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self.coarse = None if factor == 1 or self.cfg.coarse_share == 0 else CoarseFit(
             self.device, width, height, factor, lowpass=self.cfg.lowpass_px, same_surface=self.cfg.add_depth_threshold,
             parts=config.cpu_threads)
+        # the structural term where iterations render a whole image: the coarse grid's, or the frame's when
+        # the frame is within the pixel budget (tile samples are not images a window can slide over)
+        whole = self.coarse.raster if self.coarse is not None else self.raster if factor == 1 else None
+        self.structure_terms = {} if whole is None or self.cfg.lambda_ssim == 0 else {
+            whole: StructureTerm(self.device, whole.width, whole.height, self.cfg.lambda_ssim)}
         self.keyframes = Keyframes(config.resolved_window(), self.cfg.past_frames, width, height, self.device,
                                    past_share=self.cfg.past_share, min_move=self.cfg.past_min_move,
                                    min_turn=self.cfg.past_min_turn)
@@ -121,8 +127,8 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self._new.match(n, 0)
         self._grad_color = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
-        self._loss = wp.zeros(5, dtype=float, device=self.device)
-        self._past_loss = wp.zeros(5, dtype=float, device=self.device)
+        self._loss = wp.zeros(len(LOSS_TERMS), dtype=float, device=self.device)
+        self._past_loss = wp.zeros(len(LOSS_TERMS), dtype=float, device=self.device)
         self._target_rgb = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
