@@ -17,6 +17,9 @@ Model (paper §3.1, eq. 2 and eq. 3):
   radius k = sqrt(2 ln(opacity / ALPHA_MIN)) in (u, v), enclosed by the rectangle +-k s1, +-k s2 whose four
   projected corners bound it on screen; for the filter the disk of radius k sigma about the projected centre.
   Surfels whose rectangle reaches behind the near plane are culled.
+- Colour: a surfel's colour seen from the camera is its colour plus a degree-1 spherical-harmonic term of the
+  unit direction d from the camera centre to its centre, SH_C1 (-d_y r_0 + d_z r_1 - d_x r_2) with the
+  coefficient rows r_k of `sh_rest` (zero: view-independent; see warpgs.arrays.SurfelCloud).
 - Colour: front-to-back blending in the order of the centres' z-depth (eq. 2), background behind.
   Blending stops before a contribution that would bring the transmittance below T_MIN.
 - Depth (eq. 3): the first contributing surfel that is opaque where the ray meets it (alpha = opacity * G >= the
@@ -42,6 +45,8 @@ CPU_TILE = 8
 pixels wide, so smaller tiles mean shorter lists: the room's optimisation stage 13-19 % faster than with 16
 (160x120 and 640x480, 2-core x86_64), the renders 20-30 %."""
 ALPHA_MIN = 1.0 / 255.0
+SH_C1 = wp.constant(0.4886025119029199)
+"""Real spherical harmonics of degree 1: sqrt(3) / (2 sqrt(pi))."""
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
 
@@ -171,6 +176,13 @@ def plane_depth(s: Projected, d: wp.vec3, h: Hit, grazing_cos: float):
     return s.p[2]
 
 
+@wp.func
+def sh1_basis(centre: wp.vec3, mean: wp.vec3):
+    """The degree-1 basis (k = 0, 1, 2) along the unit direction from the camera centre to a surfel's centre."""
+    d = wp.normalize(mean - centre)
+    return SH_C1 * wp.vec3(-d[1], d[2], -d[0])
+
+
 @wp.kernel
 def project_surfels(
     means: wp.array(dtype=wp.vec3),
@@ -178,6 +190,7 @@ def project_surfels(
     log_scales: wp.array(dtype=wp.vec2),
     opacity_logits: wp.array(dtype=float),
     colors: wp.array(dtype=wp.vec3),
+    sh_rest: wp.array(dtype=wp.mat33),
     flags: wp.array(dtype=wp.int32),
     cam: wp.array(dtype=Camera),
     width: int,
@@ -252,7 +265,7 @@ def project_surfels(
     rec.pb = wp.dot(p, rec.b)
     rec.pn = wp.dot(p, n)
     rec.opacity = opacity
-    rec.color = colors[i]
+    rec.color = colors[i] + wp.transpose(sh_rest[i]) * sh1_basis(cam[0].centre, means[i])
     rec.xy = xy
     rec.opaque = 0
     if opacity >= opaque_threshold and (flags[i] & transparent_flag) == 0:
@@ -453,7 +466,7 @@ def gather(src: wp.array(dtype=Any), index: wp.array(dtype=wp.int32), out: wp.ar
     out[i] = src[index[i]]
 
 
-for _dtype in (wp.vec3, wp.quat, wp.vec2, wp.float32, wp.int32):  # the Surfels field types
+for _dtype in (wp.vec3, wp.quat, wp.vec2, wp.float32, wp.mat33, wp.int32):  # the Surfels field types
     wp.overload(gather, {"src": wp.array(dtype=_dtype), "out": wp.array(dtype=_dtype)})
 
 

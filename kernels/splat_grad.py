@@ -5,7 +5,7 @@ Two stages, as in the forward:
    stored final transmittance and contributor count, and accumulate (atomics) gradients with respect to each
    surfel's camera-frame record: centre p, scaled axes a = tu / s1 and b = tv / s2, normal n, opacity, colour.
 2. Per surfel (`surfel_param_grad`): chain those to the stored parameters (means, unnormalized quaternion,
-   log-scales, opacity logit, colour) and add them to the `SurfelGrads` arrays.
+   log-scales, opacity logit, colour and its degree-1 coefficients) and add them to the `SurfelGrads` arrays.
 
 Derivation of the per-pixel terms, with dn = d . n, t = (p . n) / dn, u = t (d . a) - p . a, v likewise:
   dC/dalpha_i = T_i (c_i - C_behind_i), dA/dalpha_i = T_i (1 - A_behind_i), where T_i is the transmittance in
@@ -29,6 +29,7 @@ from warpgs.kernels.splat import (
     lowpass_inv_var,
     pixel_ray,
     rotation_matrix,
+    sh1_basis,
     surfel_hit,
 )
 
@@ -204,6 +205,7 @@ def quat_grad_from_matrix_grad(q: wp.quat, gr: wp.mat33):
 
 @wp.kernel
 def surfel_param_grad(
+    means: wp.array(dtype=wp.vec3),
     rotations: wp.array(dtype=wp.quat),
     log_scales: wp.array(dtype=wp.vec2),
     opacity_logits: wp.array(dtype=float),
@@ -216,13 +218,17 @@ def surfel_param_grad(
     grad_n: wp.array(dtype=wp.vec3),
     grad_opacity: wp.array(dtype=float),
     grad_rgb: wp.array(dtype=wp.vec3),
+    view_dependent: int,
     out_means: wp.array(dtype=wp.vec3),
     out_rotations: wp.array(dtype=wp.quat),
     out_log_scales: wp.array(dtype=wp.vec2),
     out_opacity_logits: wp.array(dtype=float),
     out_colors: wp.array(dtype=wp.vec3),
+    out_sh_rest: wp.array(dtype=wp.mat33),
 ):
-    """Chain camera-frame record gradients to the stored parameters and add them (frozen surfels get none)."""
+    """Chain camera-frame record gradients to the stored parameters and add them (frozen surfels get none);
+    view_dependent: the colour's degree-1 coefficients get theirs too (not the centre through the direction:
+    a colour gradient would move surfels off the surface they were measured on)."""
     i = wp.tid()
     if (flags[i] & frozen_flag) != 0:
         return
@@ -244,3 +250,5 @@ def surfel_param_grad(
     opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
     out_opacity_logits[i] = out_opacity_logits[i] + grad_opacity[i] * opacity * (1.0 - opacity)
     out_colors[i] = out_colors[i] + grad_rgb[i]
+    if view_dependent != 0:
+        out_sh_rest[i] = out_sh_rest[i] + wp.outer(sh1_basis(cam[0].centre, means[i]), grad_rgb[i])

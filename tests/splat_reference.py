@@ -12,6 +12,7 @@ import numpy as np
 from warpgs.config import MappingConfig
 
 ALPHA_MIN = 1.0 / 255.0
+SH_C1 = np.sqrt(3.0 / (4.0 * np.pi))  # the real degree-1 spherical harmonics' factor
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
 TRANSPARENT = 2
@@ -34,8 +35,10 @@ def _near(x: np.ndarray, cut: float) -> np.ndarray:
 
 def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0), *, near=0.01,
            lowpass=MappingConfig.lowpass_px, opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0,
-           same_surface=0.05, target_depth=None) -> dict:
-    """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int);
+           same_surface=0.05, target_depth=None, view_means=None) -> dict:
+    """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int), and
+    optionally sh_rest Nx3x3 (degree-1 coefficients, warpgs.arrays.SurfelCloud), their directions from the camera
+    to view_means (default: the means; the kernels' backward holds the directions constant);
     target_depth: HxW measured depth (0 = none) for hidden_count, which stays 0 without it; lowpass: sigma
     (pixels) of the screen-space low-pass filter (0: none).
 
@@ -55,6 +58,11 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
     scales = np.exp(np.asarray(params["log_scales"], np.float64))
     opacity = 1.0 / (1.0 + np.exp(-np.asarray(params["opacity_logits"], np.float64)))
     colors = np.asarray(params["colors"], np.float64)
+    if "sh_rest" in params:
+        d = np.asarray(means if view_means is None else view_means, np.float64) - T_wc[:3, 3]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        basis = SH_C1 * np.stack([-d[:, 1], d[:, 2], -d[:, 0]], axis=1)
+        colors = colors + np.einsum("nk,nkc->nc", basis, np.asarray(params["sh_rest"], np.float64))
     flags = np.asarray(params["flags"])
 
     p = (means - T_wc[:3, 3]) @ r_cw.T
@@ -187,4 +195,6 @@ def random_scene(rng, n: int, width: int, height: int, *, n_grazing: int = 3, n_
         "means": means, "rotations": rotations, "log_scales": np.log(rng.uniform(*scales, (n, 2))),
         "opacity_logits": np.log(opacity / (1 - opacity)), "colors": rng.uniform(0, 1, (n, 3)), "flags": flags,
     }
-    return params, K, T_wc, rng.uniform(0, 1, 3)
+    background = rng.uniform(0, 1, 3)
+    params["sh_rest"] = rng.normal(0.0, 0.2, (n, 3, 3))  # view-dependent colours of a glossy scene
+    return params, K, T_wc, background

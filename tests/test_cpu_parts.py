@@ -29,7 +29,7 @@ def render_and_differentiate(device, parts, sample=None, seed=5):
     rng = np.random.default_rng(seed)
     params, K, T_wc, bg = random_scene(rng, 40, W, H)
     surfels = upload(params, device)
-    raster = Rasterizer(device, W, H, tile=TILE, lowpass=0.7, parts=parts)
+    raster = Rasterizer(device, W, H, tile=TILE, lowpass=0.7, parts=parts, view_dependent=True)
     if sample is not None:
         raster.sample_tiles(len(sample))
         raster.choose_tiles(sample)

@@ -109,3 +109,40 @@ def test_surfel_ply_rejects_other_files(tmp_path):
     (tmp_path / "text.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
     with pytest.raises(DataError, match="binary only"):
         read_surfels_ply(tmp_path / "text.ply")
+
+
+def view_dependent(cloud: SurfelCloud, seed: int) -> SurfelCloud:
+    """The cloud with random degree-1 colour coefficients."""
+    rest = np.random.default_rng(seed).normal(0.0, 0.3, (len(cloud), 3, 3)).astype(np.float32)
+    return SurfelCloud(cloud.positions, cloud.rotations, cloud.scales, cloud.opacities, cloud.colors, rest)
+
+
+def test_view_dependent_surfels_write_3dgs_f_rest_and_read_back(tmp_path):
+    """f_rest_0..8 between f_dc and opacity, channel by channel (f_rest_{3c+k} = coefficient k of channel c);
+    a degree-0 cloud writes none and reads back without coefficients."""
+    cloud = view_dependent(random_surfels(9, seed=3), seed=4)
+    path = write_surfels_ply(tmp_path / "surfels.ply", cloud)
+    names, rows = _read_ply_columns(path)
+    assert names[6:19] == ["f_dc_0", "f_dc_1", "f_dc_2", *(f"f_rest_{i}" for i in range(9)), "opacity"]
+    for c in range(3):
+        for k in range(3):
+            np.testing.assert_array_equal(rows[:, names.index(f"f_rest_{3 * c + k}")], cloud.sh_rest[:, k, c])
+    back = read_surfels_ply(path)
+    np.testing.assert_array_equal(back.sh_rest, cloud.sh_rest)
+    np.testing.assert_allclose(back.colors, cloud.colors, atol=1e-6)
+    assert read_surfels_ply(write_surfels_ply(tmp_path / "plain.ply", random_surfels(4, seed=5))).sh_rest is None
+
+
+def test_a_degree_3_splat_file_reads_its_degree_1_part(tmp_path):
+    """A 3D Gaussian splatting file of degree 3 (15 coefficients a channel): the first three of each channel."""
+    cloud = random_surfels(5, seed=6)
+    names, rows = _read_ply_columns(write_surfels_ply(tmp_path / "plain.ply", cloud))
+    rest = np.random.default_rng(7).normal(size=(5, 45)).astype("<f4")
+    names = names[:9] + [f"f_rest_{i}" for i in range(45)] + names[9:]
+    rows = np.concatenate([rows[:, :9], rest, rows[:, 9:]], axis=1).astype("<f4")
+    header = ["ply", "format binary_little_endian 1.0", "element vertex 5"]
+    header += [f"property float {name}" for name in names] + ["end_header", ""]
+    (tmp_path / "deg3.ply").write_bytes("\n".join(header).encode() + rows.tobytes())
+    back = read_surfels_ply(tmp_path / "deg3.ply")
+    for c in range(3):
+        np.testing.assert_array_equal(back.sh_rest[:, :, c], rest[:, 15 * c:15 * c + 3])

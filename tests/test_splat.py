@@ -10,12 +10,12 @@ from warpgs.mapping.splat import Rasterizer, raster_camera
 from warpgs.mapping.surfels import FROZEN, Surfels
 
 W, H = 32, 24
-FIELDS = ("means", "rotations", "log_scales", "opacity_logits", "colors")
+FIELDS = ("means", "rotations", "log_scales", "opacity_logits", "colors", "sh_rest")
 
 
 def upload(params, device, capacity=None) -> Surfels:
     surfels = Surfels(capacity or len(params["means"]), device=device)
-    surfels.append_params(*(params[f] for f in FIELDS), params["flags"])
+    surfels.append_params(**{f: params[f] for f in (*FIELDS, "flags")})
     return surfels
 
 
@@ -240,7 +240,7 @@ def test_surfels_append_compact_and_cloud_round_trip(device):
     rng = np.random.default_rng(0)
     params, *_ = random_scene(rng, 10, W, H)
     surfels = Surfels(2, device=device)
-    surfels.append_params(*(params[f] for f in FIELDS))
+    surfels.append_params(**{f: params[f] for f in FIELDS})
     assert surfels.count == 10 and surfels.capacity >= 10
     cloud = surfels.to_cloud()
     again = Surfels.from_cloud(cloud, device=device)

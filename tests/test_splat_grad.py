@@ -9,12 +9,13 @@ from test_splat import FIELDS, H, W, stored, upload
 from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import FROZEN, SurfelGrads
 
-WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3}
+WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3, "sh_rest": 9}
 STEP = 1e-6
 LOWPASS = 0.7  # the screen-space low-pass filter (pixels) of these tests, on as in 2D Gaussian splatting
 # parameters an output does not depend on (the plane-hit depth depends on them only through which surfel
 # wins a pixel, a step): their finite differences are exactly zero, so checking them proves nothing
-INDEPENDENT = {"color": (), "depth": ("colors", "opacity_logits", "log_scales"), "alpha": ("colors",)}
+INDEPENDENT = {"color": (), "depth": ("colors", "sh_rest", "opacity_logits", "log_scales"),
+               "alpha": ("colors", "sh_rest")}
 
 
 def losses(out: dict, target: dict, term: str) -> float:
@@ -23,7 +24,7 @@ def losses(out: dict, target: dict, term: str) -> float:
 
 
 def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16):
-    raster = Rasterizer(device, W, H, tile=tile, lowpass=LOWPASS)
+    raster = Rasterizer(device, W, H, tile=tile, lowpass=LOWPASS, view_dependent=True)
     out = raster.forward(surfels, K, T_wc, bg)
     images = {"color": out.color_image(), "depth": out.depth_image(), "alpha": out.alpha.numpy().reshape(H, W)}
     g = 2.0 * (images[term] - target[term])
@@ -74,7 +75,9 @@ def test_gradients_match_finite_differences(device, term, seed, scene):
                 for sign in (1.0, -1.0):
                     p = {k: v.copy() for k, v in base.items()}
                     p[field].reshape(len(p[field]), -1)[i, c] += sign * STEP
-                    values.append(losses(render(p, K, T_wc, W, H, bg, lowpass=LOWPASS), target, term))
+                    # (the colours' view directions held at the unmoved centres, as the backward holds them)
+                    values.append(losses(render(p, K, T_wc, W, H, bg, lowpass=LOWPASS, view_means=base["means"]),
+                                         target, term))
                 fd.append((values[0] - values[1]) / (2 * STEP))
                 an.append(analytic[field][i, c])
         fd, an = np.array(fd), np.array(an)
@@ -154,7 +157,7 @@ def adam_fit(device, surfels, K, T_wc, bg, target, iterations):
     on the pixels where both the render and the target have depth, as a depth loss on sensor data would be."""
     raster = Rasterizer(device, W, H)
     grads = SurfelGrads(surfels)
-    lr = {"means": 0.01, "rotations": 0.02, "log_scales": 0.02, "opacity_logits": 0.05, "colors": 0.02}
+    lr = {"means": 0.01, "rotations": 0.02, "log_scales": 0.02, "opacity_logits": 0.05, "colors": 0.02, "sh_rest": 0.02}
     state = {f: [0.0, 0.0] for f in FIELDS}
     history = []
     for step in range(1, iterations + 1):

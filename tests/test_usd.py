@@ -298,3 +298,22 @@ def test_importing_the_writers_loads_neither_usd_nor_trimesh():
     code = "import sys, warpgs.io.usd, warpgs.io.export; print(sorted({'pxr', 'trimesh'} & set(sys.modules)))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
+
+
+def test_view_dependent_surfels_write_degree_1_and_read_back(tmp_path):
+    """Degree 1: per particle the DC coefficient, then those of m = -1, 0, 1 (the schema's order); read back
+    exactly, and a degree-0 chunk beside it reads back with zero coefficients in the composed cloud."""
+    from test_export import view_dependent
+
+    shiny, plain = view_dependent(random_surfels(6, seed=9), seed=10), random_surfels(3, seed=11)
+    StageWriter(tmp_path).write_update(0, {}, surfels={1: shiny, 2: plain})
+    stage = open_stage(tmp_path / "scene.usda")
+    radiance = UsdVol.ParticleFieldSphericalHarmonicsAttributeAPI(stage.GetPrimAtPath("/World/Surfels/chunk_1"))
+    assert radiance.GetRadianceSphericalHarmonicsDegreeAttr().Get() == 1
+    blocks = np.array(radiance.GetRadianceSphericalHarmonicsCoefficientsAttr().Get()).reshape(6, 4, 3)
+    np.testing.assert_allclose(0.5 + SH_C0 * blocks[:, 0], shiny.colors, atol=1e-6)
+    np.testing.assert_array_equal(blocks[:, 1:], shiny.sh_rest)
+    back = read_surfels(tmp_path / "scene.usda")
+    assert_same_surfels(back, type(shiny).concatenate([shiny, plain]))
+    np.testing.assert_array_equal(back.sh_rest[:6], shiny.sh_rest)
+    np.testing.assert_array_equal(back.sh_rest[6:], 0.0)

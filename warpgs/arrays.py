@@ -17,6 +17,10 @@ class SurfelCloud:
     order, rotating the surfel's local frame into the world; local Z is the surfel normal and local
     X, Y carry scales[:, 0], scales[:, 1]. scales: Nx3 float32 standard deviations in metres
     (scales[:, 2] is about 1e-6). opacities: N float32 in (0, 1). colors: Nx3 float32 linear RGB in [0, 1].
+    sh_rest: None (view-independent colour), or Nx3x3 float32 degree-1 spherical-harmonic coefficients,
+    [surfel, basis k, channel], so that the colour seen along the unit direction d from the eye to the surfel is
+    colors + SH_C1 (-d_y sh_rest[:, 0] + d_z sh_rest[:, 1] - d_x sh_rest[:, 2]) (3D Gaussian splatting's
+    convention; its f_rest are these coefficients channel by channel).
     """
 
     positions: np.ndarray
@@ -24,6 +28,7 @@ class SurfelCloud:
     scales: np.ndarray
     opacities: np.ndarray
     colors: np.ndarray
+    sh_rest: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.positions.shape[0])
@@ -36,12 +41,21 @@ class SurfelCloud:
 
     def subset(self, index) -> SurfelCloud:
         return SurfelCloud(self.positions[index], self.rotations[index], self.scales[index],
-                           self.opacities[index], self.colors[index])
+                           self.opacities[index], self.colors[index],
+                           None if self.sh_rest is None else self.sh_rest[index])
+
+    def sh_rest_or_zeros(self) -> np.ndarray:
+        """sh_rest, or the zero coefficients of a view-independent colour."""
+        return np.zeros((len(self), 3, 3), np.float32) if self.sh_rest is None else self.sh_rest
 
     @staticmethod
     def concatenate(clouds: list[SurfelCloud]) -> SurfelCloud:
-        return SurfelCloud(*(np.concatenate([getattr(c, f) for c in clouds]) for f in
-                             ("positions", "rotations", "scales", "opacities", "colors")))
+        fields = [np.concatenate([getattr(c, f) for c in clouds]) for f in
+                  ("positions", "rotations", "scales", "opacities", "colors")]
+        # a view-dependent part keeps every surfel's (zeros for the clouds without one)
+        rest = None if all(c.sh_rest is None for c in clouds) else np.concatenate(
+            [c.sh_rest_or_zeros() for c in clouds])
+        return SurfelCloud(*fields, rest)
 
 
 @dataclass

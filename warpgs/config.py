@@ -133,6 +133,9 @@ class MappingConfig:
     lambda_ssim: weight of a structural term lambda_ssim (1 - SSIM) beside the L1 colour term, as 3D Gaussian
     splatting adds it (warpgs.mapping.structure), on the iterations that render the whole image (those on the
     coarse grid, and every iteration of an image within pixels_per_iteration); 0: off, the paper's loss.
+    sh_degree: 0, each surfel's colour is the same from every side (the paper's); 1, it varies with the viewing
+    direction by degree-1 spherical harmonics (3 x 3 coefficients a surfel, warpgs.arrays.SurfelCloud), for
+    glossy surfaces; the files carry them (surfels.ply's f_rest, the ParticleField's coefficients).
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
@@ -148,6 +151,7 @@ class MappingConfig:
     lambda_normal: float = field(default=0.2, metadata=_range(0))
     lambda_sparse: float = field(default=0.001, metadata=_range(0))
     lambda_ssim: float = field(default=0.0, metadata=_range(0))
+    sh_degree: Literal[0, 1] = 0
     knn: int = field(default=4, metadata=_range(1, 16))
     init_scale: float = field(default=1.5, metadata=_range(0, lo_open=True))
     init_opacity: float = field(default=0.99, metadata=_range(0, 1, lo_open=True))

@@ -100,9 +100,14 @@ def checked_surfels(cloud: SurfelCloud, where: str) -> SurfelCloud:
     n = int(np.shape(cloud.positions)[0]) if np.ndim(cloud.positions) == 2 else -1
     if n < 0:
         raise DataError(f"{where}: positions must be Nx3, got shape {np.shape(cloud.positions)}")
-    return SurfelCloud(*(_column_block(getattr(cloud, name), name, n, width, np.float32, where)
-                         for name, width in (("positions", 3), ("rotations", 4), ("scales", 3),
-                                             ("opacities", 0), ("colors", 3))))
+    fields = [_column_block(getattr(cloud, name), name, n, width, np.float32, where)
+              for name, width in (("positions", 3), ("rotations", 4), ("scales", 3), ("opacities", 0), ("colors", 3))]
+    rest = None
+    if cloud.sh_rest is not None:
+        rest = np.ascontiguousarray(cloud.sh_rest, dtype=np.float32)
+        if rest.shape != (n, 3, 3):
+            raise DataError(f"{where}: sh_rest must be Nx3x3 with N = {n}, got shape {rest.shape}")
+    return SurfelCloud(*fields, rest)
 
 
 def checked_mesh(vertices, faces, normals, colors, where: str):
@@ -164,20 +169,23 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 def write_surfels_ply(path, cloud: SurfelCloud) -> Path:
     """Write surfels as a binary little-endian PLY in the layout of 3D Gaussian splatting viewers:
-    x y z nx ny nz f_dc_0..2 opacity scale_0..2 rot_0..3, all float32, with opacity as a logit
+    x y z nx ny nz f_dc_0..2 [f_rest_0..8] opacity scale_0..2 rot_0..3, all float32, with opacity as a logit
     (clamped to [1e-6, 1 - 1e-6]), scales as natural logs of the standard deviations in metres,
-    rot as a (w, x, y, z) quaternion and f_dc as degree-0 SH coefficients (see SH_C0)."""
+    rot as a (w, x, y, z) quaternion, f_dc as degree-0 SH coefficients (see SH_C0) and, for view-dependent
+    colours, f_rest as the degree-1 ones channel by channel (f_rest_{3 c + k} = sh_rest[:, k, c], 3DGS's order)."""
     path = Path(path)
     cloud = checked_surfels(cloud, str(path))
     if len(cloud) and cloud.scales.min() <= 0:
         raise DataError(f"{path}: surfel scales must be positive, got {cloud.scales.min()}")
+    rest = [] if cloud.sh_rest is None else [cloud.sh_rest.transpose(0, 2, 1).reshape(-1, 9)]
     columns = np.concatenate([
         cloud.positions.astype(np.float64), cloud.normals().astype(np.float64), sh_dc_from_rgb(cloud.colors),
-        _logit(cloud.opacities)[:, None], np.log(cloud.scales.astype(np.float64)),
+        *rest, _logit(cloud.opacities)[:, None], np.log(cloud.scales.astype(np.float64)),
         cloud.rotations[:, [3, 0, 1, 2]],  # (x, y, z, w) -> the file's (w, x, y, z)
     ], axis=1).astype("<f4")
+    names = _SPLAT_FIELDS[:9] + [f"f_rest_{i}" for i in range(9 if rest else 0)] + _SPLAT_FIELDS[9:]
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(cloud)}"]
-    header += [f"property float {name}" for name in _SPLAT_FIELDS] + ["end_header", ""]
+    header += [f"property float {name}" for name in names] + ["end_header", ""]
     write_atomically(path, "\n".join(header).encode("ascii") + columns.tobytes())
     return path
 
@@ -220,7 +228,8 @@ def _read_ply_vertices(path: Path) -> np.ndarray:
 
 def read_surfels_ply(path) -> SurfelCloud:
     """Read a 3D (or 2D) Gaussian splatting PLY back into a SurfelCloud, inverting write_surfels_ply.
-    Quaternions are normalized; a file with only scale_0 and scale_1 gets a flat third axis of 1e-6 m."""
+    Quaternions are normalized; a file with only scale_0 and scale_1 gets a flat third axis of 1e-6 m; of
+    spherical harmonics above degree 1 (f_rest of 3 x 8 or 3 x 15 coefficients) the degree-1 part is kept."""
     path = Path(path)
     v = _read_ply_vertices(path)
     required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1"] + \
@@ -245,4 +254,19 @@ def read_surfels_ply(path) -> SurfelCloud:
         scales=scales.astype(np.float32),
         opacities=(1.0 / (1.0 + np.exp(-v["opacity"].astype(np.float64)))).astype(np.float32),
         colors=rgb_from_sh_dc(cols("f_dc_0", "f_dc_1", "f_dc_2")),
+        sh_rest=_degree_one_coefficients(v, path),
     )
+
+
+def _degree_one_coefficients(v: np.ndarray, path: Path) -> np.ndarray | None:
+    """The Nx3x3 degree-1 part of a splat PLY's f_rest (channel by channel, per_channel coefficients each), or
+    None without f_rest."""
+    count = sum(name.startswith("f_rest_") for name in v.dtype.names)
+    if count == 0:
+        return None
+    per_channel = count // 3
+    if count % 3 or per_channel not in (3, 8, 15) or any(f"f_rest_{i}" not in v.dtype.names for i in range(count)):
+        raise DataError(f"{path}: f_rest holds {count} coefficients, not those of SH degree 1, 2 or 3")
+    rest = np.stack([np.stack([v[f"f_rest_{c * per_channel + k}"] for c in range(3)], axis=1) for k in range(3)],
+                    axis=1)
+    return rest.astype(np.float32)

@@ -137,11 +137,16 @@ def _author_particle_field(stage, path: str, cloud: SurfelCloud) -> None:
     UsdVol.ParticleFieldScaleAttributeAPI.Apply(prim).CreateScalesAttr(_vec3f_array(cloud.scales))
     UsdVol.ParticleFieldOpacityAttributeAPI.Apply(prim).CreateOpacitiesAttr(Vt.FloatArray.FromNumpy(cloud.opacities))
     UsdVol.ParticleFieldKernelGaussianSurfletAPI.Apply(prim)
-    # Degree 0: one coefficient per particle, c = (rgb - 0.5) / C0 as in 3DGS. The schema agrees:
-    # a particle without coefficients shows the DC signal (0.5, 0.5, 0.5), i.e. c = 0.
+    # The DC coefficient c = (rgb - 0.5) / C0 as in 3DGS (the schema agrees: a particle without coefficients
+    # shows the DC signal (0.5, 0.5, 0.5), i.e. c = 0), then for view-dependent colours the three of degree 1
+    # in the schema's order (m = -1, 0, 1), 3DGS's: a block of (degree + 1)^2 per particle.
+    blocks = [sh_dc_from_rgb(cloud.colors)[:, None]]
+    if cloud.sh_rest is not None:
+        blocks.append(cloud.sh_rest)
     radiance = UsdVol.ParticleFieldSphericalHarmonicsAttributeAPI.Apply(prim)
-    radiance.CreateRadianceSphericalHarmonicsDegreeAttr(0)
-    radiance.CreateRadianceSphericalHarmonicsCoefficientsAttr(_vec3f_array(sh_dc_from_rgb(cloud.colors)))
+    radiance.CreateRadianceSphericalHarmonicsDegreeAttr(len(blocks) - 1)
+    radiance.CreateRadianceSphericalHarmonicsCoefficientsAttr(
+        _vec3f_array(np.concatenate(blocks, axis=1).reshape(-1, 3)))
     field.CreateExtentAttr(_surfel_extent(cloud))
 
 

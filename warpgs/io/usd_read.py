@@ -70,6 +70,8 @@ def _cloud_from_particle_field(prim) -> SurfelCloud:
         opacities=_per_particle(_first_authored([opacity.GetOpacitiesAttr(), opacity.GetOpacitieshAttr()]),
                                 count, 0, 1.0),
         colors=rgb_from_sh_dc(coefficients[::stride]),  # the DC term leads each particle's block
+        # (degree 1 follows it; higher degrees are dropped)
+        sh_rest=coefficients.reshape(count, stride, 3)[:, 1:4].copy() if stride >= 4 else None,
     )
 
 

@@ -49,13 +49,12 @@ class CoarseFit:
     """A rasterizer, target images and image gradients at the grid's size (the pixels past a whole factor at the
     right and bottom edges are never sampled), and the grid offsets of a series of iterations."""
 
-    def __init__(self, device, width: int, height: int, factor: int, *, lowpass: float, same_surface: float,
-                 parts: int | None = None):
+    def __init__(self, device, width: int, height: int, factor: int, **raster_options):
+        """raster_options: the grid's Rasterizer's (lowpass, same_surface, ...), those of the frame's."""
         self.factor = int(factor)
         self.fine_width = int(width)
         self.width, self.height = width // self.factor, height // self.factor
-        self.raster = Rasterizer(device, self.width, self.height, lowpass=lowpass, same_surface=same_surface,
-                                 parts=parts)
+        self.raster = Rasterizer(device, self.width, self.height, **raster_options)
         n = self.width * self.height
         self.target_rgb = wp.zeros(n, dtype=wp.vec3, device=device)
         self.target_depth = wp.zeros(n, dtype=float, device=device)

@@ -38,7 +38,7 @@ from .pruning import Pruning
 from .residuals import RESIDUAL_CLAMP, GeometricResiduals
 from .splat import Rasterizer
 from .structure import StructureTerm
-from .surfels import SurfelGrads, Surfels
+from .surfels import PARAMETERS, SurfelGrads, Surfels
 
 __all__ = ["Mapper", "FrameStats"]
 
@@ -85,18 +85,20 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self.surfels = Surfels(capacity, device=self.device)
         self.grads = SurfelGrads(self.surfels)
         self.max_scale = config.resolved_max_scale()
+        view_dependent = self.cfg.sh_degree == 1
         # Colours stay reflectances in [0, 1]: unbounded, overlapping surfels fit the window's views with colours
         # far outside it that cancel in the blend there and show as speckle from any other view.
         self.optimizer = SurfelAdam(self.surfels, self.grads,
                                     bounds={"log_scales": (-float("inf"), float(np.log(self.max_scale))),
-                                            "colors": (0.0, 1.0)}, parts=config.cpu_threads)
+                                            "colors": (0.0, 1.0)}, parts=config.cpu_threads,
+                                    fixed=() if view_dependent else ("sh_rest",))
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
-        self.raster = Rasterizer(self.device, width, height, lowpass=self.cfg.lowpass_px,
-                                 same_surface=self.cfg.add_depth_threshold, parts=config.cpu_threads)
+        raster_options = dict(lowpass=self.cfg.lowpass_px, same_surface=self.cfg.add_depth_threshold,
+                              parts=config.cpu_threads, view_dependent=view_dependent)
+        self.raster = Rasterizer(self.device, width, height, **raster_options)
         factor = coarse_factor(width, height, self.cfg.pixels_per_iteration)
         self.coarse = None if factor == 1 or self.cfg.coarse_share == 0 else CoarseFit(
-            self.device, width, height, factor, lowpass=self.cfg.lowpass_px, same_surface=self.cfg.add_depth_threshold,
-            parts=config.cpu_threads)
+            self.device, width, height, factor, **raster_options)
         # the structural term where iterations render a whole image: the coarse grid's, or the frame's when
         # the frame is within the pixel budget (tile samples are not images a window can slide over)
         whole = self.coarse.raster if self.coarse is not None else self.raster if factor == 1 else None
@@ -196,9 +198,9 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
                "rng": np.array(json.dumps(self._rng.bit_generator.state)),
                "frozen_regions": np.array(sorted(self.frozen_regions), np.int64).reshape(-1, 3),
                **self.keyframes.state_dict()}
-        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors", "flags"):
+        for name in (*PARAMETERS, "flags"):
             out[f"surfels/{name}"] = getattr(s, name).numpy()
-        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors"):
+        for name in PARAMETERS:
             out[f"grads/{name}"] = getattr(self.grads, name).numpy()
         for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
             for name in arrays.specs:
@@ -223,12 +225,19 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         s = self.surfels
         s.count = 0
         s.reserve(int(d["capacity"]))
-        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors", "flags"):
-            put(getattr(s, name), d[f"surfels/{name}"])
+        # (a checkpoint from before view-dependent colours has no sh_rest: its colours are view-independent)
+        def put_saved(dest: wp.array, key: str):
+            if key in d:
+                put(dest, d[key])
+            else:
+                dest.zero_()
+
+        for name in (*PARAMETERS, "flags"):
+            put_saved(getattr(s, name), f"surfels/{name}")
         s.count = int(d["count"])
         self._sync_capacity()
-        for name in ("means", "rotations", "log_scales", "opacity_logits", "colors"):
-            put(getattr(self.grads, name), d[f"grads/{name}"])
+        for name in PARAMETERS:
+            put_saved(getattr(self.grads, name), f"grads/{name}")
         for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
             for name in arrays.specs:
                 put(getattr(arrays, name), d[f"{prefix}/{name}"])

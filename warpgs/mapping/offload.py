@@ -31,12 +31,12 @@ import warp as wp
 from ..arrays import SurfelCloud
 from ..cells import unique_cells
 from ..io.checkpoint import read_checkpoint, write_checkpoint
-from .surfels import FROZEN, Surfels
+from .surfels import FROZEN, PARAMETERS, Surfels
 
 __all__ = ["SurfelOffload", "device_bytes_per_surfel", "LOW_WATER"]
 
 LOW_WATER = 0.75  # fraction of the device budget the map is brought down to, so eviction is not per frame
-_PARAMS = ("means", "rotations", "log_scales", "opacity_logits", "colors", "flags")
+_PARAMS = (*PARAMETERS, "flags")
 
 
 def device_bytes_per_surfel(mapper) -> int:
@@ -110,7 +110,7 @@ class SurfelOffload:
         rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k.startswith("surfels/")}
         # Surfels.to_cloud's conversion, on a temporary host-only map
         tmp = Surfels(len(rows["surfels/means"]), device="cpu")
-        tmp.append_params(*(rows[f"surfels/{n}"] for n in _PARAMS[:-1]), rows["surfels/flags"])
+        tmp.append_params(**{n: rows[f"surfels/{n}"] for n in _PARAMS})
         return tmp.to_cloud()
 
     # ---- per frame ----------------------------------------------------------------------------------------------

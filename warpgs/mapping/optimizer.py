@@ -14,6 +14,9 @@ Learning rates (per step, in the parameter's own units):
                                 mottle from every other view (held-out PSNR on the built-in room at 160x120:
                                 30.6 dB at 2e-2, 34.8 at 5e-3, 36.3 at 1e-3; LPIPS of studio at 640x480, every
                                 5th frame: 0.290 at 5e-3, 0.153 at 1e-3; docs/RESULTS.md)
+  sh_rest         2.5e-4        the colours' degree-1 coefficients (mapping.sh_degree 1): a quarter of the
+                                colours' rate, so that the view-dependent part, which each view constrains only
+                                along its own direction, drifts slower than the colour it modulates
 The others follow the usual 3D Gaussian splatting choices, scaled for surfels that start on the measured surface.
 """
 
@@ -29,9 +32,9 @@ from .surfels import FROZEN, SurfelGrads, Surfels
 __all__ = ["SurfelAdam", "DEFAULT_LEARNING_RATES"]
 
 DEFAULT_LEARNING_RATES = {"means": 1e-5, "rotations": 2e-3, "log_scales": 2e-2, "opacity_logits": 5e-2,
-                          "colors": 1e-3}
+                          "colors": 1e-3, "sh_rest": 2.5e-4}
 _PARAMS = {"means": wp.vec3, "rotations": wp.quat, "log_scales": wp.vec2, "opacity_logits": wp.float32,
-           "colors": wp.vec3}
+           "colors": wp.vec3, "sh_rest": wp.mat33}
 
 
 def _flat(a: wp.array) -> wp.array:
@@ -45,17 +48,19 @@ class SurfelAdam:
 
     def __init__(self, surfels: Surfels, grads: SurfelGrads, *, learning_rates: dict | None = None,
                  beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-15, bounds: dict | None = None,
-                 parts: int | None = None):
+                 parts: int | None = None, fixed: tuple[str, ...] = ()):
         """bounds: {parameter name: (lower, upper)} that every step keeps each of its floats within. parts: on
-        the CPU, the parameter kinds step side by side on this many cores (default: every available one, at most 8)."""
+        the CPU, the parameter kinds step side by side on this many cores (default: every available one, at most 8).
+        fixed: parameter kinds that never step and keep no moments (their gradients are not read)."""
         self.parts = CpuParts(surfels.device, parts)
         self.surfels, self.grads = surfels, grads
         self.lr = {**DEFAULT_LEARNING_RATES, **(learning_rates or {})}
         self.bounds = {name: (-float("inf"), float("inf")) for name in _PARAMS}
         self.bounds.update({name: (float(lo), float(hi)) for name, (lo, hi) in (bounds or {}).items()})
         self.beta1, self.beta2, self.eps = beta1, beta2, eps
+        self.stepped = {name: dtype for name, dtype in _PARAMS.items() if name not in fixed}
         specs = {"steps": wp.int32}
-        for name, dtype in _PARAMS.items():
+        for name, dtype in self.stepped.items():
             specs[f"m_{name}"] = dtype
             specs[f"v_{name}"] = dtype
         self.state = PerSurfelArrays(surfels.device, specs)
@@ -73,7 +78,7 @@ class SurfelAdam:
                 name: (_flat(getattr(s, name)), _flat(getattr(self.grads, name)),
                        _flat(getattr(self.state, f"m_{name}")), _flat(getattr(self.state, f"v_{name}")),
                        wp.types.type_size(dtype))
-                for name, dtype in _PARAMS.items()
+                for name, dtype in self.stepped.items()
             }
             self._views_for = key
 

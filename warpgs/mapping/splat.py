@@ -107,12 +107,15 @@ class Rasterizer:
     devices, kernels.splat.CPU_TILE on the CPU; every tile size renders the same images).
     parts: on the CPU, the walks of a pass run in this many parts at once (warpgs.cpu_parts; default one
     per available core, at most 8). Images and counts are the same for any number; gradients to float rounding.
+    view_dependent: the backward pass gives the colours' degree-1 coefficients (Surfels.sh_rest) their
+    gradients too; renders always show them.
     """
 
     def __init__(self, device, width: int, height: int, *, near: float = 0.01,
                  lowpass: float = MappingConfig.lowpass_px, opaque_threshold: float = 0.5,
                  grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, same_surface: float = 0.05,
-                 max_keys: int | None = None, tile: int | None = None, parts: int | None = None):
+                 max_keys: int | None = None, tile: int | None = None, parts: int | None = None,
+                 view_dependent: bool = False):
         if width <= 0 or height <= 0:
             raise DataError(f"render size must be positive, got {width}x{height}")
         self.device = wp.get_device(device)
@@ -121,6 +124,7 @@ class Rasterizer:
             raise DataError(f"low-pass filter width must be >= 0 pixels, got {lowpass}")
         self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
         self.lowpass = float(lowpass)
+        self.view_dependent = bool(view_dependent)
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
         if tile is None:
             tile = splat_kernels.CPU_TILE if self.device.is_cpu else splat_kernels.TILE
@@ -375,7 +379,7 @@ class Rasterizer:
         n = surfels.count
         wp.launch(splat_kernels.project_surfels, dim=n, device=self.device, inputs=[
             surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.colors,
-            surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.lowpass,
+            surfels.sh_rest, surfels.flags, self.camera, self.width, self.height, self.tile, self.near, self.lowpass,
             self.opaque_threshold, TRANSPARENT, self.tiles_x, self.tile_on, self.proj, self.tile_rect, self.tile_count,
             self.pixel_rect])
         wp.utils.array_scan(self.tile_count[:n], self.tile_offset[:n], inclusive=True)
@@ -414,6 +418,6 @@ class Rasterizer:
 
         self._add_parts(self._part_grads, self.parts.tiles(self.tile_list, walk), n)
         wp.launch(splat_grad_kernels.surfel_param_grad, dim=n, device=dev, inputs=[
-            surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.flags, FROZEN, self.camera,
-            *self._grads(),
-            grads.means, grads.rotations, grads.log_scales, grads.opacity_logits, grads.colors])
+            surfels.means, surfels.rotations, surfels.log_scales, surfels.opacity_logits, surfels.flags, FROZEN,
+            self.camera, *self._grads(), int(self.view_dependent),
+            grads.means, grads.rotations, grads.log_scales, grads.opacity_logits, grads.colors, grads.sh_rest])

@@ -9,6 +9,8 @@ Parametrization (what the optimizer sees and what `SurfelGrads` holds gradients 
                         s2 along local Y) in metres. The third scale is fixed at `FLAT_SCALE` and not stored.
   opacity_logits float  opacity = sigmoid(logit).
   colors         vec3   linear RGB, nominally [0, 1] (not clamped by the renderer).
+  sh_rest        mat33  degree-1 spherical-harmonic coefficients of the colour, row k = basis k, column =
+                        channel (warpgs.arrays.SurfelCloud); zero for a view-independent colour.
   flags          int32  bit field: `FROZEN` (no gradients, no updates), `TRANSPARENT` (never gives depth).
 
 Only the first `count` entries are live. Capacity grows by reallocation and copy (by at least half of
@@ -24,7 +26,7 @@ from warpgs.arrays import SurfelCloud
 from warpgs.errors import DataError
 from warpgs.kernels import splat as splat_kernels
 
-__all__ = ["FLAT_SCALE", "FROZEN", "TRANSPARENT", "Surfels", "SurfelGrads"]
+__all__ = ["FLAT_SCALE", "FROZEN", "TRANSPARENT", "PARAMETERS", "Surfels", "SurfelGrads"]
 
 FLAT_SCALE = 1e-6
 """Thickness (third standard deviation, metres) reported for every surfel; the renderer treats surfels as flat."""
@@ -33,8 +35,10 @@ FROZEN = 1
 TRANSPARENT = 2
 
 _FIELDS = (("means", wp.vec3), ("rotations", wp.quat), ("log_scales", wp.vec2),
-           ("opacity_logits", wp.float32), ("colors", wp.vec3))
-_WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3, "flags": 1}
+           ("opacity_logits", wp.float32), ("colors", wp.vec3), ("sh_rest", wp.mat33))
+PARAMETERS = tuple(name for name, _ in _FIELDS)
+"""The optimised per-surfel arrays (what SurfelGrads holds); `flags` is the one other."""
+_WIDTH = {"means": 3, "rotations": 4, "log_scales": 2, "opacity_logits": 1, "colors": 3, "sh_rest": 9, "flags": 1}
 
 
 def _logit(p: np.ndarray) -> np.ndarray:
@@ -80,12 +84,12 @@ class Surfels:
     def __len__(self) -> int:
         return self.count
 
-    def append(self, means, rotations, scales, opacities, colors, flags=None) -> slice:
+    def append(self, means, rotations, scales, opacities, colors, flags=None, sh_rest=None) -> slice:
         """Append M surfels given in natural units (numpy or wp arrays).
 
         means Mx3 metres, rotations Mx4 (x, y, z, w), scales Mx2 (or Mx3, third ignored) standard
-        deviations in metres (> 0), opacities M in (0, 1), colors Mx3 RGB, flags M int32 (default 0).
-        Returns the index range of the new surfels.
+        deviations in metres (> 0), opacities M in (0, 1), colors Mx3 RGB, flags M int32 (default 0),
+        sh_rest Mx3x3 (default zeros: view-independent colours). Returns the index range of the new surfels.
         """
         scales = scales.numpy() if isinstance(scales, wp.array) else np.asarray(scales, np.float32)
         n = int(scales.shape[0]) if scales.ndim else 0
@@ -93,9 +97,9 @@ class Surfels:
         if np.any(~(scales > 0)):
             raise DataError("surfel scales must be positive and finite")
         opacities = _as_numpy("opacity_logits", opacities, n)
-        return self.append_params(means, rotations, np.log(scales), _logit(opacities), colors, flags)
+        return self.append_params(means, rotations, np.log(scales), _logit(opacities), colors, flags, sh_rest)
 
-    def append_params(self, means, rotations, log_scales, opacity_logits, colors, flags=None) -> slice:
+    def append_params(self, means, rotations, log_scales, opacity_logits, colors, flags=None, sh_rest=None) -> slice:
         """Append M surfels given in the stored parametrization (log-scales Mx2, opacity logits M)."""
         n = int(np.shape(log_scales.numpy() if isinstance(log_scales, wp.array) else log_scales)[0])
         values = {
@@ -104,6 +108,7 @@ class Surfels:
             "log_scales": _as_numpy("log_scales", log_scales, n),
             "opacity_logits": _as_numpy("opacity_logits", opacity_logits, n),
             "colors": _as_numpy("colors", colors, n),
+            "sh_rest": np.zeros((n, 9), np.float32) if sh_rest is None else _as_numpy("sh_rest", sh_rest, n),
             "flags": np.zeros(n, np.int32) if flags is None else _as_numpy("flags", flags, n),
         }
         if np.any(np.linalg.norm(values["rotations"], axis=1) < 1e-12):
@@ -147,13 +152,16 @@ class Surfels:
         rot = self.rotations.numpy()[:n].astype(np.float32)
         rot /= np.linalg.norm(rot, axis=1, keepdims=True)
         scales = np.concatenate([np.exp(self.log_scales.numpy()[:n]), np.full((n, 1), FLAT_SCALE)], axis=1)
+        rest = self.sh_rest.numpy()[:n].copy()
         return SurfelCloud(self.means.numpy()[:n].copy(), rot, scales.astype(np.float32),
-                           _sigmoid(self.opacity_logits.numpy()[:n]), self.colors.numpy()[:n].copy())
+                           _sigmoid(self.opacity_logits.numpy()[:n]), self.colors.numpy()[:n].copy(),
+                           rest if np.any(rest) else None)  # (a view-independent map: no coefficients)
 
     @staticmethod
     def from_cloud(cloud: SurfelCloud, device=None, capacity: int | None = None) -> Surfels:
         surfels = Surfels(max(capacity or 0, len(cloud), 1), device=device)
-        surfels.append(cloud.positions, cloud.rotations, cloud.scales, cloud.opacities, cloud.colors)
+        surfels.append(cloud.positions, cloud.rotations, cloud.scales, cloud.opacities, cloud.colors,
+                       sh_rest=cloud.sh_rest)
         return surfels
 
     def opacities(self) -> np.ndarray:
@@ -164,7 +172,7 @@ class Surfels:
 class SurfelGrads:
     """Gradients of a scalar loss with respect to the `Surfels` parameters, same layout and capacity:
     means (vec3, per metre), rotations (quat, w.r.t. the stored unnormalized quaternion), log_scales (vec2),
-    opacity_logits (float), colors (vec3). Renderer and losses accumulate into these; `zero_()` clears them."""
+    opacity_logits (float), colors (vec3), sh_rest (mat33). Renderer and losses accumulate into these; `zero_()` clears them."""
 
     def __init__(self, surfels: Surfels):
         self.device = surfels.device
