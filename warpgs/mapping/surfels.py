@@ -172,7 +172,8 @@ class Surfels:
 class SurfelGrads:
     """Gradients of a scalar loss with respect to the `Surfels` parameters, same layout and capacity:
     means (vec3, per metre), rotations (quat, w.r.t. the stored unnormalized quaternion), log_scales (vec2),
-    opacity_logits (float), colors (vec3), sh_rest (mat33). Renderer and losses accumulate into these; `zero_()` clears them."""
+    opacity_logits (float), colors (vec3), sh_rest (mat33). Renderer and losses accumulate into these; `zero_()`
+    clears them."""
 
     def __init__(self, surfels: Surfels):
         self.device = surfels.device
