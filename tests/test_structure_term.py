@@ -85,8 +85,8 @@ def _mapper(width, height, **mapping):
 def test_the_mapper_adds_the_term_where_iterations_render_whole_images():
     """The frame's own rasterizer within the pixel budget, the coarse grid's beyond it, none where only tile
     samples are rendered or the weight is 0."""
-    assert _mapper(64, 48).structure_terms == {}
-    within = _mapper(64, 48, lambda_ssim=0.2)
+    assert _mapper(64, 48, lambda_ssim=0.0).structure_terms == {}
+    within = _mapper(64, 48)
     assert list(within.structure_terms) == [within.raster]
     beyond = _mapper(64, 48, lambda_ssim=0.2, pixels_per_iteration=768)
     (term,) = beyond.structure_terms.values()

@@ -132,7 +132,10 @@ class MappingConfig:
     the tiles sampled and of the coarse iterations.
     lambda_ssim: weight of a structural term lambda_ssim (1 - SSIM) beside the L1 colour term, as 3D Gaussian
     splatting adds it (warpgs.mapping.structure), on the iterations that render the whole image (those on the
-    coarse grid, and every iteration of an image within pixels_per_iteration); 0: off, the paper's loss.
+    coarse grid, and every iteration of an image within pixels_per_iteration); 0: off, the paper's loss. Default
+    0.2, 3D Gaussian splatting's: on studio at 640x480, every 5th frame, the held-out views went from 27.40 dB /
+    SSIM 0.966 / LPIPS 0.096 with 0 to 27.44 / 0.968 / 0.082 with 0.2 and 27.41 / 0.968 / 0.081 with 0.4
+    (docs/RESULTS.md).
     sh_degree: 0, each surfel's colour is the same from every side (the paper's); 1, it varies with the viewing
     direction by degree-1 spherical harmonics (3 x 3 coefficients a surfel, warpgs.arrays.SurfelCloud), for
     glossy surfaces; the files carry them (surfels.ply's f_rest, the ParticleField's coefficients).
@@ -150,7 +153,7 @@ class MappingConfig:
     lambda_plane: float = field(default=0.05, metadata=_range(0))
     lambda_normal: float = field(default=0.2, metadata=_range(0))
     lambda_sparse: float = field(default=0.001, metadata=_range(0))
-    lambda_ssim: float = field(default=0.0, metadata=_range(0))
+    lambda_ssim: float = field(default=0.2, metadata=_range(0))
     sh_degree: Literal[0, 1] = 0
     knn: int = field(default=4, metadata=_range(1, 16))
     init_scale: float = field(default=1.5, metadata=_range(0, lo_open=True))
