@@ -25,9 +25,9 @@ class StructureTerm:
         self._taps = wp.array(gaussian_window().astype("float32"), dtype=float, device=device)
         # per pixel: the products, their row sums and their window sums; then the same for the partials
         self._moments, self._moment_rows, self._stats = (
-            wp.zeros((n, structure_kernels.MOMENTS), dtype=float, device=device) for _ in range(3))
+            wp.zeros(n, dtype=structure_kernels.Moments, device=device) for _ in range(3))
         self._partials, self._partial_rows, self._windowed = (
-            wp.zeros((n, structure_kernels.PARTIALS), dtype=float, device=device) for _ in range(3))
+            wp.zeros(n, dtype=structure_kernels.Partials, device=device) for _ in range(3))
 
     def add(self, color: wp.array, target: wp.array, loss: wp.array, grad_color: wp.array):
         """Adds weight x (1 - mean SSIM) into loss[LOSS_SSIM] and its gradient into grad_color (both images of
