@@ -138,7 +138,10 @@ class MappingConfig:
     (docs/RESULTS.md).
     sh_degree: 0, each surfel's colour is the same from every side (the paper's); 1, it varies with the viewing
     direction by degree-1 spherical harmonics (3 x 3 coefficients a surfel, warpgs.arrays.SurfelCloud), for
-    glossy surfaces; the files carry them (surfels.ply's f_rest, the ParticleField's coefficients).
+    glossy surfaces; the files carry them (surfels.ply's f_rest, the ParticleField's coefficients). Default 0:
+    on livingroom1 at 640x480 degree 1 gained 0.05 dB / 0.0025 SSIM / 0.005 LPIPS between the views, on the
+    Lambertian studio nothing, for 36 more bytes a surfel and as many in gradients, twice that in moments
+    (docs/RESULTS.md).
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
