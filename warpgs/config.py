@@ -140,8 +140,8 @@ class MappingConfig:
     direction by degree-1 spherical harmonics (3 x 3 coefficients a surfel, warpgs.arrays.SurfelCloud), for
     glossy surfaces; the files carry them (surfels.ply's f_rest, the ParticleField's coefficients). Default 0:
     on livingroom1 at 640x480 degree 1 gained 0.05 dB / 0.0025 SSIM / 0.005 LPIPS between the views, on the
-    Lambertian studio nothing, for 36 more bytes a surfel and as many in gradients, twice that in moments
-    (docs/RESULTS.md).
+    Lambertian studio nothing, for Adam's moments of the coefficients (72 bytes a surfel) and their steps; the
+    coefficients and their gradients (72 bytes) are kept at either degree (docs/RESULTS.md).
     lowpass_px: sigma (pixels) of the screen-space low-pass filter of the renders the map is fitted with and
     rendered by, as in 2D Gaussian splatting: a surfel's weight at a pixel is the larger of its ray-plane
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
