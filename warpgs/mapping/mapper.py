@@ -225,7 +225,8 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         s = self.surfels
         s.count = 0
         s.reserve(int(d["capacity"]))
-        # (a checkpoint from before view-dependent colours has no sh_rest: its colours are view-independent)
+        # (a checkpoint from before view-dependent colours, or of a map with sh_degree 0, has no sh_rest or no
+        # moments of it: its colours are view-independent, and Adam starts them afresh)
         def put_saved(dest: wp.array, key: str):
             if key in d:
                 put(dest, d[key])
@@ -240,7 +241,7 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
             put_saved(getattr(self.grads, name), f"grads/{name}")
         for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
             for name in arrays.specs:
-                put(getattr(arrays, name), d[f"{prefix}/{name}"])
+                put_saved(getattr(arrays, name), f"{prefix}/{name}")
         self.next_uid = int(d["next_uid"])
         offload = section(d, "offload")
         if self.offload is not None and offload:
