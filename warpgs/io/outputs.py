@@ -109,9 +109,12 @@ class RunOutputs:
         signatures = {}
         for cid, part in zip(chunk_ids.tolist(), np.split(order, starts[1:])):
             chunk = cloud.subset(part)
-            # count and coordinate sums: any surfel added, pruned or moved changes them
-            signatures[cid] = (len(part), float(chunk.positions.astype(np.float64).sum()),
-                               float(chunk.colors.astype(np.float64).sum()))
+            # count and coordinate sums: any surfel added, pruned, moved or recoloured changes them (the colour's
+            # sum takes in its view-dependent coefficients)
+            shown = chunk.colors.astype(np.float64).sum()
+            if chunk.sh_rest is not None:
+                shown += chunk.sh_rest.astype(np.float64).sum()
+            signatures[cid] = (len(part), float(chunk.positions.astype(np.float64).sum()), float(shown))
             if self.written_surfels.get(cid) != signatures[cid]:
                 out[cid] = chunk
         for cid in set(self.written_surfels) - set(signatures):
