@@ -26,7 +26,10 @@ def frames():
     return list(itertools.islice(source, FLOOR_FRAMES.start, FLOOR_FRAMES.start + FRAMES))
 
 
-CUDA_TOLERANCES = (1e-5, 1e-3, 1e-3)  # metres; unit normals; RGB in [0, 1]
+# metres; unit normals; RGB in [0, 1]. CUDA's runs differ from run to run, overlap or not: its atomic gradient sums
+# are unordered, and Adam's normalised steps make a rounding difference in a near-zero gradient a whole step (up to
+# 0.17 mm on the tiny scene, docs/results/h100/cuda_tests.txt). A race would misplace vertices by far more.
+CUDA_TOLERANCES = (1e-3, 1e-3, 1e-3)
 
 
 def _mesh(rec: warpgs.Reconstructor):
