@@ -329,6 +329,19 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert exit_info.value.code == 2
 
 
+def test_bench_reports_the_live_allocations_every_n_frames(tmp_path):
+    """--allocations: Warp's tracker lists the map's arrays by call site, here the surfels' parameters."""
+    _tools()
+    import bench
+
+    out = tmp_path / "bench"
+    assert bench.main(["--scene", "room", "--device", "cpu", "--frames", "4", "--width", "48", "--iterations", "1",
+                       "--allocations", "2", "--out", str(out)]) == 0
+    reports = (out / "allocations.txt").read_text().split("# after mapped frame ")[1:]
+    assert [r.split(" ")[0] for r in reports] == ["2", "4"]
+    assert all("Live cpu allocations" in r and "surfels.py" in r for r in reports)
+
+
 def test_bench_gpu_activity_needs_a_cuda_device(tmp_path, capsys):
     _tools()
     import bench

@@ -23,7 +23,10 @@ store_update_median: per-frame medians of the store's counts (sites, context: su
 them, faces_built, band_faces; widened: 1 where a second rebuild ran around the first one's gaps, with
 widened_sites and widened_context), which the store_update time follows.
 FPS is mapped frames over the summed step time (frame loading and rendering of held-out views excluded).
-Memory: the Warp memory pool's high-water mark on CUDA and the process's peak RSS. Afterwards mesh.ply and
+Memory: the Warp memory pool's high-water mark on CUDA (gpu_peak_mb) and the process's peak RSS; on CUDA also
+what the frame source holds in the pool once opened (gpu_source_mb: a synthetic scene's renderer, about 490 MB at
+1200x900, where a sensor's frames would take nothing) and the high-water mark less that (gpu_map_peak_mb: the
+reconstruction's own). Afterwards mesh.ply and
 surfels.ply are written (their sizes reported, and the mesh's open, non-manifold and flipped edges:
 warpgs.eval.evaluate.edge_topology), the mesh is scored against the ground truth where the source
 has one (warpgs.eval.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
@@ -56,6 +59,8 @@ from profiling import GpuActivity, write_profile  # noqa: E402
 from scene_args import add_scene_arguments, load_scene, scene_frames  # noqa: E402
 from scoring import add_scoring_arguments, mesh_edges, score_held_out, score_mesh_against  # noqa: E402
 from tool_runs import command_line, git_commit, run_tool, write_result  # noqa: E402
+
+ALLOCATIONS_LISTED = 40  # per device in each --allocations report
 
 # Mapper methods timed inside Mapper.step, and their stage names
 MAPPER_STAGES = {"_observe": "observe", "_add": "add", "_optimise": "optimise", "_prune": "prune",
@@ -111,6 +116,18 @@ FRAME_SERIES = [("FPS", "fps", (0, 0, 200)), ("device pool MiB", "device_mb", (2
                 ("triangles", "triangles", (0, 120, 200))]
 
 
+def _memory_figures(device, source_mb: float | None) -> dict[str, float]:
+    """Peak host and device memory, and on CUDA the device peak less what the frame source held before the
+    reconstruction started (its allocations stay for the run: a renderer's textures and image buffers)."""
+    from warpgs.device import peak_memory_mb
+
+    figures = peak_memory_mb(device)
+    if source_mb is not None and "gpu_peak_mb" in figures:
+        figures["gpu_source_mb"] = source_mb
+        figures["gpu_map_peak_mb"] = figures["gpu_peak_mb"] - source_mb
+    return figures
+
+
 def instrument(rec, timer: StageTimer):
     timer.wrap(rec._points, "build", "points")
     timer.wrap(rec._mapper, "step", "mapper_step")
@@ -145,10 +162,18 @@ def main(argv=None) -> int:
                                 "by own time)")
     recorders.add_argument("--gpu-activity", metavar="FILE",
                            help="write the GPU's busy time per frame by kernel, copy and memset here (JSON; CUDA only)")
+    p.add_argument("--allocations", type=int, metavar="N",
+                   help="every N mapped frames append Warp's report of the live allocations (largest first, by "
+                        "call site) to allocations.txt; tracking slows allocation")
     args = p.parse_args(argv)
+    # tracks what is allocated from here on, whether or not Warp was initialised before (as in the tests)
+    with wp.ScopedMemoryTracker("bench", active=bool(args.allocations), print=False) as tracker:
+        return _bench(p, args, tracker)
 
+
+def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.ScopedMemoryTracker) -> int:
     from warpgs.api import Reconstructor
-    from warpgs.device import peak_memory_mb, resolve_device
+    from warpgs.device import resolve_device
     from warpgs.io.export import write_mesh, write_surfels_ply
     from warpgs.sources import open_source
 
@@ -163,6 +188,7 @@ def main(argv=None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     source = open_source(cfg.source, device=device)
+    source_mb = device_mb(device)  # before the reconstruction allocates anything
     rec = Reconstructor(cfg, device=device)
     timer = StageTimer(device)
     mapped, held_out, step_seconds, store_stats, per_frame = [], [], [], [], []
@@ -193,6 +219,10 @@ def main(argv=None) -> int:
         # what culling needs of a mapped frame; colour is not kept
         mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
+        if args.allocations and rec.frames % args.allocations == 0:
+            with open(out_dir / "allocations.txt", "a") as report:
+                report.write(f"# after mapped frame {rec.frames} (frame {frame.index}), {rec.counts()}\n")
+                tracker.report(file=report, max_items=ALLOCATIONS_LISTED)
 
     if step_seconds:  # the update still waiting with meshing.overlap belongs to the last frame
         start = time.perf_counter()
@@ -225,7 +255,7 @@ def main(argv=None) -> int:
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
         "stage_ms_median": timer.medians(args.warmup),
         "store_update_median": _store_medians(store_stats[args.warmup:] or store_stats),
-        **peak_memory_mb(device),
+        **_memory_figures(device, source_mb),
         **rec.counts(),
         **{f"train_{k}": v for k, v in rec.quality().items()},
     }

@@ -34,7 +34,8 @@ MESH_COLUMNS = (("accuracy_cm", "Acc. (cm)", "{:.2f}"), ("completion_cm", "Comp.
 VIEW_COLUMNS = (("heldout_psnr", "PSNR (dB)", "{:.2f}"), ("heldout_ssim", "SSIM", "{:.3f}"),
                 ("heldout_lpips", "LPIPS", "{:.3f}"), ("fps", "FPS", "{:.2f}"),
                 ("frame_ms_median", "ms/frame", "{:.0f}"),
-                ("gpu_peak_mb", "GPU peak (MB)", "{:.0f}"), ("host_peak_mb", "RSS peak (MB)", "{:.0f}"),
+                ("gpu_peak_mb", "GPU peak (MB)", "{:.0f}"), ("gpu_map_peak_mb", "GPU map peak (MB)", "{:.0f}"),
+                ("host_peak_mb", "RSS peak (MB)", "{:.0f}"),
                 ("triangles", "triangles", "{:,}"), ("mesh_mb", "mesh (MB)", "{:.1f}"))
 
 # the order of Reconstructor.step (see tools/bench.py)
