@@ -116,12 +116,10 @@ FRAME_SERIES = [("FPS", "fps", (0, 0, 200)), ("device pool MiB", "device_mb", (2
                 ("triangles", "triangles", (0, 120, 200))]
 
 
-def _memory_figures(device, source_mb: float | None) -> dict[str, float]:
-    """Peak host and device memory, and on CUDA the device peak less what the frame source held before the
-    reconstruction started (its allocations stay for the run: a renderer's textures and image buffers)."""
-    from warpgs.device import peak_memory_mb
-
-    figures = peak_memory_mb(device)
+def _memory_figures(peaks: dict[str, float], source_mb: float | None) -> dict[str, float]:
+    """The peaks (warpgs.device.peak_memory_mb) and on CUDA the device peak less what the frame source held
+    before the reconstruction started (its allocations stay for the run: a renderer's textures and buffers)."""
+    figures = dict(peaks)
     if source_mb is not None and "gpu_peak_mb" in figures:
         figures["gpu_source_mb"] = source_mb
         figures["gpu_map_peak_mb"] = figures["gpu_peak_mb"] - source_mb
@@ -173,7 +171,7 @@ def main(argv=None) -> int:
 
 def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.ScopedMemoryTracker) -> int:
     from warpgs.api import Reconstructor
-    from warpgs.device import resolve_device
+    from warpgs.device import peak_memory_mb, resolve_device
     from warpgs.io.export import write_mesh, write_surfels_ply
     from warpgs.sources import open_source
 
@@ -255,7 +253,7 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
         "stage_ms_median": timer.medians(args.warmup),
         "store_update_median": _store_medians(store_stats[args.warmup:] or store_stats),
-        **_memory_figures(device, source_mb),
+        **_memory_figures(peak_memory_mb(device), source_mb),
         **rec.counts(),
         **{f"train_{k}": v for k, v in rec.quality().items()},
     }

@@ -218,30 +218,26 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         if tuple(int(v) for v in d["size"]) != (self.width, self.height):
             raise DataError(f"checkpoint is for {tuple(d['size'])} frames, this mapper for {self.width}x{self.height}")
         self.keyframes.load_state_dict(d)
-        def put(dest: wp.array, values: np.ndarray):  # the saved slots; a larger capacity keeps zeros past them
+        def put(dest: wp.array, key: str):  # the saved slots; a larger capacity keeps zeros past them
             dest.zero_()
-            wp.copy(dest, wp.array(values, dtype=dest.dtype, device=self.device), count=len(values))
+            # a checkpoint from before view-dependent colours, or of a map with sh_degree 0, has no coefficients
+            # or no moments of them: its colours are view-independent, and Adam starts them afresh
+            if key in d or "sh_rest" not in key:
+                values = d[key]
+                wp.copy(dest, wp.array(values, dtype=dest.dtype, device=self.device), count=len(values))
 
         s = self.surfels
         s.count = 0
         s.reserve(int(d["capacity"]))
-        # (a checkpoint from before view-dependent colours, or of a map with sh_degree 0, has no sh_rest or no
-        # moments of it: its colours are view-independent, and Adam starts them afresh)
-        def put_saved(dest: wp.array, key: str):
-            if key in d:
-                put(dest, d[key])
-            else:
-                dest.zero_()
-
         for name in (*PARAMETERS, "flags"):
-            put_saved(getattr(s, name), f"surfels/{name}")
+            put(getattr(s, name), f"surfels/{name}")
         s.count = int(d["count"])
         self._sync_capacity()
         for name in PARAMETERS:
-            put_saved(getattr(self.grads, name), f"grads/{name}")
+            put(getattr(self.grads, name), f"grads/{name}")
         for prefix, arrays in (("adam", self.optimizer.state), ("state", self.state)):
             for name in arrays.specs:
-                put_saved(getattr(arrays, name), f"{prefix}/{name}")
+                put(getattr(arrays, name), f"{prefix}/{name}")
         self.next_uid = int(d["next_uid"])
         offload = section(d, "offload")
         if self.offload is not None and offload:
