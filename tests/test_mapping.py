@@ -4,6 +4,7 @@ bounded surfel count when the camera stays, freezing of regions observed often e
 import numpy as np
 import pytest
 import warp as wp
+from same_runs import assert_same_points
 
 from warpgs.config import config_from_dict
 from warpgs.mapping.mapper import Mapper
@@ -129,9 +130,7 @@ def test_a_pixel_budget_the_image_does_not_exceed_fits_every_pixel(device):
         for frame in open_source(cfg.source, device=device):
             mapper.step(frame, points.build(frame))
         maps.append(mapper.surfels.means.numpy()[: mapper.surfels.count])
-    assert maps[0].shape == maps[1].shape
-    # the CPU maps bit for bit alike; CUDA's atomics add in any order
-    np.testing.assert_allclose(maps[1], maps[0], rtol=0, atol=0 if device == "cpu" else 1e-4)
+    assert_same_points((maps[1],), (maps[0],), device)
 
 
 def test_a_surfel_for_a_block_of_pixels_takes_their_mean_colour(device):

@@ -5,6 +5,7 @@ import itertools
 
 import numpy as np
 import pytest
+from same_runs import assert_same_mesh, assert_same_points, same_count
 from test_api import FLOOR_FRAMES, tiny_config
 
 import warpgs
@@ -26,12 +27,6 @@ def frames():
     return list(itertools.islice(source, FLOOR_FRAMES.start, FLOOR_FRAMES.start + FRAMES))
 
 
-# metres; unit normals; RGB in [0, 1]. CUDA's runs differ from run to run, overlap or not: its atomic gradient sums
-# are unordered, and Adam's normalised steps make a rounding difference in a near-zero gradient a whole step (up to
-# 0.17 mm on the tiny scene, docs/results/h100/cuda_tests.txt). A race would misplace vertices by far more.
-CUDA_TOLERANCES = (1e-3, 1e-3, 1e-3)
-
-
 def _mesh(rec: warpgs.Reconstructor):
     return rec.store.finished_mesh().arrays()
 
@@ -43,18 +38,13 @@ def test_overlapped_updates_make_the_same_mesh_one_step_later(device, frames):
     assert got[0] == MeshDelta()  # nothing to update before the first frame was mapped
     assert got[1:] == expected[:-1]
     assert any(expected)
-    assert alone.counts()["surfels"] == overlapped.counts()["surfels"]
+    assert same_count(alone.counts()["surfels"], overlapped.counts()["surfels"], device)
     trailing = overlapped.counts()["triangles"]
     assert overlapped.flush() == expected[-1]
     assert overlapped.flush() == MeshDelta()  # nothing waits any more
-    assert overlapped.counts()["triangles"] == alone.counts()["triangles"] != trailing
-    (vertices_a, faces_a, *shading_a), (vertices_b, faces_b, *shading_b) = _mesh(alone), _mesh(overlapped)
-    np.testing.assert_array_equal(faces_a, faces_b)
-    # CUDA's float atomics add the gradients in no fixed order, so two CUDA maps differ by rounding that the
-    # optimisation carries on: on an H200 vertices 5.9e-9 m apart and normals up to 9.3e-5; the CPU's runs are
-    # bit-identical
-    for a, b, tolerance in zip((vertices_a, *shading_a), (vertices_b, *shading_b), CUDA_TOLERANCES):
-        np.testing.assert_allclose(a, b, rtol=0, atol=0.0 if device == "cpu" else tolerance)
+    assert overlapped.counts()["triangles"] != trailing
+    assert same_count(overlapped.counts()["triangles"], alone.counts()["triangles"], device)
+    assert_same_mesh(_mesh(alone), _mesh(overlapped), device)
 
 
 def test_views_and_checkpoints_bring_the_mesh_up_to_date_and_report_it_later(frames):
@@ -166,3 +156,18 @@ def test_overlapped_updates_with_surfels_moving_off_the_device_make_the_same_mes
         meshes.append(_mesh(rec))
     for a, b in zip(*meshes):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_cuda_comparison_allows_rounding_and_catches_a_misplaced_share():
+    """tests/same_runs.py on CUDA: rounding-sized moves and one surfel more pass; 5 % of the points 1 cm off fail."""
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0.0, 2.0, (2000, 3))
+    colours = rng.uniform(0.0, 1.0, (2000, 3))
+    rounded = (points[1:] + rng.uniform(-2e-4, 2e-4, (1999, 3)), colours[1:])
+    assert_same_points((points, colours), rounded, "cuda:0")
+    misplaced = points.copy()
+    misplaced[::20] += 0.01
+    with pytest.raises(AssertionError, match="100 of 2000 points unmatched"):
+        assert_same_points((misplaced, colours), (points, colours), "cuda:0")
+    with pytest.raises(AssertionError):
+        assert_same_points((points, colours), (points[1:], colours[1:]), "cpu")

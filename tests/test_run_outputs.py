@@ -11,8 +11,8 @@ import yaml
 from conftest import DEVICES
 from PIL import Image
 from pxr import UsdGeom, UsdVol
+from same_runs import assert_same_mesh
 from test_api import tiny_config
-from test_overlap import CUDA_TOLERANCES
 from test_usd import open_stage, validation_errors
 
 import warpgs
@@ -175,10 +175,9 @@ def test_a_run_with_overlapped_mesh_updates_writes_the_same_files(tmp_path, devi
         assert (overlapped / "mesh.ply").read_bytes() == (alone / "mesh.ply").read_bytes()
         for name in layers:
             assert (overlapped / "layers" / name).read_bytes() == (alone / "layers" / name).read_bytes(), name
-    else:  # CUDA's runs differ from run to run (see CUDA_TOLERANCES): the same faces, near vertices
+    else:  # CUDA's runs differ from run to run (tests/same_runs.py)
         a, b = (trimesh.load(out / "mesh.ply", process=False) for out in (alone, overlapped))
-        np.testing.assert_array_equal(a.faces, b.faces)
-        np.testing.assert_allclose(a.vertices, b.vertices, rtol=0, atol=CUDA_TOLERANCES[0])
+        assert_same_mesh((a.vertices, a.faces), (b.vertices, b.faces), device)
     stage = open_stage(overlapped / "scene.usda")
     assert stage_triangles(stage) == summary["triangles"] + summary["hole_triangles"] + summary["margin_triangles"]
 
