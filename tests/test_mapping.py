@@ -308,3 +308,37 @@ def test_frozen_regions_stay_closed_on_revisits(device):
         for frame in frames:
             mapper.step(frame, points.build(frame))
     assert inside(regions) <= 1.1 * first_lap
+
+
+def test_convergence_ends_the_iterations_where_the_loss_fell_by_less_than_the_tolerance():
+    from warpgs.mapping.fitting import _Convergence
+
+    converged = _Convergence(0.1)
+    assert [converged(loss) for loss in (1.0, 0.8, 0.75)] == [False, False, True]  # fell 20 %, then 6 %
+    rising = _Convergence(0.1)
+    assert [rising(loss) for loss in (0.5, 0.6)] == [False, True]
+
+
+def test_a_converged_frame_runs_two_blocks_each_ending_on_the_newest_frame(device):
+    """mapping.converge_tol 1 takes any fall as too small: each frame stops after its second check, the
+    checks' iterations fit the newest frame, and the frame reports the iterations it ran; 0 runs them all."""
+    frames = list(open_source(_config(3).source, device=device))
+    for tol, expected in ((1.0, 10), (0.0, 30)):
+        cfg = _config(3, iterations=30, converge_every=5, converge_tol=tol)
+        points = PointCloudBuilder(W, H, device=device)
+        mapper = Mapper(cfg, W, H, device=device)
+        loaded = []
+        load = mapper.keyframes.load
+
+        def recording(ring, slot, *images):
+            loaded.append((ring is mapper.keyframes.window, slot))
+            return load(ring, slot, *images)
+
+        mapper.keyframes.load = recording
+        for frame in frames:
+            loaded.clear()
+            stats = mapper.step(frame, points.build(frame))
+            assert stats.iterations == expected == len(loaded)
+            newest = (True, mapper.keyframes.window.newest())
+            if tol > 0:
+                assert loaded[4] == loaded[9] == newest

@@ -213,7 +213,8 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
         timer.end_frame()
         store_stats.append(dict(rec.store.stats))
         per_frame.append({"frame": frame.index, "ms": 1e3 * step_seconds[-1], "fps": 1.0 / step_seconds[-1],
-                          "host_rss_mb": rss_mb(), "device_mb": device_mb(device), **rec.counts()})
+                          "iterations": rec.last_stats.iterations, "host_rss_mb": rss_mb(),
+                          "device_mb": device_mb(device), **rec.counts()})
         # what culling needs of a mapped frame; colour is not kept
         mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
@@ -246,11 +247,14 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
                      "height": mapped[0].depth.shape[0] if mapped else None,
                      "iterations": cfg.resolved_iterations(), "window": cfg.resolved_window(),
                      "past_frames": cfg.mapping.past_frames, "past_share": cfg.mapping.past_share,
+                     "converge_tol": cfg.mapping.converge_tol,
                      "depth_noise": cfg.source.depth_noise, "warmup": args.warmup,
                      "overlap": cfg.meshing.overlap,
                      "tile": rec._mapper.raster.tile if rec._mapper is not None else None},
         "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
+        # iterations run per frame, a mean: fewer than settings.iterations where frames converged
+        "iterations_mean": float(np.mean([f["iterations"] for f in per_frame])) if per_frame else 0.0,
         "stage_ms_median": timer.medians(args.warmup),
         "store_update_median": _store_medians(store_stats[args.warmup:] or store_stats),
         **_memory_figures(peak_memory_mb(device), source_mb),

@@ -120,6 +120,10 @@ class MappingConfig:
     A frame joins them where the camera moved past_min_move metres or turned past_min_turn degrees since the
     last one that joined. With memory budgets (memory.*) only past frames taken near the
     camera count, as regions farther than memory.keep_radius may be off the device.
+    converge_tol / converge_every: fewer iterations once the frame's loss has converged: every converge_every-th
+    iteration fits the newest frame, and after the second such one the frame's iterations end where the newest
+    frame's loss fell by less than converge_tol (relative) since the one before; `iterations` stay the most.
+    0: always `iterations`, the paper's.
     pixels_per_iteration: each iteration renders and fits a uniform random sample of the image's tiles holding
     at least this many pixels (the image terms then estimate the whole image's mean, unbiased), so an
     iteration's cost is bounded whatever the resolution; None, or a budget the image does not exceed: every
@@ -178,6 +182,8 @@ class MappingConfig:
     past_share: float = field(default=0.3, metadata=_range(0, 1))
     past_min_move: float = field(default=0.05, metadata=_range(0))
     past_min_turn: float = field(default=5.0, metadata=_range(0))
+    converge_tol: float = field(default=0.0, metadata=_range(0, 1))
+    converge_every: int = field(default=10, metadata=_range(1))
     seed: int = 0
     lowpass_px: float = field(default=0.0, metadata=_range(0))
 

@@ -17,6 +17,10 @@ __all__ = ["MapFitting", "PAST_FRAME_REACH", "LOSS_TERMS"]
 LOSS_TERMS = ("color", "depth", "plane", "normal", "sparse", "ssim")
 """The slots of the loss buffers (kernels/losses.py LOSS_*, kernels/structure.py LOSS_SSIM)."""
 
+FRAME_TERMS = tuple(LOSS_TERMS.index(term) for term in ("color", "depth", "ssim"))
+"""The slots of the frame's own loss, its image terms, whose convergence mapping.converge_tol watches (the surfel
+terms are the map's, and the sparse one falls without end as opacities saturate)."""
+
 PAST_FRAME_REACH = 0.25
 """With memory budgets, past frames count only where their camera lies within this share of the offload's
 keep_radius of the newest camera (see MapFitting._optimise)."""
@@ -44,7 +48,7 @@ class MapFitting:
         st.total_contrib.zero_()
         st.total_depth_win.zero_()
         st.total_hidden.zero_()
-        self._window_iterations = 0
+        self._window_iterations = self.iterations_run = 0
         if n == 0 or self.iterations == 0:
             if beside is not None:
                 beside()
@@ -64,7 +68,11 @@ class MapFitting:
         # that what they see is on the device about as far out as in the window's views.
         near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
         picks = self.keyframes.choose(self.iterations, self._rng, near)
-        self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
+        every = self.cfg.converge_every if self.cfg.converge_tol > 0 else 0
+        if every:  # each block of iterations ends on the newest frame
+            for i in range(every - 1, len(picks), every):
+                picks[i] = (window, window.newest())
+        converged = _Convergence(self.cfg.converge_tol)
         tiles = None
         if self.raster.sampled_share < 1.0:
             sample = self.raster.tile_list.shape[0]
@@ -86,10 +94,19 @@ class MapFitting:
             kind = (ring is self.keyframes.past, bool(coarse[i]))
             if not captures:
                 self._iteration(*kind)
-                continue
-            if kind not in graphs:
-                graphs[kind] = self._capture(lambda: self._iteration(*kind))
-            wp.capture_launch(graphs[kind])
+            else:
+                if kind not in graphs:
+                    graphs[kind] = self._capture(lambda: self._iteration(*kind))
+                wp.capture_launch(graphs[kind])
+            if every and (i + 1) % every == 0 and i + 1 < len(picks):
+                if beside is not None:  # while the device works through the first block
+                    beside()
+                    beside = None
+                if converged(float(self._loss.numpy()[list(FRAME_TERMS)].sum())):
+                    picks = picks[: i + 1]
+                    break
+        self.iterations_run = len(picks)
+        self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
         if beside is not None:
             beside()
         if self.raster.overflow_count() > 0:
@@ -173,3 +190,15 @@ class MapFitting:
         self.optimizer.step(skip_unseen=sampled)
         if counting:
             self._accumulate_counts(out)
+
+
+class _Convergence:
+    """Whether a frame's optimisation has converged (mapping.converge_tol): called with the newest frame's loss at
+    the end of each block of iterations, true once it fell by less than `tol` of itself over the last block."""
+
+    def __init__(self, tol: float):
+        self.tol, self.last = tol, None
+
+    def __call__(self, loss: float) -> bool:
+        last, self.last = self.last, loss
+        return last is not None and last - loss < self.tol * last

@@ -45,13 +45,15 @@ __all__ = ["Mapper", "FrameStats"]
 
 @dataclass
 class FrameStats:
-    """What one mapping step did. loss: mean total loss per iteration of the last iteration's terms."""
+    """What one mapping step did. loss: the loss terms of the last iteration on a window frame. iterations: those
+    run (fewer than mapping.iterations where the frame's loss converged, mapping.converge_tol)."""
 
     added_opaque: int
     added_transparent: int
     pruned: int
     frozen: int
     loss: dict[str, float]
+    iterations: int
 
 
 
@@ -136,6 +138,7 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self._key_capacity = 0
         self._coarse_key_capacity = 0
         self._window_iterations = 0  # of the last frame's iterations, those on window frames
+        self.iterations_run = 0  # the last frame's iterations
         # graphs replay an iteration for the cost of one launch; CPU graphs run the same kernels in order
         self.use_graphs = True
         self._rng = np.random.default_rng(self.cfg.seed)
@@ -172,7 +175,7 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         frozen = self._freeze()
         if self.offload is not None:
             self.offload.after_step(self, frame.T_wc)
-        return FrameStats(added_opaque, added_transparent, pruned, frozen, loss)
+        return FrameStats(added_opaque, added_transparent, pruned, frozen, loss, self.iterations_run)
 
     def frame_images(self) -> tuple[wp.array, wp.array]:
         """The device colour (vec3, [0, 1]) and depth (metres, 0 = none) of the frame mapped last, flat H*W."""
