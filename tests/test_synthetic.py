@@ -273,3 +273,17 @@ def test_supersampled_colour_is_the_pixel_area_mean(device):
     np.testing.assert_array_equal(view.depth, fine.depth[1::3, 1::3])
     centre = SceneRenderer(scene, SMALL, device, supersample=1).render(T_wc)
     np.testing.assert_allclose(view.depth, centre.depth, atol=1e-5)
+
+
+def test_a_view_rendered_in_bands_of_rows_is_the_whole_view(device, monkeypatch):
+    """Bands of 7 rows (the last one shorter) cast the same rays as one band of the whole image."""
+    scene = get_scene("studio")
+    T_wc = scene.trajectory.pose(30)
+    whole = SceneRenderer(scene, SMALL, device).render(T_wc)
+    monkeypatch.setattr(synthetic, "BAND_FINE_PIXELS", 9 * SMALL.width * 7)
+    renderer = SceneRenderer(scene, SMALL, device)
+    assert renderer.band_rows == 7 and SMALL.height % 7 != 0
+    banded = renderer.render(T_wc)
+    for name in ("rgb", "depth", "normal", "primitive", "cos_incidence"):
+        np.testing.assert_array_equal(getattr(banded, name), getattr(whole, name), err_msg=name)
+    assert (whole.depth > 0).mean() > 0.9

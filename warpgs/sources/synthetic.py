@@ -31,6 +31,10 @@ __all__ = ["SyntheticSource", "SceneRenderer", "RenderedView", "kinect_depth_noi
 KEY_LIGHT = np.array([0.35, 0.55, 1.0]) / np.linalg.norm([0.35, 0.55, 1.0])
 FILL_LIGHT = np.array([-0.6, -0.4, 0.3]) / np.linalg.norm([-0.6, -0.4, 0.3])
 AMBIENT, KEY, FILL = 0.5, 0.4, 0.2
+# Fine (supersampled) pixels a view is cast in at once: a band of image rows at a time, so the renderer's device
+# buffers (52 bytes a fine pixel) stay near 52 MiB whatever the resolution (at 1200x900, supersampled 3x, the whole
+# image took 486 MB), beside the map's own memory on the same device.
+BAND_FINE_PIXELS = 2**20
 
 
 def _warp_seed(seed: int) -> int:
@@ -74,7 +78,9 @@ class SceneRenderer:
                                         s * (intrinsics.cy + 0.5) - 0.5)
         self.device = resolve_device(device, "source")
         self.seed = _warp_seed(seed)
-        self.raycaster = MeshRaycaster((scene.vertices, scene.faces), s * self.width, s * self.height, self.device)
+        self.band_rows = max(1, min(self.height, BAND_FINE_PIXELS // (s * s * self.width)))
+        self.raycaster = MeshRaycaster((scene.vertices, scene.faces), s * self.width, s * self.band_rows,
+                                       self.device)
         tex = scene.texture_table()
         with wp.ScopedDevice(self.device):
             self.indices = self.raycaster.mesh.indices
@@ -84,37 +90,50 @@ class SceneRenderer:
             self.tex_colors = wp.array(tex["colors"], dtype=wp.mat33)
             self.tex_scale = wp.array(tex["scale"], dtype=wp.float32)
             self.tex_axis = wp.array(tex["axis"], dtype=wp.vec3)
-            self.rgb = wp.zeros((s * self.height, s * self.width), dtype=wp.vec3)
+            self.rgb = wp.zeros((s * self.band_rows, s * self.width), dtype=wp.vec3)
         # Unit ray directions in the camera frame, for the incidence angle of the noise model.
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], -1)
         self.rays_cam = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
     def render(self, T_wc: np.ndarray) -> RenderedView:
-        """Render the view of camera-to-world pose T_wc (4x4, OpenCV axes)."""
+        """Render the view of camera-to-world pose T_wc (4x4, OpenCV axes), a band of band_rows rows at a time."""
+        h, w = self.height, self.width
+        rgb = np.zeros((h, w, 3), np.float32)
+        depth = np.zeros((h, w), np.float32)
+        face = np.zeros((h, w), np.int32)
+        normal = np.zeros((h, w, 3), np.float32)
+        for top in range(0, h, self.band_rows):
+            rows = slice(top, min(h, top + self.band_rows))
+            rgb[rows], depth[rows], face[rows], normal[rows] = self._render_band(T_wc, top, rows.stop - top)
+        hit = face >= 0
+        primitive = np.where(hit, self.scene.face_primitive[np.where(hit, face, 0)], -1).astype(np.int32)
+        ray_world = self.rays_cam @ np.asarray(T_wc, dtype=np.float64)[:3, :3].T
+        cos_incidence = np.abs(np.sum(normal * ray_world, axis=-1)).astype(np.float32)
+        return RenderedView(rgb, depth, normal, primitive, cos_incidence)
+
+    def _render_band(self, T_wc: np.ndarray, top: int, rows: int):
+        """Colour, depth, face and normal (host arrays) of `rows` image rows from row `top` on."""
         from ..kernels import raycast as raycast_kernels
 
         s, c = self.supersample, self.supersample // 2
-        hits = self.raycaster.cast(self.K_fine, T_wc)
+        K_band = self.K_fine.copy()
+        K_band[1, 2] -= s * top  # the band's first fine row is row 0 of the raycaster's image
+        hits = self.raycaster.cast(K_band, T_wc)
         wp.launch(
             raycast_kernels.shade_hits,
-            dim=(s * self.height, s * self.width),
+            dim=(s * self.band_rows, s * self.width),
             inputs=[hits.face, hits.bary, hits.point, hits.normal, self.indices, self.vertex_normals,
                     self.face_primitive, self.tex_kind, self.tex_colors, self.tex_scale, self.tex_axis,
                     self.seed, wp.vec3(*KEY_LIGHT), wp.vec3(*FILL_LIGHT), AMBIENT, KEY, FILL],
             outputs=[self.rgb],
             device=self.device,
         )
-        # .numpy() of a CPU array is a view of the reused buffer: copy, so views outlive the next render.
-        face = hits.face.numpy()[c::s, c::s].copy()
-        normal = hits.normal.numpy()[c::s, c::s].copy()
-        hit = face >= 0
-        primitive = np.where(hit, self.scene.face_primitive[np.where(hit, face, 0)], -1).astype(np.int32)
-        ray_world = self.rays_cam @ np.asarray(T_wc, dtype=np.float64)[:3, :3].T
-        cos_incidence = np.abs(np.sum(normal * ray_world, axis=-1)).astype(np.float32)
-        rgb = self.rgb.numpy().reshape(self.height, s, self.width, s, 3).mean(axis=(1, 3), dtype=np.float64)
-        depth = hits.depth.numpy()[c::s, c::s].copy()
-        return RenderedView(rgb.astype(np.float32), depth, normal, primitive, cos_incidence)
+        fine = slice(0, s * rows)
+        rgb = self.rgb.numpy()[fine].reshape(rows, s, self.width, s, 3).mean(axis=(1, 3), dtype=np.float64)
+        centres = slice(c, s * rows, s)
+        return (rgb, hits.depth.numpy()[centres, c::s], hits.face.numpy()[centres, c::s],
+                hits.normal.numpy()[centres, c::s])
 
     def albedo(self, points: np.ndarray, normals: np.ndarray, primitive: np.ndarray) -> np.ndarray:
         """Procedural albedo (Nx3 float32 in [0, 1]) of world points (Nx3, metres) with unit normals on
