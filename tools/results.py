@@ -32,7 +32,7 @@ MESH_COLUMNS = (("accuracy_cm", "Acc. (cm)", "{:.2f}"), ("completion_cm", "Comp.
                 ("fscore_1cm", "F <1 cm", "{:.3f}"), ("fscore_3cm", "F <3 cm", "{:.3f}"),
                 ("fscore", "F <5 cm", "{:.3f}"))
 VIEW_COLUMNS = (("heldout_psnr", "PSNR (dB)", "{:.2f}"), ("heldout_ssim", "SSIM", "{:.3f}"),
-                ("heldout_lpips", "LPIPS", "{:.3f}"), ("fps", "FPS", "{:.2f}"),
+                ("heldout_lpips", "LPIPS", "{:.3f}"), ("_fps_median", "FPS", "{:.2f}"),
                 ("frame_ms_median", "ms/frame", "{:.0f}"),
                 ("gpu_peak_mb", "GPU peak (MB)", "{:.0f}"), ("gpu_map_peak_mb", "GPU map peak (MB)", "{:.0f}"),
                 ("host_peak_mb", "RSS peak (MB)", "{:.0f}"),
@@ -52,6 +52,10 @@ def load_records(paths) -> list[dict]:
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise DataError(f"{path}: not a bench.py / baseline_tsdf.py result: {err}") from None
         record["_file"] = str(path)
+        # frames per second of the median frame after warm-up, as ms/frame: a record's own "fps" counts every
+        # frame, the first ones' kernel compilation too
+        if record.get("frame_ms_median"):
+            record["_fps_median"] = 1e3 / record["frame_ms_median"]
         records.append(record)
     return sorted(records, key=lambda r: (r["scene"], r.get("settings", {}).get("width") or 0,
                                           r["method"] != "warpgs", r["method"]))
