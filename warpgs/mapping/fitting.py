@@ -38,9 +38,10 @@ class MapFitting:
         One iteration (render, losses, backward, Adam) is captured once per frame as a graph (one for window
         frames, one for past frames) and replayed: between replays the host only writes the chosen frame's
         camera and copies its images into the target buffers (device copies: the cameras and tile samples of all
-        the iterations are uploaded before the first), so there is no host sync inside the loop and one launch
-        per iteration. The tile-key buffer has a fixed capacity for that (twice what the newest frame
-        needs); if an iteration needed more, keys were dropped there and the capacity doubles for the next frame.
+        the iterations are uploaded before the first), so there is no host sync inside the loop (with
+        mapping.converge_tol, one per block: the newest frame's loss) and one launch per iteration. The tile-key
+        buffer has a fixed capacity for that (twice what the newest frame needs); if an iteration needed more,
+        keys were dropped there and the capacity doubles for the next frame.
         On the CPU with passes in parts (warpgs.cpu_parts) nothing is captured and each pass sizes its keys.
         """
         n = self.surfels.count
