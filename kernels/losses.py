@@ -7,21 +7,24 @@ Surfel terms (per optimized surfel, averaged over them):
   normal  lambda_n (1 - |n_g . n_p|)         (eq. 6; n_g: third column of the surfel's rotation)
   sparse  lambda_s (log a + log(1 - a))      (eq. 7; a = sigmoid(opacity logit))
 Each kernel adds its loss into `loss[slot]` (for monitoring and convergence) and its gradient into the
-optimizer's gradient arrays. Frozen surfels get neither.
+optimizer's gradient arrays. Frozen surfels get neither. The surfel terms add into LOSS_STRIPES rows of partial
+sums that `sum_loss_stripes` folds into `loss`: a hundred thousand surfels adding into the same three floats wait
+for each other (on an H100, room at 1200x900: 0.44 ms an iteration, a fifth of it).
 """
 
 import warp as wp
 
 from .splat import listed_pixel
 
-__all__ = ["image_loss_grad", "surfel_loss_grad", "quat_third_column", "LOSS_COLOR", "LOSS_DEPTH",
-           "LOSS_PLANE", "LOSS_NORMAL", "LOSS_SPARSE"]
+__all__ = ["image_loss_grad", "surfel_loss_grad", "sum_loss_stripes", "quat_third_column", "LOSS_COLOR", "LOSS_DEPTH",
+           "LOSS_PLANE", "LOSS_NORMAL", "LOSS_SPARSE", "LOSS_STRIPES"]
 
 LOSS_COLOR = wp.constant(0)
 LOSS_DEPTH = wp.constant(1)
 LOSS_PLANE = wp.constant(2)
 LOSS_NORMAL = wp.constant(3)
 LOSS_SPARSE = wp.constant(4)
+LOSS_STRIPES = wp.constant(256)  # rows of the surfel terms' partial sums (surfel i adds into row i % LOSS_STRIPES)
 
 
 @wp.func
@@ -109,21 +112,23 @@ def surfel_loss_grad(
     lambda_normal: float,
     lambda_sparse: float,
     inv_active: float,
-    loss: wp.array(dtype=float),
+    loss_stripes: wp.array2d(dtype=float),
     grad_means: wp.array(dtype=wp.vec3),
     grad_rotations: wp.array(dtype=wp.quat),
     grad_opacity_logits: wp.array(dtype=float),
 ):
-    """Plane pulling, normal consistency and sparsity of every unfrozen surfel (rotations may be unnormalized)."""
+    """Plane pulling, normal consistency and sparsity of every unfrozen surfel (rotations may be unnormalized); the
+    terms' values go into loss_stripes (LOSS_STRIPES x the loss slots, see sum_loss_stripes)."""
     i = wp.tid()
     if i >= count or (flags[i] & frozen_bit) != 0:
         return
+    row = i % LOSS_STRIPES
     n_p = anchor_normals[i]
     # eq. 5: pull the centre onto the oriented point's tangent plane
     offset = wp.dot(n_p, means[i] - anchor_points[i])
     wp_ = lambda_plane * inv_active
     grad_means[i] = grad_means[i] + n_p * (wp_ * sign(offset))
-    wp.atomic_add(loss, LOSS_PLANE, wp_ * wp.abs(offset))
+    wp.atomic_add(loss_stripes, row, LOSS_PLANE, wp_ * wp.abs(offset))
     # eq. 6: align the surfel normal with the point normal (either side)
     q = rotations[i]
     q_len = wp.length(q)
@@ -135,9 +140,20 @@ def surfel_loss_grad(
     # back through q / |q|: (I - qn qn^T) / |q|
     g_q = (g_unit - qn * wp.dot(qn, g_unit)) / q_len
     grad_rotations[i] = grad_rotations[i] + g_q
-    wp.atomic_add(loss, LOSS_NORMAL, wn * (1.0 - wp.abs(c)))
+    wp.atomic_add(loss_stripes, row, LOSS_NORMAL, wn * (1.0 - wp.abs(c)))
     # eq. 7: push opacities towards 0 or 1; d/dl [log s + log(1 - s)] = 1 - 2 s
     s = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
     ws = lambda_sparse * inv_active
     grad_opacity_logits[i] = grad_opacity_logits[i] + ws * (1.0 - 2.0 * s)
-    wp.atomic_add(loss, LOSS_SPARSE, ws * (wp.log(wp.max(s, 1e-12)) + wp.log(wp.max(1.0 - s, 1e-12))))
+    wp.atomic_add(loss_stripes, row, LOSS_SPARSE, ws * (wp.log(wp.max(s, 1e-12)) + wp.log(wp.max(1.0 - s, 1e-12))))
+
+
+@wp.kernel(enable_backward=False)
+def sum_loss_stripes(loss_stripes: wp.array2d(dtype=float), loss: wp.array(dtype=float)):
+    """One thread per loss slot: adds the slot's partial sums into loss and zeroes them for the next pass."""
+    slot = wp.tid()
+    total = float(0.0)
+    for row in range(loss_stripes.shape[0]):
+        total += loss_stripes[row, slot]
+        loss_stripes[row, slot] = 0.0
+    loss[slot] = loss[slot] + total

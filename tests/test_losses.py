@@ -12,32 +12,36 @@ from warpgs.mapping.surfels import FROZEN, SurfelGrads, Surfels
 N = 7
 
 
-def _random_state(seed):
+def _random_state(seed, count=N):
     rng = np.random.default_rng(seed)
-    normals = rng.normal(size=(N, 3))
+    normals = rng.normal(size=(count, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     return {
-        "means": rng.normal(size=(N, 3)).astype(np.float32),
+        "means": rng.normal(size=(count, 3)).astype(np.float32),
         # unnormalized on purpose: the gradient includes the normalization
-        "rotations": (rng.normal(size=(N, 4)) * 1.3).astype(np.float32),
-        "logits": rng.normal(size=N).astype(np.float32),
-        "anchors": rng.normal(size=(N, 3)).astype(np.float32),
+        "rotations": (rng.normal(size=(count, 4)) * 1.3).astype(np.float32),
+        "logits": rng.normal(size=count).astype(np.float32),
+        "anchors": rng.normal(size=(count, 3)).astype(np.float32),
         "anchor_normals": normals.astype(np.float32),
     }
 
 
 def _surfel_loss(state, device, flags=None, weights=(0.05, 0.2, 0.001)):
-    """(total loss, grad means, grad rotations, grad logits) from the kernel."""
+    """(total loss, grad means, grad rotations, grad logits) from the kernel, its stripes summed."""
+    n = len(state["means"])
     arr = lambda a, t: wp.array(a, dtype=t, device=device)
     loss = wp.zeros(5, dtype=float, device=device)
-    g_means = wp.zeros(N, dtype=wp.vec3, device=device)
-    g_rot = wp.zeros(N, dtype=wp.quat, device=device)
-    g_logit = wp.zeros(N, dtype=float, device=device)
-    flags = np.zeros(N, np.int32) if flags is None else flags
-    wp.launch(losses_kernels.surfel_loss_grad, dim=N, device=device, inputs=[
-        N, arr(state["means"], wp.vec3), arr(state["rotations"], wp.quat), arr(state["logits"], float),
+    stripes = wp.zeros((losses_kernels.LOSS_STRIPES, 5), dtype=float, device=device)
+    g_means = wp.zeros(n, dtype=wp.vec3, device=device)
+    g_rot = wp.zeros(n, dtype=wp.quat, device=device)
+    g_logit = wp.zeros(n, dtype=float, device=device)
+    flags = np.zeros(n, np.int32) if flags is None else flags
+    wp.launch(losses_kernels.surfel_loss_grad, dim=n, device=device, inputs=[
+        n, arr(state["means"], wp.vec3), arr(state["rotations"], wp.quat), arr(state["logits"], float),
         arr(flags, wp.int32), FROZEN, arr(state["anchors"], wp.vec3), arr(state["anchor_normals"], wp.vec3),
-        *weights, 1.0 / N, loss, g_means, g_rot, g_logit])
+        *weights, 1.0 / n, stripes, g_means, g_rot, g_logit])
+    wp.launch(losses_kernels.sum_loss_stripes, dim=5, device=device, inputs=[stripes, loss])
+    assert not stripes.numpy().any()  # zeroed for the next pass
     return float(loss.numpy().sum()), g_means.numpy(), g_rot.numpy(), g_logit.numpy()
 
 
@@ -53,11 +57,12 @@ def _reference_loss(state, weights=(0.05, 0.2, 0.001)):
     normal = 1 - np.abs(np.einsum("ij,ij->i", n_g, n_p))
     a = 1 / (1 + np.exp(-state["logits"].astype(np.float64)))
     sparse = np.log(a) + np.log(1 - a)
-    return (lp * plane.sum() + ln * normal.sum() + ls * sparse.sum()) / N
+    return (lp * plane.sum() + ln * normal.sum() + ls * sparse.sum()) / len(plane)
 
 
-def test_surfel_loss_value_matches_reference(device):
-    state = _random_state(0)
+@pytest.mark.parametrize("count", [N, 3 * 256 + 5])  # fewer surfels than stripes, and several per stripe
+def test_surfel_loss_value_matches_reference(device, count):
+    state = _random_state(0, count)
     value, *_ = _surfel_loss(state, device)
     assert value == pytest.approx(_reference_loss(state), rel=1e-5, abs=1e-6)
 

@@ -183,8 +183,10 @@ class MapFitting:
         raster.backward(out, self.grads, grad_color=grad_color, grad_depth=grad_depth)
         wp.launch(losses_kernels.surfel_loss_grad, dim=n, device=self.device, inputs=[
             n, s.means, s.rotations, s.opacity_logits, s.flags, FROZEN, st.anchor_points, st.anchor_normals,
-            cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, loss,
+            cfg.lambda_plane, cfg.lambda_normal, cfg.lambda_sparse, 1.0 / n, self._loss_stripes,
             self.grads.means, self.grads.rotations, self.grads.opacity_logits])
+        wp.launch(losses_kernels.sum_loss_stripes, dim=len(LOSS_TERMS), device=self.device,
+                  inputs=[self._loss_stripes, loss])
         if past:
             self.optimizer.step(keep=("means",), skip_unseen=sampled)
             return

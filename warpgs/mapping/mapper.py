@@ -23,6 +23,7 @@ import warp as wp
 
 from ..config import Config
 from ..io.checkpoint import nest, section
+from ..kernels.losses import LOSS_STRIPES
 from ..points.knn import NeighbourGrid
 from ..points.pointcloud import OrientedPoints
 from ..scratch import ScratchBuffers
@@ -133,6 +134,7 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
         self._loss = wp.zeros(len(LOSS_TERMS), dtype=float, device=self.device)
         self._past_loss = wp.zeros(len(LOSS_TERMS), dtype=float, device=self.device)
+        self._loss_stripes = wp.zeros((LOSS_STRIPES, len(LOSS_TERMS)), dtype=float, device=self.device)
         self._target_rgb = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
