@@ -342,3 +342,27 @@ def test_a_converged_frame_runs_two_blocks_each_ending_on_the_newest_frame(devic
             newest = (True, mapper.keyframes.window.newest())
             if tol > 0:
                 assert loaded[4] == loaded[9] == newest
+
+
+def test_the_convergence_checks_fit_the_same_pixels(device):
+    """Where iterations fit a coarse grid or full-resolution tiles (a pixel budget below the image), each check
+    fits the grid at the first check's offset, so that the checks' losses differ only by the fitting between."""
+    cfg = _config(3, iterations=20, converge_every=5, converge_tol=1e-9, pixels_per_iteration=800,
+                  coarse_share=0.5)
+    points = PointCloudBuilder(W, H, device=device)
+    mapper = Mapper(cfg, W, H, device=device)
+    assert mapper.coarse is not None
+    staged, used = [], []
+    stage, use = mapper.coarse.stage_offsets, mapper.coarse.use_staged_offset
+    mapper.coarse.stage_offsets = lambda offsets: (staged.append(np.array(offsets)), stage(offsets))[1]
+    mapper.coarse.use_staged_offset = lambda i: (used.append(i), use(i))[1]
+    checked = 0
+    for frame in open_source(cfg.source, device=device):
+        used.clear()
+        ran = mapper.step(frame, points.build(frame)).iterations
+        checks = [i for i in (4, 9, 14, 19) if i < ran]
+        assert set(checks) <= set(used)  # on the coarse grid
+        assert all(np.array_equal(staged[-1][i], staged[-1][checks[0]]) for i in checks)
+        assert len({tuple(o) for o in staged[-1]}) > 1  # the other iterations draw their offsets
+        checked += len(checks)
+    assert checked >= 4

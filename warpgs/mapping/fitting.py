@@ -70,19 +70,27 @@ class MapFitting:
         near = None if self.offload is None else (T[:3, 3], self.offload.keep_radius * PAST_FRAME_REACH)
         picks = self.keyframes.choose(self.iterations, self._rng, near)
         every = self.cfg.converge_every if self.cfg.converge_tol > 0 else 0
-        if every:  # each block of iterations ends on the newest frame
-            for i in range(every - 1, len(picks), every):
-                picks[i] = (window, window.newest())
+        checks = list(range(every - 1, len(picks), every)) if every else []
+        for i in checks:  # each block of iterations ends on the newest frame
+            picks[i] = (window, window.newest())
         converged = _Convergence(self.cfg.converge_tol)
         tiles = None
         if self.raster.sampled_share < 1.0:
             sample = self.raster.tile_list.shape[0]
             tiles = [self._rng.choice(self.raster.num_tiles, sample, replace=False) for _ in picks]
-        self.raster.stage_passes([raster_camera(*ring.cameras[slot]) for ring, slot in picks], tiles)
         coarse = np.zeros(len(picks), bool)
         if self.coarse is not None:
             coarse = self._rng.random(len(picks)) < self.cfg.coarse_share
             offsets = self.coarse.draw_offsets(self._rng, len(picks))
+        # the checks' losses are compared with each other, so each check fits the same pixels: the coarse grid
+        # (the whole image, the structural term with it) at one offset where there is one, else the same tiles
+        for i in checks:
+            if tiles is not None:
+                tiles[i] = tiles[checks[0]]
+            if self.coarse is not None:
+                coarse[i], offsets[i] = True, offsets[checks[0]]
+        self.raster.stage_passes([raster_camera(*ring.cameras[slot]) for ring, slot in picks], tiles)
+        if self.coarse is not None:
             self.coarse.raster.stage_passes([
                 raster_camera(self.coarse.intrinsics(ring.cameras[slot][0], offset), ring.cameras[slot][1])
                 for (ring, slot), offset in zip(picks, offsets)])
@@ -119,7 +127,7 @@ class MapFitting:
             self.coarse.raster.use_sized_keys()
         sampled = self.raster.sampled_share < 1.0
         self.raster.sample_tiles(None)
-        if sampled or coarse.any():
+        if sampled or coarse[: self.iterations_run].any():
             self._count_window_views()
         terms = self._loss.numpy()
         return dict(zip(LOSS_TERMS, (float(t) for t in terms)))
@@ -151,8 +159,8 @@ class MapFitting:
 
     def _iteration(self, past: bool = False, coarse: bool = False):
         """One optimisation step against the camera and target images already in place, at full resolution or
-        with `coarse` on a grid of every factor-th pixel of the targets (warpgs.mapping.coarse_fit). past (a past frame):
-        every parameter but the positions takes the step, and the view does not count for pruning: the
+        with `coarse` on a grid of every factor-th pixel of the targets (warpgs.mapping.coarse_fit). past (a past
+        frame): every parameter but the positions takes the step, and the view does not count for pruning: the
         window's views place and keep surfels, as in the paper's mapping, and surfels out of their view do
         not move (a surfel that moves is re-meshed; moving them there grew the mesh store's rebuilt region by
         35-70 % for a smaller gain: room 30 frames, held-out PSNR 28.8 dB, this 29.2 dB, colours alone 27.9)."""

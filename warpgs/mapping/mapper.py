@@ -23,7 +23,7 @@ import warp as wp
 
 from ..config import Config
 from ..io.checkpoint import nest, section
-from ..kernels.losses import LOSS_STRIPES
+from ..kernels import losses as losses_kernels
 from ..points.knn import NeighbourGrid
 from ..points.pointcloud import OrientedPoints
 from ..scratch import ScratchBuffers
@@ -134,7 +134,8 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self._grad_depth = wp.zeros(n, dtype=float, device=self.device)
         self._loss = wp.zeros(len(LOSS_TERMS), dtype=float, device=self.device)
         self._past_loss = wp.zeros(len(LOSS_TERMS), dtype=float, device=self.device)
-        self._loss_stripes = wp.zeros((LOSS_STRIPES, len(LOSS_TERMS)), dtype=float, device=self.device)
+        self._loss_stripes = wp.zeros((losses_kernels.LOSS_STRIPES, len(LOSS_TERMS)), dtype=float,
+                                      device=self.device)
         self._target_rgb = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._target_depth = wp.zeros(n, dtype=float, device=self.device)
         self._key_capacity = 0
@@ -160,8 +161,9 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
 
     def step(self, frame: Frame, points: OrientedPoints, beside: Callable[[], None] | None = None) -> FrameStats:
         """Map one frame. beside: work of the caller's to run once while the device optimises (after the
-        iterations are queued, before the first read-back of their results), so that host work and work on
-        another stream overlap the optimisation (the reconstructor's mesh update of the frame before)."""
+        iterations are queued, before the first read-back of their results; with mapping.converge_tol after the
+        first block of them, which is all it overlaps), so that host work and work on another stream overlap the
+        optimisation (the reconstructor's mesh update of the frame before)."""
         if self.offload is not None:
             self.offload.before_step(self, frame.T_wc)
         self._free_uids = np.concatenate([self._free_uids, self._released_uids])

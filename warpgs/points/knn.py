@@ -25,8 +25,8 @@ MAX_K = 32
 def grid_dim_for(count: int) -> int:
     """Hash-grid cells per axis for `count` points: about two cells per point along each axis of a cube
     holding them, a power of two in [16, 128]. Cells beyond the grid alias (the hash wraps) and rows drop the
-    repeats, so fewer cells cost only visits of empty or aliased cells: 128^3 of them take 8 MiB on the device,
-    256^3 took 64 MiB a grid (two grids live at once: docs/results/h100/allocations_studio_1200.txt)."""
+    repeats, so fewer cells cost only visits of aliased cells: 128^3 of them take 16 MiB on the device (each
+    cell's start and end), 256^3 took 128 MiB (docs/results/h100/allocations_studio_1200.txt)."""
     want = 2.0 * max(count, 1) ** (1.0 / 3.0)
     return int(min(128, max(16, 2 ** math.ceil(math.log2(want)))))
 
