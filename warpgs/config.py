@@ -151,7 +151,8 @@ class MappingConfig:
     Gaussian and a Gaussian of the pixel's distance to its projected centre, so one seen edge-on or smaller
     than a pixel still covers the pixels about its centre. 0: off, the default: 2D Gaussian splatting's 0.7 px
     blurred the built-in studio at 160x120, whose surfels span about a pixel (35 frames: held-out PSNR 31.26
-    against 32.28 dB, training views 39.4 against 41.7 dB; docs/RESULTS.md)."""
+    against 32.28 dB, training views 39.4 against 41.7 dB; docs/RESULTS.md), and at 640x480 as well (every 5th
+    frame: 26.18 / 0.918 / 0.192 held out against 27.44 / 0.968 / 0.082, training views 31.2 against 35.4 dB)."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
