@@ -342,6 +342,25 @@ def test_bench_reports_the_live_allocations_every_n_frames(tmp_path):
     assert all("Live cpu allocations" in r and "surfels.py" in r for r in reports)
 
 
+def test_bench_sets_the_coarse_grid_s_tile_where_there_is_a_grid(tmp_path, capsys):
+    """--coarse-tile: 48x36 pixels over a budget of 400 fit a grid of every 3rd pixel, rasterized in 4-pixel tiles;
+    within the budget there is no grid, and the option is an error."""
+    _tools()
+    import json
+
+    import bench
+
+    out = tmp_path / "bench"
+    common = ["--scene", "room", "--device", "cpu", "--frames", "3", "--width", "48", "--iterations", "2"]
+    assert bench.main([*common, "--set", "mapping.pixels_per_iteration=400", "--coarse-tile", "4",
+                       "--out", str(out)]) == 0
+    settings = json.loads((out / "bench.json").read_text())["settings"]
+    assert (settings["tile"], settings["coarse_tile"]) == (8, 4)
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main([*common, "--coarse-tile", "4", "--out", str(tmp_path / "none")])
+    assert exit_info.value.code == 2 and "no coarse grid" in capsys.readouterr().err
+
+
 def test_bench_gpu_activity_needs_a_cuda_device(tmp_path, capsys):
     _tools()
     import bench

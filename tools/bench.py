@@ -152,6 +152,9 @@ def main(argv=None) -> int:
                    help="launch each iteration's kernels one by one instead of replaying a captured graph (with "
                         "--gpu-activity: the kernels inside the iterations by name)")
     p.add_argument("--tile", type=int, help="the rasterizer's tile edge in pixels (default: the device's)")
+    p.add_argument("--coarse-tile", type=int,
+                   help="the coarse grid's rasterizer's tile edge in pixels (default: the device's), where the image "
+                        "exceeds mapping.pixels_per_iteration")
     p.add_argument("--overlap", action="store_true",
                    help="meshing.overlap: each frame's mesh update runs while the device optimises the next frame")
     recorders = p.add_mutually_exclusive_group()
@@ -201,6 +204,11 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
             rec._mapper.use_graphs = not args.no_graphs
             if args.tile is not None:
                 rec._mapper.raster.use_tile(args.tile)
+            if args.coarse_tile is not None:
+                if rec._mapper.coarse is None:
+                    p.error(f"--coarse-tile: {frame.width}x{frame.height} fits mapping.pixels_per_iteration, "
+                            "so there is no coarse grid")
+                rec._mapper.coarse.raster.use_tile(args.coarse_tile)
             instrument(rec, timer)
         wp.synchronize_device(device)
         start = time.perf_counter()
@@ -250,7 +258,9 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
                      "converge_tol": cfg.mapping.converge_tol,
                      "depth_noise": cfg.source.depth_noise, "warmup": args.warmup,
                      "overlap": cfg.meshing.overlap,
-                     "tile": rec._mapper.raster.tile if rec._mapper is not None else None},
+                     "tile": rec._mapper.raster.tile if rec._mapper is not None else None,
+                     "coarse_tile": rec._mapper.coarse.raster.tile
+                     if rec._mapper is not None and rec._mapper.coarse is not None else None},
         "fps": len(step_seconds) / sum(step_seconds) if step_seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(warm)) if warm else 0.0,
         # iterations run per frame, a mean: fewer than settings.iterations where frames converged
