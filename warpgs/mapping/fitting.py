@@ -17,7 +17,7 @@ __all__ = ["MapFitting", "PAST_FRAME_REACH", "LOSS_TERMS"]
 LOSS_TERMS = ("color", "depth", "plane", "normal", "sparse", "ssim")
 """The slots of the loss buffers (kernels/losses.py LOSS_*, kernels/structure.py LOSS_SSIM)."""
 
-FRAME_TERMS = tuple(LOSS_TERMS.index(term) for term in ("color", "depth", "ssim"))
+FRAME_TERMS = [LOSS_TERMS.index(term) for term in ("color", "depth", "ssim")]
 """The slots of the frame's own loss, its image terms, whose convergence mapping.converge_tol watches (the surfel
 terms are the map's, and the sparse one falls without end as opacities saturate)."""
 
@@ -74,6 +74,7 @@ class MapFitting:
         for i in checks:  # each block of iterations ends on the newest frame
             picks[i] = (window, window.newest())
         converged = _Convergence(self.cfg.converge_tol)
+        read_back = set(checks) - {len(picks) - 1}  # (after the last iteration there is nothing left to end)
         tiles = None
         if self.raster.sampled_share < 1.0:
             sample = self.raster.tile_list.shape[0]
@@ -107,11 +108,11 @@ class MapFitting:
                 if kind not in graphs:
                     graphs[kind] = self._capture(lambda: self._iteration(*kind))
                 wp.capture_launch(graphs[kind])
-            if every and (i + 1) % every == 0 and i + 1 < len(picks):
+            if i in read_back:
                 if beside is not None:  # while the device works through the first block
                     beside()
                     beside = None
-                if converged(float(self._loss.numpy()[list(FRAME_TERMS)].sum())):
+                if converged(float(self._loss.numpy()[FRAME_TERMS].sum())):
                     picks = picks[: i + 1]
                     break
         self.iterations_run = len(picks)
