@@ -21,6 +21,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import coarse_fit as coarse_fit_kernels
+from ..kernels import splat as splat_kernels
 from .splat import Rasterizer, staged_sequence
 
 __all__ = ["CoarseFit", "coarse_factor", "coarse_intrinsics"]
@@ -54,7 +55,7 @@ class CoarseFit:
         self.factor = int(factor)
         self.fine_width = int(width)
         self.width, self.height = width // self.factor, height // self.factor
-        self.raster = Rasterizer(device, self.width, self.height, **raster_options)
+        self.raster = Rasterizer(device, self.width, self.height, tile=splat_kernels.GRID_TILE, **raster_options)
         n = self.width * self.height
         self.target_rgb = wp.zeros(n, dtype=wp.vec3, device=device)
         self.target_depth = wp.zeros(n, dtype=float, device=device)
