@@ -32,6 +32,13 @@ def starts_block(u: int, block: float):
     return u == 0 or int(wp.floor(float(u) / block)) != int(wp.floor(float(u - 1) / block))
 
 
+@wp.func
+def starts_pixel_block(u: int, v: int, depth: float, fx: float, fy: float, stride: int, spacing: float):
+    """Whether pixel (u, v) is a candidate: the first of its block along both image axes (`starts_block`)."""
+    return starts_block(u, pixel_block(depth, fx, stride, spacing)) and starts_block(
+        v, pixel_block(depth, fy, stride, spacing))
+
+
 @wp.kernel(enable_backward=False)
 def mark_additions(
     width: int,
@@ -39,6 +46,7 @@ def mark_additions(
     spacing: float,
     fx: float,
     fy: float,
+    color_spacing: float,
     valid: wp.array(dtype=wp.int32),
     depth: wp.array(dtype=float),
     rgb: wp.array(dtype=wp.vec3),
@@ -51,23 +59,30 @@ def mark_additions(
 ):
     """Opaque where the map gives no depth, a depth far from the sensor's, or an uncovered pixel;
     transparent where the geometry is right but the colour residual (mean over RGB) is large.
-    Candidates lie `spacing` metres apart on a surface facing the camera (see `pixel_block`), and at least
-    `stride` pixels apart, so that the surfel count follows the scene, not the image resolution."""
+    Opaque candidates lie `spacing` metres apart on a surface facing the camera (see `pixel_block`), transparent
+    ones `color_spacing` apart (texture is finer than the geometry the mesh needs), both at least `stride` pixels
+    apart, so that the surfel count follows the scene, not the image resolution."""
     i = wp.tid()
     u = i % width
     v = i / width
     k = ADD_NONE
     d = depth[i]
-    if valid[i] != 0 and starts_block(u, pixel_block(d, fx, stride, spacing)) and starts_block(
-            v, pixel_block(d, fy, stride, spacing)):
+    if valid[i] != 0:
         dr = rendered_depth[i]
         if dr <= 0.0 or wp.abs(dr - d) > depth_rel_threshold * d or rendered_alpha[i] < 0.5:
-            k = ADD_OPAQUE
-        else:
+            if starts_pixel_block(u, v, d, fx, fy, stride, spacing):
+                k = ADD_OPAQUE
+        elif starts_pixel_block(u, v, d, fx, fy, stride, color_spacing):
             r = rgb[i] - rendered_color[i]
             if (wp.abs(r[0]) + wp.abs(r[1]) + wp.abs(r[2])) / 3.0 > color_threshold:
                 k = ADD_TRANSPARENT
     kind[i] = k
+
+
+@wp.func
+def kind_spacing(k: int, spacing: float, color_spacing: float):
+    """The candidates' spacing of an addition of kind k (see `mark_additions`)."""
+    return wp.where(k == ADD_TRANSPARENT, color_spacing, spacing)
 
 
 @wp.func
@@ -317,6 +332,7 @@ def init_surfels(
     add_spacing: float,
     fx: float,
     fy: float,
+    color_spacing: float,
     depth: wp.array(dtype=float),
     pixel_valid: wp.array(dtype=wp.int32),
     rel_depth: float,
@@ -344,7 +360,7 @@ def init_surfels(
     n = pixel_normals[i]
     color = rgb[i]
     if additions[i] > 0:
-        block = whole_block(depth[i], fx, fy, stride, add_spacing)
+        block = whole_block(depth[i], fx, fy, stride, kind_spacing(kind[i], add_spacing, color_spacing))
         if block[0] > 1 or block[1] > 1:
             color = block_color(rgb, depth, pixel_valid, width, height, i, block[0], block[1], rel_depth)
     for s in range(additions[i]):

@@ -155,6 +155,31 @@ def test_a_surfel_for_a_block_of_pixels_takes_their_mean_colour(device):
             assert inner.mean() > 0.8 and np.all(np.abs(colors - 0.5) <= 0.25)
 
 
+def test_transparent_additions_take_the_colour_spacing(device):
+    """A wall 2 m ahead (0.625 cm pixels) mapped black, then seen white from the same pose: the geometry is right
+    and the colour wrong everywhere, so the second frame adds transparent surfels only, one per block of pixels
+    spanning add_color_spacing (4 x 4 pixels by default, add_spacing 2.5 cm; every pixel at 0.625 cm), while the
+    opaque ones of the first frame keep add_spacing."""
+    from warpgs.sources.frame import intrinsics_matrix
+
+    w, h = 64, 48
+    K, depth = intrinsics_matrix(320.0, 320.0, 31.5, 23.5), np.full((h, w), 2.0, np.float32)
+    frames = [Frame(i, i / 30.0, np.full((h, w, 3), float(i), np.float32), depth, K, np.eye(4)) for i in (0, 1)]
+    added = {}
+    for color_spacing in (None, 0.00625):
+        cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room"},
+                                "mapping": {"iterations": 0, "add_spacing": 0.025,
+                                            "add_color_spacing": color_spacing}})
+        mapper = Mapper(cfg, w, h, device=device)
+        points = PointCloudBuilder(w, h, device=device)
+        added[color_spacing] = [mapper.step(frame, points.build(frame)) for frame in frames]
+    for first, second in added.values():
+        assert (first.added_opaque, first.added_transparent) == (w * h // 16, 0)
+        assert second.added_opaque == 0
+    assert added[None][1].added_transparent == w * h // 16
+    assert added[0.00625][1].added_transparent == w * h
+
+
 def test_surfel_count_stays_bounded_when_the_camera_stays(device):
     cfg = _config(1)
     mapper, stats = _map(cfg, [], device)

@@ -95,8 +95,9 @@ class MappingConfig:
     transparent_opacity). add_spacing: the smallest spacing (metres) of new surfel centres on a surface facing
     the camera: a pixel may add a surfel only where it starts a run of pixels that spans add_spacing at its depth
     (along each image axis), so the map's density, its surfel count and the mesh's vertex count follow the scene
-    and not the image resolution; where one pixel spans more, every pixel may add. add_stride: at least every
-    n-th pixel in each direction, whatever the depth.
+    and not the image resolution; where one pixel spans more, every pixel may add. add_color_spacing: the same
+    for transparent additions (default add_spacing): they carry texture finer than the surface's geometry needs,
+    and never become mesh vertices. add_stride: at least every n-th pixel in each direction, whatever the depth.
     max_scale: largest surfel scale (metres) at creation and through optimisation; default a quarter of
     meshing.max_edge. Surfel centres are the mesh's vertices: where a few wide surfels cover a surface, their
     centres lie further apart than the triangulation connects and the mesh has holes there, so surfels are
@@ -172,6 +173,7 @@ class MappingConfig:
     add_depth_threshold: float = field(default=0.05, metadata=_range(0, lo_open=True))
     add_color_threshold: float = field(default=0.1, metadata=_range(0, lo_open=True))
     add_spacing: float = field(default=0.015, metadata=_range(0))
+    add_color_spacing: float | None = field(default=None, metadata=_range(0))
     pixels_per_iteration: int | None = field(default=20000, metadata=_range(1))
     coarse_share: float = field(default=1.0, metadata=_range(0, 1))
     add_stride: int = field(default=1, metadata=_range(1))
@@ -292,6 +294,10 @@ process may run on, at most 8; neighbour searches use as many)."""
 
     def resolved_surfel_spacing(self) -> float:
         return self.mapping.surfel_spacing if self.mapping.surfel_spacing is not None else self.meshing.max_edge / 2
+
+    def resolved_color_spacing(self) -> float:
+        spacing = self.mapping.add_color_spacing
+        return spacing if spacing is not None else self.mapping.add_spacing
 
     def resolved_iterations(self) -> int:
         if self.mapping.iterations is not None:

@@ -36,7 +36,7 @@ class SurfelAdditions:
         valid = points.pixel_valid.flatten()
         density = (self.cfg.add_stride, self.cfg.add_spacing, float(frame.K[0, 0]), float(frame.K[1, 1]))
         wp.launch(additions_kernels.mark_additions, dim=n_pix, device=self.device, inputs=[
-            self.width, *density, valid, depth, rgb, rendered.depth, rendered.alpha, rendered.color,
+            self.width, *density, self.color_spacing, valid, depth, rgb, rendered.depth, rendered.alpha, rendered.color,
             self.cfg.add_depth_threshold, self.cfg.add_color_threshold, self._kind])
         pixel_points, pixel_normals = points.pixel_points.flatten(), points.pixel_normals.flatten()
         wp.launch(additions_kernels.footprint_subdivisions, dim=n_pix, device=self.device, inputs=[
@@ -52,9 +52,9 @@ class SurfelAdditions:
         if count > new.capacity:
             new.match(2 * count, 0)
         wp.launch(additions_kernels.init_surfels, dim=n_pix, device=self.device, inputs=[
-            self.width, self.height, *density, depth, valid, self.cfg.add_depth_threshold, self._offsets,
-            self._additions, self._footprint_grid, self._footprint_steps, self._footprint_step_normals, self._kind,
-            pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors, new.transparent])
+            self.width, self.height, *density, self.color_spacing, depth, valid, self.cfg.add_depth_threshold,
+            self._offsets, self._additions, self._footprint_grid, self._footprint_steps,
+            self._footprint_step_normals, self._kind, pixel_points, pixel_normals, rgb, new.pixel, new.points, new.normals, new.colors, new.transparent])
         # eq. 1 over all new points: where a footprint is subdivided, the scale follows the sub-pixel spacing
         _, dist = knn(new.points[:count], k=self.cfg.knn, radius=self.cfg.knn_radius)
         _, largest = knn_distance_stats(dist)

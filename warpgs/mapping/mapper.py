@@ -83,6 +83,7 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
         self.residual_clamp = RESIDUAL_CLAMP * config.meshing.tau
         self.tau_depth_exponent = config.meshing.tau_depth_exponent
         self.surfel_spacing = config.resolved_surfel_spacing()
+        self.color_spacing = config.resolved_color_spacing()
         self._prune_grid = NeighbourGrid(self.device)
         self._scratch = ScratchBuffers(self.device)  # per-frame arrays of pruning and freezing
         self.surfels = Surfels(capacity, device=self.device)
