@@ -97,7 +97,11 @@ class MappingConfig:
     (along each image axis), so the map's density, its surfel count and the mesh's vertex count follow the scene
     and not the image resolution; where one pixel spans more, every pixel may add. add_color_spacing: the same
     for transparent additions (default add_spacing): they carry texture finer than the surface's geometry needs,
-    and never become mesh vertices. add_stride: at least every n-th pixel in each direction, whatever the depth.
+    and never become mesh vertices. 0.005 with add_color_threshold 0.05 (chosen on studio at 640x480, every 5th
+    frame: LPIPS 0.082 -> 0.080) gave room there SSIM 0.899 -> 0.902 and LPIPS 0.157 -> 0.148 for 9 % more surfels,
+    but livingroom1 (real, every 3rd frame) 25.00 / 0.789 / 0.376 -> 25.11 / 0.790 / 0.381 for 36 % more: not the
+    default (docs/results/cpu/color_spacing/). add_stride: at least every n-th pixel in each direction, whatever
+    the depth.
     max_scale: largest surfel scale (metres) at creation and through optimisation; default a quarter of
     meshing.max_edge. Surfel centres are the mesh's vertices: where a few wide surfels cover a surface, their
     centres lie further apart than the triangulation connects and the mesh has holes there, so surfels are
