@@ -44,11 +44,12 @@ CPU_TILE = 8
 """Tile edge on the CPU: each pixel walks its tile's surfel list, and the mapper's surfels are one to a few
 pixels wide, so smaller tiles mean shorter lists: the room's optimisation stage 13-19 % faster than with 16
 (160x120 and 640x480, 2-core x86_64), the renders 20-30 %."""
-GRID_TILE = 8
-"""Tile edge of the coarse grid's rasterizer (warpgs.mapping.coarse_fit) on every device: the grid holds at most
-mapping.pixels_per_iteration pixels, so a surfel spans one or two of them, and with 16-pixel tiles a 150 x 113
-grid has 80 tiles, too few to fill a GPU, each with a long list: room at 1200x900 (30 frames, H100) mapped in 118
-ms a frame with 8, 137 with 16 and 190 with 32 (docs/results/h100/compare/)."""
+GRID_TILE = 4
+"""Tile edge of the coarse grid's rasterizer (warpgs.mapping.coarse_fit) on CUDA devices (CPU_TILE on the CPU):
+the grid holds at most mapping.pixels_per_iteration pixels, so a surfel spans one or two of them, and with
+16-pixel tiles a 150 x 113 grid has 80 tiles, too few to fill a GPU, each with a long list. Room at 1200x900 on an
+H100 (docs/results/h100/compare/): 30 frames, 118 ms a frame with 8, 137 with 16, 190 with 32; 40 frames, 97 ms
+with 4 against 108 with 8."""
 ALPHA_MIN = 1.0 / 255.0
 SH_C1 = wp.constant(0.4886025119029199)
 """Real spherical harmonics of degree 1: sqrt(3) / (2 sqrt(pi))."""

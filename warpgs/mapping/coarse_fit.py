@@ -55,7 +55,8 @@ class CoarseFit:
         self.factor = int(factor)
         self.fine_width = int(width)
         self.width, self.height = width // self.factor, height // self.factor
-        self.raster = Rasterizer(device, self.width, self.height, tile=splat_kernels.GRID_TILE, **raster_options)
+        tile = splat_kernels.CPU_TILE if wp.get_device(device).is_cpu else splat_kernels.GRID_TILE
+        self.raster = Rasterizer(device, self.width, self.height, tile=tile, **raster_options)
         n = self.width * self.height
         self.target_rgb = wp.zeros(n, dtype=wp.vec3, device=device)
         self.target_depth = wp.zeros(n, dtype=float, device=device)

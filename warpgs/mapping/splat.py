@@ -158,6 +158,9 @@ class Rasterizer:
         if tile <= 0:
             raise DataError(f"tile size must be positive, got {tile}")
         self.tile = int(tile)
+        # CUDA blocks of one tile each (of at least a warp): in Warp's default 256 threads, a coarse grid of 17k
+        # pixels fills 68 blocks, half of an H100's 132 SMs
+        self._block_dim = min(max(self.tile**2, 32), 1024)
         self.tiles_x = -(-self.width // self.tile)
         self.tiles_y = -(-self.height // self.tile)
         self.num_tiles = self.tiles_x * self.tiles_y
@@ -348,7 +351,7 @@ class Rasterizer:
             if with_counts and part > 0:
                 for c in counts:
                     c.zero_()
-            wp.launch(splat_kernels.rasterize_tiles, dim=tiles.shape[0] * self.tile**2, device=dev, inputs=[
+            self._launch_walk(splat_kernels.rasterize_tiles, tiles.shape[0] * self.tile**2, [
                 self.camera, self.width, self.height, self.tile, self.tiles_x, tiles, self.tile_start,
                 self.tile_end, self.values,
                 self.key_rect, self.proj, surfels.rotations, self.lowpass, self.grazing_cos, self.opaque_threshold,
@@ -362,6 +365,10 @@ class Rasterizer:
             self._add_parts(self._part_counts, parts, n)
         return RenderOutputs(self.color, self.alpha, self.depth, self.normal, self.front_id, self.contrib_count,
                              self.depth_win_count, self.hidden_count, self.width, self.height, surfels)
+
+    def _launch_walk(self, kernel, pixels: int, inputs: list):
+        """A kernel that walks the listed tiles' surfel lists, a thread a pixel, in CUDA blocks of a tile each."""
+        wp.launch(kernel, dim=pixels, device=self.device, block_dim=self._block_dim, inputs=inputs)
 
     def tile_keys_needed(self, surfels: Surfels, K, T_wc) -> int:
         """How many tile keys a forward from camera (K, T_wc) makes over the tiles it renders: the projection
@@ -404,7 +411,7 @@ class Rasterizer:
                 g.zero_()
             pixels = tiles.shape[0] * self.tile**2
             if grad_color is not None or grad_alpha is not None:
-                wp.launch(splat_grad_kernels.rasterize_tiles_grad, dim=pixels, device=dev, inputs=[
+                self._launch_walk(splat_grad_kernels.rasterize_tiles_grad, pixels, [
                     self.camera, self.width, self.height, self.tile, self.tiles_x, tiles, self.tile_start,
                     self.values,
                     self.key_rect, self.proj, self.lowpass, self.final_t, self.n_contrib,
@@ -412,7 +419,7 @@ class Rasterizer:
                     grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                     *sums])
             if grad_depth is not None:
-                wp.launch(splat_grad_kernels.depth_grad, dim=pixels, device=dev, inputs=[
+                self._launch_walk(splat_grad_kernels.depth_grad, pixels, [
                     self.camera, self.width, self.height, self.tile, self.tiles_x, tiles, self.proj, self.front_id,
                     self.lowpass, self.grazing_cos, grad_depth, *sums[:4]])
 
