@@ -49,7 +49,8 @@ GRID_TILE = 4
 the grid holds at most mapping.pixels_per_iteration pixels, so a surfel spans one or two of them, and with
 16-pixel tiles a 150 x 113 grid has 80 tiles, too few to fill a GPU, each with a long list. Room at 1200x900 on an
 H100 (docs/results/h100/compare/): 30 frames, 118 ms a frame with 8, 137 with 16, 190 with 32; 40 frames, 97 ms
-with 4 against 108 with 8."""
+with 4 against 108 with 8. On the CPU, where a pixel's walk is not waiting for idle SMs but for its list, 4-pixel
+tiles make more keys to sort: room at 640x480 every 5th frame took 11.0 s a frame against 9.5 s with 8."""
 ALPHA_MIN = 1.0 / 255.0
 SH_C1 = wp.constant(0.4886025119029199)
 """Real spherical harmonics of degree 1: sqrt(3) / (2 sqrt(pi))."""
