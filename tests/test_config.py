@@ -136,6 +136,8 @@ def test_infinite_number_in_file_is_rejected(tmp_path):
     ({"source": SYNTHETIC, "mapping": {"knn": 17}}, "mapping.knn", "expected a value in [1, 16]"),
     ({"source": SYNTHETIC, "mapping": {"lambda_sparse": -0.1}}, "mapping.lambda_sparse", "expected a value >= 0"),
     ({"source": SYNTHETIC, "mapping": {"add_spacing": -0.01}}, "mapping.add_spacing", "expected a value >= 0"),
+    ({"source": SYNTHETIC, "mapping": {"add_color_spacing": -0.01}}, "mapping.add_color_spacing",
+     "expected a value >= 0"),
     ({"source": SYNTHETIC, "mapping": {"pixels_per_iteration": 0}}, "mapping.pixels_per_iteration",
      "expected a value >= 1"),
     ({"source": SYNTHETIC, "meshing": {"tau": 0}}, "meshing.tau", "expected a value > 0"),
