@@ -10,7 +10,7 @@
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
 # livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
 # folder: carry it to the GPU machine). ROWS_WIDTH=640 renders the built-in scenes at 640x480 instead of
-# their default 160x120 (records named <scene>_640.json).
+# their default 160x120 (records named <scene>_640.json); ROWS_SCENES names fewer scenes (e.g. "room studio").
 # compare (not in all): tools/bench.py on room (or the scenes in SCENES) with the code in BASE_TREE (a folder
 # with an older commit's warpgs/, kernels/, scenes/ and tools/, e.g. from `git archive OLD warpgs kernels scenes
 # tools | tar -C .base -xf -`, carried to the GPU machine) and with this checkout in turn, ROUNDS (2) times
@@ -148,7 +148,7 @@ if wants long; then
 fi
 if wants rows all; then
   width=${ROWS_WIDTH:-}
-  for scene in room room_kinect studio studio_kinect; do
+  for scene in ${ROWS_SCENES:-room room_kinect studio studio_kinect}; do
     name=$scene${width:+_$width}
     if python3 tools/bench.py --scene "$scene" ${width:+--width $width} --device cuda:0 --holdout 8 \
       --out "$out/rows/$name" > "$out/$name.log" 2>&1; then
