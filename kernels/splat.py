@@ -21,12 +21,7 @@ Model (paper §3.1, eq. 2 and eq. 3):
   unit direction d from the camera centre to its centre, SH_C1 (-d_y r_0 + d_z r_1 - d_x r_2) with the
   coefficient rows r_k of `sh_rest` (zero: view-independent; see warpgs.arrays.SurfelCloud).
 - Colour: front-to-back blending in the order of the centres' z-depth (eq. 2), background behind.
-  Blending stops before a contribution that would bring the transmittance below T_MIN. With `order_slots`
-  ORDER_SLOTS instead of 0, a pixel holds back up to that many of its list's contributions and blends, each time
-  one more arrives, the one whose plane it meets nearest (its depth as eq. 3 gives it): the order of the hits
-  along the ray, exact where no more than ORDER_SLOTS + 1 contributions are out of order. Surfels of one
-  surface overlap, and which of them is in front at a point of it then depends on the point, not on where the
-  camera is: the centres' order between two neighbours flips as the camera moves along the surface.
+  Blending stops before a contribution that would bring the transmittance below T_MIN.
 - Depth (eq. 3): the first contributing surfel that is opaque where the ray meets it (alpha = opacity * G >= the
   opaque threshold, and not flagged transparent). Requiring opacity at the hit point rather than only at the
   centre keeps a foreground surfel's faint Gaussian tail from claiming the depth of background pixels beside it.
@@ -56,8 +51,6 @@ the grid holds at most mapping.pixels_per_iteration pixels, so a surfel spans on
 H100 (docs/results/h100/compare/): 30 frames, 118 ms a frame with 8, 137 with 16, 190 with 32; 40 frames, 97 ms
 with 4 against 108 with 8. On the CPU, where a pixel's walk is not waiting for idle SMs but for its list, 4-pixel
 tiles make more keys to sort: room at 640x480 every 5th frame took 11.0 s a frame against 9.5 s with 8."""
-ORDER_SLOTS = 4
-"""Contributions a pixel holds back when it blends in the order of its own hits (Rasterizer blend_order "hit")."""
 ALPHA_MIN = 1.0 / 255.0
 SH_C1 = wp.constant(0.4886025119029199)
 """Real spherical harmonics of degree 1: sqrt(3) / (2 sqrt(pi))."""
@@ -377,125 +370,6 @@ def listed_pixel(tid: int, tile_ids: wp.array(dtype=wp.int32), tiles_x: int, siz
     return wp.vec4i(tile, x, y, wp.where(x < width and y < height, y * width + x, -1))
 
 
-@wp.struct
-class Pending:
-    """The list entries (k, positions in the tile's sorted list) a pixel has passed but not blended yet, with the
-    depths where their planes meet its ray; `out`: the entry to blend now (-1: none)."""
-
-    t0: float
-    t1: float
-    t2: float
-    t3: float
-    k0: int
-    k1: int
-    k2: int
-    k3: int
-    n: int
-    out: int
-
-
-@wp.func
-def pending_none():
-    p = Pending()
-    p.t0 = 0.0
-    p.t1 = 0.0
-    p.t2 = 0.0
-    p.t3 = 0.0
-    p.k0 = -1
-    p.k1 = -1
-    p.k2 = -1
-    p.k3 = -1
-    p.n = 0
-    p.out = -1
-    return p
-
-
-@wp.func
-def pending_add(p: Pending, t: float, k: int):
-    """p with entry k at depth t in its first free slot (p.n < ORDER_SLOTS)."""
-    q = p
-    if q.n == 0:
-        q.t0 = t
-        q.k0 = k
-    elif q.n == 1:
-        q.t1 = t
-        q.k1 = k
-    elif q.n == 2:
-        q.t2 = t
-        q.k2 = k
-    else:
-        q.t3 = t
-        q.k3 = k
-    q.n = q.n + 1
-    return q
-
-
-@wp.func
-def pending_take_nearest(p: Pending):
-    """p without its nearest entry (p.n > 0), which becomes p.out; the last slot's entry moves into its slot."""
-    q = p
-    j = int(0)
-    t = q.t0
-    if q.n > 1 and q.t1 < t:
-        j = 1
-        t = q.t1
-    if q.n > 2 and q.t2 < t:
-        j = 2
-        t = q.t2
-    if q.n > 3 and q.t3 < t:
-        j = 3
-    last_t = q.t0
-    last_k = q.k0
-    if q.n == 2:
-        last_t = q.t1
-        last_k = q.k1
-    elif q.n == 3:
-        last_t = q.t2
-        last_k = q.k2
-    elif q.n == 4:
-        last_t = q.t3
-        last_k = q.k3
-    if j == 0:
-        q.out = q.k0
-        q.t0 = last_t
-        q.k0 = last_k
-    elif j == 1:
-        q.out = q.k1
-        q.t1 = last_t
-        q.k1 = last_k
-    elif j == 2:
-        q.out = q.k2
-        q.t2 = last_t
-        q.k2 = last_k
-    else:
-        q.out = q.k3
-    q.n = q.n - 1
-    return q
-
-
-@wp.func
-def next_in_order(p: Pending, step: int, end: int, slots: int, key_rect: wp.array(dtype=wp.vec4i),
-                  sorted_ids: wp.array(dtype=wp.int32), proj: wp.array(dtype=Projected), d: wp.vec3, x: int,
-                  y: int, inv_var: float, grazing_cos: float):
-    """Step `step` of a pixel's walk over its tile's list [.., end) and `slots` more steps after it: p with out the
-    list entry to blend now, or -1. slots 0: every entry covering the pixel in list order (the centres' depths);
-    else the nearest hit of those held back, once `slots` are held or the list has ended."""
-    q = p
-    q.out = -1
-    if step < end:
-        if inside(key_rect[step], x, y):
-            if slots == 0:
-                q.out = step
-                return q
-            s = proj[sorted_ids[step]]
-            hit = surfel_hit(s, d, x, y, inv_var)
-            if wp.min(s.opacity * hit.g, ALPHA_MAX) >= ALPHA_MIN:
-                q = pending_add(q, plane_depth(s, d, hit, grazing_cos), step)
-    if slots > 0 and q.n > 0 and (q.n == slots or step >= end):
-        q = pending_take_nearest(q)
-    return q
-
-
 @wp.kernel
 def rasterize_tiles(
     cam: wp.array(dtype=Camera),
@@ -515,7 +389,6 @@ def rasterize_tiles(
     opaque_threshold: float,
     count_weight: float,
     same_surface: float,
-    order_slots: int,
     with_counts: int,
     target_depth: wp.array(dtype=float),
     color: wp.array(dtype=wp.vec3),
@@ -549,13 +422,8 @@ def rasterize_tiles(
         measured = target_depth[pix]
     front_true = int(0)
     start = tile_start[tp[0]]
-    end = tile_end[tp[0]]
-    pending = pending_none()
-    for step in range(start, end + order_slots):
-        pending = next_in_order(pending, step, end, order_slots, key_rect, sorted_ids, proj, d, x, y, inv_var,
-                                grazing_cos)
-        k = pending.out
-        if k < 0:
+    for k in range(start, tile_end[tp[0]]):
+        if not inside(key_rect[k], x, y):
             continue
         sid = sorted_ids[k]
         s = proj[sid]
@@ -579,7 +447,7 @@ def rasterize_tiles(
             if measured > 0.0 and wp.abs(z - measured) <= same_surface * measured:
                 front_true = 1
         T = t_next
-        last = step - start + 1
+        last = k - start + 1
     bg = cam[0].background
     color[pix] = c + T * bg
     alpha[pix] = 1.0 - T

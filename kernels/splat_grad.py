@@ -4,8 +4,6 @@ Two stages, as in the forward:
 1. Per pixel (`rasterize_tiles_grad`, `depth_grad`): walk the pixel's contributors back to front from the
    stored final transmittance and contributor count, and accumulate (atomics) gradients with respect to each
    surfel's camera-frame record: centre p, scaled axes a = tu / s1 and b = tv / s2, normal n, opacity, colour.
-   Blended in the order of the plane hits, a pixel's order exists only as the forward walked it, so the walk is
-   replayed front to back, with the stored colour for what lies behind.
 2. Per surfel (`surfel_param_grad`): chain those to the stored parameters (means, unnormalized quaternion,
    log-scales, opacity logit, colour and its degree-1 coefficients) and add them to the `SurfelGrads` arrays.
 
@@ -24,15 +22,11 @@ import warp as wp
 from warpgs.kernels.splat import (
     ALPHA_MAX,
     ALPHA_MIN,
-    T_MIN,
     Camera,
-    Hit,
     Projected,
     inside,
     listed_pixel,
     lowpass_inv_var,
-    next_in_order,
-    pending_none,
     pixel_ray,
     rotation_matrix,
     sh1_basis,
@@ -86,35 +80,6 @@ def add_screen_grad(
     wp.atomic_add(grad_p, sid, wp.vec3(gx * iz, gy * iz, -(gx * s.p[0] + gy * s.p[1]) * iz * iz))
 
 
-@wp.func
-def add_alpha_grad(
-    sid: int,
-    s: Projected,
-    hit: Hit,
-    raw: float,
-    g_alpha: float,
-    cam: wp.array(dtype=Camera),
-    d: wp.vec3,
-    x: int,
-    y: int,
-    inv_var: float,
-    grad_p: wp.array(dtype=wp.vec3),
-    grad_a: wp.array(dtype=wp.vec3),
-    grad_b: wp.array(dtype=wp.vec3),
-    grad_n: wp.array(dtype=wp.vec3),
-    grad_opacity: wp.array(dtype=float),
-):
-    """Accumulate dL/dalpha = g_alpha of surfel s at pixel (x, y) into its opacity and geometry (none where
-    alpha = opacity G was clamped at ALPHA_MAX)."""
-    if raw < ALPHA_MAX:
-        wp.atomic_add(grad_opacity, sid, g_alpha * hit.g)
-        g_g = g_alpha * s.opacity * hit.g  # dL/dG * G
-        if hit.screen != 0:
-            add_screen_grad(sid, s, cam, x, y, inv_var, g_g, grad_p)
-        else:
-            add_hit_grad(sid, s, d, hit.t, -g_g * hit.u, -g_g * hit.v, 0.0, grad_p, grad_a, grad_b, grad_n)
-
-
 @wp.kernel
 def rasterize_tiles_grad(
     cam: wp.array(dtype=Camera),
@@ -124,14 +89,10 @@ def rasterize_tiles_grad(
     tiles_x: int,
     tile_ids: wp.array(dtype=wp.int32),
     tile_start: wp.array(dtype=wp.int32),
-    tile_end: wp.array(dtype=wp.int32),
     sorted_ids: wp.array(dtype=wp.int32),
     key_rect: wp.array(dtype=wp.vec4i),
     proj: wp.array(dtype=Projected),
     lowpass: float,
-    grazing_cos: float,
-    order_slots: int,
-    color: wp.array(dtype=wp.vec3),
     final_t: wp.array(dtype=float),
     n_contrib: wp.array(dtype=wp.int32),
     grad_color: wp.array(dtype=wp.vec3),
@@ -143,12 +104,7 @@ def rasterize_tiles_grad(
     grad_opacity: wp.array(dtype=float),
     grad_rgb: wp.array(dtype=wp.vec3),
 ):
-    """Colour and alpha gradients of one pixel. In the centres' order (order_slots 0) its contributors are walked
-    back to front from the stored transmittance and count. Blended in the order of its hits (the forward's
-    order_slots), that order exists only as the forward walked it, so the walk is replayed front to back: what
-    lies behind contributor i is the pixel's stored colour less what was blended up to i (C - S_i), so
-    dC/dalpha_i = T_i c_i - (C - S_i) / (1 - alpha_i) and dA/dalpha_i = T_final / (1 - alpha_i), with no division
-    by a small transmittance."""
+    """Colour and alpha gradients of one pixel, contributors walked back to front."""
     tp = listed_pixel(wp.tid(), tile_ids, tiles_x, tile, width, height)
     x = tp[1]
     y = tp[2]
@@ -160,55 +116,32 @@ def rasterize_tiles_grad(
     d = pixel_ray(cam, x, y)
     inv_var = lowpass_inv_var(lowpass)
     start = tile_start[tp[0]]
-    if order_slots == 0:
-        T = final_t[pix]
-        behind = cam[0].background
-        behind_a = float(0.0)
-        for j in range(n_contrib[pix]):
-            k = start + n_contrib[pix] - 1 - j
-            if not inside(key_rect[k], x, y):
-                continue
-            sid = sorted_ids[k]
-            s = proj[sid]
-            hit = surfel_hit(s, d, x, y, inv_var)
-            raw = s.opacity * hit.g
-            a = wp.min(raw, ALPHA_MAX)
-            if a < ALPHA_MIN:
-                continue
-            T = T / (1.0 - a)
-            wp.atomic_add(grad_rgb, sid, gc * (a * T))
-            g_alpha = T * (wp.dot(gc, s.color - behind) + ga * (1.0 - behind_a))
-            behind = a * s.color + (1.0 - a) * behind
-            behind_a = a + (1.0 - a) * behind_a
-            add_alpha_grad(sid, s, hit, raw, g_alpha, cam, d, x, y, inv_var, grad_p, grad_a, grad_b, grad_n,
-                           grad_opacity)
-        return
-    total = color[pix]
-    t_final = final_t[pix]
-    end = tile_end[tp[0]]
-    T = float(1.0)
-    blended = wp.vec3(0.0)
-    pending = pending_none()
-    for step in range(start, end + order_slots):
-        pending = next_in_order(pending, step, end, order_slots, key_rect, sorted_ids, proj, d, x, y, inv_var,
-                                grazing_cos)
-        k = pending.out
-        if k < 0:
+    T = final_t[pix]
+    behind = cam[0].background
+    behind_a = float(0.0)
+    for j in range(n_contrib[pix]):
+        k = start + n_contrib[pix] - 1 - j
+        if not inside(key_rect[k], x, y):
             continue
         sid = sorted_ids[k]
         s = proj[sid]
         hit = surfel_hit(s, d, x, y, inv_var)
         raw = s.opacity * hit.g
         a = wp.min(raw, ALPHA_MAX)
-        t_next = T * (1.0 - a)
-        if t_next < T_MIN:
-            break
-        blended += s.color * (a * T)
+        if a < ALPHA_MIN:
+            continue
+        T = T / (1.0 - a)
         wp.atomic_add(grad_rgb, sid, gc * (a * T))
-        g_alpha = wp.dot(gc, s.color * T - (total - blended) / (1.0 - a)) + ga * t_final / (1.0 - a)
-        add_alpha_grad(sid, s, hit, raw, g_alpha, cam, d, x, y, inv_var, grad_p, grad_a, grad_b, grad_n,
-                       grad_opacity)
-        T = t_next
+        g_alpha = T * (wp.dot(gc, s.color - behind) + ga * (1.0 - behind_a))
+        behind = a * s.color + (1.0 - a) * behind
+        behind_a = a + (1.0 - a) * behind_a
+        if raw < ALPHA_MAX:
+            wp.atomic_add(grad_opacity, sid, g_alpha * hit.g)
+            g_g = g_alpha * s.opacity * hit.g  # dL/dG * G
+            if hit.screen != 0:
+                add_screen_grad(sid, s, cam, x, y, inv_var, g_g, grad_p)
+            else:
+                add_hit_grad(sid, s, d, hit.t, -g_g * hit.u, -g_g * hit.v, 0.0, grad_p, grad_a, grad_b, grad_n)
 
 
 @wp.kernel

@@ -1,8 +1,7 @@
 """Slow float64 NumPy reference of the surfel rasterizer: the test oracle for kernels/splat.py.
 
-It sorts all surfels by camera-frame centre depth and composites them for every pixel at once (or, with
-order_slots, in each pixel's order of plane hits), with no tiles, no footprint bounds and no key sort, so it
-checks the tiling, the bounds and the sorting as well as the maths.
+It sorts all surfels by camera-frame centre depth and composites them for every pixel at once, with no tiles,
+no footprint bounds and no key sort, so it checks the tiling, the bounds and the sorting as well as the maths.
 The model (documented in kernels/splat.py) is restated here from the paper's eq. 2 and eq. 3.
 """
 
@@ -34,49 +33,14 @@ def _near(x: np.ndarray, cut: float) -> np.ndarray:
     return np.abs(x - cut) <= 1e-4 * cut
 
 
-def blend_sequence(alphas: np.ndarray, depths: np.ndarray, order_slots: int):
-    """The order in which each pixel blends the surfels of `alphas` / `depths` (M x H x W, M in the centres' depth
-    order): per step an H x W array of indices into M, -1 where a pixel blends nothing then. order_slots 0: the
-    centres' order; else each pixel holds back up to order_slots of the surfels it sees (alpha >= ALPHA_MIN) and
-    blends the one of smallest plane depth once that many are held or its list has ended, the earliest held
-    among equal depths (kernels.splat.next_in_order)."""
-    m = len(alphas)
-    if order_slots == 0:
-        for j in range(m):
-            yield np.full(alphas.shape[1:], j)
-        return
-    held_depth = np.full((order_slots,) + alphas.shape[1:], np.inf)
-    held = np.full((order_slots,) + alphas.shape[1:], -1)
-    count = np.zeros(alphas.shape[1:], np.int64)
-    rows, cols = np.indices(alphas.shape[1:])
-    for step in range(m + order_slots):
-        if step < m:
-            seen = alphas[step] >= ALPHA_MIN
-            slot = np.minimum(count, order_slots - 1)
-            held_depth[slot[seen], rows[seen], cols[seen]] = depths[step][seen]
-            held[slot[seen], rows[seen], cols[seen]] = step
-            count += seen
-        take = (count > 0) & ((count == order_slots) | (step >= m))
-        nearest = np.argmin(held_depth, axis=0)
-        out = np.where(take, held[nearest, rows, cols], -1)
-        last = np.maximum(count - 1, 0)
-        # the last held one moves into the slot of the one blended
-        for a in (held_depth, held):
-            moved = a[last, rows, cols]
-            a[nearest[take], rows[take], cols[take]] = moved[take]
-            a[last[take], rows[take], cols[take]] = np.inf if a is held_depth else -1
-        count -= take
-        yield out
-
-
 def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0), *, near=0.01,
            lowpass=MappingConfig.lowpass_px, opaque_threshold=0.5, grazing_cos=0.5, count_weight=1.0 / 255.0,
-           same_surface=0.05, target_depth=None, view_means=None, order_slots=0) -> dict:
+           same_surface=0.05, target_depth=None, view_means=None) -> dict:
     """params: means Nx3, rotations Nx4, log_scales Nx2, opacity_logits N, colors Nx3, flags N (int), and
     optionally sh_rest Nx3x3 (degree-1 coefficients, warpgs.arrays.SurfelCloud), their directions from the camera
     to view_means (default: the means; the kernels' backward holds the directions constant);
     target_depth: HxW measured depth (0 = none) for hidden_count, which stays 0 without it; lowpass: sigma
-    (pixels) of the screen-space low-pass filter (0: none); order_slots: the blending order (`blend_sequence`).
+    (pixels) of the screen-space low-pass filter (0: none).
 
     Returns color HxWx3, alpha HxW, depth HxW (0 = none), normal HxWx3 (world, facing the camera),
     front_id HxW (-1 = none), contrib_count N, depth_win_count N, hidden_count N, lowpass_count N (the pixels
@@ -115,8 +79,17 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
 
     ys, xs = np.mgrid[0:height, 0:width]
     d = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs, np.float64)], -1)
-    # each visible surfel's weight, plane depth and kind of weight at every pixel, in the centres' order
-    alphas, depths, screens, ties, dns = [], [], [], [], []
+    T = np.ones((height, width))
+    done = np.zeros((height, width), bool)
+    borderline = np.zeros((height, width), bool)
+    color = np.zeros((height, width, 3))
+    depth = np.zeros((height, width))
+    front = np.full((height, width), -1)
+    contrib = np.zeros(n_surfels, np.int64)
+    wins = np.zeros(n_surfels, np.int64)
+    hidden = np.zeros(n_surfels, np.int64)
+    screen_wins = np.zeros(n_surfels, np.int64)
+    measured = np.zeros((height, width)) if target_depth is None else np.asarray(target_depth, np.float64)
     for i in order:
         dn = d @ nrm[i]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -132,54 +105,29 @@ def render(params: dict, K, T_wc, width: int, height: int, background=(0, 0, 0),
             screen_rho = ((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2) / lowpass**2
         screen = screen_rho < plane_rho
         g = np.exp(-0.5 * np.minimum(plane_rho, screen_rho))
-        alphas.append(np.minimum(opacity[i] * g, ALPHA_MAX))
-        grazing = np.abs(dn) < grazing_cos * np.linalg.norm(d, axis=-1)
-        depths.append(np.where(grazing | screen, p[i, 2], t))
-        screens.append(screen)
-        ties.append(np.isfinite(plane_rho) & _near(screen_rho, np.where(np.isfinite(plane_rho), plane_rho, 0.0)))
-    ids = np.array(order, np.int64)
-    alphas, depths, screens, ties = (np.array(x).reshape(len(order), height, width)
-                                     for x in (alphas, depths, screens, ties))
-    opaque = np.array([not (int(flags[i]) & TRANSPARENT) and opacity[i] >= opaque_threshold for i in order], bool)
-
-    T = np.ones((height, width))
-    done = np.zeros((height, width), bool)
-    borderline = np.zeros((height, width), bool)
-    color = np.zeros((height, width, 3))
-    depth = np.zeros((height, width))
-    front = np.full((height, width), -1)
-    contrib = np.zeros(n_surfels, np.int64)
-    wins = np.zeros(n_surfels, np.int64)
-    hidden = np.zeros(n_surfels, np.int64)
-    screen_wins = np.zeros(n_surfels, np.int64)
-    measured = np.zeros((height, width)) if target_depth is None else np.asarray(target_depth, np.float64)
-    rows, cols = np.indices((height, width))
-    for j in blend_sequence(alphas, depths, order_slots):
-        here = j >= 0
-        jj = np.where(here, j, 0)
-        a = np.where(here, alphas[jj, rows, cols], 0.0)
-        own_depth = depths[jj, rows, cols]
-        sid = ids[jj] if len(ids) else np.zeros_like(jj)
+        a = np.minimum(opacity[i] * g, ALPHA_MAX)
         use = (a >= ALPHA_MIN) & ~done
         t_next = T * (1.0 - a)
-        borderline |= here & ~done & (_near(a, ALPHA_MIN) | _near(a, opaque_threshold)
-                                      | (use & _near(t_next, T_MIN)) | (use & ties[jj, rows, cols]))
+        tie = np.isfinite(plane_rho) & _near(screen_rho, np.where(np.isfinite(plane_rho), plane_rho, 0.0))
+        borderline |= ~done & (_near(a, ALPHA_MIN) | _near(a, opaque_threshold) | (use & _near(t_next, T_MIN))
+                               | (use & tie))
         stop = use & (t_next < T_MIN)
         done |= stop
         use &= ~stop
         weight = np.where(use, a * T, 0.0)
-        color += weight[..., None] * colors[sid]
-        counted = use & (weight >= count_weight)
-        np.add.at(contrib, sid[counted], 1)
-        np.add.at(screen_wins, sid[counted & screens[jj, rows, cols]], 1)
-        solid = opaque[jj] & here
-        true_front = (front >= 0) & (measured > 0) & (np.abs(depth - measured) <= same_surface * measured)
-        behind_it = own_depth > depth * (1 + same_surface)
-        np.add.at(hidden, sid[counted & solid & true_front & behind_it], 1)
-        wins_here = use & solid & (front < 0) & (a >= opaque_threshold)
-        depth = np.where(wins_here, own_depth, depth)
-        front = np.where(wins_here, sid, front)
-        np.add.at(wins, sid[wins_here], 1)
+        color += weight[..., None] * colors[i]
+        contrib[i] = np.count_nonzero(use & (weight >= count_weight))
+        screen_wins[i] = np.count_nonzero(use & (weight >= count_weight) & screen)
+        if not (int(flags[i]) & TRANSPARENT) and opacity[i] >= opaque_threshold:
+            grazing = np.abs(dn) < grazing_cos * np.linalg.norm(d, axis=-1)
+            own_depth = np.where(grazing | screen, p[i, 2], t)
+            true_front = (front >= 0) & (measured > 0) & (np.abs(depth - measured) <= same_surface * measured)
+            behind_it = own_depth > depth * (1 + same_surface)
+            hidden[i] = np.count_nonzero(use & (weight >= count_weight) & true_front & behind_it)
+            wins_here = use & (front < 0) & (a >= opaque_threshold)
+            depth = np.where(wins_here, own_depth, depth)
+            front = np.where(wins_here, i, front)
+            wins[i] = np.count_nonzero(wins_here)
         T = np.where(use, t_next, T)
     color += T[..., None] * np.asarray(background, np.float64)
     normal = np.zeros((height, width, 3))

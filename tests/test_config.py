@@ -168,11 +168,6 @@ def test_bad_on_bad_frame_value():
     assert err.key == "source.on_bad_frame" and "one of 'error', 'skip'" in str(err)
 
 
-def test_bad_blend_order_value():
-    err = dict_error({"source": SYNTHETIC, "mapping": {"blend_order": "depth"}})
-    assert err.key == "mapping.blend_order" and "one of 'centre', 'hit'" in str(err)
-
-
 def test_unknown_synthetic_scene_lists_scenes():
     err = dict_error({"source": {"type": "synthetic", "scene": "rooom"}})
     assert err.key == "source.scene" and "room" in str(err)

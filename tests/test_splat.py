@@ -6,7 +6,6 @@ import warp as wp
 from splat_reference import quat_to_matrix, random_scene, render
 
 from warpgs.errors import DataError
-from warpgs.kernels.splat import ORDER_SLOTS
 from warpgs.mapping.splat import Rasterizer, raster_camera
 from warpgs.mapping.surfels import FROZEN, Surfels
 
@@ -65,32 +64,6 @@ def test_small_surfels_match_reference(device, seed, lowpass):
     np.testing.assert_allclose(out.alpha.numpy().reshape(H, W)[ok], ref["alpha"][ok], atol=2e-4)
     np.testing.assert_array_equal(out.front_id.numpy().reshape(H, W)[ok], ref["front_id"][ok])
     np.testing.assert_allclose(out.depth_image()[ok], ref["depth"][ok], rtol=1e-4, atol=1e-5)
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_hit_order_matches_reference(device, seed):
-    """Blending in the order of each pixel's plane hits (blend_order "hit") against the reference's held-back
-    slots, images and counts; at enough pixels that order is not the centres', or the check would prove nothing."""
-    params, K, T_wc, bg = random_scene(np.random.default_rng(seed), 40, W, H)
-    surfels = upload(params, device)
-    out = Rasterizer(device, W, H, tile=8, blend_order="hit").forward(surfels, K, T_wc, bg)
-    ref = render(stored(surfels), K, T_wc, W, H, bg, order_slots=ORDER_SLOTS)
-    by_centre = render(stored(surfels), K, T_wc, W, H, bg)
-    ok = ~ref["borderline"]
-    assert ok.mean() > 0.99
-    assert (np.abs(ref["color"] - by_centre["color"]).max(-1) > 1e-3).mean() > 0.05
-    np.testing.assert_allclose(out.color_image()[ok], ref["color"][ok], atol=2e-4)
-    np.testing.assert_allclose(out.alpha.numpy().reshape(H, W)[ok], ref["alpha"][ok], atol=2e-4)
-    np.testing.assert_array_equal(out.front_id.numpy().reshape(H, W)[ok], ref["front_id"][ok])
-    np.testing.assert_allclose(out.depth_image()[ok], ref["depth"][ok], rtol=1e-4, atol=1e-5)
-    if ok.all():
-        for name in ("contrib_count", "depth_win_count"):
-            np.testing.assert_array_equal(getattr(out, name).numpy()[:40], ref[name], err_msg=name)
-
-
-def test_an_unknown_blend_order_is_named():
-    with pytest.raises(DataError, match="blend order"):
-        Rasterizer("cpu", W, H, blend_order="depth")
 
 
 def test_switching_the_tile_size_renders_the_same(device):

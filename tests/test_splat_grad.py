@@ -6,7 +6,6 @@ import warp as wp
 from splat_reference import random_scene, render
 from test_splat import FIELDS, H, W, stored, upload
 
-from warpgs.kernels.splat import ORDER_SLOTS
 from warpgs.mapping.splat import Rasterizer
 from warpgs.mapping.surfels import FROZEN, SurfelGrads
 
@@ -24,8 +23,8 @@ def losses(out: dict, target: dict, term: str) -> float:
     return float(np.sum((out[term] - target[term]) ** 2))
 
 
-def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16, blend_order="centre"):
-    raster = Rasterizer(device, W, H, tile=tile, lowpass=LOWPASS, view_dependent=True, blend_order=blend_order)
+def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16):
+    raster = Rasterizer(device, W, H, tile=tile, lowpass=LOWPASS, view_dependent=True)
     out = raster.forward(surfels, K, T_wc, bg)
     images = {"color": out.color_image(), "depth": out.depth_image(), "alpha": out.alpha.numpy().reshape(H, W)}
     g = 2.0 * (images[term] - target[term])
@@ -43,22 +42,17 @@ def analytic_grads(device, surfels, K, T_wc, bg, target, term, tile=16, blend_or
 SCENES = {"wide": (25, {}), "small": (40, {"scales": (0.02, 0.3), "n_grazing": 8})}
 
 
-TERMS = ("color", "depth", "alpha")
-# every term, seed and scene in the centres' order; the order of the plane hits (a backward of its own) on one
-CASES = [(term, seed, scene, "centre") for term in TERMS for seed in (0, 1) for scene in SCENES] + [
-    (term, 0, "wide", "hit") for term in TERMS]
-
-
-@pytest.mark.parametrize("term, seed, scene, blend_order", CASES)
-def test_gradients_match_finite_differences(device, term, seed, scene, blend_order):
+@pytest.mark.parametrize("term", ["color", "depth", "alpha"])
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_gradients_match_finite_differences(device, term, seed, scene):
     rng = np.random.default_rng(100 + seed)
     params, K, T_wc, bg = random_scene(rng, SCENES[scene][0], W, H, **SCENES[scene][1])
     surfels = upload(params, device)
     base = stored(surfels)
-    slots = ORDER_SLOTS if blend_order == "hit" else 0
-    reference = render(base, K, T_wc, W, H, bg, lowpass=LOWPASS, order_slots=slots)
+    reference = render(base, K, T_wc, W, H, bg, lowpass=LOWPASS)
     target = {k: v + 0.3 * rng.normal(size=v.shape) for k, v in reference.items() if k in ("color", "depth", "alpha")}
-    analytic, out = analytic_grads(device, surfels, K, T_wc, bg, target, term, blend_order=blend_order)
+    analytic, out = analytic_grads(device, surfels, K, T_wc, bg, target, term)
     # check surfels that matter for this term: contributors, or depth winners for the depth loss; in the small
     # scene two that take the low-pass filter's weight at most of their pixels, and three others
     counts = (out.depth_win_count if term == "depth" else out.contrib_count).numpy()[: surfels.count]
@@ -82,8 +76,8 @@ def test_gradients_match_finite_differences(device, term, seed, scene, blend_ord
                     p = {k: v.copy() for k, v in base.items()}
                     p[field].reshape(len(p[field]), -1)[i, c] += sign * STEP
                     # (the colours' view directions held at the unmoved centres, as the backward holds them)
-                    values.append(losses(render(p, K, T_wc, W, H, bg, lowpass=LOWPASS, view_means=base["means"],
-                                                order_slots=slots), target, term))
+                    values.append(losses(render(p, K, T_wc, W, H, bg, lowpass=LOWPASS, view_means=base["means"]),
+                                         target, term))
                 fd.append((values[0] - values[1]) / (2 * STEP))
                 an.append(analytic[field][i, c])
         fd, an = np.array(fd), np.array(an)

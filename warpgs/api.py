@@ -234,7 +234,7 @@ class Reconstructor:
             return np.zeros((height, width, 3), np.float32), np.zeros((height, width), np.float32)
         raster = self._mapper.raster
         if (raster.width, raster.height) != (width, height):
-            raster = Rasterizer(self.device, width, height, lowpass=raster.lowpass, blend_order=raster.blend_order)
+            raster = Rasterizer(self.device, width, height, lowpass=raster.lowpass)
         out = raster.forward(self._mapper.surfels, np.asarray(K), np.asarray(T_wc), background, with_counts=False)
         return np.clip(out.color_image(), 0.0, 1.0), out.depth_image()
 

@@ -35,7 +35,6 @@ __all__ = [
 
 VIEWER_MAX_SURFELS = 100_000  # output.viewer_max_surfels: a room at the default spacing; the viewer stays fluid
 SOURCE_TYPES = ("synthetic", "replica", "tum", "redwood", "scannetpp")
-BLEND_ORDERS = ("centre", "hit")  # mapping.blend_order
 
 
 def _range(lo=None, hi=None, lo_open=False):
@@ -158,12 +157,7 @@ class MappingConfig:
     than a pixel still covers the pixels about its centre. 0: off, the default: 2D Gaussian splatting's 0.7 px
     blurred the built-in studio at 160x120, whose surfels span about a pixel (35 frames: held-out PSNR 31.26
     against 32.28 dB, training views 39.4 against 41.7 dB; docs/RESULTS.md), and at 640x480 as well (every 5th
-    frame: 26.18 / 0.918 / 0.192 held out against 27.44 / 0.968 / 0.082, training views 31.2 against 35.4 dB).
-    blend_order: "centre", each pixel blends the surfels in the order of their centres' depths (eq. 2, the
-    paper's); "hit", in the order in which its ray meets their planes (kernels.splat.ORDER_SLOTS held back per
-    pixel), fitted and rendered alike: a surface's surfels overlap, and in the centres' order the one in front
-    at a point of it changes as the camera moves along it, so the layering fitted to the training views shows
-    differently from the views between them."""
+    frame: 26.18 / 0.918 / 0.192 held out against 27.44 / 0.968 / 0.082, training views 31.2 against 35.4 dB)."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -199,7 +193,6 @@ class MappingConfig:
     converge_every: int = field(default=10, metadata=_range(1))
     seed: int = 0
     lowpass_px: float = field(default=0.0, metadata=_range(0))
-    blend_order: Literal["centre", "hit"] = "centre"
 
 
 @dataclass

@@ -98,8 +98,7 @@ class Mapper(SurfelAdditions, MapFitting, Pruning, Freezing, GeometricResiduals)
                                     fixed=() if view_dependent else ("sh_rest",))
         # a surfel within the relative depth that triggers an addition lies on the surface that gave the depth
         raster_options = dict(lowpass=self.cfg.lowpass_px, same_surface=self.cfg.add_depth_threshold,
-                              parts=config.cpu_threads, view_dependent=view_dependent,
-                              blend_order=self.cfg.blend_order)
+                              parts=config.cpu_threads, view_dependent=view_dependent)
         self.raster = Rasterizer(self.device, width, height, **raster_options)
         factor = coarse_factor(width, height, self.cfg.pixels_per_iteration)
         self.coarse = None if factor == 1 or self.cfg.coarse_share == 0 else CoarseFit(

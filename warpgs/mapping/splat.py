@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from warpgs.config import BLEND_ORDERS, MappingConfig
+from warpgs.config import MappingConfig
 from warpgs.cpu_parts import CpuParts
 from warpgs.errors import DataError
 from warpgs.kernels import splat as splat_kernels
@@ -109,15 +109,13 @@ class Rasterizer:
     per available core, at most 8). Images and counts are the same for any number; gradients to float rounding.
     view_dependent: the backward pass gives the colours' degree-1 coefficients (Surfels.sh_rest) their
     gradients too; renders always show them.
-    blend_order: "centre", a pixel blends its surfels in the order of their centres' depths (eq. 2); "hit", in the
-    order in which its ray meets their planes, within kernels.splat.ORDER_SLOTS (mapping.blend_order).
     """
 
     def __init__(self, device, width: int, height: int, *, near: float = 0.01,
                  lowpass: float = MappingConfig.lowpass_px, opaque_threshold: float = 0.5,
                  grazing_cos: float = 0.5, count_weight: float = 1.0 / 255.0, same_surface: float = 0.05,
                  max_keys: int | None = None, tile: int | None = None, parts: int | None = None,
-                 view_dependent: bool = False, blend_order: str = MappingConfig.blend_order):
+                 view_dependent: bool = False):
         if width <= 0 or height <= 0:
             raise DataError(f"render size must be positive, got {width}x{height}")
         self.device = wp.get_device(device)
@@ -127,10 +125,6 @@ class Rasterizer:
         self.near, self.opaque_threshold, self.grazing_cos = float(near), float(opaque_threshold), float(grazing_cos)
         self.lowpass = float(lowpass)
         self.view_dependent = bool(view_dependent)
-        if blend_order not in BLEND_ORDERS:
-            raise DataError(f"blend order must be one of {', '.join(BLEND_ORDERS)}, got {blend_order!r}")
-        self.blend_order = blend_order
-        self.order_slots = splat_kernels.ORDER_SLOTS if blend_order == "hit" else 0
         self.count_weight, self.same_surface = float(count_weight), float(same_surface)
         if tile is None:
             tile = splat_kernels.CPU_TILE if self.device.is_cpu else splat_kernels.TILE
@@ -361,7 +355,7 @@ class Rasterizer:
                 self.camera, self.width, self.height, self.tile, self.tiles_x, tiles, self.tile_start,
                 self.tile_end, self.values,
                 self.key_rect, self.proj, surfels.rotations, self.lowpass, self.grazing_cos, self.opaque_threshold,
-                self.count_weight, self.same_surface, self.order_slots, int(with_counts),
+                self.count_weight, self.same_surface, int(with_counts),
                 target_depth if target_depth is not None else self.no_depth,
                 self.color, self.alpha, self.depth, self.normal, self.front_id, self.final_t, self.n_contrib,
                 *counts])
@@ -419,8 +413,8 @@ class Rasterizer:
             if grad_color is not None or grad_alpha is not None:
                 self._launch_walk(splat_grad_kernels.rasterize_tiles_grad, pixels, [
                     self.camera, self.width, self.height, self.tile, self.tiles_x, tiles, self.tile_start,
-                    self.tile_end, self.values, self.key_rect, self.proj, self.lowpass, self.grazing_cos,
-                    self.order_slots, self.color, self.final_t, self.n_contrib,
+                    self.values,
+                    self.key_rect, self.proj, self.lowpass, self.final_t, self.n_contrib,
                     grad_color if grad_color is not None else self.zero_color_grad,
                     grad_alpha if grad_alpha is not None else self.zero_alpha_grad,
                     *sums])
