@@ -22,7 +22,7 @@
 # and 1200x680 (OUT_DIR/tiles/splat_<width>_t<tile>.json).
 # overlap (not in all): tools/bench.py on room with the mesh update in its own step and overlapped with the next
 # frame's optimisation (--overlap), ROUNDS times each, in turn (OUT_DIR/overlap/room_{alone,overlap}<round>.json);
-# BENCH_FLAGS adds options to every run (e.g. "--tile 8").
+# BENCH_FLAGS adds options to every overlap and rows run (e.g. "--tile 8", "--set mapping.add_spacing=0.01").
 # repeat (not in all): tools/bench.py on REPEAT_SCENE (room) at REPEAT_WIDTH (1200) pixels wide, REPEAT_FRAMES (20)
 # frames, with REPEAT_FLAGS (none; e.g. --no-graphs), REPEATS (5) times, the first and third with an empty kernel
 # cache (a fault that comes and goes, e.g. a race between streams, shows only in some runs): each run's exit status
@@ -150,7 +150,8 @@ if wants rows all; then
   width=${ROWS_WIDTH:-}
   for scene in ${ROWS_SCENES:-room room_kinect studio studio_kinect}; do
     name=$scene${width:+_$width}
-    if python3 tools/bench.py --scene "$scene" ${width:+--width $width} --device cuda:0 --holdout 8 \
+    # shellcheck disable=SC2086  # BENCH_FLAGS holds several words
+    if python3 tools/bench.py --scene "$scene" ${width:+--width $width} --device cuda:0 --holdout 8 ${BENCH_FLAGS:-} \
       --out "$out/rows/$name" > "$out/$name.log" 2>&1; then
       tail -2 "$out/$name.log" && rm "$out/$name.log"
       cp "$out/rows/$name/bench.json" "$out/$name.json"
