@@ -171,6 +171,33 @@ def shade_hits(
 
 
 @wp.kernel(enable_backward=False)
+def pool_supersamples(
+    fine_rgb: wp.array2d(dtype=wp.vec3),
+    fine_depth: wp.array2d(dtype=float),
+    fine_face: wp.array2d(dtype=wp.int32),
+    fine_normal: wp.array2d(dtype=wp.vec3),
+    s: int,
+    rgb: wp.array2d(dtype=wp.vec3),
+    depth: wp.array2d(dtype=float),
+    face: wp.array2d(dtype=wp.int32),
+    normal: wp.array2d(dtype=wp.vec3),
+):
+    """Pixel (y, x) of an image cast s times finer along each axis: the mean colour of its s x s fine pixels
+    (the light a camera pixel integrates) and the depth, face and normal of the middle one (the ray through
+    the pixel's centre, as a depth sensor measures it). On the device, so only the pixels go to the host."""
+    y, x = wp.tid()
+    acc = wp.vec3(0.0)
+    for dy in range(s):
+        for dx in range(s):
+            acc += fine_rgb[s * y + dy, s * x + dx]
+    rgb[y, x] = acc / float(s * s)
+    cy, cx = s * y + s // 2, s * x + s // 2
+    depth[y, x] = fine_depth[cy, cx]
+    face[y, x] = fine_face[cy, cx]
+    normal[y, x] = fine_normal[cy, cx]
+
+
+@wp.kernel(enable_backward=False)
 def albedo_at_points(
     points: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),

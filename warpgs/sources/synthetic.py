@@ -91,6 +91,9 @@ class SceneRenderer:
             self.tex_scale = wp.array(tex["scale"], dtype=wp.float32)
             self.tex_axis = wp.array(tex["axis"], dtype=wp.vec3)
             self.rgb = wp.zeros((s * self.band_rows, s * self.width), dtype=wp.vec3)
+            band = (self.band_rows, self.width)
+            self.pooled = (wp.zeros(band, dtype=wp.vec3), wp.zeros(band, dtype=float), wp.zeros(band, dtype=wp.int32),
+                           wp.zeros(band, dtype=wp.vec3))
         # Unit ray directions in the camera frame, for the incidence angle of the noise model.
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], -1)
@@ -116,7 +119,7 @@ class SceneRenderer:
         """Colour, depth, face and normal (host arrays) of `rows` image rows from row `top` on."""
         from ..kernels import raycast as raycast_kernels
 
-        s, c = self.supersample, self.supersample // 2
+        s = self.supersample
         K_band = self.K_fine.copy()
         K_band[1, 2] -= s * top  # the band's first fine row is row 0 of the raycaster's image
         hits = self.raycaster.cast(K_band, T_wc)
@@ -129,11 +132,9 @@ class SceneRenderer:
             outputs=[self.rgb],
             device=self.device,
         )
-        fine = slice(0, s * rows)
-        rgb = self.rgb.numpy()[fine].reshape(rows, s, self.width, s, 3).mean(axis=(1, 3), dtype=np.float64)
-        centres = slice(c, s * rows, s)
-        return (rgb, hits.depth.numpy()[centres, c::s], hits.face.numpy()[centres, c::s],
-                hits.normal.numpy()[centres, c::s])
+        wp.launch(raycast_kernels.pool_supersamples, dim=(rows, self.width), device=self.device,
+                  inputs=[self.rgb, hits.depth, hits.face, hits.normal, s], outputs=list(self.pooled))
+        return tuple(a.numpy()[:rows] for a in self.pooled)
 
     def albedo(self, points: np.ndarray, normals: np.ndarray, primitive: np.ndarray) -> np.ndarray:
         """Procedural albedo (Nx3 float32 in [0, 1]) of world points (Nx3, metres) with unit normals on
