@@ -177,14 +177,21 @@ def pool_supersamples(
     fine_face: wp.array2d(dtype=wp.int32),
     fine_normal: wp.array2d(dtype=wp.vec3),
     s: int,
+    face_primitive: wp.array(dtype=wp.int32),
+    R_wc: wp.mat33,
+    K_inv: wp.mat33,
+    top: int,
     rgb: wp.array2d(dtype=wp.vec3),
     depth: wp.array2d(dtype=float),
-    face: wp.array2d(dtype=wp.int32),
     normal: wp.array2d(dtype=wp.vec3),
+    primitive: wp.array2d(dtype=wp.int32),
+    cos_incidence: wp.array2d(dtype=float),
 ):
-    """Pixel (y, x) of an image cast s times finer along each axis: the mean colour of its s x s fine pixels
-    (the light a camera pixel integrates) and the depth, face and normal of the middle one (the ray through
-    the pixel's centre, as a depth sensor measures it). On the device, so only the pixels go to the host."""
+    """Pixel (y, x) of a band of rows from image row `top` on, cast s times finer along each axis: the mean
+    colour of its s x s fine pixels (the light a camera pixel integrates) and the depth, primitive (-1: no hit)
+    and world normal of the middle one (the ray through the pixel's centre, as a depth sensor measures it),
+    with |normal . ray| for that ray (K_inv: the pixels' inverse intrinsics). On the device, so that only the
+    pixels go to the host."""
     y, x = wp.tid()
     acc = wp.vec3(0.0)
     for dy in range(s):
@@ -193,8 +200,12 @@ def pool_supersamples(
     rgb[y, x] = acc / float(s * s)
     cy, cx = s * y + s // 2, s * x + s // 2
     depth[y, x] = fine_depth[cy, cx]
-    face[y, x] = fine_face[cy, cx]
-    normal[y, x] = fine_normal[cy, cx]
+    f = fine_face[cy, cx]
+    primitive[y, x] = wp.where(f >= 0, face_primitive[wp.max(f, 0)], -1)
+    n = fine_normal[cy, cx]
+    normal[y, x] = n
+    ray = R_wc * wp.normalize(K_inv * wp.vec3(float(x), float(top + y), 1.0))
+    cos_incidence[y, x] = wp.abs(wp.dot(n, ray))
 
 
 @wp.kernel(enable_backward=False)

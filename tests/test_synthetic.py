@@ -275,6 +275,22 @@ def test_supersampled_colour_is_the_pixel_area_mean(device):
     np.testing.assert_allclose(view.depth, centre.depth, atol=1e-5)
 
 
+def test_primitive_and_incidence_are_those_of_the_centre_ray(device):
+    """Each pixel's primitive is its hit face's, and cos_incidence the |cosine| between the face normal and the
+    ray through the pixel's centre, computed here from the intrinsics and the pose in float64."""
+    scene = get_scene("studio")
+    renderer = SceneRenderer(scene, SMALL, device)
+    T_wc = scene.trajectory.pose(40)
+    view = renderer.render(T_wc)
+    face = SceneRenderer(scene, SMALL, device, supersample=1).raycaster.cast(renderer.K, T_wc).face.numpy()
+    np.testing.assert_array_equal(view.primitive, np.where(face >= 0, scene.face_primitive[np.maximum(face, 0)], -1))
+    u, v = np.meshgrid(np.arange(SMALL.width), np.arange(SMALL.height))
+    rays = np.stack([(u - SMALL.cx) / SMALL.fx, (v - SMALL.cy) / SMALL.fy, np.ones(u.shape)], -1)
+    rays_world = rays / np.linalg.norm(rays, axis=-1, keepdims=True) @ T_wc[:3, :3].T
+    np.testing.assert_allclose(view.cos_incidence, np.abs(np.sum(view.normal * rays_world, axis=-1)), atol=1e-6)
+    assert (view.primitive >= 0).all() and view.cos_incidence.min() < 0.5 < view.cos_incidence.max()
+
+
 def test_a_view_rendered_in_bands_of_rows_is_the_whole_view(device, monkeypatch):
     """Bands of 7 rows (the last one shorter) cast the same rays as one band of the whole image."""
     scene = get_scene("studio")

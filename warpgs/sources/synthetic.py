@@ -92,31 +92,18 @@ class SceneRenderer:
             self.tex_axis = wp.array(tex["axis"], dtype=wp.vec3)
             self.rgb = wp.zeros((s * self.band_rows, s * self.width), dtype=wp.vec3)
             band = (self.band_rows, self.width)
-            self.pooled = (wp.zeros(band, dtype=wp.vec3), wp.zeros(band, dtype=float), wp.zeros(band, dtype=wp.int32),
-                           wp.zeros(band, dtype=wp.vec3))
-        # Unit ray directions in the camera frame, for the incidence angle of the noise model.
-        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
-        rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], -1)
-        self.rays_cam = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+            # a band's pixels, as RenderedView holds them
+            self.pooled = (wp.zeros(band, dtype=wp.vec3), wp.zeros(band, dtype=float), wp.zeros(band, dtype=wp.vec3),
+                           wp.zeros(band, dtype=wp.int32), wp.zeros(band, dtype=float))
 
     def render(self, T_wc: np.ndarray) -> RenderedView:
         """Render the view of camera-to-world pose T_wc (4x4, OpenCV axes), a band of band_rows rows at a time."""
-        h, w = self.height, self.width
-        rgb = np.zeros((h, w, 3), np.float32)
-        depth = np.zeros((h, w), np.float32)
-        face = np.zeros((h, w), np.int32)
-        normal = np.zeros((h, w, 3), np.float32)
-        for top in range(0, h, self.band_rows):
-            rows = slice(top, min(h, top + self.band_rows))
-            rgb[rows], depth[rows], face[rows], normal[rows] = self._render_band(T_wc, top, rows.stop - top)
-        hit = face >= 0
-        primitive = np.where(hit, self.scene.face_primitive[np.where(hit, face, 0)], -1).astype(np.int32)
-        ray_world = self.rays_cam @ np.asarray(T_wc, dtype=np.float64)[:3, :3].T
-        cos_incidence = np.abs(np.sum(normal * ray_world, axis=-1)).astype(np.float32)
-        return RenderedView(rgb, depth, normal, primitive, cos_incidence)
+        bands = [self._render_band(T_wc, top, min(self.height, top + self.band_rows) - top)
+                 for top in range(0, self.height, self.band_rows)]
+        return RenderedView(*(np.concatenate(arrays) for arrays in zip(*bands)))
 
-    def _render_band(self, T_wc: np.ndarray, top: int, rows: int):
-        """Colour, depth, face and normal (host arrays) of `rows` image rows from row `top` on."""
+    def _render_band(self, T_wc: np.ndarray, top: int, rows: int) -> tuple[np.ndarray, ...]:
+        """RenderedView's arrays (host) of `rows` image rows from row `top` on."""
         from ..kernels import raycast as raycast_kernels
 
         s = self.supersample
@@ -132,9 +119,11 @@ class SceneRenderer:
             outputs=[self.rgb],
             device=self.device,
         )
+        R_wc = np.asarray(T_wc, dtype=np.float32)[:3, :3]
         wp.launch(raycast_kernels.pool_supersamples, dim=(rows, self.width), device=self.device,
-                  inputs=[self.rgb, hits.depth, hits.face, hits.normal, s], outputs=list(self.pooled))
-        return tuple(a.numpy()[:rows] for a in self.pooled)
+                  inputs=[self.rgb, hits.depth, hits.face, hits.normal, s, self.face_primitive, wp.mat33(R_wc),
+                          wp.mat33(np.linalg.inv(self.K).astype(np.float32)), top], outputs=list(self.pooled))
+        return tuple(a.numpy()[:rows].copy() for a in self.pooled)  # on the CPU numpy() is a view of the next band
 
     def albedo(self, points: np.ndarray, normals: np.ndarray, primitive: np.ndarray) -> np.ndarray:
         """Procedural albedo (Nx3 float32 in [0, 1]) of world points (Nx3, metres) with unit normals on
