@@ -30,8 +30,9 @@ reconstruction's own). Afterwards mesh.ply and
 surfels.ply are written (their sizes reported, and the mesh's open, non-manifold and flipped edges:
 warpgs.eval.evaluate.edge_topology), the mesh is scored against the ground truth where the source
 has one (warpgs.eval.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
-the final map and scored with PSNR / SSIM / LPIPS (warpgs.eval.image_metrics) over the pixels with sensor depth;
-the renders are kept in heldout.npz. Per mapped frame, frames.json records the frame's milliseconds and FPS,
+the final map (with mapping.align_poses, from their poses aligned to it as a mapped frame's would be) and scored
+with PSNR / SSIM / LPIPS (warpgs.eval.image_metrics) over the pixels with sensor depth; the renders are kept in
+heldout.npz. Per mapped frame, frames.json records the frame's milliseconds and FPS,
 host RSS and device pool in use (MiB, after the frame), surfels and triangles, and frames.png plots them
 against the frame index. --profile adds profile.txt, the Python profile of the frames after
 --warmup (time spent waiting for the GPU shows up in the calls that read results back). --gpu-activity FILE
@@ -282,7 +283,8 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
     gt = source.ground_truth_mesh()
     if gt is not None:
         result.update(score_mesh_against(gt, vertices, faces, mapped, args, device))
-    renders = [rec.render(f.T_wc, f.K, f.width, f.height)[0] for f in held_out]
+    # with mapping.align_poses a held-out view is rendered where its depth aligns to the map, as a mapped frame
+    renders = [rec.render(rec.aligned_pose(f), f.K, f.width, f.height)[0] for f in held_out]
     result.update(score_held_out(out_dir, held_out, renders))
     print(write_result(out_dir / "bench.json", result))
     return 0

@@ -13,7 +13,7 @@ import json
 import math
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from .config import Config
 from .device import resolve_device
 from .eval.view_quality import TrainingViewQuality
 from .mapping.mapper import FrameStats, Mapper
+from .mapping.pose_alignment import PoseAlignment
 from .mapping.splat import Rasterizer
 from .meshing.mesh_delta import MeshDelta
 from .meshing.mesh_store import MeshStore
@@ -47,6 +48,7 @@ class Reconstructor:
         self.device = resolve_device(device, "Reconstructor")
         self._points: PointCloudBuilder | None = None
         self._mapper: Mapper | None = None
+        self._alignment: PoseAlignment | None = None
         self.store = MeshStore(config.meshing, device=self.device)
         self.frames = 0
         self.last_stats: FrameStats | None = None
@@ -65,6 +67,8 @@ class Reconstructor:
         self._points = PointCloudBuilder(width, height, device=self.device, min_depth=src.min_depth,
                                          max_depth=src.max_depth)
         self._mapper = Mapper(self.config, width, height, device=self.device)
+        if self.config.mapping.align_poses:
+            self._alignment = PoseAlignment(self.device, width, height)
 
     def _ensure_size(self, frame: Frame):
         if self._mapper is None:
@@ -74,6 +78,15 @@ class Reconstructor:
 
             raise FrameError(frame.index, frame.describe(), f"frame is {frame.width}x{frame.height} but the "
                              f"scan started at {self._mapper.width}x{self._mapper.height}")
+
+    def aligned_pose(self, frame: Frame) -> np.ndarray:
+        """The frame's camera-to-world pose aligned to the map as `step` aligns it (mapping.align_poses), without
+        mapping the frame (e.g. to render a view that was not mapped where its camera was); with alignment off,
+        or before the first frame, the given pose."""
+        if self._alignment is None:
+            return frame.T_wc
+        return self._alignment.align(self._mapper.raster, self._mapper.surfels, frame.index, frame.depth, frame.K,
+                                     frame.T_wc)
 
     def step(self, frame: Frame) -> MeshDelta:
         """Map one frame (warpgs.Frame: rgb, depth in metres, K in pixels, T_wc camera-to-world in OpenCV
@@ -86,6 +99,11 @@ class Reconstructor:
         date (`mesh()`, `state_dict()` and `save()` do so themselves)."""
         self._ensure_size(frame)
         clock = _StageClock()
+        if self._alignment is not None:
+            aligned = self.aligned_pose(frame)
+            self._alignment.keep(frame.index, frame.T_wc, aligned)
+            frame = replace(frame, T_wc=aligned)
+            clock.lap("align")
         # The update beside this step waits for what the device stream did before it (store arrays written
         # between steps, such as the frozen-chunk mask that chunk_ids_at may extend), not for this step's work.
         before = None if self._mesh_stream is None else wp.get_stream(self.device).record_event()
@@ -324,7 +342,8 @@ class Reconstructor:
 class _StageClock:
     """Host milliseconds between successive laps, by stage name (Reconstructor.last_ms).
 
-    The stages of a step: "points" (the frame's oriented points), "map" (adding, optimising, pruning and freezing
+    The stages of a step: "align" (with mapping.align_poses, the frame's pose against the map), "points" (the
+    frame's oriented points), "map" (adding, optimising, pruning and freezing
     surfels; with meshing.overlap it includes the previous frame's mesh update, which runs beside the
     optimisation), "quality" (the training-view figures), "mesh" (the mesh update; with overlap only taking the
     changes from the map). Launches are asynchronous on CUDA: a stage's time there includes the device work of

@@ -157,7 +157,10 @@ class MappingConfig:
     than a pixel still covers the pixels about its centre. 0: off, the default: 2D Gaussian splatting's 0.7 px
     blurred the built-in studio at 160x120, whose surfels span about a pixel (35 frames: held-out PSNR 31.26
     against 32.28 dB, training views 39.4 against 41.7 dB; docs/RESULTS.md), and at 640x480 as well (every 5th
-    frame: 26.18 / 0.918 / 0.192 held out against 27.44 / 0.968 / 0.082, training views 31.2 against 35.4 dB)."""
+    frame: 26.18 / 0.918 / 0.192 held out against 27.44 / 0.968 / 0.082, training views 31.2 against 35.4 dB).
+    align_poses: before a frame is mapped, align its given pose to the map's surface (point-to-plane ICP of its
+    depth, warpgs.mapping.pose_alignment), for recorded poses that drift; off by default: the paper maps the
+    poses it is given, and exact poses (the synthetic scenes) gain nothing."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -193,6 +196,7 @@ class MappingConfig:
     converge_every: int = field(default=10, metadata=_range(1))
     seed: int = 0
     lowpass_px: float = field(default=0.0, metadata=_range(0))
+    align_poses: bool = False
 
 
 @dataclass
