@@ -78,3 +78,16 @@ def test_a_correction_carries_to_the_frames_after_it(device, frames):
     assert turn < 0.3 and shift < 0.015, (turn, shift)
     turn, shift = _pose_error(rec.aligned_pose(held_out), rec.aligned_pose(frames[6]))
     assert turn < 0.02 and shift < 0.001, (turn, shift)
+
+
+def test_a_resumed_scan_keeps_its_corrections(tmp_path, frames):
+    """The corrections travel in the checkpoint: resumed after drifting frames, the next frame starts where
+    it would have without the interruption."""
+    rec = warpgs.Reconstructor(_config("cpu", True), device="cpu")
+    for frame in frames[:3]:
+        rec.step(frame)
+    rec.step(dataclasses.replace(frames[3], T_wc=_off(frames[3].T_wc, 1.5, 0.02)))
+    resumed = warpgs.Reconstructor.load(rec.save(tmp_path / "rec.npz"), _config("cpu", True), device="cpu")
+    given = _off(frames[6].T_wc, 1.5, 0.02)
+    np.testing.assert_array_equal(resumed._alignment.start(6, given), rec._alignment.start(6, given))
+    assert _pose_error(resumed._alignment.start(6, given), given)[0] > 1.0

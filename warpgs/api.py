@@ -274,6 +274,8 @@ class Reconstructor:
                **nest("quality", self._quality.state_dict()), **nest("store", self.store.state_dict())}
         if self._mapper is not None:
             out.update(nest("mapper", self._mapper.state_dict()))
+        if self._alignment is not None:
+            out.update(nest("alignment", self._alignment.state_dict()))
         return out
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -291,6 +293,8 @@ class Reconstructor:
         if mapper:
             self._start_mapping(*(int(v) for v in mapper["size"]))
             self._mapper.load_state_dict(mapper)
+            if self._alignment is not None:
+                self._alignment.load_state_dict(section(d, "alignment"))
         self.store.load_state_dict(section(d, "store"))
         self.frames = int(d["frames"])
         self._feed.load_state_dict(d)

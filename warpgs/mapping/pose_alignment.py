@@ -111,3 +111,11 @@ class PoseAlignment:
         else:
             self._indices.insert(at, index)
             self._corrections.insert(at, correction)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"indices": np.array(self._indices, np.int64),
+                "corrections": np.array(self._corrections, np.float64).reshape(-1, 4, 4)}
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        self._indices = [int(i) for i in d["indices"]]
+        self._corrections = [np.array(c) for c in d["corrections"]]
