@@ -329,6 +329,23 @@ def test_bench_writes_a_complete_record_on_a_tiny_scene(tmp_path):
     assert exit_info.value.code == 2
 
 
+def test_bench_scores_the_mapped_frames_beside_each_held_out_one(tmp_path):
+    """--neighbour-views: with every 3rd of 7 frames held out (positions 2 and 5), the mapped frames 1, 3, 4 and 6
+    are scored too, each once, from the final map: views it was fitted to, so no worse than those it was not."""
+    _tools()
+    import json
+
+    import bench
+
+    out = tmp_path / "bench"
+    assert bench.main(["--scene", "room", "--device", "cpu", "--frames", "7", "--width", "48", "--iterations", "3",
+                       "--holdout", "3", "--neighbour-views", "--out", str(out)]) == 0
+    record = json.loads((out / "bench.json").read_text())
+    assert np.load(out / "neighbour.npz")["index"].tolist() == [1, 3, 4, 6]
+    assert np.load(out / "heldout.npz")["index"].tolist() == [2, 5]
+    assert record["neighbour_views"] == 4 and record["neighbour_psnr"] > record["heldout_psnr"]
+
+
 def test_bench_reports_the_live_allocations_every_n_frames(tmp_path):
     """--allocations: Warp's tracker lists the map's arrays by call site, here the surfels' parameters."""
     _tools()

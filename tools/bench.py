@@ -32,7 +32,8 @@ warpgs.eval.evaluate.edge_topology), the mesh is scored against the ground truth
 has one (warpgs.eval.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
 the final map (with mapping.align_poses, from their poses aligned to it as a mapped frame's would be) and scored
 with PSNR / SSIM / LPIPS (warpgs.eval.image_metrics) over the pixels with sensor depth; the renders are kept in
-heldout.npz. Per mapped frame, frames.json records the frame's milliseconds and FPS,
+heldout.npz. --neighbour-views scores the mapped frames beside them alike (neighbour_*, neighbour.npz): how well
+the map fits the views it was fitted to, against those it was not. Per mapped frame, frames.json records the frame's milliseconds and FPS,
 host RSS and device pool in use (MiB, after the frame), surfels and triangles, and frames.png plots them
 against the frame index. --profile adds profile.txt, the Python profile of the frames after
 --warmup (time spent waiting for the GPU shows up in the calls that read results back). --gpu-activity FILE
@@ -164,6 +165,9 @@ def main(argv=None) -> int:
                                 "by own time)")
     recorders.add_argument("--gpu-activity", metavar="FILE",
                            help="write the GPU's busy time per frame by kernel, copy and memset here (JSON; CUDA only)")
+    p.add_argument("--neighbour-views", action="store_true",
+                   help="also score the final map on the mapped frames just before and after each held-out one "
+                        "(neighbour_* keys, neighbour.npz): views it was fitted to, beside those it was not")
     p.add_argument("--allocations", type=int, metavar="N",
                    help="every N mapped frames append Warp's report of the live allocations (largest first, by "
                         "call site) to allocations.txt; tracking slows allocation")
@@ -196,10 +200,17 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
     mapped, held_out, step_seconds, store_stats, per_frame = [], [], [], [], []
     profiler = cProfile.Profile() if args.profile else None
     recorder = GpuActivity() if args.gpu_activity else profiler
+    neighbours, after_held_out = [], False  # with --neighbour-views: mapped frames next to held-out ones
     for frame, hold in scene_frames(cfg, args, source):
         if hold:
             held_out.append(frame)
+            if args.neighbour_views and mapped and not (neighbours and neighbours[-1] is last_mapped):
+                neighbours.append(last_mapped)
+            after_held_out = True
             continue
+        if args.neighbour_views and after_held_out:
+            neighbours.append(frame)
+        after_held_out, last_mapped = False, frame
         if rec.frames == 0:
             rec._ensure_size(frame)
             rec._mapper.use_graphs = not args.no_graphs
@@ -286,6 +297,8 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
     # with mapping.align_poses a held-out view is rendered where its depth aligns to the map, as a mapped frame
     renders = [rec.render(rec.aligned_pose(f), f.K, f.width, f.height)[0] for f in held_out]
     result.update(score_held_out(out_dir, held_out, renders))
+    renders = [rec.render(rec.aligned_pose(f), f.K, f.width, f.height)[0] for f in neighbours]
+    result.update(score_held_out(out_dir, neighbours, renders, "neighbour"))
     print(write_result(out_dir / "bench.json", result))
     return 0
 

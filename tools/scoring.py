@@ -75,9 +75,9 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
             "ground_truth_seen_fraction": len(seen) / drawn, **measured_ratios(seen, mapped, device=device)}
 
 
-def score_held_out(out_dir: Path, frames: list[Frame], renders: list) -> dict:
+def score_held_out(out_dir: Path, frames: list[Frame], renders: list, name: str = "heldout") -> dict:
     """Rendering metrics of the held-out frames (warpgs.eval.image_metrics, over the pixels with sensor depth),
-    keyed heldout_*; the renders and targets are kept in out_dir/heldout.npz for re-scoring."""
+    keyed <name>_*; the renders and targets are kept in out_dir/<name>.npz for re-scoring."""
     import numpy as np
 
     from warpgs.eval.image_metrics import mean_view_metrics
@@ -85,6 +85,6 @@ def score_held_out(out_dir: Path, frames: list[Frame], renders: list) -> dict:
     if not frames:
         return {}
     targets, valid = [f.rgb for f in frames], [f.depth > 0 for f in frames]
-    np.savez_compressed(out_dir / "heldout.npz", render=np.stack(renders), target=np.stack(targets),
+    np.savez_compressed(out_dir / f"{name}.npz", render=np.stack(renders), target=np.stack(targets),
                         valid=np.stack(valid), index=np.array([f.index for f in frames]))
-    return {f"heldout_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}
+    return {f"{name}_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}
