@@ -33,9 +33,9 @@ has one (warpgs.eval.evaluate, culled by the mapped frames), and held-out frames
 the final map (with mapping.align_poses, from their poses aligned to it as a mapped frame's would be) and scored
 with PSNR / SSIM / LPIPS (warpgs.eval.image_metrics) over the pixels with sensor depth; the renders are kept in
 heldout.npz. --neighbour-views scores the mapped frames beside them alike (neighbour_*, neighbour.npz): how well
-the map fits the views it was fitted to, against those it was not. Per mapped frame, frames.json records the frame's milliseconds and FPS,
-host RSS and device pool in use (MiB, after the frame), surfels and triangles, and frames.png plots them
-against the frame index. --profile adds profile.txt, the Python profile of the frames after
+the map fits the views it was fitted to, against those it was not. Per mapped frame, frames.json records the
+frame's milliseconds and FPS, host RSS and device pool in use (MiB, after the frame), surfels and triangles, and
+frames.png plots them against the frame index. --profile adds profile.txt, the Python profile of the frames after
 --warmup (time spent waiting for the GPU shows up in the calls that read results back). --gpu-activity FILE
 records the CUDA activity (kernels, copies, memsets) of those frames instead and writes the busy milliseconds
 per frame by name to FILE (JSON); the timing itself slows the frames, so such a run's FPS is not a figure.
