@@ -53,6 +53,14 @@ def test_scannetpp_defaults_to_window_3_and_75_iterations(tmp_path):
     assert (cfg.resolved_window(), cfg.resolved_iterations()) == (3, 75)
 
 
+def test_recorded_poses_are_aligned_to_the_map_unless_the_scene_file_says_otherwise(tmp_path):
+    assert not config_from_dict({"source": SYNTHETIC}).resolved_align_poses()  # exact poses
+    redwood = {"type": "redwood", "path": str(tmp_path)}
+    assert config_from_dict({"source": redwood}).resolved_align_poses()
+    assert not config_from_dict({"source": redwood, "mapping": {"align_poses": False}}).resolved_align_poses()
+    assert config_from_dict({"source": SYNTHETIC, "mapping": {"align_poses": True}}).resolved_align_poses()
+
+
 def test_explicit_window_and_iterations_win_over_format_defaults(tmp_path):
     cfg = config_from_dict({"source": {"type": "scannetpp", "path": str(tmp_path)},
                             "mapping": {"window": 4, "iterations": 0}})

@@ -67,7 +67,7 @@ class Reconstructor:
         self._points = PointCloudBuilder(width, height, device=self.device, min_depth=src.min_depth,
                                          max_depth=src.max_depth)
         self._mapper = Mapper(self.config, width, height, device=self.device)
-        if self.config.mapping.align_poses:
+        if self.config.resolved_align_poses():
             self._alignment = PoseAlignment(self.device, width, height)
 
     def _ensure_size(self, frame: Frame):

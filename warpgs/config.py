@@ -159,8 +159,10 @@ class MappingConfig:
     against 32.28 dB, training views 39.4 against 41.7 dB; docs/RESULTS.md), and at 640x480 as well (every 5th
     frame: 26.18 / 0.918 / 0.192 held out against 27.44 / 0.968 / 0.082, training views 31.2 against 35.4 dB).
     align_poses: before a frame is mapped, align its given pose to the map's surface (point-to-plane ICP of its
-    depth, warpgs.mapping.pose_alignment), for recorded poses that drift; off by default: the paper maps the
-    poses it is given, and exact poses (the synthetic scenes) gain nothing."""
+    depth, warpgs.mapping.pose_alignment), for recorded poses that drift. Default None: on for every source but
+    the synthetic scenes, whose poses are exact (the paper maps the poses it is given). On livingroom1 at
+    640x480, every 3rd frame, the views between the mapped ones went from 25.00 / 0.789 / 0.376 to
+    26.29 / 0.818 / 0.348 (docs/RESULTS.md)."""
 
     window: int | None = field(default=None, metadata=_range(1))
     iterations: int | None = field(default=None, metadata=_range(0))
@@ -196,7 +198,7 @@ class MappingConfig:
     converge_every: int = field(default=10, metadata=_range(1))
     seed: int = 0
     lowpass_px: float = field(default=0.0, metadata=_range(0))
-    align_poses: bool = False
+    align_poses: bool | None = None
 
 
 @dataclass
@@ -306,6 +308,11 @@ process may run on, at most 8; neighbour searches use as many)."""
     def resolved_color_spacing(self) -> float:
         spacing = self.mapping.add_color_spacing
         return spacing if spacing is not None else self.mapping.add_spacing
+
+    def resolved_align_poses(self) -> bool:
+        if self.mapping.align_poses is not None:
+            return self.mapping.align_poses
+        return self.source.type != "synthetic"
 
     def resolved_iterations(self) -> int:
         if self.mapping.iterations is not None:
