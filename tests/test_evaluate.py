@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from warpgs.errors import DataError
 from warpgs.eval.evaluate import (VisibilityTracker, depth_sample_distances, edge_topology, measured_ratios,
                                   mesh_metrics, sample_surface, seen_ground_truth)
 from warpgs.sources.frame import intrinsics_matrix
@@ -344,6 +345,24 @@ def test_bench_scores_the_mapped_frames_beside_each_held_out_one(tmp_path):
     assert np.load(out / "neighbour.npz")["index"].tolist() == [1, 3, 4, 6]
     assert np.load(out / "heldout.npz")["index"].tolist() == [2, 5]
     assert record["neighbour_views"] == 4 and record["neighbour_psnr"] > record["heldout_psnr"]
+
+
+def test_bench_writes_the_aligned_poses_and_the_baseline_reads_them(tmp_path):
+    """With mapping.align_poses bench.py writes where each frame was mapped or rendered (poses.npz); the
+    baseline's --poses reads such a file, and names a file that is not one."""
+    _tools()
+    import bench
+    from baseline_tsdf import _read_poses
+
+    out = tmp_path / "bench"
+    assert bench.main(["--scene", "room", "--device", "cpu", "--frames", "4", "--width", "48", "--iterations", "2",
+                       "--holdout", "4", "--set", "mapping.align_poses=true", "--out", str(out)]) == 0
+    poses = _read_poses(str(out / "poses.npz"))
+    assert sorted(poses) == [0, 1, 2, 3] and all(T.shape == (4, 4) for T in poses.values())
+    np.testing.assert_array_equal(poses[0][3], [0, 0, 0, 1])
+    (tmp_path / "bad.npz").write_bytes(b"not an archive")
+    with pytest.raises(DataError, match="bad.npz: not an .npz of frame index and T_wc poses"):
+        _read_poses(str(tmp_path / "bad.npz"))
 
 
 def test_bench_reports_the_live_allocations_every_n_frames(tmp_path):

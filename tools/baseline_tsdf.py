@@ -23,6 +23,7 @@ import argparse
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ from scene_args import add_scene_arguments, load_scene, scene_frames  # noqa: E4
 from scoring import add_scoring_arguments, mesh_edges, score_held_out, score_mesh_against  # noqa: E402
 from tool_runs import command_line, git_commit, run_tool, write_result  # noqa: E402
 
-from warpgs.errors import ConfigError  # noqa: E402
+from warpgs.errors import ConfigError, DataError  # noqa: E402
 
 
 def import_open3d():
@@ -96,6 +97,18 @@ def render_mesh(vertices, faces, colors, K, T_wc, width: int, height: int, devic
     return np.where(hit[..., None], rgb, 0.0).astype(np.float32)
 
 
+def _read_poses(path: str) -> dict[int, np.ndarray]:
+    """{frame index: 4x4 camera-to-world} from an .npz of `index` (N) and `T_wc` (N x 4 x 4)."""
+    try:
+        with np.load(path) as poses:
+            index, T_wc = poses["index"], poses["T_wc"]
+    except (OSError, ValueError, KeyError) as err:
+        raise DataError(f"{path}: not an .npz of frame index and T_wc poses ({err})") from err
+    if T_wc.shape != (len(index), 4, 4):
+        raise DataError(f"{path}: T_wc has shape {T_wc.shape}, expected ({len(index)}, 4, 4)")
+    return {int(i): T for i, T in zip(index, T_wc.astype(np.float64))}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_arguments(p)
@@ -105,6 +118,8 @@ def main(argv=None) -> int:
     p.add_argument("--depth-max", type=float, default=5.0, help="ignore depth beyond this many metres (default 5)")
     p.add_argument("--weight-threshold", type=float, default=0.5,
                    help="mesh the voxels whose weight (frames) exceeds this (default 0.5)")
+    p.add_argument("--poses", help="camera-to-world poses by frame index replacing the source's (an .npz of index and "
+                                    "T_wc, as bench.py writes poses.npz where it aligns the poses to its map)")
     p.add_argument("--out", required=True, help="output folder (bench.json, mesh.ply, heldout.npz)")
     args = p.parse_args(argv)
     if args.voxel <= 0:
@@ -121,8 +136,11 @@ def main(argv=None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     source = open_source(cfg.source, device=device)
     fusion = TsdfFusion(args.voxel, args.trunc, args.depth_max, args.weight_threshold)
+    poses = _read_poses(args.poses) if args.poses else {}
     mapped, held_out, seconds = [], [], []
     for frame, hold in scene_frames(cfg, args, source):
+        if frame.index in poses:
+            frame = replace(frame, T_wc=poses[frame.index])
         if hold:
             held_out.append(frame)
             continue

@@ -32,7 +32,8 @@ warpgs.eval.evaluate.edge_topology), the mesh is scored against the ground truth
 has one (warpgs.eval.evaluate, culled by the mapped frames), and held-out frames (--holdout) are rendered from
 the final map (with mapping.align_poses, from their poses aligned to it as a mapped frame's would be) and scored
 with PSNR / SSIM / LPIPS (warpgs.eval.image_metrics) over the pixels with sensor depth; the renders are kept in
-heldout.npz. --neighbour-views scores the mapped frames beside them alike (neighbour_*, neighbour.npz): how well
+heldout.npz; with mapping.align_poses the poses each frame was mapped or rendered at are in poses.npz (index,
+T_wc). --neighbour-views scores the mapped frames beside them alike (neighbour_*, neighbour.npz): how well
 the map fits the views it was fitted to, against those it was not. Per mapped frame, frames.json records the
 frame's milliseconds and FPS, host RSS and device pool in use (MiB, after the frame), surfels and triangles, and
 frames.png plots them against the frame index. --profile adds profile.txt, the Python profile of the frames after
@@ -201,6 +202,7 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
     profiler = cProfile.Profile() if args.profile else None
     recorder = GpuActivity() if args.gpu_activity else profiler
     neighbours, after_held_out = [], False  # with --neighbour-views: mapped frames next to held-out ones
+    poses = {}  # by frame index, where each frame was mapped or rendered
     for frame, hold in scene_frames(cfg, args, source):
         if hold:
             held_out.append(frame)
@@ -237,6 +239,7 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
                           "device_mb": device_mb(device), **rec.counts()})
         # what culling needs of a mapped frame; colour is not kept
         mapped.append(_DepthView(frame.depth, frame.K, frame.T_wc))
+        poses[frame.index] = rec.last_pose
         print(f"frame {frame.index}: {1e3 * step_seconds[-1]:.0f} ms, {rec.counts()}", file=sys.stderr)
         if args.allocations and rec.frames % args.allocations == 0:
             with open(out_dir / "allocations.txt", "a") as report:
@@ -295,8 +298,11 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
     if gt is not None:
         result.update(score_mesh_against(gt, vertices, faces, mapped, args, device))
     # with mapping.align_poses a held-out view is rendered where its depth aligns to the map, as a mapped frame
-    renders = [rec.render(rec.aligned_pose(f), f.K, f.width, f.height)[0] for f in held_out]
+    poses.update((f.index, rec.aligned_pose(f)) for f in held_out)
+    renders = [rec.render(poses[f.index], f.K, f.width, f.height)[0] for f in held_out]
     result.update(score_held_out(out_dir, held_out, renders))
+    if cfg.resolved_align_poses():  # for tools/baseline_tsdf.py --poses
+        np.savez(out_dir / "poses.npz", index=np.array(sorted(poses)), T_wc=np.array([poses[i] for i in sorted(poses)]))
     renders = [rec.render(rec.aligned_pose(f), f.K, f.width, f.height)[0] for f in neighbours]
     result.update(score_held_out(out_dir, neighbours, renders, "neighbour"))
     print(write_result(out_dir / "bench.json", result))

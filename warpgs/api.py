@@ -52,6 +52,7 @@ class Reconstructor:
         self.store = MeshStore(config.meshing, device=self.device)
         self.frames = 0
         self.last_stats: FrameStats | None = None
+        self.last_pose: np.ndarray | None = None  # the pose the last frame was mapped at (see mapping.align_poses)
         self.last_ms: dict[str, float] = {}
         self._quality = TrainingViewQuality(self.device)
         self._feed = StoreFeed(self.device)
@@ -104,6 +105,7 @@ class Reconstructor:
             self._alignment.keep(frame.index, frame.T_wc, aligned)
             frame = replace(frame, T_wc=aligned)
             clock.lap("align")
+        self.last_pose = frame.T_wc
         # The update beside this step waits for what the device stream did before it (store arrays written
         # between steps, such as the frozen-chunk mask that chunk_ids_at may extend), not for this step's work.
         before = None if self._mesh_stream is None else wp.get_stream(self.device).record_event()
