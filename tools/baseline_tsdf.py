@@ -160,7 +160,7 @@ def main(argv=None) -> int:
         "settings": {"frames": len(mapped), "held_out": len(held_out), "stride": cfg.source.stride,
                      "width": mapped[0].width if mapped else None, "height": mapped[0].height if mapped else None,
                      "voxel_m": args.voxel, "trunc_voxels": args.trunc, "depth_max_m": args.depth_max,
-                     "weight_threshold": args.weight_threshold,
+                     "weight_threshold": args.weight_threshold, "poses": "aligned" if args.poses else "given",
                      "depth_noise": cfg.source.depth_noise},
         "fps": len(seconds) / sum(seconds) if seconds else 0.0,
         "frame_ms_median": 1e3 * float(np.median(seconds)) if seconds else 0.0,

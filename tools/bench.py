@@ -273,6 +273,7 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
                      "converge_tol": cfg.mapping.converge_tol,
                      "depth_noise": cfg.source.depth_noise, "warmup": args.warmup,
                      "overlap": cfg.meshing.overlap,
+                     "poses": "aligned" if cfg.resolved_align_poses() else "given",
                      "tile": rec._mapper.raster.tile if rec._mapper is not None else None,
                      "coarse_tile": rec._mapper.coarse.raster.tile
                      if rec._mapper is not None and rec._mapper.coarse is not None else None},

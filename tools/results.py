@@ -70,7 +70,7 @@ def _cell(record: dict, key: str, fmt: str) -> str:
 # column shows those in which a row differs from another row of the same scene, size, stride and method
 LABEL_SETTINGS = (("frames", "{} mapped"), ("held_out", "{} held out"), ("iterations", "{} it."),
                   ("window", "window {}"), ("past_frames", "{} past frames"), ("past_share", "{:.0%} on past frames"),
-                  ("tile", "{} px tiles"))
+                  ("tile", "{} px tiles"), ("poses", "{} poses"))
 
 
 def _base_scene(record: dict) -> str:
