@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import warpgs
-from warpgs.mapping.pose_alignment import _rotation
+from warpgs.mapping.pose_alignment import rotation_from_vector, turn_degrees
 
 WIDTH, HEIGHT, FOCAL = 96, 72, 78.0
 
@@ -25,16 +25,14 @@ def _off(T_wc: np.ndarray, turn_deg: float, shift: float) -> np.ndarray:
     """T_wc moved in the world by a turn about a tilted axis through the camera and a shift."""
     axis = np.array([0.3, 1.0, -0.2]) / np.linalg.norm([0.3, 1.0, -0.2])
     off = T_wc.copy()
-    off[:3, :3] = _rotation(np.radians(turn_deg) * axis) @ T_wc[:3, :3]
+    off[:3, :3] = rotation_from_vector(np.radians(turn_deg) * axis) @ T_wc[:3, :3]
     off[:3, 3] += shift * np.array([0.6, -0.3, 0.74])
     return off
 
 
 def _pose_error(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """Degrees and metres between two camera-to-world poses."""
-    d = T @ np.linalg.inv(truth)
-    turn = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
-    return turn, float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
+    return turn_degrees((T @ np.linalg.inv(truth))[:3, :3]), float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import warpgs
-from warpgs.mapping.pose_alignment import _rotation
+from warpgs.mapping.pose_alignment import rotation_from_vector
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 
@@ -26,6 +26,6 @@ def test_icp_finds_no_error_in_exact_poses_and_the_offset_given_to_one():
     turn, shift, fitness = correction(o3d, a, b, 0.01, 0.05)
     assert turn < 0.1 and shift < 0.003 and fitness > 0.25
     off = b.T_wc.copy()
-    off[:3, :3] = _rotation(np.radians(1.0) * np.array([0.0, 1.0, 0.0])) @ b.T_wc[:3, :3]
+    off[:3, :3] = rotation_from_vector(np.radians(1.0) * np.array([0.0, 1.0, 0.0])) @ b.T_wc[:3, :3]
     turn, shift, _ = correction(o3d, a, dataclasses.replace(b, T_wc=off), 0.01, 0.05)
     assert turn == pytest.approx(1.0, abs=0.15)

@@ -24,6 +24,7 @@ from scene_args import add_scene_arguments, load_scene, scene_frames  # noqa: E4
 from tool_runs import command_line, run_tool, write_result  # noqa: E402
 
 from warpgs.errors import ConfigError  # noqa: E402
+from warpgs.mapping.pose_alignment import turn_degrees  # noqa: E402
 from warpgs.sources import open_source  # noqa: E402
 
 
@@ -55,8 +56,7 @@ def correction(o3d, a, b, voxel: float, max_distance: float) -> tuple[float, flo
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=80))
     d = fit.transformation @ np.linalg.inv(given)
-    turn = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
-    return turn, float(np.linalg.norm(d[:3, 3])), float(fit.fitness)
+    return turn_degrees(d[:3, :3]), float(np.linalg.norm(d[:3, 3])), float(fit.fitness)
 
 
 def main(argv=None) -> int:

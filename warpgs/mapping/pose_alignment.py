@@ -35,7 +35,7 @@ MAX_SHIFT = 0.2  # metres
 CONVERGED = 1e-6  # steps smaller than this (radians and metres) end the iterations
 
 
-def _rotation(w: np.ndarray) -> np.ndarray:
+def rotation_from_vector(w: np.ndarray) -> np.ndarray:
     """exp of the rotation vector w (Rodrigues)."""
     angle = float(np.linalg.norm(w))
     if angle < 1e-12:
@@ -43,6 +43,11 @@ def _rotation(w: np.ndarray) -> np.ndarray:
     k = w / angle
     cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+def turn_degrees(R: np.ndarray) -> float:
+    """The angle (degrees) of the rotation matrix R."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
 class PoseAlignment:
@@ -72,6 +77,7 @@ class PoseAlignment:
         self._depth.assign(np.ascontiguousarray(depth, np.float32).reshape(-1))
         valid = int(np.count_nonzero(depth[::self.step, ::self.step] > 0))
         K32 = np.asarray(K, np.float32)
+        K_wp, K_inv_wp = wp.mat33(K32), wp.mat33(np.linalg.inv(K32))
         pose = start.copy()
         for iteration in range(ITERATIONS):
             if iteration % STEPS_PER_RENDER == 0:  # the map's surface as seen from the pose so far
@@ -80,7 +86,7 @@ class PoseAlignment:
             self._system.zero_()
             wp.launch(pose_alignment_kernels.point_to_plane_system, dim=self._samples, device=self.device,
                       inputs=[self._depth, out.depth, out.normal, self.width, self.height, self.step,
-                              wp.mat33(K32), wp.mat33(np.linalg.inv(K32)), wp.mat33(pose[:3, :3].astype(np.float32)),
+                              K_wp, K_inv_wp, wp.mat33(pose[:3, :3].astype(np.float32)),
                               wp.vec3(*pose[:3, 3].astype(np.float32)), wp.mat33(R_map), wp.vec3(*t_map),
                               MAX_DISTANCE],
                       outputs=[self._system])
@@ -92,13 +98,12 @@ class PoseAlignment:
             A = A + np.triu(A, 1).T
             twist = -np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(6), system[21:27])
             step = np.eye(4)
-            step[:3, :3], step[:3, 3] = _rotation(twist[:3]), twist[3:]
+            step[:3, :3], step[:3, 3] = rotation_from_vector(twist[:3]), twist[3:]
             pose = step @ pose
             if np.abs(twist).max() < CONVERGED:
                 break
         correction = pose @ np.linalg.inv(start)
-        turn = np.degrees(np.arccos(np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1, 1)))
-        if turn > MAX_TURN_DEG or np.linalg.norm(correction[:3, 3]) > MAX_SHIFT:
+        if turn_degrees(correction[:3, :3]) > MAX_TURN_DEG or np.linalg.norm(correction[:3, 3]) > MAX_SHIFT:
             return start
         return pose
 
