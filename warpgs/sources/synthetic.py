@@ -92,18 +92,25 @@ class SceneRenderer:
             self.tex_axis = wp.array(tex["axis"], dtype=wp.vec3)
             self.rgb = wp.zeros((s * self.band_rows, s * self.width), dtype=wp.vec3)
             band = (self.band_rows, self.width)
+            self.K_inv = wp.mat33(np.linalg.inv(self.K).astype(np.float32))
             # a band's pixels, as RenderedView holds them
             self.pooled = (wp.zeros(band, dtype=wp.vec3), wp.zeros(band, dtype=float), wp.zeros(band, dtype=wp.vec3),
                            wp.zeros(band, dtype=wp.int32), wp.zeros(band, dtype=float))
 
     def render(self, T_wc: np.ndarray) -> RenderedView:
         """Render the view of camera-to-world pose T_wc (4x4, OpenCV axes), a band of band_rows rows at a time."""
-        bands = [self._render_band(T_wc, top, min(self.height, top + self.band_rows) - top)
-                 for top in range(0, self.height, self.band_rows)]
-        return RenderedView(*(np.concatenate(arrays) for arrays in zip(*bands)))
+        h, w = self.height, self.width
+        images = (np.empty((h, w, 3), np.float32), np.empty((h, w), np.float32), np.empty((h, w, 3), np.float32),
+                  np.empty((h, w), np.int32), np.empty((h, w), np.float32))  # in self.pooled's order
+        for top in range(0, h, self.band_rows):
+            rows = min(h, top + self.band_rows) - top
+            self._render_band(T_wc, top, rows)
+            for image, band in zip(images, self.pooled):
+                image[top:top + rows] = band.numpy()[:rows]
+        return RenderedView(*images)
 
-    def _render_band(self, T_wc: np.ndarray, top: int, rows: int) -> tuple[np.ndarray, ...]:
-        """RenderedView's arrays (host) of `rows` image rows from row `top` on."""
+    def _render_band(self, T_wc: np.ndarray, top: int, rows: int):
+        """Cast and pool `rows` image rows from row `top` on into self.pooled (RenderedView's arrays, a band)."""
         from ..kernels import raycast as raycast_kernels
 
         s = self.supersample
@@ -122,8 +129,7 @@ class SceneRenderer:
         R_wc = np.asarray(T_wc, dtype=np.float32)[:3, :3]
         wp.launch(raycast_kernels.pool_supersamples, dim=(rows, self.width), device=self.device,
                   inputs=[self.rgb, hits.depth, hits.face, hits.normal, s, self.face_primitive, wp.mat33(R_wc),
-                          wp.mat33(np.linalg.inv(self.K).astype(np.float32)), top], outputs=list(self.pooled))
-        return tuple(a.numpy()[:rows].copy() for a in self.pooled)  # on the CPU numpy() is a view of the next band
+                          self.K_inv, top], outputs=list(self.pooled))
 
     def albedo(self, points: np.ndarray, normals: np.ndarray, primitive: np.ndarray) -> np.ndarray:
         """Procedural albedo (Nx3 float32 in [0, 1]) of world points (Nx3, metres) with unit normals on
