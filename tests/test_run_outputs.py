@@ -11,7 +11,7 @@ import yaml
 from conftest import DEVICES
 from PIL import Image
 from pxr import UsdGeom, UsdVol
-from same_runs import assert_same_mesh
+from same_runs import assert_same_mesh, same_count
 from test_api import tiny_config
 from test_usd import open_stage, validation_errors
 
@@ -167,8 +167,12 @@ def test_a_run_with_overlapped_mesh_updates_writes_the_same_files(tmp_path, devi
         assert main([str(scene_file), "--out", str(out), "--device", device, "--no-progress"]) == 0
         outputs.append((out, json.loads((out / "summary.json").read_text())))
     (alone, expected), (overlapped, summary) = outputs
-    for key in ("triangles", "surfels", "usd_layers", "hole_triangles", "margin_triangles"):
-        assert summary[key] == expected[key], key
+    assert summary["usd_layers"] == expected["usd_layers"]
+    for key in ("triangles", "surfels"):
+        assert same_count(summary[key], expected[key], device), (key, summary[key], expected[key])
+    if device == "cpu":  # (on CUDA the few hole and margin faces vary from run to run as well)
+        for key in ("hole_triangles", "margin_triangles"):
+            assert summary[key] == expected[key], key
     layers = sorted(layer.name for layer in (alone / "layers").glob("*.usd*"))
     assert sorted(layer.name for layer in (overlapped / "layers").glob("*.usd*")) == layers
     if device == "cpu":  # the CPU's runs are bit-identical

@@ -50,7 +50,9 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 if wants tests all; then
   # every test parametrized over devices, on cuda:0 only (the CPU half runs in CI)
-  python3 -m pytest -q -p no:cacheprovider -k cuda ${TESTS:-tests} 2>&1 | tail -25 | tee "$out/tests.txt"
+  # (a failure's message and short traceback without the captured output: the whole log in OUT_DIR/tests.log)
+  python3 -m pytest -q -p no:cacheprovider --tb=short --show-capture=no -k cuda ${TESTS:-tests} > "$out/tests.log" 2>&1
+  tail -40 "$out/tests.log" | tee "$out/tests.txt"
 fi
 if wants run all; then
   # the default scene through the command line, the mesh update in its own step and overlapped with the next
