@@ -299,17 +299,17 @@ def emit_tile_keys(
     max_keys: int,
     keys: wp.array(dtype=wp.int64),
     values: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
+    keys_wanted: wp.array(dtype=wp.int32),
 ):
     """One (tile << 32 | depth bits) key per overlapped tile that the pass renders; keys past max_keys are
-    counted in overflow[0]."""
+    dropped, and keys_wanted[0] raised to the number the pass needed (only by the surfels whose keys overflow)."""
     i = wp.tid()
     n = tile_count[i]
     if n == 0:
         return
     off = tile_offset_inclusive[i] - n
     if off + n > max_keys:
-        wp.atomic_add(overflow, 0, off + n - wp.max(off, max_keys))
+        wp.atomic_max(keys_wanted, 0, tile_offset_inclusive[i])
     rect = tile_rect[i]
     # positive floats sort like their bit patterns; the mask keeps a sign bit (a NaN's) out of the tile bits
     depth_bits = wp.int64(wp.cast(proj[i].p[2], wp.int32)) & wp.int64(0xFFFFFFFF)

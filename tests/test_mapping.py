@@ -391,3 +391,23 @@ def test_the_convergence_checks_fit_the_same_pixels(device):
         assert len({tuple(o) for o in staged[-1]}) > 1  # the other iterations draw their offsets
         checked += len(checks)
     assert checked >= 4
+
+
+def test_a_frame_whose_iterations_overflowed_the_tile_keys_sizes_the_next_frames_to_their_need(device):
+    """Captured iterations sort a fixed capacity of tile keys, sized from the newest camera. Where it was too
+    small (here: told that one key will do), the next frame's holds what the frame's passes needed, measured
+    over all of its iterations, not only the last; every pixel is fitted, so a pass needs what its camera sees."""
+    cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room", "max_frames": 2,
+                                       "intrinsics": CAMERA}, "cpu_threads": 1, "mapping": {"iterations": 6, "pixels_per_iteration": None}})
+    frames = list(open_source(cfg.source, device=device))
+    points = PointCloudBuilder(W, H, device=device)
+    mapper = Mapper(cfg, W, H, device=device)
+    assert mapper.raster.parts.count == 1  # (so that the iterations are captured)
+    mapper.step(frames[0], points.build(frames[0]))  # (to have surfels: the first frame's iterations start out)
+    mapper._key_capacity = 0  # (it keeps the largest capacity so far)
+    mapper.raster.tile_keys_needed = lambda *camera: 1
+    mapper.step(frames[1], points.build(frames[1]))
+    del mapper.raster.tile_keys_needed
+    window = mapper.keyframes.window
+    needed = max(mapper.raster.tile_keys_needed(mapper.surfels, *window.cameras[slot]) for slot in window.filled())
+    assert needed <= mapper._key_capacity <= 2 * needed

@@ -166,19 +166,28 @@ def test_surfels_behind_or_across_the_near_plane_are_culled(device):
     np.testing.assert_allclose(out.depth.numpy(), 3.0, rtol=1e-5)
 
 
-def test_key_buffer_grows_and_fixed_capacity_reports_overflow(device):
+def test_key_buffer_grows_and_fixed_capacity_reports_what_overflowing_passes_wanted(device):
+    """A fixed capacity reports the most keys a pass needed where some were dropped, over all the passes since
+    it was set (a graph replays many between two reads), not only the last one."""
     params, K, T_wc, bg = random_scene(np.random.default_rng(3), 40, W, H)
     surfels = upload(params, device)
     grown = Rasterizer(device, W, H)
     grown._grow_keys(4)
     ref = grown.forward(surfels, K, T_wc, bg).color_image()
-    assert grown.key_capacity >= grown.num_keys > 4
-    fixed = Rasterizer(device, W, H, max_keys=grown.num_keys)
+    needed = grown.num_keys
+    assert grown.key_capacity >= needed > 4
+    fixed = Rasterizer(device, W, H, max_keys=needed)
     np.testing.assert_allclose(fixed.forward(surfels, K, T_wc, bg).color_image(), ref, atol=1e-6)
-    assert fixed.overflow_count() == 0
-    small = Rasterizer(device, W, H, max_keys=grown.num_keys - 3)
+    assert fixed.keys_wanted() == 0
+    small = Rasterizer(device, W, H, max_keys=needed - 3)
     small.forward(surfels, K, T_wc, bg)
-    assert small.overflow_count() == 3
+    looking_away = T_wc @ np.diag([1.0, -1.0, -1.0, 1.0])  # a km back and turned round: no surfel in view
+    looking_away[:3, 3] -= 1000.0 * T_wc[:3, 2]
+    np.testing.assert_array_equal(small.forward(surfels, K, looking_away, bg).color_image(),
+                                  np.broadcast_to(np.float32(bg), (H, W, 3)))
+    assert small.keys_wanted() == needed
+    small.use_fixed_keys(needed - 3)
+    assert small.keys_wanted() == 0
 
 
 def test_fixed_key_capacity_holds_what_was_asked_for_and_at_most_an_eighth_more(device):

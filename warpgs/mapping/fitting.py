@@ -21,6 +21,10 @@ FRAME_TERMS = [LOSS_TERMS.index(term) for term in ("color", "depth", "ssim")]
 """The slots of the frame's own loss, its image terms, whose convergence mapping.converge_tol watches (the surfel
 terms are the map's, and the sparse one falls without end as opacities saturate)."""
 
+KEY_HEADROOM = 1.25
+"""Where a frame's iterations needed more tile keys than the fixed capacity held, the next frame's holds this
+times the most they needed (their tile samples and cameras vary from frame to frame)."""
+
 PAST_FRAME_REACH = 0.25
 """With memory budgets, past frames count only where their camera lies within this share of the offload's
 keep_radius of the newest camera (see MapFitting._optimise)."""
@@ -41,7 +45,8 @@ class MapFitting:
         the iterations are uploaded before the first), so there is no host sync inside the loop (with
         mapping.converge_tol, one per block: the newest frame's loss) and one launch per iteration. The tile-key
         buffer has a fixed capacity for that (twice what the newest frame needs); if an iteration needed more,
-        keys were dropped there and the capacity doubles for the next frame.
+        keys were dropped there and the next frame's capacity holds a quarter more than it needed
+        (KEY_HEADROOM).
         On the CPU with passes in parts (warpgs.cpu_parts) nothing is captured and each pass sizes its keys.
         """
         n = self.surfels.count
@@ -119,12 +124,10 @@ class MapFitting:
         self._window_iterations = sum(ring is window for ring, _ in picks)  # what the pruning counts saw
         if beside is not None:
             beside()
-        if self.raster.overflow_count() > 0:
-            self._key_capacity *= 2
+        self._key_capacity = _capacity_after(self._key_capacity, self.raster.keys_wanted())
         self.raster.use_sized_keys()
         if self.coarse is not None:
-            if self.coarse.raster.overflow_count() > 0:
-                self._coarse_key_capacity *= 2
+            self._coarse_key_capacity = _capacity_after(self._coarse_key_capacity, self.coarse.raster.keys_wanted())
             self.coarse.raster.use_sized_keys()
         sampled = self.raster.sampled_share < 1.0
         self.raster.sample_tiles(None)
@@ -202,6 +205,13 @@ class MapFitting:
         self.optimizer.step(skip_unseen=sampled)
         if counting:
             self._accumulate_counts(out)
+
+
+def _capacity_after(capacity: int, wanted: int) -> int:
+    """The tile-key capacity for the next frame, where this frame's passes at `capacity` needed at most `wanted`
+    keys where they overflowed (0: none did): the need and a margin, rather than twice the capacity, which
+    kept up to four times the keys a frame needs on the device and in every captured sort."""
+    return capacity if wanted <= capacity else int(wanted * KEY_HEADROOM)
 
 
 class _Convergence:

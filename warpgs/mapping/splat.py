@@ -20,9 +20,10 @@ See kernels/splat.py for the exact model (ray-plane hit, low-pass filter, cut-of
 rule).
 
 Host syncs: `forward` reads one int (the number of tile keys) to size the sort. With `max_keys=N` it never
-syncs: keys beyond N are dropped (counted in `overflow`, read it lazily with `overflow_count()`), the sort runs
-over all N slots. In that mode `forward` + `backward` are capture-safe (wp.ScopedCapture) as long as the
-surfel capacity and count stay the same between capture and replay; write the camera for a replay with
+syncs: keys beyond N are dropped, the sort runs over all N slots, and `keys_wanted()` (read lazily) tells the
+most keys a pass needed since the capacity was set where that was more than N. In that mode `forward` +
+`backward` are capture-safe (wp.ScopedCapture) as long as the surfel capacity and count stay the same between
+capture and replay; write the camera for a replay with
 `set_camera(K, T_wc, background)` (an in-place copy into the device camera buffer) before `wp.capture_launch`,
 or upload a series of replays' cameras and tiles at once (`stage_passes`) and pick each with `use_staged_pass`,
 which queues device copies only, so the host never waits for the device between replays.
@@ -145,7 +146,7 @@ class Rasterizer:
         self.zero_alpha_grad = wp.zeros(n, dtype=float, device=dev)
         self.zero_color_grad = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.no_depth = wp.zeros(0, dtype=float, device=dev)
-        self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.wanted = wp.zeros(1, dtype=wp.int32, device=dev)
         self.surfel_capacity = 0
         self.key_capacity = 0
         self.num_keys = 0
@@ -259,7 +260,7 @@ class Rasterizer:
 
     def use_fixed_keys(self, capacity: int):
         """From now on sort a fixed `capacity` of tile keys: no host sync, so forward + backward can be
-        captured in a graph (keys past the capacity are dropped and counted, see overflow_count)."""
+        captured in a graph (keys past the capacity are dropped, see keys_wanted)."""
         # rounded up to a sixteenth of its power of two: few reallocations, and every iteration sorts the whole
         # capacity, so at most 1/8 more keys than asked for (a power of two would sort up to twice as many)
         step = 1 << max(int(capacity).bit_length() - 4, 0)
@@ -267,14 +268,17 @@ class Rasterizer:
         if capacity != self.key_capacity:
             self._grow_keys(capacity)
         self.fixed_keys = True
+        self.wanted.zero_()
 
     def use_sized_keys(self):
         """From now on size the key buffer to each frame (one host sync per forward)."""
         self.fixed_keys = False
 
-    def overflow_count(self) -> int:
-        """Tile keys dropped since the last forward because max_keys was too small (host sync)."""
-        return int(self.overflow.numpy()[0])
+    def keys_wanted(self) -> int:
+        """The most tile keys one pass needed since the fixed capacity was set, where that was more than it holds
+        (so that the pass dropped some); 0 where every pass fitted. It spans the passes rather than the last one,
+        as a graph's replays run many between two reads (host sync)."""
+        return int(self.wanted.numpy()[0])
 
     # ---- camera --------------------------------------------------------------------------------------------
 
@@ -326,7 +330,6 @@ class Rasterizer:
             self.hidden_count.zero_()
         self.tile_start.zero_()
         self.tile_end.zero_()
-        self.overflow.zero_()
         if n > 0:
             self._project(surfels)
             if self.fixed_keys:
@@ -339,7 +342,7 @@ class Rasterizer:
             wp.launch(splat_kernels.emit_tile_keys, dim=n, device=dev, inputs=[
                 self.tile_rect, self.tile_count, self.tile_offset, self.proj, self.tiles_x, self.tile_on,
                 self.key_capacity,
-                self.keys, self.values, self.overflow])
+                self.keys, self.values, self.wanted])
             if self.num_keys > 0:
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.num_keys, end_bit=self._end_bit)
                 wp.launch(splat_kernels.tile_ranges_from_keys, dim=self.num_keys, device=dev,
