@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpgs.errors import DataError
+from warpgs.errors import ConfigError, DataError
 from warpgs.eval.evaluate import (VisibilityTracker, depth_sample_distances, edge_topology, measured_ratios,
                                   mesh_metrics, sample_surface, seen_ground_truth)
 from warpgs.sources.frame import intrinsics_matrix
@@ -345,6 +345,33 @@ def test_bench_scores_the_mapped_frames_beside_each_held_out_one(tmp_path):
     assert np.load(out / "neighbour.npz")["index"].tolist() == [1, 3, 4, 6]
     assert np.load(out / "heldout.npz")["index"].tolist() == [2, 5]
     assert record["neighbour_views"] == 4 and record["neighbour_psnr"] > record["heldout_psnr"]
+
+
+def test_eight_bit_renders_score_as_the_run_did_and_fill_a_record_s_missing_figures(tmp_path):
+    """bench.py --renders-8bit keeps the held-out views as 8-bit images; tools/score.py scores them to within the
+    rounding of the run's own figures and, with --into, adds to a record the figures it lacks (as a record from a
+    machine without LPIPS weights), keeping those it has."""
+    _tools()
+    import json
+
+    import bench
+    import score
+
+    out = tmp_path / "bench"
+    assert bench.main(["--scene", "room", "--device", "cpu", "--frames", "4", "--width", "48", "--iterations", "2",
+                       "--holdout", "4", "--warmup", "1", "--renders-8bit", "--out", str(out)]) == 0
+    saved = np.load(out / "heldout.npz")
+    assert saved["render"].dtype == saved["target"].dtype == np.uint8
+    run = json.loads((out / "bench.json").read_text())
+    lacking = {**run, "heldout_psnr": None, "note": "from a GPU machine"}
+    (tmp_path / "record.json").write_text(json.dumps(lacking))
+    assert score.main(["--renders", str(out / "heldout.npz"), "--into", str(tmp_path / "record.json")]) == 0
+    filled = json.loads((tmp_path / "record.json").read_text())
+    assert filled["heldout_psnr"] == pytest.approx(run["heldout_psnr"], abs=0.1)  # (8-bit rounding)
+    assert filled["heldout_ssim"] == run["heldout_ssim"]  # kept
+    assert filled["note"].startswith("from a GPU machine; heldout_psnr") and "8 bits" in filled["note"]
+    with pytest.raises(ConfigError, match="--into: needs --renders"):
+        score.main(["--into", str(tmp_path / "record.json")])
 
 
 def test_bench_writes_the_aligned_poses_and_the_baseline_reads_them(tmp_path):

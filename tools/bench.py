@@ -169,6 +169,9 @@ def main(argv=None) -> int:
     p.add_argument("--neighbour-views", action="store_true",
                    help="also score the final map on the mapped frames just before and after each held-out one "
                         "(neighbour_* keys, neighbour.npz): views it was fitted to, beside those it was not")
+    p.add_argument("--renders-8bit", action="store_true",
+                   help="keep the held-out renders and targets as 8-bit images (for a machine whose results "
+                        "travel under a size limit; tools/score.py --renders scores them)")
     p.add_argument("--allocations", type=int, metavar="N",
                    help="every N mapped frames append Warp's report of the live allocations (largest first, by "
                         "call site) to allocations.txt; tracking slows allocation")
@@ -301,11 +304,11 @@ def _bench(p: argparse.ArgumentParser, args: argparse.Namespace, tracker: wp.Sco
     # with mapping.align_poses a held-out view is rendered where its depth aligns to the map, as a mapped frame
     poses.update((f.index, rec.aligned_pose(f)) for f in held_out)
     renders = [rec.render(poses[f.index], f.K, f.width, f.height)[0] for f in held_out]
-    result.update(score_held_out(out_dir, held_out, renders))
+    result.update(score_held_out(out_dir, held_out, renders, eight_bit=args.renders_8bit))
     if cfg.resolved_align_poses():  # for tools/baseline_tsdf.py --poses
         np.savez(out_dir / "poses.npz", index=np.array(sorted(poses)), T_wc=np.array([poses[i] for i in sorted(poses)]))
     renders = [rec.render(rec.aligned_pose(f), f.K, f.width, f.height)[0] for f in neighbours]
-    result.update(score_held_out(out_dir, neighbours, renders, "neighbour"))
+    result.update(score_held_out(out_dir, neighbours, renders, "neighbour", eight_bit=args.renders_8bit))
     print(write_result(out_dir / "bench.json", result))
     return 0
 

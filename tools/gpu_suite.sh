@@ -10,7 +10,10 @@
 # frame, 50 iterations, every 8th frame held out), one OUT_DIR/<scene>.json each, for docs/results/; and on
 # livingroom1 at 640x480 when a copy of ../shared/data/livingroom1 lies in .data/livingroom1 (an ignored
 # folder: carry it to the GPU machine). ROWS_WIDTH=640 renders the built-in scenes at 640x480 instead of
-# their default 160x120 (records named <scene>_640.json); ROWS_SCENES names fewer scenes (e.g. "room studio").
+# their default 160x120 (records named <scene>_640.json); ROWS_SCENES names fewer scenes (e.g. "room studio");
+# ROWS_STRIDE=3 maps every 3rd frame (<scene>_640s3.json). Each record's held-out views, as 8-bit images, lie
+# beside it (<name>.npz): `python tools/score.py --renders NAME.npz --into NAME.json` adds their LPIPS on a
+# machine with its weights.
 # compare (not in all): tools/bench.py on room (or the scenes in SCENES) with the code in BASE_TREE (a folder
 # with an older commit's warpgs/, kernels/, scenes/ and tools/, e.g. from `git archive OLD warpgs kernels scenes
 # tools | tar -C .base -xf -`, carried to the GPU machine) and with this checkout in turn, ROUNDS (2) times
@@ -149,21 +152,22 @@ if wants long; then
     --max-edge 0.1 --device cuda:0 --max-seconds "${LONG_SECONDS:-540}" --out "$out/long_scan" 2>&1 | tail -3
 fi
 if wants rows all; then
-  width=${ROWS_WIDTH:-}
-  for scene in ${ROWS_SCENES:-room room_kinect studio studio_kinect}; do
-    name=$scene${width:+_$width}
+  width=${ROWS_WIDTH:-} stride=${ROWS_STRIDE:-}
+  scenes="${ROWS_SCENES:-room room_kinect studio studio_kinect}"
+  [[ -d .data/livingroom1 ]] && scenes="$scenes .data/livingroom1"
+  for scene in $scenes; do
+    w=$width
+    [[ $scene == .data/* ]] && w=640  # (a recording at its own size)
+    name=$(basename "$scene")${w:+_$w}${stride:+s$stride}
     # shellcheck disable=SC2086  # BENCH_FLAGS holds several words
-    if python3 tools/bench.py --scene "$scene" ${width:+--width $width} --device cuda:0 --holdout 8 ${BENCH_FLAGS:-} \
-      --out "$out/rows/$name" > "$out/$name.log" 2>&1; then
+    if python3 tools/bench.py --scene "$scene" ${w:+--width $w} ${stride:+--stride $stride} --device cuda:0 \
+      --holdout 8 --renders-8bit ${BENCH_FLAGS:-} --out "$out/rows/$name" > "$out/$name.log" 2>&1; then
       tail -2 "$out/$name.log" && rm "$out/$name.log"
       cp "$out/rows/$name/bench.json" "$out/$name.json"
+      cp "$out/rows/$name/heldout.npz" "$out/$name.npz"
     else  # the log stays beside the records: where it stopped, and the Python stack that met the error
       echo "rows: $name failed, log in $name.log:" && grep -v "^frame" "$out/$name.log" | tail -25
     fi
   done
-  if [[ -d .data/livingroom1 ]]; then
-    python3 tools/bench.py --scene .data/livingroom1 --device cuda:0 --holdout 8 --out "$out/rows/livingroom1" 2>&1 | tail -2
-    cp "$out/rows/livingroom1/bench.json" "$out/livingroom1.json"
-  fi
   rm -rf "$out/rows"
 fi

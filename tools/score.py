@@ -3,12 +3,15 @@
     python tools/score.py --mesh out/room/mesh.ply --scene scenes/room.yaml
     python tools/score.py --mesh mesh.ply --scene ../shared/data/livingroom1 --gt gt.ply
     python tools/score.py --renders out/bench/livingroom1/heldout.npz
+    python tools/score.py --renders heldout.npz --into bench.json
 
 Mesh mode: the culling of unseen ground truth is recomputed from the scene's frames and poses (the same
 --frames / --stride / --width / --holdout as the run that made the mesh; held-out frames do not count as
 seen). The ground truth is the source's own mesh for synthetic scenes, else --gt. Metrics as in
 warpgs.eval.evaluate: accuracy / completion in cm, their ratios at 1, 3 and 5 cm, F-scores. Renders mode: PSNR,
-SSIM and LPIPS of the views in a heldout.npz written by bench.py or baseline_tsdf.py.
+SSIM and LPIPS of the views in a heldout.npz written by bench.py or baseline_tsdf.py (float images, or 8-bit
+ones from bench.py --renders-8bit); --into adds the figures its record lacks (LPIPS, where the machine that ran it
+had no LPIPS weights) to that bench.json and says so in its note, keeping the figures it has.
 Prints the figures as JSON (and writes them to --json when given).
 """
 
@@ -68,7 +71,28 @@ def score_saved_renders(path: str) -> dict:
         renders, targets, valid = data["render"], data["target"], data["valid"]
     except (OSError, KeyError, ValueError) as err:
         raise DataError(f"{path}: not a heldout.npz (render, target, valid): {err}") from None
-    return {"renders": path, **{f"heldout_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}}
+    eight_bit = renders.dtype == np.uint8  # (bench.py --renders-8bit)
+    if eight_bit:
+        renders, targets = renders / 255.0, targets / 255.0
+    return {"renders": path, "eight_bit": bool(eight_bit), **{f"heldout_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}}
+
+
+def fill_record(record_path: str, scores: dict) -> dict:
+    """The bench record at record_path with the figures of `scores` it lacks (missing or null) added, and a note
+    naming them; written back in place."""
+    path = Path(record_path)
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise DataError(f"{path}: not a readable bench record: {err}") from None
+    added = sorted(k for k, v in scores.items() if k.startswith("heldout_") and record.get(k) is None)
+    record.update({k: scores[k] for k in added})
+    if added:
+        eight_bit = " from renders rounded to 8 bits" if scores.get("eight_bit") else ""
+        note = f"{', '.join(added)} scored afterwards by tools/score.py --renders{eight_bit}"
+        record["note"] = f"{record['note']}; {note}" if record.get("note") else note
+    write_result(path, record)
+    return record
 
 
 def main(argv=None) -> int:
@@ -79,6 +103,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--renders", help="a heldout.npz to score instead of a mesh")
     p.add_argument("--json", help="also write the figures to this file")
+    p.add_argument("--into", metavar="RECORD", help="with --renders: add the figures this bench.json lacks to it")
     add_scene_arguments(p)
     add_scoring_arguments(p)
     # --scene is needed for meshes only
@@ -86,8 +111,12 @@ def main(argv=None) -> int:
         if action.dest == "scene":
             action.required = False
     args = p.parse_args(argv)
+    if args.into and not args.renders:
+        raise ConfigError("command line", "--into", "needs --renders")
     if args.renders:
         result = score_saved_renders(args.renders)
+        if args.into:
+            fill_record(args.into, result)
     elif args.mesh and args.scene:
         result = score_mesh(args)
     else:

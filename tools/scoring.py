@@ -75,9 +75,11 @@ def score_mesh_against(ground_truth, vertices, faces, mapped, args, device) -> d
             "ground_truth_seen_fraction": len(seen) / drawn, **measured_ratios(seen, mapped, device=device)}
 
 
-def score_held_out(out_dir: Path, frames: list[Frame], renders: list, name: str = "heldout") -> dict:
+def score_held_out(out_dir: Path, frames: list[Frame], renders: list, name: str = "heldout",
+                   eight_bit: bool = False) -> dict:
     """Rendering metrics of the held-out frames (warpgs.eval.image_metrics, over the pixels with sensor depth),
-    keyed <name>_*; the renders and targets are kept in out_dir/<name>.npz for re-scoring."""
+    keyed <name>_*; the renders and targets are kept in out_dir/<name>.npz for re-scoring (tools/score.py
+    --renders), as float images or, with `eight_bit`, rounded to 8 bits (about a sixth of the size)."""
     import numpy as np
 
     from warpgs.eval.image_metrics import mean_view_metrics
@@ -85,6 +87,9 @@ def score_held_out(out_dir: Path, frames: list[Frame], renders: list, name: str 
     if not frames:
         return {}
     targets, valid = [f.rgb for f in frames], [f.depth > 0 for f in frames]
-    np.savez_compressed(out_dir / f"{name}.npz", render=np.stack(renders), target=np.stack(targets),
-                        valid=np.stack(valid), index=np.array([f.index for f in frames]))
+    images = {"render": np.stack(renders), "target": np.stack(targets)}
+    if eight_bit:
+        images = {k: np.round(np.clip(v, 0.0, 1.0) * 255).astype(np.uint8) for k, v in images.items()}
+    np.savez_compressed(out_dir / f"{name}.npz", **images, valid=np.stack(valid),
+                        index=np.array([f.index for f in frames]))
     return {f"{name}_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}
