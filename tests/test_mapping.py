@@ -398,7 +398,8 @@ def test_a_frame_whose_iterations_overflowed_the_tile_keys_sizes_the_next_frames
     small (here: told that one key will do), the next frame's holds what the frame's passes needed, measured
     over all of its iterations, not only the last; every pixel is fitted, so a pass needs what its camera sees."""
     cfg = config_from_dict({"source": {"type": "synthetic", "scene": "room", "max_frames": 2,
-                                       "intrinsics": CAMERA}, "cpu_threads": 1, "mapping": {"iterations": 6, "pixels_per_iteration": None}})
+                                       "intrinsics": CAMERA}, "cpu_threads": 1,
+                            "mapping": {"iterations": 6, "pixels_per_iteration": None}})
     frames = list(open_source(cfg.source, device=device))
     points = PointCloudBuilder(W, H, device=device)
     mapper = Mapper(cfg, W, H, device=device)

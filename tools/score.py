@@ -74,11 +74,12 @@ def score_saved_renders(path: str) -> dict:
     eight_bit = renders.dtype == np.uint8  # (bench.py --renders-8bit)
     if eight_bit:
         renders, targets = renders / 255.0, targets / 255.0
-    return {"renders": path, "eight_bit": bool(eight_bit), **{f"heldout_{k}": v for k, v in mean_view_metrics(renders, targets, valid).items()}}
+    scores = mean_view_metrics(renders, targets, valid)
+    return {"renders": path, "eight_bit": bool(eight_bit), **{f"heldout_{k}": v for k, v in scores.items()}}
 
 
-def fill_record(record_path: str, scores: dict) -> dict:
-    """The bench record at record_path with the figures of `scores` it lacks (missing or null) added, and a note
+def fill_record(record_path: str, scores: dict) -> None:
+    """Add to the bench record at record_path the figures of `scores` it lacks (missing or null), with a note
     naming them; written back in place."""
     path = Path(record_path)
     try:
@@ -92,7 +93,6 @@ def fill_record(record_path: str, scores: dict) -> dict:
         note = f"{', '.join(added)} scored afterwards by tools/score.py --renders{eight_bit}"
         record["note"] = f"{record['note']}; {note}" if record.get("note") else note
     write_result(path, record)
-    return record
 
 
 def main(argv=None) -> int:

@@ -209,8 +209,8 @@ class MapFitting:
 
 def _capacity_after(capacity: int, wanted: int) -> int:
     """The tile-key capacity for the next frame, where this frame's passes at `capacity` needed at most `wanted`
-    keys where they overflowed (0: none did): the need and a margin, rather than twice the capacity, which
-    kept up to four times the keys a frame needs on the device and in every captured sort."""
+    keys where they overflowed (0: none did): the need and a margin, as every captured iteration sorts the whole
+    capacity (doubling it could hold up to four times what a frame needs)."""
     return capacity if wanted <= capacity else int(wanted * KEY_HEADROOM)
 
 

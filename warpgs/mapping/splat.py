@@ -23,10 +23,10 @@ Host syncs: `forward` reads one int (the number of tile keys) to size the sort. 
 syncs: keys beyond N are dropped, the sort runs over all N slots, and `keys_wanted()` (read lazily) tells the
 most keys a pass needed since the capacity was set where that was more than N. In that mode `forward` +
 `backward` are capture-safe (wp.ScopedCapture) as long as the surfel capacity and count stay the same between
-capture and replay; write the camera for a replay with
-`set_camera(K, T_wc, background)` (an in-place copy into the device camera buffer) before `wp.capture_launch`,
-or upload a series of replays' cameras and tiles at once (`stage_passes`) and pick each with `use_staged_pass`,
-which queues device copies only, so the host never waits for the device between replays.
+capture and replay; write the camera for a replay with `set_camera(K, T_wc, background)` (an in-place copy into
+the device camera buffer) before `wp.capture_launch`, or upload a series of replays' cameras and tiles at once
+(`stage_passes`) and pick each with `use_staged_pass`, which queues device copies only, so the host never waits
+for the device between replays.
 On CUDA the radix sort takes scratch memory from the stream-ordered mempool (on by default), which capture allows.
 """
 
